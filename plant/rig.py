@@ -86,6 +86,14 @@ class Rig:
         self.friction = 0.0
         self.stuck = True
 
+    def set_operating_point(self, speed_rpm: float, delta_p_pa: float) -> None:
+        """Hold a new shaft speed and pressure difference from now on (the load drive is ideal: a step).
+        Friction keeps the ratios measured at construction."""
+        if not (speed_rpm >= 0 and delta_p_pa >= 0):
+            raise ValueError(f"speed_rpm and delta_p_pa must be >= 0, got {speed_rpm!r}, {delta_p_pa!r}")
+        self.omega = float(self.rotation * speed_rpm * 2 * math.pi / 60)
+        self.p_high = self.p_low + float(delta_p_pa)
+
     def _friction_model(self, delta_p_pa):
         """O-ring force of the actuators and the ratio of DAM pin friction to load, from the inverse
         model at 100 % and 50 % over one lobe (the half-width of its friction band, seals removed)."""
