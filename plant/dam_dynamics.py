@@ -75,7 +75,7 @@ class DamLoadMaps:
 
     def load(self, l14_m, l14_dot_m_s, cam_angle_rad, omega_rad_s, cylinder_pressure_pa) -> DamLoad:
         """Effective mass and the remaining required force; pressures (modules, ...) absolute."""
-        l14, v, cam, w = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (l14_m, l14_dot_m_s, cam_angle_rad, omega_rad_s)))
+        l14, v, cam, w = (np.array(x) for x in np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (l14_m, l14_dot_m_s, cam_angle_rad, omega_rad_s))))
         n_mod = self.kin.n_modules
         gauge = np.asarray(cylinder_pressure_pa, dtype=float) - self.case_pa
         gauge = np.ascontiguousarray(np.broadcast_to(gauge.reshape(n_mod, -1) if gauge.ndim else gauge, (n_mod, l14.size)))
@@ -103,14 +103,14 @@ class DamLoadMaps:
 
 
 @njit(cache=True)
-def _row(grid, l14):
+def row_fraction(grid, l14):
     """Row index and fraction of l14 in the table's grid (clipped to the last interval)."""
     j = min(max(np.searchsorted(grid, l14) - 1, 0), grid.size - 2)
     return j, (l14 - grid[j]) / (grid[j + 1] - grid[j])
 
 
 @njit(cache=True)
-def _bilinear(table, j, fy, angle, step):
+def bilinear(table, j, fy, angle, step):
     """Bilinear interpolation at row j + fy and the periodic column angle/step."""
     x = angle / step
     i0 = int(math.floor(x))
@@ -130,13 +130,13 @@ def _load_kernel(l14, v, cam, w, gauge, grid, period, lobe, module_angles, m_t, 
     for k in range(l14.size):
         if not grid[0] <= l14[k] <= grid[-1]:
             return False
-        j, fy = _row(grid, l14[k])
+        j, fy = row_fraction(grid, l14[k])
         a = cam[k] % period
-        mass[k] = _bilinear(m_t, j, fy, a, angle_step)
-        r = (_bilinear(ll_t, j, fy, a, angle_step) * v[k] * v[k] + _bilinear(lw_t, j, fy, a, angle_step) * v[k] * w[k]
-             + _bilinear(ww_t, j, fy, a, angle_step) * w[k] * w[k])
+        mass[k] = bilinear(m_t, j, fy, a, angle_step)
+        r = (bilinear(ll_t, j, fy, a, angle_step) * v[k] * v[k] + bilinear(lw_t, j, fy, a, angle_step) * v[k] * w[k]
+             + bilinear(ww_t, j, fy, a, angle_step) * w[k] * w[k])
         for m in range(module_angles.size):
-            r += _bilinear(p_t, j, fy, (cam[k] - module_angles[m]) % lobe, phase_step) * gauge[m, k]
+            r += bilinear(p_t, j, fy, (cam[k] - module_angles[m]) % lobe, phase_step) * gauge[m, k]
         rest[k] = r
     return True
 
@@ -146,9 +146,9 @@ def _pistons_kernel(l14, v, cam, w, grid, lobe, module_angles, s_t, s_theta_t, p
     if not grid[0] <= l14 <= grid[-1]:
         return False
     phase_step = lobe / s_t.shape[1]
-    j, fy = _row(grid, l14)
+    j, fy = row_fraction(grid, l14)
     for m in range(module_angles.size):
         a = (cam - module_angles[m]) % lobe
-        s[m] = _bilinear(s_t, j, fy, a, phase_step)
-        s_dot[m] = _bilinear(s_theta_t, j, fy, a, phase_step) * w + _bilinear(p_t, j, fy, a, phase_step) * to_ds_dl14 * v
+        s[m] = bilinear(s_t, j, fy, a, phase_step)
+        s_dot[m] = bilinear(s_theta_t, j, fy, a, phase_step) * w + bilinear(p_t, j, fy, a, phase_step) * to_ds_dl14 * v
     return True

@@ -284,6 +284,40 @@ class Prototype:
     source: str = ""
 
 
+@dataclass(frozen=True)
+class AsBuilt:
+    """How one built rig differs from the nominal model, for the simulated rig (the nominal rig: no
+    lobe errors, no lengthening, friction scale 1). Read from a rig config's `[as_built]` table."""
+
+    lobe_lift_errors: tuple[float, ...] = ()  # per cam lobe, fraction of that lobe's lift (e.g. 0.02: 2 % more)
+    stroke_lengthening: float = 0.0  # every stroke this fraction longer: a linkage that yields under load
+    friction_scale: float = 1.0  # the DAM's seal and pin friction times this
+
+    @classmethod
+    def from_table(cls, table: object, path: str, n_lobes: int, section: str = "as_built") -> "AsBuilt":
+        """Validated deviations; `ParameterError` (one line naming file and key) on anything wrong."""
+        if not isinstance(table, dict):
+            raise ParameterError(f"{path}: [{section}]: must be a table")
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(table) - set(names))
+        if unknown:
+            raise ParameterError(f"{path}: [{section}] {unknown[0]}: unknown key (expected one of {', '.join(names)})")
+        errors = table.get("lobe_lift_errors", [])
+        where = f"{path}: [{section}] lobe_lift_errors"
+        if not isinstance(errors, list) or len(errors) not in (0, n_lobes):
+            raise ParameterError(f"{where}: must be a list of {n_lobes} numbers (one per lobe), got {errors!r}")
+        for e in errors:
+            if isinstance(e, bool) or not isinstance(e, (int, float)) or not -0.5 < e < 0.5:
+                raise ParameterError(f"{where}: each must be a number in (-0.5, 0.5), got {e!r}")
+        values = {"lobe_lift_errors": tuple(float(e) for e in errors)}
+        for name, low, high in (("stroke_lengthening", -0.5, 0.5), ("friction_scale", 0.0, 10.0)):
+            value = table.get(name, getattr(cls, name))
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
+                raise ParameterError(f"{path}: [{section}] {name}: must be a number in [{low}, {high}], got {value!r}")
+            values[name] = float(value)
+        return cls(**values)
+
+
 _SECTIONS = {"motor": Motor, "links": Links, "inertia": Inertia, "geometry": Geometry, "cam": Cam, "dynamics": Dynamics, "servo": Servo, "cylinder": Cylinder, "sensors": Sensors}
 _MOTION_LAWS = ("harmonic",)
 

@@ -10,6 +10,10 @@ five cylinders' pressures); DAM friction with stick (Karnopp): the actuator's O-
 pin friction taken proportional to the load, its ratio measured on the inverse model (Eq 39) at
 construction; semi-implicit Euler on l14 with inelastic end stops; then the cylinder pressures by
 one backward-Euler step (Eq 12) at the new state (piston travel and speed from the same tables).
+The substeps of one `step` run in one compiled call (`plant.rig_kernel`).
+
+`as_built` (`plant.parameters.AsBuilt`) makes this unit differ from the nominal model: per-lobe
+lift errors, a stroke lengthened by a yielding linkage, other friction. Nominal by default.
 """
 
 from __future__ import annotations
@@ -19,11 +23,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.cylinder_pressure import pressure_step, stroke_phase
+from plant.cylinder_pressure import stroke_phase
 from plant.dam_dynamics import DamLoadMaps
 from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
-from plant.parameters import Prototype
+from plant.parameters import AsBuilt, Prototype
+from plant.rig_kernel import A, CAM, DAM_FIELDS, FRICTION, L14, OK, STUCK, T, V, advance, pistons
 from plant.sensors import Readings, SensorSuite, Truth
 from plant.servo_hydraulics import ServoCircuit, initial_state
 
@@ -57,34 +62,48 @@ class Rig:
 
     def __init__(self, proto: Prototype, speed_rpm: float = 40.0, delta_p_pa: float = 5e6, l14_m: float | None = None,
                  seed: int = 0, clockwise: bool = True, kin: MotorKinematics | None = None,
-                 substep_s: float = DEFAULT_SUBSTEP_S):
+                 substep_s: float = DEFAULT_SUBSTEP_S, as_built: AsBuilt | None = None):
         self.proto = proto
         self.kin = kin or MotorKinematics(proto)
         self.maps = DamLoadMaps(self.kin)
         self.circuit = ServoCircuit.from_prototype(proto)
         self.suite = SensorSuite(proto.sensors, seed)
-        self.omega = (-1.0 if clockwise else 1.0) * speed_rpm * 2 * math.pi / 60
+        self.as_built = as_built or AsBuilt()
+        self.lift_factor = self._lift_factor(self.as_built)
         self.rotation = -1 if clockwise else 1
         self.p_low = proto.cylinder.low_pressure_pa
-        self.p_high = self.p_low + delta_p_pa
+        self.set_operating_point(speed_rpm, delta_p_pa)
         self.substep_s = substep_s
-        self.t = 0.0
-        self.cam = 0.0
-        self.l14 = proto.motor.l14_full_m if l14_m is None else l14_m
-        self.v = 0.0
-        self.a = 0.0
-        self.seal_n, self.pin_ratio = self._friction_model(delta_p_pa)
-        phase = stroke_phase(np.array([self.cam]), self.kin.n_modules, self.kin.n_lobes, self.rotation)[:, 0]
+        seal_n, pin_ratio = self._friction_model(delta_p_pa)
+        self.seal_n, self.pin_ratio = seal_n * self.as_built.friction_scale, pin_ratio * self.as_built.friction_scale
+        self.dam = np.zeros(len(DAM_FIELDS))
+        self.dam[L14] = proto.motor.l14_full_m if l14_m is None else l14_m
+        self.dam[STUCK] = 1.0
+        n = self.kin.n_modules
+        self.piston_s, self.piston_v = np.empty(n), np.empty(n)
+        phase = stroke_phase(np.array([0.0]), n, self.kin.n_lobes, self.rotation)[:, 0]
         self.cylinder_p = np.where(np.sin(phase) > 0, self.p_high, self.p_low)
-        self.piston_s = self.kin.solve(self.cam, self.l14).linkage.s[:, 0]
-        load = self._load()
-        # Chambers start balancing the initial load (rod side mid-way), so the DAM starts at rest.
-        rod = 0.5 * (self.circuit.supply_pa + self.circuit.tank_pa)
-        cap = (load.rest_n[0] + rod * self.circuit.rod_area_m2) / self.circuit.cap_area_m2
-        cap = min(max(cap, self.circuit.tank_pa), self.circuit.supply_pa)
-        self.servo = initial_state(self.circuit, cap, rod)
-        self.friction = 0.0
-        self.stuck = True
+        self.servo = initial_state(self.circuit)
+        self._args = self._kernel_args()
+        self.servo[:] = self._balanced_chambers()
+
+    def _lift_factor(self, as_built: AsBuilt) -> np.ndarray:
+        errors = np.asarray(as_built.lobe_lift_errors or (0.0,) * self.kin.n_lobes, dtype=float)
+        if errors.size != self.kin.n_lobes:
+            raise ValueError(f"as_built.lobe_lift_errors: needs {self.kin.n_lobes} values, got {errors.size}")
+        return (1.0 + errors) * (1.0 + as_built.stroke_lengthening)
+
+    def _balanced_chambers(self) -> np.ndarray:
+        """Spool centred, the rod side mid-way and the cap side balancing the initial load: the DAM starts at rest."""
+        c, m, coef = self.circuit, self.maps, np.empty(self.kin.n_modules)
+        pistons(self.l14, 0.0, self.cam, self.omega, m.l14_grid, self.kin.lobe_period, self.kin.module_angles,
+                self.lift_factor, m.piston_s, m.piston_s_per_rad, m.pressure_coefficient, m.area_m2, self.piston_s,
+                self.piston_v, coef)
+        still = np.full((self.kin.n_modules, 1), m.case_pa)
+        rest = float(m.load([self.l14], 0.0, self.cam, self.omega, still).rest_n[0]) + coef @ (self.cylinder_p - m.case_pa)
+        rod = 0.5 * (c.supply_pa + c.tank_pa)
+        cap = min(max((rest + rod * c.rod_area_m2) / c.cap_area_m2, c.tank_pa), c.supply_pa)
+        return initial_state(c, cap, rod)
 
     def set_operating_point(self, speed_rpm: float, delta_p_pa: float) -> None:
         """Hold a new shaft speed and pressure difference from now on (the load drive is ideal: a step).
@@ -92,6 +111,7 @@ class Rig:
         if not (speed_rpm >= 0 and delta_p_pa >= 0):
             raise ValueError(f"speed_rpm and delta_p_pa must be >= 0, got {speed_rpm!r}, {delta_p_pa!r}")
         self.omega = float(self.rotation * speed_rpm * 2 * math.pi / 60)
+        self.speed_rpm, self.delta_p_pa = float(speed_rpm), float(delta_p_pa)
         self.p_high = self.p_low + float(delta_p_pa)
 
     def _friction_model(self, delta_p_pa):
@@ -109,54 +129,47 @@ class Rig:
             load.append(np.abs(dyn.solve(st, pressure, friction=False).actuator_force_n))
         return dyn.actuator_seal_n, float(np.mean(band) / np.mean(load))
 
-    def _load(self):
-        return self.maps.load(np.array([self.l14]), np.array([self.v]), np.array([self.cam]), np.array([self.omega]),
-                              self.cylinder_p[:, None])
+    def _kernel_args(self) -> tuple:
+        c, m, cyl = self.circuit, self.maps, self.proto.cylinder
+        servo = (c.supply_pa, c.tank_pa, c.gain, c.wn, c.zeta, c.leakage, c.cap_area_m2, c.rod_area_m2,
+                 c.retracted_l14_m, c.stroke_m, c.cap_dead_m3, c.rod_dead_m3, c.transition_pa)
+        tables = (m.l14_grid, m.period, self.kin.lobe_period, self.kin.module_angles, self.lift_factor, m.mass, m.c_ll,
+                  m.c_lw, m.c_ww, m.pressure_coefficient, m.piston_s, m.piston_s_per_rad, m.area_m2, m.case_pa)
+        lo, hi = self.kin.l14_range_m
+        friction = (self.seal_n, self.pin_ratio, STICK_SPEED_M_S, lo, hi)
+        cylinder = (cyl.dead_volume_m3, cyl.discharge_coefficient * math.sqrt(2.0 / cyl.density_kg_m3),
+                    cyl.inlet_area_max_m2, cyl.outlet_area_max_m2, cyl.inlet_open_rad, cyl.inlet_close_rad,
+                    cyl.outlet_open_rad, cyl.outlet_close_rad, cyl.valve_ramp_rad,
+                    (cyl.air_fraction, cyl.reference_pressure_pa, cyl.oil_bulk_modulus_pa, cyl.polytropic_index),
+                    cyl.laminar_transition_pa)
+        return servo, tables, friction, cylinder
+
+    def advance_substeps(self, n: int, h_s: float, command: float) -> None:
+        """n substeps of h_s seconds at one valve command (the compiled kernel)."""
+        servo, tables, friction, cylinder = self._args
+        status = advance(n, h_s, command, self.dam, self.servo, self.cylinder_p, self.piston_s, self.piston_v,
+                         *servo, *tables, *friction, self.omega, self.rotation, self.p_high, self.p_low, *cylinder)
+        if status != OK:
+            raise RuntimeError(f"rig at t = {self.t:.6f} s: a cylinder pressure step found no solution")
 
     def step(self, valve_command: float, dt_s: float) -> None:
         """Advance the true state by dt_s [s] with the servo valve commanded to valve_command (-1 … 1)."""
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
         n = max(1, int(math.ceil(dt_s / self.substep_s - 1e-9)))
-        h = dt_s / n
-        for _ in range(n):
-            self._substep(float(valve_command), h)
+        self.advance_substeps(n, dt_s / n, min(max(float(valve_command), -1.0), 1.0))
 
-    def _substep(self, command, h):
-        c = self.circuit
-        c.step(self.servo, command, self.l14, self.v, h, substeps=1)
-        hydraulic = c.force_n(self.servo[2], self.servo[3])
-        load = self._load()
-        mass, rest = float(load.mass_kg[0]), float(load.rest_n[0])
-        net = hydraulic - rest
-        limit = self.seal_n + self.pin_ratio * abs(rest)
-        if abs(self.v) < STICK_SPEED_M_S and abs(net) <= limit:
-            self.v, self.a, self.friction, self.stuck = 0.0, 0.0, net, True
-        else:
-            direction = math.copysign(1.0, self.v if abs(self.v) >= STICK_SPEED_M_S else net)
-            self.friction = -direction * limit
-            self.a = (net + self.friction) / mass
-            v_new = self.v + self.a * h
-            if self.v != 0.0 and v_new * self.v < 0.0:
-                v_new = 0.0  # friction stops the DAM; the next substep decides whether it sticks
-            self.v, self.stuck = v_new, False
-        self.l14 += self.v * h
-        lo, hi = self.kin.l14_range_m
-        if not lo <= self.l14 <= hi:
-            self.l14 = min(max(self.l14, lo), hi)
-            self.v = 0.0  # inelastic end stop
-        self.t += h
-        self.cam += self.omega * h
-        self.piston_s, s_dot = self.maps.pistons(self.l14, self.v, self.cam, self.omega)
-        phase = stroke_phase(np.array([self.cam]), self.kin.n_modules, self.kin.n_lobes, self.rotation)[:, 0]
-        self.cylinder_p = pressure_step(self.proto.cylinder, self.proto.motor.piston_area_m2, self.cylinder_p,
-                                        self.piston_s, s_dot, phase, h, self.p_high, self.p_low)
+    t = property(lambda self: float(self.dam[T]), doc="time [s]")
+    cam = property(lambda self: float(self.dam[CAM]), doc="cam (shaft) angle [rad], unwrapped")
+    l14 = property(lambda self: float(self.dam[L14]), doc="actuator length [m]")
+    v = property(lambda self: float(self.dam[V]), doc="actuator speed [m/s]")
 
     def truth(self) -> RigState:
         c = self.circuit
-        return RigState(self.t, self.cam, self.l14, self.v, self.a, float(self.servo[2]), float(self.servo[3]),
-                        float(self.servo[0]), c.force_n(self.servo[2], self.servo[3]), self.friction, self.stuck,
-                        self.cylinder_p.copy(), self.piston_s.copy())
+        d = self.dam
+        return RigState(self.t, self.cam, self.l14, self.v, float(d[A]), float(self.servo[2]), float(self.servo[3]),
+                        float(self.servo[0]), c.force_n(self.servo[2], self.servo[3]), float(d[FRICTION]),
+                        bool(d[STUCK]), self.cylinder_p.copy(), self.piston_s.copy())
 
     def sensors(self) -> Readings:
         """Raw readings of every sensor at the current time (both actuators see the same chambers)."""
