@@ -1,0 +1,528 @@
+"""Measurements against the model: `vdlm-hil compare`.
+
+A `Record` is what was measured, on its own time base, SI units: a run's samples (SAMPLE_DTYPE) with
+the campaign that held Δp and speed, or an external CSV (`vdlm_hil.csv_input`). `compare` re-runs
+the model under the measured conditions (`vdlm_hil.compare_model`), aligns, resamples and scores:
+
+- Common base: a uniform grid at the record's median sample period; channels interpolated linearly.
+- Alignment: the model runs on the measured shaft angle where there is one (aligned by angle);
+  without one it assumes the shaft at angle 0 at the record's start, turning at the campaign's
+  speed. Either way a lag τ (measured(t) ≈ model(t − τ)) is then sought by normalised
+  cross-correlation of a reference signal (piston travel, else cylinder pressure, else force) within
+  ±half a lobe period: the signals repeat every lobe, so without an angle τ is only known modulo
+  the lobe period. The correlation at the peak is the confidence; below `MIN_CONFIDENCE` the
+  record is reported as not aligned and no lag is applied.
+- Per signal: mean and peak difference (absolute and % of the model), RMSE, NRMSE (RMSE over the
+  model's range), max error, correlation; per revolution and per cam lobe (the lobe facing the
+  instrumented cylinder, module 0); a tolerance band in the Simulink Data Inspector's sense:
+  tolerance = max(abs, rel·|model|), widened in time by ±time (the band's upper edge is the
+  largest model + tolerance within ±time of a sample, the lower the smallest): a signal passes
+  when every compared sample lies inside.
+- The first two lobe periods are left out: the model's cylinder pressures start from a guess and
+  forget it within one stroke (`plant.analysis` does the same).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+from vdlm_hil.compare_model import CompareModel, ModelInputs, Prediction, actuator_areas_m2
+
+SIGNALS = ("piston_travel_m", "cylinder_pa", "displacement", "force_n")
+"""Compared signals, in the rows of the paper's Fig 8 (the cap/rod pressures' row has no model of its own)."""
+UNITS = {"piston_travel_m": "m", "cylinder_pa": "Pa", "displacement": "1", "force_n": "N"}
+REFERENCE_SIGNALS = ("piston_travel_m", "cylinder_pa", "force_n")
+MIN_CONFIDENCE = 0.7
+"""Peak normalised correlation below which an alignment is not trusted (a lobe-periodic signal
+against its model correlates > 0.95; noise against it a few hundredths)."""
+DISPLACEMENT_HOLD = 0.005
+"""Displacement against its setpoint: ±0.5 %. The paper's rig held ±0.2 %; the simulated rig's limit
+cycle under a proportional controller reaches ±0.33 % at 75 % (measured by this comparison)."""
+DISPLACEMENT_SETTLE_S = 0.5
+"""Time tolerance of the displacement: a setpoint step may take this long to be reached."""
+SETTLE_LOBES = 2
+LOBE_PERIODIC_SIGMAS = 4.0
+"""A per-lobe difference counts as lobe-periodic when the lobes' means differ by more than this many
+standard errors of the revolution-to-revolution scatter, and by more than a tenth of the tolerance."""
+
+
+class CompareError(ValueError):
+    """Input that cannot be compared: one line naming the file, column or key and what is wrong."""
+
+
+@dataclass(frozen=True)
+class Record:
+    """Measured signals on their own (increasing) time base, SI units, pressures absolute.
+
+    `channels` holds any of drivers.daq.CHANNELS plus displacement, setpoint, force_n; `delta_p_pa`
+    and `speed_rad_s` are what the load drive held, per sample (NaN where unknown).
+    """
+
+    source: str
+    t_s: np.ndarray
+    channels: dict[str, np.ndarray]
+    delta_p_pa: np.ndarray
+    speed_rad_s: np.ndarray
+    step: np.ndarray | None = None
+    metadata: dict = field(default_factory=dict)
+
+    def has(self, name: str) -> bool:
+        x = self.channels.get(name)
+        return x is not None and bool(np.any(np.isfinite(x)))
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """A Simulink Data Inspector tolerance: absolute [signal unit], relative [1], time [s]; `why` says where it comes from."""
+
+    abs: float
+    rel: float = 0.0
+    time_s: float = 0.0
+    why: str = ""
+
+
+@dataclass(frozen=True)
+class Alignment:
+    method: str  # "shaft angle" or "cross-correlation"
+    reference: str
+    lag_s: float
+    confidence: float  # peak normalised correlation
+    aligned: bool
+    modulo_s: float | None  # the lag is only known modulo this (no shaft angle), else None
+    note: str
+
+
+@dataclass
+class SignalResult:
+    name: str
+    unit: str
+    n: int
+    mean_measured: float
+    mean_model: float
+    mean_diff: float
+    mean_diff_pct: float
+    peak_measured: float
+    peak_model: float
+    peak_diff: float
+    peak_diff_pct: float
+    rmse: float
+    nrmse: float
+    max_error: float
+    max_error_t_s: float
+    correlation: float
+    tolerance: Tolerance
+    outside_fraction: float
+    worst_excess: float  # largest distance outside the band [unit], 0 when inside
+    passed: bool
+    per_revolution: list[dict]
+    per_lobe: list[dict]
+    lobe_periodic: bool
+    lobe_spread: float  # largest minus smallest per-lobe mean difference [unit]
+
+
+@dataclass
+class Comparison:
+    source: str
+    duration_s: float
+    dt_s: float
+    alignment: Alignment
+    signals: dict[str, SignalResult]
+    skipped: dict[str, str]  # signal -> why it was not compared
+    passed: bool
+    largest: str  # the signal with the largest |mean difference| in % of the model
+    t_s: np.ndarray = field(repr=False)
+    measured: dict[str, np.ndarray] = field(repr=False)  # aligned, on t_s
+    model: dict[str, np.ndarray] = field(repr=False)
+    shaft_angle_rad: np.ndarray = field(repr=False)
+    compared: np.ndarray = field(repr=False)  # mask of the samples scored
+
+    def to_dict(self) -> dict:
+        return {
+            "source": self.source, "duration_s": self.duration_s, "dt_s": self.dt_s, "passed": self.passed,
+            "largest_difference": self.largest, "alignment": asdict(self.alignment),
+            "signals": {k: asdict(v) for k, v in self.signals.items()}, "skipped": self.skipped,
+        }
+
+
+# ---------------------------------------------------------------------------------- records
+def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_p_pa: float | None = None,
+                        speed_rpm: float | None = None) -> Record:
+    """A run's samples as a record; Δp and speed per sample from the campaign steps in the metadata
+    (`metadata["campaign"]["steps"][i]` with `delta_p_pa`, `speed_rpm`), or the given overrides."""
+    from drivers.daq import CHANNELS
+
+    if samples.size < 2:
+        raise CompareError(f"{source}: {samples.size} samples: nothing to compare")
+    channels = {name: samples[name].astype(float) for name in (*CHANNELS, "displacement", "setpoint", "force_n")}
+    step = samples["step"].astype(int)
+    clockwise = bool(metadata.get("clockwise", True))
+    dp = _per_step(metadata, step, "delta_p_pa", delta_p_pa, source)
+    rpm = _per_step(metadata, step, "speed_rpm", speed_rpm, source)
+    speed = rpm * 2 * math.pi / 60 * (-1.0 if clockwise else 1.0)
+    return Record(source, samples["t_s"].astype(float), channels, dp, speed, step, metadata)
+
+
+def _per_step(metadata: dict, step: np.ndarray, key: str, override: float | None, source: str) -> np.ndarray:
+    if override is not None:
+        return np.full(step.size, float(override))
+    steps = (metadata.get("campaign") or {}).get("steps") or []
+    out = np.full(step.size, np.nan)
+    for i, st in enumerate(steps):
+        if key in st:
+            out[step == i] = float(st[key])
+    if len(steps) == 1:  # samples outside the one step (-1) held the same
+        out[np.isnan(out)] = float(steps[0].get(key, np.nan))
+    return out
+
+
+def load_record(path: Path, delta_p_pa: float | None = None, speed_rpm: float | None = None,
+                columns: Path | None = None) -> Record:
+    """A run folder (its run.mcap), a run.mcap, or a CSV with a column mapping."""
+    path = Path(path)
+    if path.suffix.lower() == ".csv":
+        from vdlm_hil.csv_input import read_csv_record
+
+        if columns is None:
+            raise CompareError(f"{path}: a CSV needs --columns MAPPING.toml (column, unit per signal)")
+        return read_csv_record(path, columns, delta_p_pa, speed_rpm)
+    mcap = path / "run.mcap" if path.is_dir() else path
+    if not mcap.is_file():
+        raise CompareError(f"{mcap}: no such run file")
+    try:
+        from vdlm_hil.mcap_log import read_run
+    except ImportError as exc:
+        raise CompareError(f"{mcap}: reading runs needs vdlm_hil.mcap_log.read_run ({exc})") from None
+    samples, _events, metadata = read_run(mcap)
+    return record_from_samples(samples, metadata or {}, str(mcap), delta_p_pa, speed_rpm)
+
+
+# ---------------------------------------------------------------------------------- comparison
+VALVE_TIMING_RAD = math.radians(1.0)
+"""Uncertainty of the cylinder's valve edges in shaft angle (the timing is assumed, `[cylinder]`):
+the cylinder pressure's steep rises and falls may come this much earlier or later."""
+FORCE_RESPONSE_S = 0.005
+"""Time the measured force (from the chamber pressures) takes to follow the mechanism's load: the
+actuators' oil spring with the DAM's mass (~3 ms period) and a sample."""
+
+
+def default_tolerances(model: CompareModel, pred: Prediction) -> dict[str, Tolerance]:
+    """Bands from the sensors' datasheet accuracy ([sensors]), what the model's inputs carry of it,
+    and the model's own stated uncertainty (friction band, valve timing); each says why."""
+    s = model.proto.sensors
+    hall_m = s.hall_accuracy_fs * s.hall_range_m
+    lvdt_m = s.lvdt_accuracy_fs * s.lvdt_range_m
+    speed = max(float(np.median(np.abs(pred.shaft_speed_rad_s))), 1e-3)
+    angle_rad = s.encoder_accuracy_rad + math.pi / s.encoder_counts_per_rev  # accuracy + half a count
+    dt = float(pred.t_s[1] - pred.t_s[0])
+    time_s = dt + angle_rad / speed
+    sens = float(np.max(np.abs(pred.piston_travel_per_l14)))
+    cyl_pa = s.cylinder_pressure_accuracy_fs * s.cylinder_pressure_range_pa
+    act_pa = s.actuator_pressure_accuracy_fs * s.actuator_pressure_range_pa
+    a_cap, a_rod = actuator_areas_m2(model.proto)
+    force_sensor = model.proto.dynamics.n_actuators * act_pa * (a_cap + a_rod)
+    band = float(np.max(pred.friction_band_n))
+    return {
+        "piston_travel_m": Tolerance(lvdt_m + hall_m * sens, 0.0, time_s,
+                                     f"LVDT ±{lvdt_m * 1e3:.3g} mm + Hall ±{hall_m * 1e3:.3g} mm × ∂s/∂l14 ≤ {sens:.3g}; "
+                                     f"time: one sample + encoder ±{math.degrees(angle_rad):.3g}°"),
+        "cylinder_pa": Tolerance(cyl_pa, 0.0, time_s + VALVE_TIMING_RAD / speed,
+                                 f"transducer ±{cyl_pa / 1e3:.4g} kPa; time: as piston travel + valve edges "
+                                 f"±{math.degrees(VALVE_TIMING_RAD):.3g}° of shaft angle"),
+        "force_n": Tolerance(force_sensor + 2 * band, 0.0, max(time_s, FORCE_RESPONSE_S),
+                             f"4 transducers ±{act_pa / 1e3:.4g} kPa on the areas: ±{force_sensor:.4g} N, + the model's "
+                             f"friction band, whole width 2×{band:.4g} N (the model gives its middle; a DAM in a limit "
+                             f"cycle sticks on either side); time: the chambers' response"),
+        "displacement": Tolerance(DISPLACEMENT_HOLD, 0.0, DISPLACEMENT_SETTLE_S,
+                                  "measured against the setpoint: the controller's hold; time: settling after a step"),
+    }
+
+
+def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance | dict] | None = None) -> Comparison:
+    """Re-run the model under the record's conditions, align, resample, score (see the module docstring).
+
+    `tolerances` replaces a signal's default band (a `Tolerance`) or some of its fields (a dict of
+    abs, rel, time_s)."""
+    t, ch = _common_base(record)
+    dt = float(t[1] - t[0])
+    dp = _hold(record.t_s, record.delta_p_pa, t)
+    if not np.all(np.isfinite(dp)):
+        raise CompareError(f"{record.source}: Δp unknown (no campaign step with delta_p_pa): give --delta-p-pa")
+    has_angle = "shaft_angle_rad" in ch
+    if has_angle:
+        angle = ch["shaft_angle_rad"]
+    else:
+        speed = ch.get("shaft_speed_rad_s")
+        if speed is None or not np.all(np.isfinite(speed)):
+            speed = _hold(record.t_s, record.speed_rad_s, t)
+        if not np.all(np.isfinite(speed)):
+            raise CompareError(f"{record.source}: no shaft angle or speed: give --speed-rpm")
+        angle = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * dt)])
+    if "actuator_stroke_m" in ch:
+        l14 = model.retracted_l14_m() + ch["actuator_stroke_m"]
+    elif "displacement" in ch:
+        l14 = model.l14_at(ch["displacement"])
+    else:
+        raise CompareError(f"{record.source}: no actuator_stroke_m or displacement: the model needs the actuator's position")
+    lo, hi = model.kin.l14_range_m
+    if np.any((l14 < lo - 2e-3) | (l14 > hi + 2e-3)):
+        raise CompareError(f"{record.source}: actuator length {np.nanmin(l14):.4f} … {np.nanmax(l14):.4f} m outside the "
+                           f"model's range [{lo:.4f}, {hi:.4f}] m: check the stroke column's unit and zero")
+    pred = model.predict(ModelInputs(t, angle, np.clip(l14, lo, hi), dp))
+    model_sig = {"piston_travel_m": pred.piston_travel_m, "cylinder_pa": pred.cylinder_pa, "force_n": pred.force_n}
+    if "setpoint" in ch:
+        model_sig["displacement"] = ch["setpoint"]
+    if "force_n" not in ch:
+        force = _force_from_pressures(ch, model)
+        if force is not None:
+            ch["force_n"] = force
+
+    lobe_s = 2 * math.pi / model.kin.n_lobes / max(float(np.median(np.abs(pred.shaft_speed_rad_s))), 1e-3)
+    start = t[0] + SETTLE_LOBES * lobe_s
+    alignment = _align(ch, model_sig, t, start, lobe_s, has_angle)
+    lag = alignment.lag_s if alignment.aligned else 0.0
+    shifted = t + lag
+    inside = (t >= start) & (shifted >= t[0]) & (shifted <= t[-1])
+    measured = {k: np.interp(shifted, t, v) for k, v in ch.items()}
+    tol = default_tolerances(model, pred)
+    for name, given in (tolerances or {}).items():
+        tol[name] = given if isinstance(given, Tolerance) else replace(tol[name], **given, why="given")
+
+    results, skipped = {}, {}
+    for name in SIGNALS:
+        if name not in model_sig:
+            skipped[name] = "no setpoint in the record: the model's displacement is the setpoint"
+        elif name not in measured:
+            skipped[name] = "not in the record"
+        elif np.count_nonzero(inside) < 10:
+            skipped[name] = f"record shorter than the model's start-up ({SETTLE_LOBES} lobe periods, {SETTLE_LOBES * lobe_s:.3g} s)"
+        else:
+            results[name] = _score(name, measured[name], model_sig[name], t, pred.shaft_angle_rad, inside, tol[name], model)
+    if not results:
+        raise CompareError(f"{record.source}: no signal to compare ({'; '.join(f'{k}: {v}' for k, v in skipped.items())})")
+    largest = max(results.values(), key=lambda r: abs(r.mean_diff_pct) if math.isfinite(r.mean_diff_pct) else -1).name
+    passed = all(r.passed for r in results.values()) and alignment.aligned
+    model_sig["actuator_cap_pa"] = _required_cap_pressure(pred.force_n, measured, model)
+    return Comparison(record.source, float(t[-1] - t[0]), dt, alignment, results, skipped, passed, largest, t, measured,
+                      model_sig, pred.shaft_angle_rad, inside)
+
+
+def _common_base(record: Record) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    t0 = np.asarray(record.t_s, dtype=float)
+    if t0.size < 2 or not np.all(np.diff(t0) > 0):
+        raise CompareError(f"{record.source}: time must increase from sample to sample")
+    dt = float(np.median(np.diff(t0)))
+    uniform = np.allclose(np.diff(t0), dt, rtol=1e-6, atol=1e-9)
+    t = t0 if uniform else t0[0] + dt * np.arange(int(math.floor((t0[-1] - t0[0]) / dt)) + 1)
+    channels = {}
+    for name, x in record.channels.items():
+        x = np.asarray(x, dtype=float)
+        good = np.isfinite(x)
+        if np.count_nonzero(good) < 2:
+            continue
+        channels[name] = x if uniform and good.all() else np.interp(t, t0[good], x[good])
+    return t, channels
+
+
+def _hold(t0, x, t) -> np.ndarray:
+    """A piecewise constant quantity (per step) on the base t: the latest value at or before each time."""
+    idx = np.clip(np.searchsorted(t0, t, side="right") - 1, 0, len(t0) - 1)
+    return np.asarray(x, dtype=float)[idx]
+
+
+def _force_from_pressures(ch, model) -> np.ndarray | None:
+    names = ("actuator1_cap_pa", "actuator1_rod_pa", "actuator2_cap_pa", "actuator2_rod_pa")
+    if not all(n in ch for n in names):
+        return None
+    a_cap, a_rod = actuator_areas_m2(model.proto)
+    return (ch[names[0]] + ch[names[2]]) * a_cap - (ch[names[1]] + ch[names[3]]) * a_rod
+
+
+def _required_cap_pressure(force_n, measured, model) -> np.ndarray | None:
+    """Cap pressure the model's force needs with the measured rod pressures (both actuators alike): the
+    model's trace in the cap/rod row of the figure."""
+    if "actuator1_rod_pa" not in measured or "actuator2_rod_pa" not in measured:
+        return None
+    a_cap, a_rod = actuator_areas_m2(model.proto)
+    rod = 0.5 * (measured["actuator1_rod_pa"] + measured["actuator2_rod_pa"])
+    return (force_n / model.proto.dynamics.n_actuators + rod * a_rod) / a_cap
+
+
+def _align(ch, model_sig, t, start, lobe_s, has_angle) -> Alignment:
+    method = "shaft angle" if has_angle else "cross-correlation"
+    modulo = None if has_angle else lobe_s
+    ref = next((n for n in REFERENCE_SIGNALS if n in ch and n in model_sig), None)
+    if ref is None:
+        return Alignment(method, "", 0.0, 0.0, has_angle, modulo, "no signal to correlate")
+    dt = float(t[1] - t[0])
+    window = t >= start
+    a, b = ch[ref][window], model_sig[ref][window]
+    a, b = a - a.mean(), b - b.mean()
+    max_lag = max(1, min(int(0.5 * lobe_s / dt), a.size // 4))
+    norm = math.sqrt(float(a @ a) * float(b @ b))
+    if norm == 0.0:
+        return Alignment(method, ref, 0.0, 0.0, False, modulo, f"{ref}: constant, nothing to correlate")
+    lags = np.arange(-max_lag, max_lag + 1)
+    r = np.array([float(a[max(0, k):a.size + min(0, k)] @ b[max(0, -k):b.size - max(0, k)]) for k in lags])
+    r *= a.size / (a.size - np.abs(lags)) / norm
+    i = int(np.argmax(r))
+    peak = float(r[i])
+    shift = 0.0
+    if 0 < i < r.size - 1:
+        den = r[i - 1] - 2 * r[i] + r[i + 1]
+        if den < 0:
+            shift = 0.5 * (r[i - 1] - r[i + 1]) / den
+            peak = float(r[i] - 0.25 * (r[i - 1] - r[i + 1]) * shift)
+    lag = (lags[i] + shift) * dt
+    aligned = peak >= MIN_CONFIDENCE
+    at_edge = i in (0, r.size - 1)
+    if not aligned:
+        note = f"low confidence: {ref} correlates at most {peak:.2f} with the model (needs {MIN_CONFIDENCE}): not aligned"
+    elif at_edge:
+        note = f"lag at the search limit ±{max_lag * dt:.3g} s: check the time base"
+    elif modulo:
+        note = f"lag of {lag * 1e3:.1f} ms modulo the lobe period {modulo * 1e3:.1f} ms (no shaft angle)"
+    else:
+        note = f"residual lag against the shaft angle {lag * 1e3:.1f} ms"
+    return Alignment(method, ref, float(lag), min(peak, 1.0), aligned and not at_edge, modulo, note)
+
+
+def band(model_sig: np.ndarray, tol: Tolerance, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper edge of the tolerance band around the model (see the module docstring)."""
+    width = np.maximum(tol.abs, tol.rel * np.abs(model_sig))
+    half = int(round(tol.time_s / dt_s))
+    size = 2 * half + 1
+    return (minimum_filter1d(model_sig - width, size, mode="nearest"),
+            maximum_filter1d(model_sig + width, size, mode="nearest"))
+
+
+def _score(name, meas, mod, t, angle, inside, tol: Tolerance, model: CompareModel) -> SignalResult:
+    dt = float(t[1] - t[0])
+    low, high = band(mod, tol, dt)
+    m, p, tt = meas[inside], mod[inside], t[inside]
+    e = m - p
+    excess = np.maximum(m - high[inside], low[inside] - m)
+    outside = excess > 0
+    scale = _pct_base(p)
+    i_m, i_p = int(np.argmax(np.abs(m))), int(np.argmax(np.abs(p)))
+    rng = float(np.ptp(p))
+    k = int(np.argmax(np.abs(e)))
+    per_rev, per_lobe, periodic, spread = _cycles(e, m, p, angle[inside], model, tol)
+    return SignalResult(
+        name=name, unit=UNITS[name], n=int(m.size),
+        mean_measured=float(m.mean()), mean_model=float(p.mean()), mean_diff=float(e.mean()),
+        mean_diff_pct=_pct(e.mean(), abs(float(p.mean())) or scale),
+        peak_measured=float(m[i_m]), peak_model=float(p[i_p]), peak_diff=float(m[i_m] - p[i_p]),
+        peak_diff_pct=_pct(m[i_m] - p[i_p], abs(float(p[i_p]))),
+        rmse=float(np.sqrt(np.mean(e**2))), nrmse=float(np.sqrt(np.mean(e**2)) / rng) if rng > 0 else math.nan,
+        max_error=float(abs(e[k])), max_error_t_s=float(tt[k]),
+        correlation=float(np.corrcoef(m, p)[0, 1]) if np.std(m) > 0 and np.std(p) > 0 else math.nan,
+        tolerance=tol, outside_fraction=float(np.mean(outside)), worst_excess=float(max(0.0, excess.max())),
+        passed=not bool(outside.any()), per_revolution=per_rev, per_lobe=per_lobe, lobe_periodic=periodic,
+        lobe_spread=spread,
+    )
+
+
+def _pct_base(p):
+    return float(np.max(np.abs(p))) or 1.0
+
+
+def _pct(diff, base) -> float:
+    return float(100.0 * diff / base) if base else math.nan
+
+
+def _cycles(e, m, p, angle, model: CompareModel, tol: Tolerance):
+    """Per revolution and per cam lobe (facing module 0): mean difference, RMSE, max error, and the
+    difference of the peak-to-peak ranges (a lobe's lift error shows there); whether the lobes differ."""
+    n_lobes = model.kin.n_lobes
+    turn = (angle - angle[0]) * (1.0 if angle[-1] >= angle[0] else -1.0)
+    rev = np.floor(turn / (2 * math.pi)).astype(int)
+    lobe = np.floor(np.mod(angle, 2 * math.pi) / (2 * math.pi / n_lobes)).astype(int) % n_lobes
+
+    def stats(mask):
+        em = e[mask]
+        return {"n": int(mask.sum()), "mean_diff": float(em.mean()), "rmse": float(np.sqrt(np.mean(em**2))),
+                "max_error": float(np.max(np.abs(em))), "range_diff": float(np.ptp(m[mask]) - np.ptp(p[mask]))}
+
+    per_rev = [dict(revolution=int(r), **stats(rev == r)) for r in np.unique(rev)]
+    per_lobe = [dict(lobe=int(k), **stats(lobe == k)) for k in range(n_lobes) if np.any(lobe == k)]
+    # Lobe-periodicity: per-lobe mean difference in each complete revolution; the lobes' means against
+    # the scatter between revolutions.
+    full = [r for r in np.unique(rev) if all(np.count_nonzero((rev == r) & (lobe == k)) > 2 for k in range(n_lobes))]
+    if len(full) < 2:
+        means = np.array([d["mean_diff"] for d in per_lobe])
+        return per_rev, per_lobe, False, float(np.ptp(means)) if means.size else 0.0
+    cell = np.array([[e[(rev == r) & (lobe == k)].mean() for k in range(n_lobes)] for r in full])
+    lobe_mean = cell.mean(axis=0)
+    sem = float(np.sqrt(np.mean(np.var(cell, axis=0, ddof=1)) / len(full)))
+    spread = float(np.ptp(lobe_mean))
+    periodic = spread > LOBE_PERIODIC_SIGMAS * sem and spread > 0.1 * tol.abs
+    for d in per_lobe:
+        d["mean_diff_scatter"] = float(np.std(cell[:, d["lobe"]], ddof=1))
+    return per_rev, per_lobe, bool(periodic), spread
+
+
+# ---------------------------------------------------------------------------------- CLI
+def parse_tolerance(text: str) -> tuple[str, dict]:
+    """`SIGNAL:abs=X,rel=Y,time=Z` (any subset) → (signal, fields)."""
+    name, _, rest = text.partition(":")
+    if name not in SIGNALS or not rest:
+        raise CompareError(f"--tol {text!r}: expected SIGNAL:abs=X,rel=Y,time=Z with SIGNAL one of {', '.join(SIGNALS)}")
+    fields = {}
+    for part in rest.split(","):
+        key, _, value = part.partition("=")
+        key = {"abs": "abs", "rel": "rel", "time": "time_s"}.get(key.strip())
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if key is None or not number >= 0:
+            raise CompareError(f"--tol {text!r}: {part!r} must be abs=, rel= or time= a number >= 0")
+        fields[key] = number
+    return name, fields
+
+
+def add_parser(sub) -> None:
+    """Register `vdlm-hil compare` on the CLI's subparsers."""
+    p = sub.add_parser("compare", help="compare a run (or a CSV) with the model: compare.md/.json/.png/.rrd")
+    p.add_argument("run", help="a run folder (logs/<run-id>/), its run.mcap, or a CSV file")
+    p.add_argument("--columns", type=Path, help="for a CSV: the column mapping (TOML, a column and unit per signal)")
+    p.add_argument("--out", type=Path, help="output folder (default: the run's folder, or the CSV's)")
+    p.add_argument("--params", help="parameter file (TOML; default: the run's, else the prototype's)")
+    p.add_argument("--delta-p-pa", type=float, help="Δp the load drive held [Pa] (default: from the campaign)")
+    p.add_argument("--speed-rpm", type=float, help="shaft speed [rpm] where the record has no angle or speed")
+    p.add_argument("--tol", action="append", default=[], metavar="SIGNAL:abs=X,rel=Y,time=Z",
+                   help="override a tolerance band (repeatable)")
+    p.set_defaults(func=_run_cli)
+
+
+def _run_cli(args: argparse.Namespace) -> int:
+    from plant.parameters import DEFAULT_PARAMETER_FILE, load_prototype
+    from vdlm_hil.compare_report import write_outputs
+
+    overrides = dict(parse_tolerance(t) for t in args.tol)
+    run = Path(args.run)
+    out = args.out or (run if run.is_dir() else run.parent)
+    out.mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before any work
+    record = load_record(run, args.delta_p_pa, args.speed_rpm, args.columns)
+    params = args.params or record.metadata.get("params") or DEFAULT_PARAMETER_FILE
+    model = CompareModel(load_prototype(params))
+    result = compare(record, model, overrides)
+    paths = write_outputs(result, out)
+    print(summary_line(result))
+    print("outputs: " + ", ".join(str(p) for p in paths))
+    return 0 if result.passed else 1
+
+
+def summary_line(result: Comparison) -> str:
+    verdict = "PASS" if result.passed else "FAIL"
+    r = result.signals[result.largest]
+    a = result.alignment
+    return (f"{verdict}: {len(result.signals)} signals over {result.duration_s:.3g} s; largest mean difference "
+            f"{r.name} {r.mean_diff_pct:+.1f} %; alignment by {a.method}, lag {a.lag_s * 1e3:.1f} ms, "
+            f"confidence {a.confidence:.2f}{'' if a.aligned else ' (NOT ALIGNED)'}")

@@ -1,0 +1,229 @@
+"""The model re-run under a run's measured conditions, for `vdlm-hil compare`.
+
+Inputs are what the rig measured (shaft angle and speed, the actuator length from the Hall stroke)
+and what the campaign held (Δp). The model predicts the instrumented cylinder's piston travel
+(module 0) and pressure, and the actuator force the mechanism needs:
+
+- kinematics (`MotorKinematics.solve`) along the measured l14 and shaft angle;
+- the five cylinder pressures (`integrate_pressures`, Eq 12) in chunks, each starting from the
+  previous chunk's end, so that memory stays bounded on long runs and Δp may change per step;
+- the force from the DAM load tables (`DamLoadMaps`, the frictionless balances): F = M·l̈14 + rest.
+  That is the middle of the friction band, the paper's §3.1 convention; the band's half-width comes
+  from the balances with friction (`InverseDynamics`) at the DAM held still, on a subsample.
+
+The Hall stroke is quantised (25 µm) and noisy, the encoder angle counted in 0.1° steps: both are
+smoothed by a Savitzky–Golay filter (centred, no lag) that also gives their derivatives.
+
+`simulated_record` produces a run's samples from the in-process simulated rig under a proportional
+controller, for tests and benchmarks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from plant.cylinder_pressure import integrate_pressures
+from plant.dam_dynamics import DamLoadMaps
+from plant.dynamics import InverseDynamics
+from plant.kinematics import MotorKinematics
+from plant.parameters import AsBuilt, Prototype
+
+SMOOTHING_WINDOW_S = 0.021
+"""Savitzky–Golay window for the Hall stroke and the encoder angle: ~20 samples at 1 kHz, a few
+quantisation steps of the Hall sensor; the DAM's limit cycle (tens of ms) passes."""
+PRESSURE_CHUNK_S = 5.0
+"""Cylinder pressures are integrated in chunks of this length (arrays of 5 × 250 000 fine steps)."""
+FRICTION_SUBSAMPLE = 20
+"""The friction band is solved on every 20th sample (it follows the load, which varies per lobe)."""
+
+
+@dataclass(frozen=True)
+class ModelInputs:
+    """The measured conditions on a uniform time base (arrays of one length, SI units)."""
+
+    t_s: np.ndarray
+    shaft_angle_rad: np.ndarray  # counter-clockwise positive, unwrapped
+    l14_m: np.ndarray
+    delta_p_pa: np.ndarray  # held by the load drive (campaign), per sample
+
+    @property
+    def dt_s(self) -> float:
+        return float(self.t_s[1] - self.t_s[0])
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """What the model predicts on the inputs' time base."""
+
+    t_s: np.ndarray
+    shaft_angle_rad: np.ndarray  # smoothed
+    shaft_speed_rad_s: np.ndarray
+    l14_m: np.ndarray  # smoothed
+    l14_dot_m_s: np.ndarray
+    l14_ddot_m_s2: np.ndarray
+    piston_travel_m: np.ndarray  # the instrumented cylinder (module 0)
+    piston_travel_per_l14: np.ndarray  # ∂s/∂l14 of module 0: how the Hall's error moves the prediction
+    cylinder_pa: np.ndarray  # module 0, absolute
+    force_n: np.ndarray  # all actuators together, positive extending, mid-band
+    friction_band_n: np.ndarray  # half-width of the friction band around force_n
+
+
+def smooth(x: np.ndarray, dt_s: float, window_s: float = SMOOTHING_WINDOW_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Value, first and second derivative of a sampled signal by a centred Savitzky–Golay fit (cubic)."""
+    n = max(5, int(round(window_s / dt_s)) | 1)
+    if x.size < n:
+        raise ValueError(f"need at least {n} samples ({window_s:g} s) to compare, got {x.size}")
+    return tuple(savgol_filter(x, n, 3, deriv=d, delta=dt_s, mode="interp") for d in (0, 1, 2))
+
+
+class CompareModel:
+    """The prototype's model, built once (cam synthesis, load tables) and run on many records."""
+
+    def __init__(self, proto: Prototype, kin: MotorKinematics | None = None, maps: DamLoadMaps | None = None):
+        self.proto = proto
+        self.kin = kin or MotorKinematics(proto)
+        self.maps = maps or DamLoadMaps(self.kin)
+        self.dyn = InverseDynamics(self.kin)
+        lo, hi = self.kin.l14_range_m
+        self._l14_grid = np.linspace(lo, hi, 67)
+        self._fraction_grid = self.kin.fractional_displacement(self._l14_grid)
+
+    # ------------------------------------------------------------------ displacement
+    def fraction(self, l14_m) -> np.ndarray:
+        """Fractional displacement at actuator lengths, from a 0.5 mm table (stroke falls with l14)."""
+        return np.interp(l14_m, self._l14_grid, self._fraction_grid)
+
+    def l14_at(self, fraction) -> np.ndarray:
+        """Actuator length giving a fractional displacement (the table read backwards)."""
+        return np.interp(fraction, self._fraction_grid[::-1], self._l14_grid[::-1])
+
+    def retracted_l14_m(self) -> float:
+        return self.proto.servo.actuator_retracted_l14_m
+
+    # ------------------------------------------------------------------ the prediction
+    def predict(self, inputs: ModelInputs) -> Prediction:
+        dt = inputs.dt_s
+        angle, omega, alpha = smooth(inputs.shaft_angle_rad, dt)
+        lo, hi = self.kin.l14_range_m
+        l14, l14_dot, l14_ddot = smooth(inputs.l14_m, dt)
+        l14 = np.clip(l14, lo, hi)
+        state = self.kin.solve(angle, l14, l14_dot, l14_ddot, omega, alpha)
+        s, s_dot = state.linkage.s, state.linkage.s_dot
+        pressure = self._pressures(inputs.t_s, s, s_dot, angle, omega, inputs.delta_p_pa)
+        load = self.maps.load(l14, l14_dot, angle, omega, pressure)
+        force = load.force_n(l14_ddot)
+        return Prediction(
+            t_s=inputs.t_s, shaft_angle_rad=angle, shaft_speed_rad_s=omega, l14_m=l14, l14_dot_m_s=l14_dot,
+            l14_ddot_m_s2=l14_ddot, piston_travel_m=s[0], piston_travel_per_l14=self._piston_sensitivity(angle, l14, s[0]),
+            cylinder_pa=pressure[0], force_n=force, friction_band_n=self._friction_band(state, pressure),
+        )
+
+    def _pressures(self, t, s, s_dot, angle, omega, delta_p):
+        """Eq 12 for the five cylinders, in chunks split where Δp or the direction changes."""
+        p_low = self.proto.cylinder.low_pressure_pa
+        rotation = np.where(omega >= 0, 1, -1)
+        change = np.flatnonzero((np.diff(delta_p) != 0) | (np.diff(rotation) != 0)) + 1
+        per_chunk = max(2, int(PRESSURE_CHUNK_S / (t[1] - t[0])))
+        bounds = sorted(set(change.tolist()) | set(range(0, t.size, per_chunk)) | {t.size})
+        out = np.empty_like(s)
+        p_start = None
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            # Each chunk overlaps the next by one sample, so the pressures carry over.
+            end = min(b + 1, t.size)
+            if end - a < 2:
+                out[:, a:end] = out[:, a - 1:a] if p_start is None else p_start[:, None]
+                continue
+            if not delta_p[a] > 0:
+                raise ValueError(f"Δp must be > 0 at t = {t[a]:.3f} s, got {delta_p[a]!r} Pa")
+            res = integrate_pressures(self.proto, t[a:end], s[:, a:end], s_dot[:, a:end], angle[a:end], int(rotation[a]),
+                                      p_low + float(delta_p[a]), p_low, p_start_pa=p_start)
+            out[:, a:end] = res.pressure_pa
+            p_start = res.pressure_pa[:, -1]
+        return out
+
+    def _piston_sensitivity(self, angle, l14, s0, dl_m: float = 2e-4):
+        """∂s/∂l14 of the instrumented piston by a one-sided difference (a 0.2 mm step: the kinematics are smooth)."""
+        lo, hi = self.kin.l14_range_m
+        step = np.where(l14 + dl_m <= hi, dl_m, -dl_m)
+        return (self.kin.solve(angle, l14 + step).linkage.s[0] - s0) / step
+
+    def _friction_band(self, state, pressure):
+        """Half-width of the friction band [N] with the DAM still, on every `FRICTION_SUBSAMPLE`th sample."""
+        n = state.cam_angle.size
+        idx = np.unique(np.append(np.arange(0, n, FRICTION_SUBSAMPLE), n - 1))
+        still = self.kin.solve(state.cam_angle[idx], state.l14[idx], 0.0, 0.0, state.cam_speed[idx])
+        band = self.dyn.solve(still, pressure[:, idx]).actuator_band_n
+        return np.interp(np.arange(n), idx, band)
+
+
+# ---------------------------------------------------------------------------------- a simulated run
+@dataclass(frozen=True)
+class SimStep:
+    """One campaign step of a simulated run."""
+
+    speed_rpm: float
+    delta_p_pa: float
+    displacement: float  # fractional setpoint, 0.5 … 1
+    duration_s: float
+
+
+def actuator_areas_m2(proto: Prototype) -> tuple[float, float]:
+    """Cap and rod (annulus) area of one actuator [m²]."""
+    d = proto.dynamics
+    cap = math.pi / 4 * d.actuator_bore_d_m**2
+    return cap, cap - math.pi / 4 * d.actuator_rod_d_m**2
+
+
+def simulated_record(model: CompareModel, steps: list[SimStep], seed: int = 0, as_built: AsBuilt | None = None,
+                     gain_per_m: float = 150.0, period_s: float = 1e-3, clockwise: bool = True):
+    """A run on the simulated rig (`drivers.sim.SimDaq`) under a proportional controller on the Hall
+    position (gain per metre of l14 error, as tests/test_rig.py): (samples of SAMPLE_DTYPE, events, metadata)."""
+    from drivers.daq import CHANNELS
+    from drivers.sim import SimDaq
+    from plant.rig import Rig
+    from vdlm_hil.samples import SAMPLE_DTYPE, Event
+
+    proto = model.proto
+    first = steps[0]
+    rig = Rig(proto, first.speed_rpm, first.delta_p_pa, float(model.l14_at(first.displacement)), seed=seed,
+              clockwise=clockwise, kin=model.kin, as_built=as_built)
+    daq = SimDaq(rig, period_s)
+    counts = [int(round(st.duration_s / period_s)) for st in steps]
+    samples = np.zeros(sum(counts), dtype=SAMPLE_DTYPE)
+    a_cap, a_rod = actuator_areas_m2(proto)
+    retracted = proto.servo.actuator_retracted_l14_m
+    events, k = [], 0
+    for index, (st, n) in enumerate(zip(steps, counts)):
+        daq.set_operating_point(st.speed_rpm, st.delta_p_pa)
+        target = float(model.l14_at(st.displacement))
+        events.append(Event(k * period_s, "phase", f"step {index}: {st.speed_rpm:g} rpm, {st.delta_p_pa:g} Pa, "
+                            f"{st.displacement:g}", step=index))
+        for _ in range(n):
+            m = daq.read()
+            rec = samples[k]
+            rec["period"], rec["t_s"], rec["daq_t_s"], rec["step"] = k, k * period_s, m.t_s, index
+            for c, name in enumerate(CHANNELS):
+                rec[name] = m.values[c]
+            rec["fresh_mask"] = int(np.sum(m.fresh.astype(np.int64) << np.arange(len(CHANNELS))))
+            command = float(np.clip(gain_per_m * (target - (retracted + m["actuator_stroke_m"])), -1, 1))
+            rec["setpoint"], rec["valve_command"], rec["pi_p"] = st.displacement, command, command
+            daq.write(command)
+            k += 1
+    samples["displacement"] = model.fraction(retracted + samples["actuator_stroke_m"])
+    samples["force1_n"] = samples["actuator1_cap_pa"] * a_cap - samples["actuator1_rod_pa"] * a_rod
+    samples["force2_n"] = samples["actuator2_cap_pa"] * a_cap - samples["actuator2_rod_pa"] * a_rod
+    samples["force_n"] = samples["force1_n"] + samples["force2_n"]
+    events.append(Event(k * period_s, "stop", "completed"))
+    metadata = {
+        "backend": "sim", "seed": seed, "params": proto.source, "clockwise": clockwise,
+        "as_built": None if as_built is None else {"lobe_lift_errors": list(as_built.lobe_lift_errors),
+                                                    "stroke_lengthening": as_built.stroke_lengthening,
+                                                    "friction_scale": as_built.friction_scale},
+        "campaign": {"steps": [{"speed_rpm": st.speed_rpm, "delta_p_pa": st.delta_p_pa, "displacement": st.displacement,
+                                "duration_s": st.duration_s} for st in steps]},
+    }
+    return samples, events, metadata
