@@ -33,8 +33,9 @@ CHANNELS = (
 CHANNEL_INDEX = {name: k for k, name in enumerate(CHANNELS)}
 
 ERROR_KINDS = ("unknown_id", "wrong_dlc", "bad_checksum", "counter_stale", "counter_jump", "out_of_range",
-               "error_frame", "decode_error")
-"""Kinds of bad traffic a backend counts (never raised out of `read()`)."""
+               "error_frame", "decode_error", "bus_error")
+"""Kinds of bad traffic a backend counts (never raised out of `read()`); `bus_error`: the bus itself
+failed a receive or a send (a lost connection, a full transmit queue)."""
 
 
 class DaqError(Exception):

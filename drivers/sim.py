@@ -17,10 +17,13 @@ from plant.rig import Rig
 class SimDaq(DaqBackend):
     """The in-process simulated rig behind the DAQ interface; `rig` stays reachable for tests."""
 
-    def __init__(self, rig: Rig, period_s: float = 1e-3):
+    def __init__(self, rig: Rig, period_s: float = 1e-3, calibration=None):
+        """`calibration`: a rig config's (`drivers.calibration.Calibration`), applied after the nominal
+        calibration as the `can` backend applies it after the DBC's conversion."""
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
         self.rig = rig
+        self.calibration = None if calibration is None or calibration.is_identity else calibration
         self.period_s = period_s
         self.measurement = Measurement(rig_alive=True)
         self._fields = CHANNELS
@@ -34,6 +37,8 @@ class SimDaq(DaqBackend):
         m.age_s[:] = 0.0
         m.fresh[:] = True
         m.fresh[-1] = not np.isnan(m.values[-1])  # the encoder's speed needs a second sample
+        if self.calibration is not None:
+            self.calibration.apply_all(m.values)
         return m
 
     def write(self, valve_command: float) -> None:

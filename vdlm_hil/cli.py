@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from plant.parameters import DEFAULT_PARAMETER_FILE, ParameterError, load_prototype
+from vdlm_hil import rig_command
 
 
 def _mechanism(args: argparse.Namespace) -> int:
@@ -87,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--scheduler", default="", help="dask.distributed scheduler address, e.g. tcp://127.0.0.1:8786")
     paper.add_argument("--quiet", action="store_true", help="no progress bar")
     paper.set_defaults(func=_paper)
+    rig_command.add_parser(sub)
+    from vdlm_hil.compare import add_parser as add_compare_parser  # imported here: it loads the model
+    add_compare_parser(sub)
     return parser
 
 

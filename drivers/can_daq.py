@@ -1,0 +1,190 @@
+"""The `can` backend: the rig's DAQ on any python-can bus (`socketcan` on vcan0 or hardware,
+`virtual`, `socketcand` for the rig node over 127.0.0.1, …), frames per drivers/vdlm_rig.dbc.
+
+`read()` takes every frame that has arrived since the last call, without waiting, and returns the
+latest value of each channel. Ages are on the frames' clock: the offset between the local clock and
+the frames' timestamps is estimated as its smallest value seen (the fastest delivery), allowed to
+creep up by `CLOCK_DRIFT` so that a drifting interface clock is followed; so any interface's
+timebase works. `write()` sends the valve command; it also sends the application's heartbeat and
+repeats the last operating point at their DBC cycle times (no thread of its own).
+
+With `trace_path` every frame received and sent is recorded by python-can's own writer for the
+suffix (`.blf`, `.asc`, `.log`, …), on a background thread so that file I/O stays off the loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import socket
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from drivers.codec import HIL_STATES, MeasurementDecoder
+from drivers.daq import DaqBackend, DaqError, Measurement
+
+CLOCK_DRIFT = 1e-4
+"""How fast the clock-offset estimate may grow [s/s]: 100 ppm, beyond a crystal's drift."""
+
+
+class _QuietPartialReads(logging.Filter):
+    """python-can's socketcand client warns whenever a TCP read ends inside a frame, which is normal."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "incomplete message" not in record.getMessage()
+
+
+logging.getLogger("can.interfaces.socketcand.socketcand").addFilter(_QuietPartialReads())
+
+
+def open_bus(interface: str, channel: str, **options) -> can.BusABC:
+    """`can.Bus(interface=..., channel=..., **options)`, or one-line `DaqError` naming interface, channel and cause."""
+    where = f"cannot open CAN bus (interface {interface!r}, channel {channel!r})"
+    if interface == "socketcand":
+        # python-can's client retries a refused connection for 10 s and then loses the OS's reason: ask first.
+        host, port = options.get("host", "127.0.0.1"), options.get("port", 29536)
+        try:
+            socket.create_connection((host, port), timeout=2.0).close()
+        except OSError as exc:
+            raise DaqError(f"{where}: {host}:{port}: {exc.strerror or exc}") from None
+    try:
+        return can.Bus(interface=interface, channel=channel, **options)
+    except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as exc:
+        text = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+        raise DaqError(f"{where}: {text}".splitlines()[0]) from None
+
+
+class TraceRecorder:
+    """Frames to a python-can log file (writer chosen by the suffix) from a background thread."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._writer = can.Logger(str(self.path))
+        except (OSError, ValueError) as exc:
+            raise DaqError(f"cannot record the CAN trace to {self.path}: {getattr(exc, 'strerror', None) or exc}") from None
+        self._queue: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._drain, name="can-trace", daemon=True)
+        self._thread.start()
+
+    def put(self, msg: can.Message) -> None:
+        self._queue.put(msg)
+
+    def _drain(self) -> None:
+        while (msg := self._queue.get()) is not None:
+            self._writer.on_message_received(msg)
+
+    def close(self) -> None:
+        """Write what is queued and close the file (complete, readable by `can.LogReader`)."""
+        self._queue.put(None)
+        self._thread.join()
+        self._writer.stop()
+
+
+class CanDaq(DaqBackend):
+    """The rig's DAQ on a python-can bus; see the module docstring.
+
+    `bus_options` go to `can.Bus` (bitrate, host, port, …); `calibration` is the rig config's
+    (`drivers.calibration.Calibration`), applied on top of the DBC's conversion.
+    """
+
+    def __init__(self, interface: str, channel: str, *, period_s: float = 1e-3, calibration=None,
+                 trace_path: str | Path | None = None, heartbeat_timeout_s: float = 0.35, **bus_options):
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s!r}")
+        self.period_s = period_s
+        self.interface, self.channel = interface, channel
+        self.decoder = MeasurementDecoder(calibration, heartbeat_timeout_s)
+        self.codec = self.decoder.codec
+        self.bus = open_bus(interface, channel, **bus_options)
+        try:
+            self.recorder = TraceRecorder(trace_path) if trace_path is not None else None
+        except DaqError:
+            self.bus.shutdown()
+            raise
+        self._offset_s = math.inf  # local clock minus the frames' clock
+        self._local_s = time.time()
+        self._heartbeat_due_s = -math.inf
+        self._operating_point: dict | None = None
+        self._operating_point_due_s = math.inf
+        self._closed = False
+
+    @property
+    def measurement(self) -> Measurement:
+        return self.decoder.measurement
+
+    @property
+    def rig_state(self) -> str | None:
+        """The state the rig's last heartbeat gave (Running, SafeValve, …), None before one."""
+        return self.decoder.rig_state
+
+    def read(self) -> Measurement:
+        d = self.decoder
+        d.begin_read()
+        local = time.time()
+        offset = self._offset_s + CLOCK_DRIFT * (local - self._local_s)
+        self._local_s = local
+        recorder = self.recorder
+        while True:
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except (can.CanError, OSError):
+                self.codec.errors["bus_error"] += 1
+                break
+            if msg is None:
+                break
+            offset = min(offset, local - msg.timestamp)
+            d.apply(msg)
+            if recorder is not None:
+                recorder.put(msg)
+        self._offset_s = offset
+        return d.end_read(local - offset if math.isfinite(offset) else local)
+
+    def write(self, valve_command: float) -> None:
+        command = min(max(float(valve_command), -1.0), 1.0) if valve_command == valve_command else 0.0
+        now = time.time()
+        self._send("HilValveCommand", {"ValveCommand": command}, now)
+        if now >= self._heartbeat_due_s:
+            self._send("HilHeartbeat", {"HilState": HIL_STATES["Running"]}, now)
+            self._heartbeat_due_s = now + self.codec.message("HilHeartbeat").cycle_time / 1000
+        if now >= self._operating_point_due_s:
+            self._send_operating_point(now)
+
+    def set_operating_point(self, speed_rpm: float, delta_p_pa: float) -> None:
+        message = self.codec.message("HilOperatingPoint")
+        speed, dp = message.get_signal_by_name("SpeedSetpoint"), message.get_signal_by_name("DeltaPressureSetpoint")
+        if not (speed.minimum <= speed_rpm <= speed.maximum and dp.minimum <= delta_p_pa <= dp.maximum):
+            raise ValueError(f"operating point outside the DBC's range: speed_rpm {speed_rpm!r} "
+                             f"[{speed.minimum:g}, {speed.maximum:g}], delta_p_pa {delta_p_pa!r} [{dp.minimum:g}, {dp.maximum:g}]")
+        self._operating_point = {"SpeedSetpoint": float(speed_rpm), "DeltaPressureSetpoint": float(delta_p_pa)}
+        self._send_operating_point(time.time())
+
+    def _send_operating_point(self, now: float) -> None:
+        self._send("HilOperatingPoint", self._operating_point, now)
+        self._operating_point_due_s = now + self.codec.message("HilOperatingPoint").cycle_time / 1000
+
+    def _send(self, name: str, values: dict, now: float) -> None:
+        msg = self.codec.encode(name, values, timestamp=now)
+        msg.is_rx = False
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError):
+            self.codec.errors["bus_error"] += 1
+            return
+        if self.recorder is not None:
+            self.recorder.put(msg)
+
+    def close(self) -> None:
+        """Tell the rig the application stops, finish the trace, release the bus."""
+        if self._closed:
+            return
+        self._closed = True
+        self._send("HilHeartbeat", {"HilState": HIL_STATES["Stopping"]}, time.time())
+        if self.recorder is not None:
+            self.recorder.close()
+        self.bus.shutdown()

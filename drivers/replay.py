@@ -1,0 +1,78 @@
+"""The `replay` backend: a recorded CAN trace (`.blf`, `.asc`, `.log`, … through `can.LogReader`)
+played back into the same `Measurement` as the live `can` backend, on the trace's own clock.
+
+Each `read()` advances the trace clock by `period_s` and applies every frame stamped up to it. The
+clock starts half a period after the first frame, so that each read takes one whole group of
+frames the rig sent together (they span tens of µs). `seek(t_s)` moves the clock to any time
+(forward only), e.g. to line the trace up with a model run. Ages are on the trace clock. `write()`
+and `set_operating_point()` cannot change a recording: they are kept (`last_command`) and ignored.
+A file that cannot be read gives one `DaqError` line; a file corrupt part-way ends the replay there
+(counted as one `decode_error`), as the end of the file does (`finished`).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import can
+
+from drivers.codec import MeasurementDecoder
+from drivers.daq import DaqBackend, DaqError, Measurement
+
+
+class ReplayDaq(DaqBackend):
+    """A recorded trace behind the DAQ interface; see the module docstring."""
+
+    def __init__(self, path: str | Path, *, period_s: float = 1e-3, calibration=None, heartbeat_timeout_s: float = 0.35):
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s!r}")
+        self.path = Path(path)
+        self.period_s = period_s
+        self.decoder = MeasurementDecoder(calibration, heartbeat_timeout_s)
+        self.last_command: float | None = None
+        self.finished = False
+        try:
+            self._reader = can.LogReader(str(self.path))
+            self._frames = iter(self._reader)
+            self._pending = next(self._frames, None)
+        except (OSError, ValueError, EOFError) as exc:
+            raise DaqError(f"cannot replay {self.path}: {getattr(exc, 'strerror', None) or exc}") from None
+        if self._pending is None:
+            self.finished = True
+        self.clock_s = (self._pending.timestamp - period_s / 2) if self._pending is not None else math.nan
+
+    @property
+    def measurement(self) -> Measurement:
+        return self.decoder.measurement
+
+    def read(self) -> Measurement:
+        return self.seek(self.clock_s + self.period_s)
+
+    def seek(self, t_s: float) -> Measurement:
+        """Apply every frame stamped up to t_s [s, trace clock] and return the measurement there."""
+        d = self.decoder
+        d.begin_read()
+        self.clock_s = max(self.clock_s, t_s)
+        while self._pending is not None and self._pending.timestamp <= self.clock_s:
+            d.apply(self._pending)
+            try:
+                self._pending = next(self._frames, None)
+            except Exception:  # the readers raise various types on a truncated or corrupt file
+                d.codec.errors["decode_error"] += 1
+                self._pending = None
+        if self._pending is None and not self.finished:
+            self.finished = True
+            self._reader.stop()
+        return d.end_read(self.clock_s)
+
+    def write(self, valve_command: float) -> None:
+        self.last_command = float(valve_command)
+
+    def set_operating_point(self, speed_rpm: float, delta_p_pa: float) -> None:
+        """A recording's operating point is what it was; nothing to do."""
+
+    def close(self) -> None:
+        if not self.finished:
+            self._reader.stop()
+            self.finished = True

@@ -1,0 +1,160 @@
+"""`vdlm-hil rig`: the rig emulator node on a CAN bus, and `start_rig_process` to run it beside a
+test.
+
+    vdlm-hil rig --interface socketcan --channel vcan0
+    vdlm-hil rig                      # rigs/sim.toml: socketcand served on 127.0.0.1:29536, bus can0
+
+`--interface socketcand` makes the node the socketcand server itself (drivers/socketcand_server.py)
+on --host/--port (127.0.0.1 unless another address is asked for): the bus across processes on a
+machine without SocketCAN. Any other python-can interface is opened as a client of that bus.
+The first line on stdout says where the node is (`start_rig_process` reads it); SIGINT/SIGTERM
+stop it cleanly with a summary line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+
+def add_parser(sub) -> None:
+    """Register the `rig` subcommand (one line in vdlm_hil/cli.py calls this)."""
+    from drivers.calibration import SIM_RIG
+    from plant.parameters import DEFAULT_PARAMETER_FILE
+
+    p = sub.add_parser("rig", help="run the simulated rig behind a CAN bus (the rig emulator node)")
+    p.add_argument("--config", default=str(SIM_RIG), help="rig config (default: rigs/sim.toml)")
+    p.add_argument("--params", default=str(DEFAULT_PARAMETER_FILE), help="parameter file of the motor (TOML)")
+    p.add_argument("--interface", help="python-can interface; socketcand = serve it here (default: the config's)")
+    p.add_argument("--channel", help="python-can channel, or the bus name served (default: the config's)")
+    p.add_argument("--host", help="with socketcand: the address to listen on (default: the config's, 127.0.0.1)")
+    p.add_argument("--port", type=int, help="with socketcand: the TCP port, 0 = any free one (default: the config's)")
+    p.add_argument("--seed", type=int, help="sensor units' seed (default: the config's)")
+    p.add_argument("--speed-rpm", type=float, help="initial shaft speed (default: the config's)")
+    p.add_argument("--delta-p-pa", type=float, help="initial motor pressure difference (default: the config's)")
+    p.add_argument("--duration-s", type=float, help="stop after this long (default: run until SIGINT/SIGTERM)")
+    p.add_argument("--truth-log", help="on stop, write the rig's true values per period to this .npz")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from drivers.calibration import load_rig_config
+    from drivers.can_daq import open_bus
+    from drivers.daq import DaqError
+    from drivers.rig_node import RigNode
+    from drivers.socketcand_server import SocketcandServerBus
+    from plant.parameters import load_prototype
+    from plant.rig import Rig
+
+    config = load_rig_config(args.config)
+    proto = load_prototype(args.params)
+    node = config.node
+    node = replace(node, **{k: v for k, v in (("seed", args.seed), ("speed_rpm", args.speed_rpm),
+                                              ("delta_p_pa", args.delta_p_pa)) if v is not None})
+    interface = args.interface or config.bus["interface"]
+    channel = args.channel or config.bus["channel"]
+    options = config.bus_options if args.interface is None else {}
+    if interface == "socketcand":
+        host = args.host or options.get("host", "127.0.0.1")
+        port = args.port if args.port is not None else options.get("port", 29536)
+        try:
+            bus = SocketcandServerBus(channel, host, port)
+        except OSError as exc:
+            print(f"vdlm-hil rig: cannot serve socketcand on {host}:{port}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+        where = f"socketcand {channel} on {bus.address[0]}:{bus.address[1]}"
+    else:
+        try:
+            bus = open_bus(interface, channel, **{k: v for k, v in options.items() if k not in ("host", "port", "tcp_tune")})
+        except DaqError as exc:
+            print(f"vdlm-hil rig: {exc}", file=sys.stderr)
+            return 2
+        where = f"{interface} {channel}"
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        rig = Rig(proto, node.speed_rpm, node.delta_p_pa, seed=node.seed)
+        emulator = RigNode(bus, rig, node, keep_truth=args.truth_log is not None)
+        print(f"vdlm-hil rig: {where}, period {node.period_s * 1e3:g} ms, seed {node.seed}", flush=True)
+        emulator.run(stop, args.duration_s)
+    finally:
+        bus.shutdown()
+    if args.truth_log:
+        emulator.save_truth(args.truth_log)
+    errors = ", ".join(f"{k} {v}" for k, v in emulator.codec.errors.items() if v) or "none"
+    print(f"vdlm-hil rig: stopped after {emulator.ticks} periods ({emulator.late_periods} late, "
+          f"{emulator.schedule_resets} schedule resets), {emulator.commands} valve commands, bad frames: {errors}",
+          flush=True)
+    return 0
+
+
+@dataclass
+class RigProcess:
+    """A rig node running in a child process (`start_rig_process`)."""
+
+    process: subprocess.Popen
+    host: str
+    port: int
+    channel: str
+    truth_log: Path | None
+
+    @property
+    def daq_options(self) -> dict:
+        """Options for `drivers.open_daq("can", **options)` to reach this node."""
+        return {"interface": "socketcand", "channel": self.channel, "host": self.host, "port": self.port, "tcp_tune": True}
+
+    def stop(self, timeout_s: float = 10.0) -> str:
+        """SIGTERM, wait, and return what the node printed after its first line (its summary)."""
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+        try:
+            out, _ = self.process.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            out, _ = self.process.communicate()
+        return out or ""
+
+    def __enter__(self) -> RigProcess:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def start_rig_process(*extra_args: str, truth_log: str | Path | None = None, channel: str = "can0",
+                      timeout_s: float = 60.0) -> RigProcess:
+    """Start `vdlm-hil rig` serving socketcand on 127.0.0.1 at a free port in a child process and
+    wait until it publishes. `extra_args` go to the command line (e.g. "--seed", "3"). Use as a
+    context manager, or call `stop()`; `daq_options` opens the application's side:
+
+        with start_rig_process() as node, open_daq("can", **node.daq_options) as daq: ...
+    """
+    cmd = [sys.executable, "-m", "vdlm_hil.cli", "rig", "--interface", "socketcand", "--channel", channel,
+           "--host", "127.0.0.1", "--port", "0", *extra_args]
+    if truth_log is not None:
+        cmd += ["--truth-log", str(truth_log)]
+    errors = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe: a chatty stderr cannot block the node
+    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=errors, text=True)
+    timer = threading.Timer(timeout_s, process.kill)
+    timer.start()
+    try:
+        line = process.stdout.readline()
+    finally:
+        timer.cancel()
+    found = re.search(r"on ([\d.]+):(\d+)", line)
+    if not found:
+        process.kill()
+        process.communicate()
+        errors.seek(0)
+        last = (line + errors.read()).strip().splitlines()[-1:]
+        raise RuntimeError(f"the rig node did not start: {last[0] if last else 'no output'}")
+    return RigProcess(process, found.group(1), int(found.group(2)), channel,
+                      Path(truth_log) if truth_log is not None else None)
