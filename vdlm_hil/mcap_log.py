@@ -1,0 +1,300 @@
+"""The run's MCAP file (`logs/<run-id>/run.mcap`): one JSON channel per signal group, an events
+channel, the run's start document as a metadata record at the start and its stop document at the end.
+
+Layout (`vdlm_hil.log_channels`): one channel per `GROUPS` entry, each message a flat JSON object of
+that group's fields plus `period` and `t_s`; `/events` carries each `Event`. Schemas are JSON Schema
+with each field's unit and sensor in its description (and as `unit`/`sensor` keywords); the channel
+metadata repeats them as `units`/`sensors` JSON maps. Non-finite floats are written as `null`
+(JSON has no NaN). Message log and publish time: the run's wall-clock origin + `t_s`; `sequence`:
+the period number.
+
+Documents, after Bluesky's start/stop: metadata record `run_start` (uid, time, the layout's version,
+the sample dtype, the channels, then every key of the run's metadata, each value as JSON text) and
+`run_stop` (uid, run_start, time, exit_status "success" | "abort" | "fail", reason, messages per topic).
+A file without `run_stop` is from a run that did not close (killed, power lost).
+
+Salvage: the writer closes its chunk and flushes the file at least every `flush_interval_s` of wall
+time or `max_chunk_span_s` of loop time, whichever comes first, so a killed process loses what the
+recorder had not drained plus at most one open chunk (< 0.3 s at the defaults). `read_run` reads
+such a file record by record (the streaming reader `NonSeekingReader` is built on) and keeps every
+complete chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Metadata
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from vdlm_hil import __version__
+from vdlm_hil.log_channels import EVENTS_TOPIC, FIELDS, GROUPS, JOIN_FIELDS, RUN_LOG_FORMAT, Field, Group
+from vdlm_hil.samples import SAMPLE_DTYPE, Event
+
+FLUSH_INTERVAL_S = 0.25
+"""Wall time between chunk closes at most: bounds what a kill loses (with the recorder's 50 ms)."""
+MAX_CHUNK_SPAN_S = 0.5
+"""Loop time one chunk spans at most (matters when the loop runs faster than real time)."""
+CHUNK_SIZE_BYTES = 4 << 20
+"""The writer's own size limit, only a backstop: chunks are closed by time (~250 kB at 1 kHz)."""
+
+_EXIT_STATUS_ABORT = ("aborted", "abort", "sigterm", "sigint", "interrupted", "keyboardinterrupt")
+
+
+class _Json:
+    """A value that `%r` formats as a JSON literal (null, true, false)."""
+
+    __slots__ = ("text",)
+
+    def __init__(self, text: str):
+        self.text = text
+
+    def __repr__(self) -> str:
+        return self.text
+
+
+_NULL, _TRUE, _FALSE = _Json("null"), _Json("true"), _Json("false")
+
+
+def _json_type(dtype: np.dtype) -> str | list[str]:
+    if dtype.kind == "b":
+        return "boolean"
+    if dtype.kind in "iu":
+        return "integer"
+    return ["number", "null"]
+
+
+def _field_schema(f: Field) -> dict:
+    text = f"{f.description} [{f.unit}]" + (f"; sensor: {f.sensor}" if f.sensor else "")
+    out = {"type": _json_type(SAMPLE_DTYPE[f.name]), "description": text, "unit": f.unit}
+    if f.sensor:
+        out["sensor"] = f.sensor
+    return out
+
+
+def _group_fields(group: Group) -> tuple[Field, ...]:
+    return tuple(FIELDS[name] for name in JOIN_FIELDS) + group.fields
+
+
+def group_schema(group: Group) -> dict:
+    """JSON Schema of one group's messages."""
+    fields = _group_fields(group)
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": group.topic,
+        "description": f"{group.title}; one message per loop period, SI units, pressures absolute; "
+                       f"null where a value is not a number",
+        "type": "object",
+        "properties": {f.name: _field_schema(f) for f in fields},
+        "required": [f.name for f in fields],
+    }
+
+
+EVENT_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": EVENTS_TOPIC,
+    "description": "alarms, phase changes, faults and the stop of the run, each with its cause",
+    "type": "object",
+    "properties": {
+        "t_s": {"type": "number", "description": "loop time of the event [s]", "unit": "s"},
+        "kind": {"type": "string", "description": "alarm, alarm_cleared, phase, fault, overrun, stop, log_lost, ..."},
+        "cause": {"type": "string", "description": "what happened, one line"},
+        "channel": {"type": "string", "description": "the signal concerned, if any"},
+        "value": {"type": ["number", "null"], "description": "the signal's value, if any (SI)"},
+        "action": {"type": "string", "description": "what the loop did: indicate, safe_state, abort, ..."},
+        "step": {"type": "integer", "description": "campaign step index, -1 outside steps"},
+    },
+    "required": ["t_s", "kind", "cause", "channel", "value", "action", "step"],
+}
+
+
+def exit_status(stop_reason: str) -> str:
+    """Bluesky's exit status of a stop reason: "success" for "completed", "abort" for an operator's or
+    a signal's stop, "fail" for anything else (a fault)."""
+    reason = stop_reason.strip().lower()
+    if reason == "completed":
+        return "success"
+    return "abort" if reason.startswith(_EXIT_STATUS_ABORT) else "fail"
+
+
+def _message_template(group: Group) -> str:
+    """`template % row` gives the JSON text of one message (every value formatted by `%r`)."""
+    return "{" + ",".join(f'"{f.name}":%r' for f in _group_fields(group)) + "}"
+
+
+def _column(values: np.ndarray) -> list:
+    """One field of a batch as Python values whose repr is JSON."""
+    if values.dtype.kind == "b":
+        return [_TRUE if v else _FALSE for v in values.tolist()]
+    out = values.tolist()
+    if values.dtype.kind == "f":
+        for k in np.flatnonzero(~np.isfinite(values)).tolist():
+            out[k] = _NULL
+    return out
+
+
+class McapSink:
+    """`SampleSink` writing one run's MCAP file; see the module docstring."""
+
+    def __init__(self, path: str | Path, *, flush_interval_s: float = FLUSH_INTERVAL_S,
+                 max_chunk_span_s: float = MAX_CHUNK_SPAN_S, time_origin_ns: int | None = None,
+                 compression: CompressionType = CompressionType.ZSTD):
+        self.path = Path(path)
+        self.flush_interval_s = flush_interval_s
+        self.max_chunk_span_s = max_chunk_span_s
+        self.time_origin_ns = time_origin_ns
+        self.compression = compression
+        self.uid = str(uuid.uuid4())
+        self.counts: dict[str, int] = {}
+        self._file = None
+        self._writer: Writer | None = None
+
+    def open(self, metadata: dict) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.time_origin_ns is None:
+            self.time_origin_ns = time.time_ns()
+        self._file = open(self.path, "wb")
+        w = self._writer = Writer(self._file, chunk_size=CHUNK_SIZE_BYTES, compression=self.compression)
+        w.start(profile="", library=f"vdlm-hil {__version__}")
+        self._channels = []
+        for g in GROUPS:
+            fields = _group_fields(g)
+            schema = w.register_schema(g.topic, "jsonschema", json.dumps(group_schema(g)).encode())
+            meta = {"units": json.dumps({f.name: f.unit for f in fields}),
+                    "sensors": json.dumps({f.name: f.sensor for f in fields if f.sensor})}
+            self._channels.append((w.register_channel(g.topic, "json", schema, meta), _message_template(g), g))
+        schema = w.register_schema(EVENTS_TOPIC, "jsonschema", json.dumps(EVENT_SCHEMA).encode())
+        self._events_channel = w.register_channel(EVENTS_TOPIC, "json", schema)
+        self.counts = {g.topic: 0 for g in GROUPS} | {EVENTS_TOPIC: 0}
+        start = {
+            "uid": self.uid, "time": self.time_origin_ns / 1e9, "time_origin_ns": self.time_origin_ns,
+            "log_format": RUN_LOG_FORMAT, "software": f"vdlm-hil {__version__}",
+            "sample_dtype": [[name, SAMPLE_DTYPE[name].str] for name in SAMPLE_DTYPE.names],
+            "channels": {g.topic: list(g.names) for g in GROUPS} | {EVENTS_TOPIC: list(EVENT_SCHEMA["properties"])},
+        }
+        for key, value in metadata.items():
+            if key in start:
+                raise ValueError(f"run metadata key {key!r} is reserved by the run log's start document")
+            start[key] = value
+        w.add_metadata("run_start", {k: json.dumps(v, default=str) for k, v in start.items()})
+        self._file.flush()
+        self._last_flush = time.monotonic()
+        self._chunk_t0 = math.nan
+
+    def _stamp(self, t_s: float) -> int:
+        return self.time_origin_ns + round(t_s * 1e9)
+
+    def write(self, samples: np.ndarray, events: list[Event]) -> None:
+        w = self._writer
+        n = len(samples)
+        t = samples["t_s"].tolist()
+        period = samples["period"].tolist()
+        rows = [(cid, template, list(zip(*(_column(samples[name]) for name in (*JOIN_FIELDS, *g.names)))))
+                for cid, template, g in self._channels]
+        events = sorted(events, key=lambda e: e.t_s)
+        e = 0
+        for k in range(n):
+            while e < len(events) and events[e].t_s <= t[k]:
+                self._write_event(events[e])
+                e += 1
+            stamp = self._stamp(t[k])
+            seq = period[k] & 0xFFFFFFFF
+            for cid, template, row in rows:
+                w.add_message(cid, stamp, (template % row[k]).encode(), stamp, seq)
+        for event in events[e:]:
+            self._write_event(event)
+        for cid, _, g in self._channels:
+            self.counts[g.topic] += n
+        if n:
+            if math.isnan(self._chunk_t0):
+                self._chunk_t0 = t[0]
+            if time.monotonic() - self._last_flush >= self.flush_interval_s or t[-1] - self._chunk_t0 >= self.max_chunk_span_s:
+                self.flush()
+
+    def _write_event(self, event: Event) -> None:
+        d = event.to_dict()
+        if not math.isfinite(d["value"]):
+            d["value"] = None
+        stamp = self._stamp(event.t_s)
+        self._writer.add_message(self._events_channel, stamp, json.dumps(d).encode(), stamp, self.counts[EVENTS_TOPIC])
+        self.counts[EVENTS_TOPIC] += 1
+
+    def flush(self) -> None:
+        """Close the open chunk and hand everything to the operating system."""
+        self._writer.flush()
+        self._last_flush = time.monotonic()
+        self._chunk_t0 = math.nan
+
+    def close(self, stop_reason: str) -> None:
+        if self._writer is None:
+            return
+        stop = {"uid": str(uuid.uuid4()), "run_start": self.uid, "time": time.time(), "exit_status": exit_status(stop_reason),
+                "reason": stop_reason, "num_events": self.counts}
+        self._writer.flush()
+        self._writer.add_metadata("run_stop", {k: json.dumps(v) for k, v in stop.items()})
+        self._writer.finish()
+        self._file.close()
+        self._writer = None
+
+
+class RunLogError(Exception):
+    """A run's MCAP file cannot be read as a run log: one line naming the file and the cause."""
+
+
+def read_run(path: str | Path) -> tuple[np.ndarray, list[Event], dict]:
+    """Samples (`SAMPLE_DTYPE`, sorted by period), events and metadata of a run's MCAP file.
+
+    Metadata is the start document (the run's own keys and the log's: uid, time_origin_ns,
+    log_format, ...) with `stop`: the stop document, or None if the run did not close; then
+    `complete` says whether the file ended cleanly. An unfinished file (a killed process) gives
+    every complete chunk; a period is kept only if every group's message of it was read.
+    """
+    path = Path(path)
+    start: dict | None = None
+    stop = None
+    topics: dict[int, str] = {}
+    group_rows: dict[str, dict[int, dict]] = {g.topic: {} for g in GROUPS}
+    events: list[Event] = []
+    complete = True
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Message):
+                    topic = topics[record.channel_id]
+                    body = json.loads(record.data)
+                    if topic == EVENTS_TOPIC:
+                        events.append(Event(**{**body, "value": math.nan if body["value"] is None else body["value"]}))
+                    elif topic in group_rows:
+                        group_rows[topic][body["period"]] = body
+                elif isinstance(record, Metadata):
+                    doc = {k: json.loads(v) for k, v in record.metadata.items()}
+                    if record.name == "run_start":
+                        start = doc
+                    elif record.name == "run_stop":
+                        stop = doc
+                elif isinstance(record, Channel):
+                    topics[record.id] = record.topic
+        except (McapError, EOFError, ValueError, KeyError, struct.error) as exc:
+            if start is None:
+                raise RunLogError(f"{path}: not a readable run log: {type(exc).__name__} {exc}".rstrip()) from None
+            complete = False  # a truncated tail: keep what was read
+    if start is None:
+        raise RunLogError(f"{path}: no run_start metadata record: not a vdlm-hil run log")
+    periods = sorted(set.intersection(*(set(rows) for rows in group_rows.values())))
+    samples = np.zeros(len(periods), dtype=SAMPLE_DTYPE)
+    for topic, rows in group_rows.items():
+        for name in next(g for g in GROUPS if g.topic == topic).names + JOIN_FIELDS:
+            values = [rows[p][name] for p in periods]
+            if SAMPLE_DTYPE[name].kind == "f":
+                values = [math.nan if v is None else v for v in values]
+            samples[name] = values
+    metadata = dict(start, stop=stop, complete=complete and stop is not None)
+    return samples, events, metadata
