@@ -194,11 +194,12 @@ def load_record(path: Path, delta_p_pa: float | None = None, speed_rpm: float | 
     mcap = path / "run.mcap" if path.is_dir() else path
     if not mcap.is_file():
         raise CompareError(f"{mcap}: no such run file")
+    from vdlm_hil.mcap_log import RunLogError, read_run
+
     try:
-        from vdlm_hil.mcap_log import read_run
-    except ImportError as exc:
-        raise CompareError(f"{mcap}: reading runs needs vdlm_hil.mcap_log.read_run ({exc})") from None
-    samples, _events, metadata = read_run(mcap)
+        samples, _events, metadata = read_run(mcap)
+    except RunLogError as exc:
+        raise CompareError(str(exc)) from None
     return record_from_samples(samples, metadata or {}, str(mcap), delta_p_pa, speed_rpm)
 
 
@@ -513,7 +514,7 @@ def _run_cli(args: argparse.Namespace) -> int:
     params = args.params or record.metadata.get("params") or DEFAULT_PARAMETER_FILE
     model = CompareModel(load_prototype(params))
     result = compare(record, model, overrides)
-    paths = write_outputs(result, out)
+    paths = write_outputs(result, out, record.metadata.get("uid") or (run.name if run.is_dir() else None))
     print(summary_line(result))
     print("outputs: " + ", ".join(str(p) for p in paths))
     return 0 if result.passed else 1

@@ -1,0 +1,144 @@
+"""Measurements against the model (`vdlm-hil compare`) on runs of the simulated rig.
+
+Runs: 40 rpm, Δp 5 MPa (the rig's low-pressure running), 4 s (2.7 revolutions; the first two lobe
+periods are the model's start-up and not scored), a proportional controller on the Hall position.
+"""
+
+import subprocess
+
+import numpy as np
+import pytest
+
+from plant.parameters import AsBuilt
+from vdlm_hil.compare import compare, record_from_samples
+from vdlm_hil.compare_model import CompareModel, SimStep, simulated_record
+from vdlm_hil.compare_report import write_outputs
+
+SPEED_RPM, DELTA_P_PA, DURATION_S = 40.0, 5e6, 4.0
+
+
+@pytest.fixture(scope="module")
+def model(proto, kin):
+    return CompareModel(proto, kin)
+
+
+def run(model, displacement, **kw):
+    samples, _events, metadata = simulated_record(model, [SimStep(SPEED_RPM, DELTA_P_PA, displacement, DURATION_S)],
+                                                  seed=3, **kw)
+    return samples, metadata
+
+
+@pytest.fixture(scope="module")
+def nominal(model):
+    """The paper's Fig 8 case: 100 % displacement, 40 rpm."""
+    return run(model, 1.0)
+
+
+@pytest.fixture(scope="module")
+def nominal_result(model, nominal):
+    return compare(record_from_samples(*nominal, "nominal"), model)
+
+
+def test_nominal_run_compares_within_the_sensor_accuracy_bands(nominal_result):
+    """Every signal inside its band (sensor accuracy, what the Hall's error does to the model's input,
+    the model's friction band and valve timing: see `default_tolerances`), aligned by the shaft angle
+    with no residual lag (within a sample), and no lobe-periodic difference."""
+    r = nominal_result
+    assert set(r.signals) == {"piston_travel_m", "cylinder_pa", "displacement", "force_n"}
+    assert r.alignment.method == "shaft angle" and r.alignment.aligned
+    assert abs(r.alignment.lag_s) < 1e-3 and r.alignment.confidence > 0.99
+    for s in r.signals.values():
+        assert s.passed, (s.name, s.outside_fraction, s.worst_excess)
+        assert not s.lobe_periodic, s.name
+    assert r.passed
+    assert r.signals["piston_travel_m"].correlation > 0.999
+    assert abs(r.signals["cylinder_pa"].mean_diff_pct) < 3
+
+
+def test_outputs_are_written_and_readable(nominal_result, tmp_path):
+    """compare.md/.json/.png/.rrd; the .rrd passes rerun's own verifier."""
+    import json
+
+    paths = write_outputs(nominal_result, tmp_path, "nominal")
+    assert [p.name for p in paths] == ["compare.md", "compare.json", "compare.png", "compare.rrd"]
+    doc = json.loads(paths[1].read_text())
+    assert doc["passed"] is True and len(doc["signals"]["force_n"]["per_lobe"]) == 7
+    assert "| force_n |" in paths[0].read_text()
+    assert paths[2].stat().st_size > 20_000
+    subprocess.run(["rerun", "rrd", "verify", str(paths[3])], check=True, capture_output=True)
+
+
+def test_actuator_force_ten_percent_high_is_found(model):
+    """At 75 % (where the nominal force agrees within 2 %) the measured force scaled by 1.10 — an
+    indirect force measurement reading 10 % high — is reported as ~+10 % and as the largest difference."""
+    samples, metadata = run(model, 0.75)
+    nominal = compare(record_from_samples(samples, metadata, "75 %"), model)
+    assert abs(nominal.signals["force_n"].mean_diff_pct) < 2
+    high = samples.copy()
+    high["force_n"] *= 1.10
+    r = compare(record_from_samples(high, metadata, "75 %, force × 1.10"), model)
+    assert r.largest == "force_n"
+    assert 8.0 < r.signals["force_n"].mean_diff_pct < 12.0
+    for name in ("piston_travel_m", "cylinder_pa"):  # the other signals unchanged
+        assert r.signals[name].mean_diff == pytest.approx(nominal.signals[name].mean_diff)
+
+
+def test_a_lobe_lift_error_shows_in_the_per_lobe_table(model, nominal_result):
+    """One cam lobe lifting 5 % more (as built): the piston's range differs by ~5 % of the stroke in
+    that lobe only, and the piston travel is flagged lobe-periodic; the nominal run's lobes agree."""
+    errors = [0.0] * 7
+    errors[2] = 0.05
+    samples, metadata = run(model, 1.0, as_built=AsBuilt(lobe_lift_errors=tuple(errors)))
+    r = compare(record_from_samples(samples, metadata, "lobe 2 + 5 %"), model).signals["piston_travel_m"]
+    assert r.lobe_periodic
+    range_diff = np.array([d["range_diff"] for d in r.per_lobe])
+    assert np.argmax(range_diff) == 2
+    assert range_diff[2] == pytest.approx(0.05 * 0.012, rel=0.15)
+    others = np.delete(range_diff, 2)
+    assert np.all(np.abs(others) < 0.1 * range_diff[2])
+    nominal = nominal_result.signals["piston_travel_m"]
+    assert np.ptp([d["range_diff"] for d in nominal.per_lobe]) < 0.1 * range_diff[2]
+
+
+def test_a_channel_delay_is_recovered_against_the_shaft_angle(model, nominal):
+    """Piston, pressure and force channels recorded 7 ms late (another DAQ's filter): the lag is found
+    within 0.3 ms, with high confidence, and the aligned signals pass again."""
+    samples, metadata = nominal
+    late = samples.copy()
+    t = samples["t_s"]
+    for name in ("piston_travel_m", "cylinder_pa", "force_n"):
+        late[name] = np.interp(t - 0.007, t, samples[name])
+    r = compare(record_from_samples(late, metadata, "late"), model)
+    assert r.alignment.aligned and r.alignment.confidence > 0.99
+    assert r.alignment.lag_s == pytest.approx(0.007, abs=3e-4)
+    assert r.signals["piston_travel_m"].passed and r.signals["cylinder_pa"].passed
+
+
+def test_without_a_shaft_angle_the_lag_is_found_by_cross_correlation(model, nominal):
+    """The record starts 60 ms into the run, without angle or speed channels: the model assumes the
+    shaft at 0 at the record's start; the lag comes out as -60 ms (modulo the lobe period)."""
+    samples, metadata = nominal
+    cut = samples[60:].copy()
+    cut["t_s"] -= cut["t_s"][0]
+    cut["shaft_angle_rad"] = np.nan
+    cut["shaft_speed_rad_s"] = np.nan
+    r = compare(record_from_samples(cut, metadata, "no angle"), model)
+    a = r.alignment
+    assert a.method == "cross-correlation" and a.aligned and a.confidence > 0.99
+    assert a.modulo_s == pytest.approx(60 / 40 / 7)
+    assert a.lag_s == pytest.approx(-0.060, abs=5e-4)
+    assert r.signals["piston_travel_m"].passed
+
+
+def test_uncorrelated_data_is_low_confidence_not_aligned(model, nominal):
+    """Noise in place of the measured piston, pressure and force: the alignment reports low
+    confidence and is not applied; the comparison fails."""
+    samples, metadata = nominal
+    noise = samples.copy()
+    rng = np.random.default_rng(1)
+    for name in ("piston_travel_m", "cylinder_pa", "force_n"):
+        noise[name] = samples[name].mean() + samples[name].std() * rng.standard_normal(samples.size)
+    r = compare(record_from_samples(noise, metadata, "noise"), model)
+    assert not r.alignment.aligned and r.alignment.confidence < 0.2
+    assert "low confidence" in r.alignment.note
+    assert not r.passed
