@@ -1,0 +1,297 @@
+"""The run's rerun recording (`logs/<run-id>/run.rrd`, and live in a viewer with `--spawn`).
+
+Entity paths: every sample field `f` of group `g` (`vdlm_hil.log_channels`) is a scalar series at
+`/measured<g.topic>/<f>` (e.g. `/measured/motor/cylinder/cylinder_pa`); a model prediction of the
+same quantity goes to `/model<g.topic>/<f>`, so the default views show both wherever both exist.
+The linkage is drawn as 2D line strips at `/measured/linkage` (`/model/linkage` for the model) at
+about `LINKAGE_RATE_HZ`; events are a text log at `/events`; the run's start and stop documents are
+text at `/run/start` and `/run/stop`. One timeline, `time` (duration: the loop's t_s; period k is
+at k·period_s, so a second `period` timeline would only add 8 bytes per value).
+
+All data goes through `send_columns`, one call per entity per ~250 records from the recorder's
+thread, never per sample (one `log` call costs tens of µs). The recording id is the run id, so a model
+recording written later with `write_model_recording` merges with the run in the viewer
+(`rerun run.rrd model.rrd`) or on disk (`rerun rrd merge`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from plant.kinematics import MotorKinematics
+from vdlm_hil.log_channels import FIELDS, GROUPS, Field
+from vdlm_hil.samples import Event
+
+APPLICATION_ID = "vdlm-hil"
+MEASURED, MODEL = "/measured", "/model"
+EVENTS_ENTITY = "/events"
+LINKAGE_RATE_HZ = 30.0
+"""Display rate of the linkage drawing: smooth to the eye, ~1 kinematic solve per 33 ms of data."""
+LINE_RADIUS_M = 6e-4
+SEND_SAMPLES = 250
+SEND_INTERVAL_S = 0.25
+"""The sink sends when it holds this many records or this much wall time has passed: fewer, larger
+chunks (each chunk costs ~2 kB and ~0.1 ms per entity) at a live-view delay of at most ~0.3 s."""
+
+_TOPIC = {f.name: g.topic for g in GROUPS for f in g.fields}
+_LEVEL = {"alarm": "WARN", "overrun": "WARN", "fault": "ERROR", "log_lost": "ERROR", "stop": "INFO"}
+
+
+def entity(field: str, prefix: str = MEASURED) -> str:
+    """Entity path of a sample field's series, e.g. entity("cylinder_pa", MODEL)."""
+    return f"{prefix}{_TOPIC[field]}/{field}"
+
+
+# The paper's Fig 8 rows (title, fields), then the panels of the loop.
+FIG8_ROWS = (
+    ("piston position", ("piston_travel_m",)),
+    ("cylinder pressure", ("cylinder_pa",)),
+    ("cap/rod pressures", ("actuator1_cap_pa", "actuator1_rod_pa", "actuator2_cap_pa", "actuator2_rod_pa")),
+    ("displacement", ("displacement", "setpoint")),
+    ("actuator force", ("force_n", "force1_n", "force2_n")),
+)
+LOOP_PANELS = (
+    ("controller", ("valve_command", "pi_p", "pi_i")),
+    ("timing", ("lateness_s", "work_s")),
+    ("safety", ("alarm_bits", "safe_state", "step")),
+    ("shaft", ("shaft_speed_rad_s",)),
+    ("actuator stroke", ("actuator_stroke_m",)),
+)
+
+
+def _series_view(title: str, fields: tuple[str, ...]) -> rrb.TimeSeriesView:
+    units = sorted({FIELDS[f].unit for f in fields})
+    contents = [f"+ {entity(f, prefix)}" for f in fields for prefix in (MEASURED, MODEL)]
+    return rrb.TimeSeriesView(name=f"{title} [{', '.join(units)}]", origin="/", contents=contents)
+
+
+def default_blueprint() -> rrb.Blueprint:
+    """Fig 8's rows on the left; the linkage, the loop's panels and the events on the right."""
+    left = rrb.Vertical(*(_series_view(t, f) for t, f in FIG8_ROWS), name="Fig 8")
+    right = rrb.Vertical(
+        rrb.Spatial2DView(name="linkage", origin="/", contents=[f"+ {MEASURED}/linkage", f"+ {MODEL}/linkage"]),
+        rrb.Tabs(*(_series_view(t, f) for t, f in LOOP_PANELS)),
+        rrb.TextLogView(name="events", origin=EVENTS_ENTITY),
+        row_shares=[3, 2, 1],
+    )
+    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[3, 2]), collapse_panels=True)
+
+
+def _label(f: Field, prefix: str) -> str:
+    return f"{f.name} ({prefix.strip('/')})"
+
+
+def _indexes(t_s: np.ndarray) -> list:
+    return [rr.TimeColumn("time", duration=t_s)]
+
+
+# ---------------------------------------------------------------------- the linkage
+_LINKAGE_COLOURS = {"link I": (255, 127, 14), "link II": (140, 86, 75), "rocker": (31, 119, 180),
+                    "coupler": (44, 160, 44), "piston": (20, 20, 20), "ring": (148, 103, 189),
+                    "actuator": (214, 39, 40), "cam": (127, 127, 127)}
+_CAM_POINTS = 421
+
+
+def linkage_parts(kin: MotorKinematics) -> list[str]:
+    """Names of the strips `linkage_strips` returns per frame, in order."""
+    per_module = ["link I", "link II", "rocker", "coupler", "piston"]
+    return per_module * kin.n_modules + ["ring"] * kin.n_modules + ["actuator", "cam"]
+
+
+def linkage_strips(kin: MotorKinematics, shaft_angle_rad: np.ndarray, l14_m: np.ndarray) -> np.ndarray:
+    """The mechanism as line strips per frame, world frame [m]: an object array (frames, strips) of
+    (points, 2) arrays, in the order of `linkage_parts`. l14 is clipped to the end stops."""
+    lo, hi = kin.l14_range_m
+    cam = np.asarray(shaft_angle_rad, dtype=float)
+    l14 = np.clip(np.asarray(l14_m, dtype=float), lo, hi)
+    state = kin.solve(cam, l14)
+    j = kin.joint_positions(state)
+    turn = np.exp(1j * kin.module_angles)[:, None]  # module frame → world
+    pivot, joint, wrist, roller = (p * turn for p in (j.pivot, j.rocker_joint, j.wrist_pin, j.roller))
+    pivot_1 = kin.dam.pivot_1 * turn
+    link2 = kin.proto.links.l12_m * np.exp(1j * state.dam.theta12)[None, :] * turn
+    ring_joint = kin.proto.links.l13_m * np.exp(1j * state.dam.theta13)
+    axis = (1.0 + 0j) * turn  # the piston axis (+x of each module frame)
+    phi = np.linspace(0.0, 2 * np.pi, _CAM_POINTS)
+    pitch = kin.cam.series(phi) * np.exp(1j * phi)
+    n, frames = kin.n_modules, cam.size
+    out = np.empty((frames, len(linkage_parts(kin))), dtype=object)
+    for k in range(frames):
+        strips = []
+        for m in range(n):
+            w = wrist[m, k]
+            strips += [(pivot_1[m, 0], pivot[m, k]), (pivot[m, k], link2[m, k]), (pivot[m, k], joint[m, k]),
+                       (joint[m, k], w, roller[m, k], joint[m, k]), (w - 0.012 * axis[m, 0], w)]
+        strips += [(0j, link2[m, k]) for m in range(n)]
+        strips += [(kin.dam.actuator_pivot, ring_joint[k])]
+        out[k, :-1] = [np.column_stack([np.real(s), np.imag(s)]) for s in map(np.asarray, strips)]
+        z = pitch * np.exp(1j * cam[k])
+        out[k, -1] = np.column_stack([z.real, z.imag])
+    return out
+
+
+def send_linkage(rec: rr.RecordingStream, kin: MotorKinematics, t_s, shaft_angle_rad, l14_m, prefix: str = MEASURED) -> None:
+    """Draw the linkage at the given instants under `prefix`/linkage (one `send_columns`)."""
+    t_s = np.atleast_1d(np.asarray(t_s, dtype=float))
+    if not t_s.size:
+        return
+    strips = linkage_strips(kin, np.atleast_1d(shaft_angle_rad), np.atleast_1d(l14_m))
+    columns = rr.LineStrips2D.columns(strips=list(strips.reshape(-1))).partition([strips.shape[1]] * strips.shape[0])
+    rec.send_columns(f"{prefix}/linkage", indexes=_indexes(t_s), columns=columns)
+
+
+def log_linkage_style(rec: rr.RecordingStream, kin: MotorKinematics, prefix: str = MEASURED) -> None:
+    """Static colours and widths of the linkage's strips (the model's drawn lighter and thinner)."""
+    alpha = 255 if prefix == MEASURED else 110
+    colours = [(*_LINKAGE_COLOURS[p], alpha) for p in linkage_parts(kin)]
+    radius = LINE_RADIUS_M if prefix == MEASURED else LINE_RADIUS_M / 2
+    rec.log(f"{prefix}/linkage", rr.LineStrips2D.from_fields(colors=colours, radii=[radius] * len(colours)), static=True)
+
+
+# ---------------------------------------------------------------------- the sink
+class RerunSink:
+    """`SampleSink` writing the run's recording to `path` (and to a spawned viewer with `spawn`).
+
+    The recording id is the run folder's name (`logs/<run-id>/run.rrd`) unless given.
+    `kin` draws the linkage from the measured shaft angle and actuator stroke (l14 = stroke +
+    [servo] actuator_retracted_l14_m); every numeric field is a series (see the module docstring).
+    """
+
+    def __init__(self, path: str | Path, kin: MotorKinematics, *, spawn: bool = False, port: int = 9876,
+                 recording_id: str | None = None, linkage_rate_hz: float = LINKAGE_RATE_HZ):
+        self.path = Path(path)
+        self.kin = kin
+        self.spawn = spawn
+        self.port = port
+        self.recording_id = recording_id
+        self.linkage_period_s = 1.0 / linkage_rate_hz
+        self.retracted_l14_m = kin.proto.servo.actuator_retracted_l14_m
+        self.rec: rr.RecordingStream | None = None
+        self._next_frame_t = -np.inf
+        self._fields = [f for g in GROUPS for f in g.fields]
+        self._last_t = 0.0
+        self._pending: list[np.ndarray] = []
+        self._pending_n = 0
+        self._last_send = 0.0
+
+    def open(self, metadata: dict) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        run_id = self.recording_id or self.path.parent.name  # logs/<run-id>/run.rrd
+        rec = self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
+        sinks = [rr.FileSink(str(self.path))]
+        if self.spawn:
+            rr.spawn(port=self.port, connect=False)
+            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{self.port}/proxy"))
+        rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+        rec.send_recording_name(run_id)
+        rec.log("/run/start", rr.TextDocument(_document("run start", metadata), media_type=rr.MediaType.MARKDOWN), static=True)
+        for f in self._fields:
+            rec.log(entity(f.name), rr.SeriesLines(names=_label(f, MEASURED)), static=True)
+        log_linkage_style(rec, self.kin)
+        self._last_send = time.monotonic()
+
+    def write(self, samples: np.ndarray, events: list[Event]) -> None:
+        if len(samples):
+            self._pending.append(samples)
+            self._pending_n += len(samples)
+            self._last_t = float(samples["t_s"][-1])
+            if self._pending_n >= SEND_SAMPLES or time.monotonic() - self._last_send >= SEND_INTERVAL_S:
+                self._send_pending()
+        if events:
+            self._send_events(events)
+
+    def _send_pending(self) -> None:
+        if not self._pending:
+            return
+        samples = np.concatenate(self._pending)
+        self._pending, self._pending_n = [], 0
+        indexes = _indexes(samples["t_s"])
+        for f in self._fields:
+            self.rec.send_columns(entity(f.name), indexes=indexes,
+                                  columns=rr.Scalars.columns(scalars=samples[f.name].astype(np.float64)))
+        self._send_linkage(samples)
+        self._last_send = time.monotonic()
+
+    def _send_linkage(self, samples: np.ndarray) -> None:
+        """Frames at the display rate: the first sample at or after each frame time."""
+        t = samples["t_s"]
+        picks = []
+        for k in range(len(t)):
+            if t[k] >= self._next_frame_t:
+                picks.append(k)
+                self._next_frame_t = max(self._next_frame_t + self.linkage_period_s, t[k])
+        picks = [k for k in picks if np.isfinite(samples["shaft_angle_rad"][k]) and np.isfinite(samples["actuator_stroke_m"][k])]
+        if picks:
+            s = samples[picks]
+            send_linkage(self.rec, self.kin, s["t_s"], s["shaft_angle_rad"], s["actuator_stroke_m"] + self.retracted_l14_m)
+
+    def _send_events(self, events: list[Event]) -> None:
+        text = [_event_text(e) for e in events]
+        level = [_LEVEL.get(e.kind, "INFO") for e in events]
+        t = np.array([e.t_s if np.isfinite(e.t_s) else self._last_t for e in events])
+        self.rec.send_columns(EVENTS_ENTITY, indexes=_indexes(t), columns=rr.TextLog.columns(text=text, level=level))
+
+    def close(self, stop_reason: str) -> None:
+        if self.rec is None:
+            return
+        rec = self.rec
+        self._send_pending()
+        rec.send_columns(EVENTS_ENTITY, indexes=_indexes(np.array([self._last_t])),
+                         columns=rr.TextLog.columns(text=[f"run stopped: {stop_reason}"], level=["INFO"]))
+        rec.log("/run/stop", rr.TextDocument(_document("run stop", {"reason": stop_reason}),
+                                             media_type=rr.MediaType.MARKDOWN), static=True)
+        rec.flush()
+        rec.disconnect()
+        self.rec = None
+
+
+def _event_text(e: Event) -> str:
+    extra = [f"{e.channel} = {e.value:g}" if e.channel else "", f"action: {e.action}" if e.action else "",
+             f"step {e.step}" if e.step >= 0 else ""]
+    return f"{e.kind}: {e.cause}" + "".join(f"; {x}" for x in extra if x)
+
+
+def _document(title: str, doc: dict) -> str:
+    return f"# {title}\n\n```json\n{json.dumps(doc, indent=2, default=str)}\n```\n"
+
+
+# ---------------------------------------------------------------------- model series for the comparison
+def send_model_series(rec: rr.RecordingStream, field: str, t_s, values, *, name: str | None = None) -> None:
+    """Add a model prediction of sample field `field` at loop times t_s [s] to a recording, beside
+    the measured series (entity `entity(field, MODEL)`)."""
+    path = entity(field, MODEL)
+    rec.log(path, rr.SeriesLines(names=name or _label(FIELDS[field], MODEL)), static=True)
+    rec.send_columns(path, indexes=_indexes(np.asarray(t_s, dtype=float)),
+                     columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
+
+
+def write_model_recording(run_dir: str | Path, series: dict[str, tuple], *, kin: MotorKinematics | None = None,
+                          linkage: tuple | None = None, path: str | Path | None = None) -> Path:
+    """Write model predictions for a run as `run_dir/model.rrd` (same recording id as the run).
+
+    series: {sample field: (t_s, values)}; linkage: optional (t_s, shaft_angle_rad, l14_m) drawn at
+    /model/linkage with `kin`. Open with `rerun run.rrd model.rrd` to see both in the run's layout.
+    """
+    run_dir = Path(run_dir)
+    out = Path(path) if path else run_dir / "model.rrd"
+    unknown = sorted(set(series) - set(_TOPIC))
+    if unknown:
+        raise ValueError(f"model series {unknown}: not sample fields (known: {sorted(_TOPIC)})")
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_dir.name)
+    rec.set_sinks(rr.FileSink(str(out)))
+    for field, (t_s, values) in series.items():
+        send_model_series(rec, field, t_s, values)
+    if linkage is not None:
+        if kin is None:
+            raise ValueError("a model linkage needs the kinematics (kin)")
+        log_linkage_style(rec, kin, MODEL)
+        send_linkage(rec, kin, *linkage, prefix=MODEL)
+    rec.flush()
+    rec.disconnect()
+    return out
