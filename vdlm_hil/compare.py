@@ -19,7 +19,7 @@ the model under the measured conditions (`vdlm_hil.compare_model`), aligns, resa
   largest model + tolerance within ±time of a sample, the lower the smallest): a signal passes
   when every compared sample lies inside.
 - The first two lobe periods are left out: the model's cylinder pressures start from a guess and
-  forget it within one stroke (`plant.analysis` does the same).
+  forget it within one stroke (`plant.analysis` does the same); so is the last smoothing window.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
-from vdlm_hil.compare_model import CompareModel, ModelInputs, Prediction, actuator_areas_m2
+from vdlm_hil.compare_model import SMOOTHING_WINDOW_S, CompareModel, ModelInputs, Prediction, actuator_areas_m2
 
 SIGNALS = ("piston_travel_m", "cylinder_pa", "displacement", "force_n")
 """Compared signals, in the rows of the paper's Fig 8 (the cap/rod pressures' row has no model of its own)."""
@@ -266,6 +266,7 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
         angle = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * dt)])
     if "actuator_stroke_m" in ch:
         l14 = model.retracted_l14_m() + ch["actuator_stroke_m"]
+        ch.setdefault("displacement", model.fraction(l14))  # as the loop estimates it
     elif "displacement" in ch:
         l14 = model.l14_at(ch["displacement"])
     else:
@@ -288,7 +289,8 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
     alignment = _align(ch, model_sig, t, start, lobe_s, has_angle)
     lag = alignment.lag_s if alignment.aligned else 0.0
     shifted = t + lag
-    inside = (t >= start) & (shifted >= t[0]) & (shifted <= t[-1])
+    # The smoothing fits the last half window one-sidedly: its derivatives, hence the model, are rough there.
+    inside = (t >= start) & (t <= t[-1] - SMOOTHING_WINDOW_S) & (shifted >= t[0]) & (shifted <= t[-1])
     measured = {k: np.interp(shifted, t, v) for k, v in ch.items()}
     tol = default_tolerances(model, pred)
     for name, given in (tolerances or {}).items():

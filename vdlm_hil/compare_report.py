@@ -146,6 +146,7 @@ def figure(result: Comparison, path: Path) -> Path:
         title = f"{label}: mean diff {r.mean_diff_pct:+.1f} %, NRMSE {r.nrmse:.3f}, {'pass' if r.passed else 'FAIL'}" if r else label
         ax.set_title(title, fontsize=9, loc="left")
         ax.set_ylabel(f"{label} [{unit}]", fontsize=8)
+        ax.ticklabel_format(axis="y", useOffset=False)
         ax.legend(fontsize=7, loc="upper right")
     ax = axes[2]
     for name in ("actuator1_cap_pa", "actuator1_rod_pa", "actuator2_cap_pa", "actuator2_rod_pa"):
@@ -155,7 +156,8 @@ def figure(result: Comparison, path: Path) -> Path:
         ax.plot(x[mask], result.model["actuator_cap_pa"][mask] * 1e-6, "--", lw=1.0, label="cap, model (measured rod)")
     ax.set_title("actuator cap/rod pressures (model: the cap pressure its force needs)", fontsize=9, loc="left")
     ax.set_ylabel("pressure [MPa]", fontsize=8)
-    ax.legend(fontsize=7, loc="upper right", ncol=3)
+    if ax.lines:
+        ax.legend(fontsize=7, loc="upper right", ncol=3)
     axes[-1].set_xlabel(xlabel)
     a = result.alignment
     fig.suptitle(f"{Path(result.source).name}: measured vs model — {'PASS' if result.passed else 'FAIL'}; "
