@@ -51,7 +51,7 @@ def test_samples_events_and_metadata_come_back_exactly(tmp_path):
     for key, value in METADATA.items():
         assert meta[key] == value
     assert meta["complete"] and meta["stop"]["reason"] == "completed" and meta["stop"]["exit_status"] == "success"
-    assert meta["stop"]["run_start"] == meta["uid"]
+    assert meta["stop"]["run_start"] == meta["uid"] == path.parent.name  # the run id, as rerun's recording id
 
 
 def test_standard_reader_counts_timestamps_and_schemas(tmp_path):

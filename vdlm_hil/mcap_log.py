@@ -8,7 +8,8 @@ metadata repeats them as `units`/`sensors` JSON maps. Non-finite floats are writ
 (JSON has no NaN). Message log and publish time: the run's wall-clock origin + `t_s`; `sequence`:
 the period number.
 
-Documents, after Bluesky's start/stop: metadata record `run_start` (uid, time, the layout's version,
+Documents, after Bluesky's start/stop: metadata record `run_start` (uid: the run id, the name of the
+run folder `logs/<run-id>/`, which is also the rerun recording's id; time, the layout's version,
 the sample dtype, the channels, then every key of the run's metadata, each value as JSON text) and
 `run_stop` (uid, run_start, time, exit_status "success" | "abort" | "fail", reason, messages per topic).
 A file without `run_stop` is from a run that did not close (killed, power lost).
@@ -152,7 +153,7 @@ class McapSink:
         self.max_chunk_span_s = max_chunk_span_s
         self.time_origin_ns = time_origin_ns
         self.compression = compression
-        self.uid = str(uuid.uuid4())
+        self.uid = self.path.parent.name  # the run id (logs/<run-id>/run.mcap): also the rerun recording id
         self.counts: dict[str, int] = {}
         self._file = None
         self._writer: Writer | None = None
