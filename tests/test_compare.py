@@ -56,11 +56,11 @@ def test_nominal_run_compares_within_the_sensor_accuracy_bands(nominal_result):
 
 
 def test_outputs_are_written_and_readable(nominal_result, tmp_path):
-    """compare.md/.json/.png/.rrd; the .rrd passes rerun's own verifier."""
+    """compare.md/.json/.png and model.rrd; the .rrd passes rerun's own verifier."""
     import json
 
-    paths = write_outputs(nominal_result, tmp_path, "nominal")
-    assert [p.name for p in paths] == ["compare.md", "compare.json", "compare.png", "compare.rrd"]
+    paths = write_outputs(nominal_result, tmp_path)
+    assert [p.name for p in paths] == ["compare.md", "compare.json", "compare.png", "model.rrd"]
     doc = json.loads(paths[1].read_text())
     assert doc["passed"] is True and len(doc["signals"]["force_n"]["per_lobe"]) == 7
     assert "| force_n |" in paths[0].read_text()
@@ -142,3 +142,20 @@ def test_uncorrelated_data_is_low_confidence_not_aligned(model, nominal):
     assert not r.alignment.aligned and r.alignment.confidence < 0.2
     assert "low confidence" in r.alignment.note
     assert not r.passed
+
+
+def test_cli_compares_a_run_folder(model, nominal, tmp_path, capsys):
+    """A run's folder with its run.mcap (written by the run log's own sink): `vdlm-hil compare DIR`
+    reads it back, takes Δp and speed from the campaign in its metadata and writes beside it."""
+    from vdlm_hil.cli import main
+    from vdlm_hil.mcap_log import McapSink
+
+    samples, metadata = nominal
+    run_dir = tmp_path / "run-1"
+    sink = McapSink(run_dir / "run.mcap")
+    sink.open(metadata)
+    sink.write(samples, [])
+    sink.close("completed")
+    assert main(["compare", str(run_dir)]) == 0
+    assert capsys.readouterr().out.startswith("PASS")
+    assert {p.name for p in run_dir.iterdir()} >= {"compare.md", "compare.json", "compare.png", "model.rrd"}

@@ -153,8 +153,8 @@ class Comparison:
 # ---------------------------------------------------------------------------------- records
 def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_p_pa: float | None = None,
                         speed_rpm: float | None = None) -> Record:
-    """A run's samples as a record; Δp and speed per sample from the campaign steps in the metadata
-    (`metadata["campaign"]["steps"][i]` with `delta_p_pa`, `speed_rpm`), or the given overrides."""
+    """A run's samples as a record; Δp and speed per sample from the campaign's steps in the metadata
+    (`campaign_steps`: each with `delta_p_pa`, `speed_rpm`), or the given overrides."""
     from drivers.daq import CHANNELS
 
     if samples.size < 2:
@@ -168,10 +168,26 @@ def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_
     return Record(source, samples["t_s"].astype(float), channels, dp, speed, step, metadata)
 
 
+def campaign_steps(metadata: dict) -> list[dict]:
+    """The campaign's steps from a run's metadata: `campaign.steps`, or the `[[step]]` tables of the
+    campaign file's text that `vdlm-hil run` stores in `campaign.text`."""
+    import tomllib
+
+    campaign = metadata.get("campaign") or {}
+    if campaign.get("steps"):
+        return list(campaign["steps"])
+    if campaign.get("text"):
+        try:
+            return list(tomllib.loads(campaign["text"]).get("step", []))
+        except tomllib.TOMLDecodeError:
+            return []
+    return []
+
+
 def _per_step(metadata: dict, step: np.ndarray, key: str, override: float | None, source: str) -> np.ndarray:
     if override is not None:
         return np.full(step.size, float(override))
-    steps = (metadata.get("campaign") or {}).get("steps") or []
+    steps = campaign_steps(metadata)
     out = np.full(step.size, np.nan)
     for i, st in enumerate(steps):
         if key in st:
@@ -492,7 +508,7 @@ def parse_tolerance(text: str) -> tuple[str, dict]:
 
 def add_parser(sub) -> None:
     """Register `vdlm-hil compare` on the CLI's subparsers."""
-    p = sub.add_parser("compare", help="compare a run (or a CSV) with the model: compare.md/.json/.png/.rrd")
+    p = sub.add_parser("compare", help="compare a run (or a CSV) with the model: compare.md/.json/.png, model.rrd")
     p.add_argument("run", help="a run folder (logs/<run-id>/), its run.mcap, or a CSV file")
     p.add_argument("--columns", type=Path, help="for a CSV: the column mapping (TOML, a column and unit per signal)")
     p.add_argument("--out", type=Path, help="output folder (default: the run's folder, or the CSV's)")
@@ -513,10 +529,10 @@ def _run_cli(args: argparse.Namespace) -> int:
     out = args.out or (run if run.is_dir() else run.parent)
     out.mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before any work
     record = load_record(run, args.delta_p_pa, args.speed_rpm, args.columns)
-    params = args.params or record.metadata.get("params") or DEFAULT_PARAMETER_FILE
+    params = args.params or record.metadata.get("parameters") or record.metadata.get("params") or DEFAULT_PARAMETER_FILE
     model = CompareModel(load_prototype(params))
     result = compare(record, model, overrides)
-    paths = write_outputs(result, out, record.metadata.get("uid") or (run.name if run.is_dir() else None))
+    paths = write_outputs(result, out, run if run.is_dir() else run.parent)
     print(summary_line(result))
     print("outputs: " + ", ".join(str(p) for p in paths))
     return 0 if result.passed else 1

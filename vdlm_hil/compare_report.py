@@ -1,5 +1,6 @@
 """What `vdlm-hil compare` leaves: compare.md, compare.json, compare.png (the paper's Fig 8 rows,
-measured against model) and compare.rrd (the model's prediction under /model/... for the viewer)."""
+measured against model) and model.rrd (the model's prediction under /model/..., joining the run's
+recording in the viewer)."""
 
 from __future__ import annotations
 
@@ -13,18 +14,17 @@ from vdlm_hil.compare import Comparison, SignalResult
 
 DISPLAY = {"piston_travel_m": ("piston travel", "mm", 1e3), "cylinder_pa": ("cylinder pressure", "MPa", 1e-6),
            "displacement": ("displacement", "%", 100.0), "force_n": ("actuator force", "N", 1.0)}
-RRD_TIMELINE = "time"
-"""The rerun timeline the model's series go on: seconds of run time, as the run's own recording."""
 
 
-def write_outputs(result: Comparison, out: Path, recording_id: str | None = None) -> list[Path]:
+def write_outputs(result: Comparison, out: Path, run_dir: Path | None = None) -> list[Path]:
+    """Write the four outputs into `out`; the .rrd joins the recording of the run in `run_dir` (default `out`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = [out / "compare.md", out / "compare.json", out / "compare.png", out / "compare.rrd"]
+    paths = [out / "compare.md", out / "compare.json", out / "compare.png", out / "model.rrd"]
     paths[0].write_text(markdown(result))
     paths[1].write_text(json.dumps(_finite(result.to_dict()), indent=1, ensure_ascii=False) + "\n")
     figure(result, paths[2])
-    model_rrd(result, paths[3], recording_id)
+    model_rrd(result, paths[3], Path(run_dir or out))
     return paths
 
 
@@ -168,19 +168,15 @@ def figure(result: Comparison, path: Path) -> Path:
     return path
 
 
-def model_rrd(result: Comparison, path: Path, recording_id: str | None = None) -> Path:
-    """The model's prediction as a recording beside the run's: /model/<signal> on the `time` timeline
-    (run time of the measured samples, so the viewer overlays both when they share a recording id)."""
-    import rerun as rr
+def model_rrd(result: Comparison, path: Path, run_dir: Path) -> Path:
+    """The model's prediction as a recording that joins the run's (`vdlm_hil.rerun_log`, same
+    recording id: the run folder's name): /model/... twins of the measured series, at the measured
+    samples' times (the lag removed), so `rerun run.rrd model.rrd` overlays them."""
+    from vdlm_hil.rerun_log import write_model_recording
 
-    rec = rr.RecordingStream("vdlm-hil", recording_id=recording_id)
-    rec.save(str(path))
     t = result.t_s + (result.alignment.lag_s if result.alignment.aligned else 0.0)
-    for name, values in result.model.items():
-        if values is None:
-            continue
-        rec.send_columns(f"/model/{name}", indexes=[rr.TimeColumn(RRD_TIMELINE, duration=t)],
-                         columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=float)))
-    rec.flush()
-    rec.disconnect()
-    return path
+    series = {name: (t, values) for name, values in result.model.items() if name in DISPLAY}
+    cap = result.model.get("actuator_cap_pa")
+    if cap is not None:  # both actuators hang on the same valve ports: one required cap pressure
+        series.update(actuator1_cap_pa=(t, cap), actuator2_cap_pa=(t, cap))
+    return write_model_recording(run_dir, series, path=path)
