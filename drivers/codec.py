@@ -67,12 +67,17 @@ def _crc8_table() -> tuple[int, ...]:
 _CRC8 = _crc8_table()
 
 
-def checksum(frame_id: int, payload: bytes | bytearray) -> int:
-    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF) over the id's two low bytes, little-endian, then the payload."""
+def crc8_sae_j1850(data) -> int:
+    """CRC-8 SAE J1850: polynomial 0x1D, initial value 0xFF, final XOR 0xFF (check value 0x4B)."""
     crc = 0xFF
-    for byte in (frame_id & 0xFF, (frame_id >> 8) & 0xFF, *payload):
+    for byte in data:
         crc = _CRC8[crc ^ byte]
     return crc ^ 0xFF
+
+
+def checksum(frame_id: int, payload: bytes | bytearray) -> int:
+    """The frames' checksum: CRC-8 SAE J1850 over the id's two low bytes, little-endian, then the payload."""
+    return crc8_sae_j1850((frame_id & 0xFF, (frame_id >> 8) & 0xFF, *payload))
 
 
 @dataclass(frozen=True)

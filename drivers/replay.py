@@ -40,7 +40,9 @@ class ReplayDaq(DaqBackend):
             raise DaqError(f"cannot replay {self.path}: {getattr(exc, 'strerror', None) or exc}") from None
         if self._pending is None:
             self.finished = True
-        self.clock_s = (self._pending.timestamp - period_s / 2) if self._pending is not None else math.nan
+        self.start_s = self._pending.timestamp if self._pending is not None else math.nan
+        """The first frame's time on the trace clock."""
+        self.clock_s = self.start_s - period_s / 2
 
     @property
     def measurement(self) -> Measurement:

@@ -33,6 +33,8 @@ applied over the period just stepped, and the true values the published readings
 COUNT_FIELDS = ("actuator1_cap_counts", "actuator1_rod_counts", "actuator2_cap_counts", "actuator2_rod_counts",
                 "cylinder_pressure_counts", "actuator_stroke_counts", "piston_travel_counts", "shaft_counts",
                 "shaft_window_counts")
+"""Columns of the truth log with the raw counts the published readings carried, and `shaft_window_s`
+(the time the speed window spanned)."""
 
 
 class RigNode:
@@ -137,13 +139,15 @@ class RigNode:
         t = self.rig.truth()
         self._truth.append((now_s, t.t_s, self.valve_command, t.cap_pressure_pa, t.rod_pressure_pa,
                             float(t.cylinder_pressure_pa[0]), t.l14_m - self._retracted_m, float(t.piston_s_m[0]),
-                            t.cam_angle_rad, self.rig.omega, *(getattr(r, f) for f in COUNT_FIELDS)))
+                            t.cam_angle_rad, self.rig.omega, *(getattr(r, f) for f in COUNT_FIELDS), r.shaft_window_s))
 
     def save_truth(self, path: str | Path) -> Path:
-        """The truth log (`keep_truth=True`) as .npz: one array per `TRUTH_FIELDS` and `COUNT_FIELDS` name."""
-        rows = np.array(self._truth or np.zeros((0, len(TRUTH_FIELDS) + len(COUNT_FIELDS))), dtype=float)
+        """The truth log (`keep_truth=True`) as .npz: one array per name of `TRUTH_FIELDS`, `COUNT_FIELDS`
+        and shaft_window_s."""
+        rows = np.array(self._truth or np.zeros((0, len(TRUTH_FIELDS) + len(COUNT_FIELDS) + 1)), dtype=float)
         columns = {name: rows[:, k] for k, name in enumerate(TRUTH_FIELDS)}
         columns.update({name: rows[:, len(TRUTH_FIELDS) + k].astype(np.int64) for k, name in enumerate(COUNT_FIELDS)})
+        columns["shaft_window_s"] = rows[:, -1]
         path = Path(path)
         np.savez(path, **columns)
         return path

@@ -1,0 +1,188 @@
+"""The rig emulator node: safe valve state, bad command frames, and the node in another process
+over the socketcand bus on 127.0.0.1, measured against the rig's truth."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import numpy as np
+import pytest
+
+from drivers import open_daq
+from drivers.calibration import NodeSettings
+from drivers.can_daq import CanDaq
+from drivers.codec import FrameCodec
+from drivers.daq import CHANNEL_INDEX
+from drivers.rig_node import RigNode
+from drivers.socketcand_server import SocketcandServerBus
+from plant.rig import Rig
+from plant.sensors import SensorSpecs
+from vdlm_hil.rig_command import start_rig_process
+
+
+@pytest.fixture(scope="module")
+def rig(proto):
+    return Rig(proto, seed=4)
+
+
+def test_valve_goes_to_its_safe_command_when_commands_stop(rig):
+    """Commands hold the valve; after command_timeout_s without one it is at the safe command and
+    the heartbeat says SafeValve; the next command resumes."""
+    settings = NodeSettings(command_timeout_s=0.005, safe_valve_command=-0.05, heartbeat_period_s=1e-3)
+    with can.Bus(interface="virtual", channel="test_rig_node_safe", preserve_timestamps=True) as bus, \
+            CanDaq("virtual", "test_rig_node_safe") as daq:
+        node = RigNode(bus, rig, settings)
+        t = time.time()
+        node.tick(t)
+        assert node.state == "SafeValve" and node.valve_command == -0.05  # none yet
+        for k in range(1, 4):
+            daq.write(0.3)
+            node.tick(t + k * 1e-3)
+            assert node.state == "Running" and node.valve_command == pytest.approx(0.3, abs=1e-4)
+        daq.read()
+        assert daq.rig_state == "Running"
+        for k in range(4, 9):  # 5 ms without a command: still within the timeout
+            node.tick(t + k * 1e-3)
+        assert node.valve_command == pytest.approx(0.3, abs=1e-4)
+        node.tick(t + 9.5e-3)
+        assert node.state == "SafeValve" and node.valve_command == -0.05
+        daq.read()
+        assert daq.rig_state == "SafeValve"
+        daq.write(0.1)
+        node.tick(t + 10e-3)
+        assert node.state == "Running" and node.valve_command == pytest.approx(0.1, abs=1e-4)
+
+
+def test_bad_command_frames_are_counted_by_the_node_and_reported(rig):
+    codec = FrameCodec(receives=())
+    with can.Bus(interface="virtual", channel="test_rig_node_bad") as bus, \
+            can.Bus(interface="virtual", channel="test_rig_node_bad") as app, \
+            CanDaq("virtual", "test_rig_node_bad") as daq:
+        node = RigNode(bus, rig, NodeSettings())
+        good = codec.encode("HilValveCommand", {"ValveCommand": 0.4})
+        bad = can.Message(arbitration_id=good.arbitration_id, data=bytes(good.data[:3]) + b"\x00", is_extended_id=False)
+        app.send(bad)
+        app.send(can.Message(arbitration_id=0x555, data=b"\x01", is_extended_id=False))
+        node.tick(time.time())
+        assert node.codec.errors["bad_checksum"] == 1 and node.codec.errors["unknown_id"] == 1
+        assert node.valve_command == 0.0 and node.commands == 0
+        daq.read()
+        assert daq.decoder.rig_bad_frames == 2
+
+
+def test_socketcand_server_binds_loopback_by_default():
+    bus = SocketcandServerBus(port=0)
+    try:
+        assert bus.address[0] == "127.0.0.1"
+    finally:
+        bus.shutdown()
+
+
+def _truth_tolerances(proto):
+    """± sensor accuracy per channel: the datasheet accuracy (the unit's errors, 5 sigma of noise
+    and half a count stay within it by construction, plant/sensors.py); the encoder's accuracy plus
+    half a count; the speed: one count plus twice the accuracy over the 20 ms window."""
+    specs = SensorSpecs.from_parameters(proto.sensors)
+    a = specs.analog
+    enc = specs.encoder
+    return {
+        "actuator1_cap_pa": a["actuator1_cap"].accuracy_fs * a["actuator1_cap"].span_si,
+        "actuator1_rod_pa": a["actuator1_rod"].accuracy_fs * a["actuator1_rod"].span_si,
+        "cylinder_pa": a["cylinder_pressure"].accuracy_fs * a["cylinder_pressure"].span_si,
+        "actuator_stroke_m": a["actuator_stroke"].accuracy_fs * a["actuator_stroke"].span_si,
+        "piston_travel_m": a["piston_travel"].accuracy_fs * a["piston_travel"].span_si,
+        "shaft_angle_rad": enc.accuracy_rad + enc.rad_per_count / 2,
+        "shaft_speed_rad_s": (enc.rad_per_count + 2 * enc.accuracy_rad) / enc.speed_window_s,
+    }
+
+
+TRUTH_OF = {"actuator1_cap_pa": "actuator_cap_pa", "actuator1_rod_pa": "actuator_rod_pa", "cylinder_pa": "cylinder_pa",
+            "actuator_stroke_m": "actuator_stroke_m", "piston_travel_m": "piston_travel_m",
+            "shaft_angle_rad": "shaft_angle_rad", "shaft_speed_rad_s": "shaft_speed_rad_s"}
+
+
+def test_application_and_rig_node_across_two_processes(proto, tmp_path):
+    """`vdlm-hil rig` in a child process serving socketcand on 127.0.0.1; the `can` backend here
+    runs a 1 kHz read/write loop for about a second. Each value read matches the rig's truth at the
+    period its frame was stamped within the sensor's accuracy, and equals the nominal SI value of
+    the counts the node sent; the valve commands reach the rig; SIGTERM stops the node cleanly."""
+    truth_log = tmp_path / "truth.npz"
+    samples = []
+    with start_rig_process("--seed", "7", truth_log=truth_log) as node:
+        assert node.host == "127.0.0.1"
+        with open_daq("can", **node.daq_options) as daq:
+            deadline = time.perf_counter()
+            first_rig = None
+            while len(samples) < 1000 and time.perf_counter() - deadline < 20:
+                m = daq.read()
+                if first_rig is None and m.rig_alive:
+                    first_rig = len(samples)
+                if m.fresh.any():
+                    samples.append((m.copy(), daq.decoder.stamp_s.copy()))
+                daq.write(0.02 if len(samples) < 500 else -0.02)
+                deadline += 1e-3
+                time.sleep(max(0.0, deadline - time.perf_counter()))
+            assert daq.rig_state == "Running"
+            assert not any(m.errors.values()), m.errors
+        summary = node.stop()
+        assert node.process.returncode == 0, summary
+        assert "stopped after" in summary and "bad frames: none" in summary
+    assert len(samples) >= 900
+    log = np.load(truth_log)
+    stamps = log["t_bus_s"]
+    tolerance = _truth_tolerances(proto)
+    worst = dict.fromkeys(tolerance, 0.0)
+    spec = SensorSpecs.from_parameters(proto.sensors)
+    for m, stamp in samples:
+        for channel, field in TRUTH_OF.items():
+            k = CHANNEL_INDEX[channel]
+            if not m.fresh[k]:
+                continue
+            i = int(np.searchsorted(stamps, stamp[k] - 5e-7))
+            assert abs(stamps[i] - stamp[k]) < 1e-6, "every frame comes from a logged period"
+            if channel == "shaft_speed_rad_s":
+                if log["shaft_window_s"][i] < spec.encoder.speed_window_s - 1e-9:
+                    continue  # the window is still filling
+            worst[channel] = max(worst[channel], abs(m.values[k] - log[field][i]) / tolerance[channel])
+            if channel == "actuator1_cap_pa":
+                a = spec.analog["actuator1_cap"]
+                assert m.values[k] == a.to_si(log["actuator1_cap_counts"][i])
+    assert all(w <= 1.0 for w in worst.values()), worst
+    assert all(w > 0.0 for w in worst.values()), worst  # every channel was compared
+    commanded = log["valve_command"]
+    assert np.any(np.isclose(commanded, 0.02, atol=1e-4)) and np.any(np.isclose(commanded, -0.02, atol=1e-4))
+
+
+def test_the_node_stops_cleanly_on_sigint():
+    """(SIGTERM: the two-process test above.) A plain python-can client sees the node's frames."""
+    node = start_rig_process()
+    with can.Bus(**node.daq_options) as bus:
+        deadline = time.monotonic() + 5
+        seen = set()
+        while time.monotonic() < deadline and 0x701 not in seen:
+            msg = bus.recv(timeout=0.5)
+            if msg is not None:
+                seen.add(msg.arbitration_id)
+        assert {0x101, 0x102, 0x103, 0x104, 0x701} <= seen
+        node.process.send_signal(signal.SIGINT)
+        out, _ = node.process.communicate(timeout=10)
+    assert node.process.returncode == 0 and "stopped after" in out
+
+
+def test_rig_command_reports_a_bus_it_cannot_open():
+    result = subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "rig", "--interface", "nosuchinterface",
+                             "--channel", "nowhere", "--duration-s", "1"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "'nosuchinterface'" in lines[0] and "'nowhere'" in lines[0], result.stderr
+
+
+def test_two_servers_cannot_share_a_port():
+    first = SocketcandServerBus(port=0)
+    try:
+        with pytest.raises(OSError):
+            SocketcandServerBus(port=first.address[1])
+    finally:
+        first.shutdown()
