@@ -8,6 +8,7 @@ from pathlib import Path
 
 from plant.parameters import DEFAULT_PARAMETER_FILE, ParameterError, load_prototype
 from vdlm_hil import rig_command
+from vdlm_hil import run as run_command, tune as tune_command
 
 
 def _mechanism(args: argparse.Namespace) -> int:
@@ -91,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     rig_command.add_parser(sub)
     from vdlm_hil.compare import add_parser as add_compare_parser  # imported here: it loads the model
     add_compare_parser(sub)
+    run_command.add_parser(sub)
+    tune_command.add_parser(sub)
     return parser
 
 

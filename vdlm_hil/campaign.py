@@ -1,0 +1,270 @@
+"""Campaign files (TOML): what a run does, step by step, and how each step is judged.
+
+    [campaign]      name, operator, rig, description; period_s (loop period), seed and
+                    initial_displacement (sim backend: the sensor units' seed and where the rig starts)
+    [controller]    kp_per_m, ki_per_m_s, u_min, u_max        (vdlm_hil.controller.PiGains)
+    [safety]        safe_valve_command, stale_periods, max_actuator_pressure_pa, displacement_min,
+                    displacement_max, overrun_budget; [[safety.alarm]] extra alarms
+                    (name, signal, low, high, hysteresis, persistence_s, action)
+    [[step]]        name, speed_rpm, delta_p_pa, displacement (fraction of full), duration_s,
+                    settling_time_s (optional: the move from the previous setpoint follows the paper's
+                    Eq 7 and settles in this time; without it the setpoint steps), and [step.criteria]:
+                    hold_within (|measured − setpoint| displacement, fraction of full: 0.002 = ±0.2 %),
+                    hold_after_s (start of the hold window in the step; default settle_within_s,
+                    else settling_time_s, else 0), settle_within_s (2 % settling of the measured l14
+                    after the step's start), mean_force_within (|mean force − model's| / |model's|
+                    over the hold window).
+
+`load_campaign` checks everything before a run starts; the first problem raises `CampaignError`
+with one line naming the file, the step and the key.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+from vdlm_hil.controller import PiGains
+from vdlm_hil.safety import AlarmSpec, SafetyConfig
+
+CAMPAIGNS_DIR = Path(__file__).resolve().parent.parent / "campaigns"
+DEFAULT_CAMPAIGN = CAMPAIGNS_DIR / "default.toml"
+MAX_STEP_S = 120.0
+"""Longest step: the loop's ring holds a whole step for its evaluation (120 s ≈ 24 MB at 1 kHz)."""
+
+
+class CampaignError(ValueError):
+    """A campaign file is unreadable or wrong: one line naming file, step and key."""
+
+
+@dataclass(frozen=True)
+class Criteria:
+    hold_within: float | None = None
+    hold_after_s: float | None = None
+    settle_within_s: float | None = None
+    mean_force_within: float | None = None
+
+
+@dataclass(frozen=True)
+class Step:
+    index: int
+    name: str
+    speed_rpm: float
+    delta_p_pa: float
+    displacement: float
+    duration_s: float
+    settling_time_s: float | None
+    criteria: Criteria
+    previous_displacement: float  # the setpoint before this step (the rig's start for the first one)
+
+    @property
+    def moves(self) -> bool:
+        return not math.isclose(self.displacement, self.previous_displacement, abs_tol=1e-9)
+
+    @property
+    def hold_start_s(self) -> float:
+        c = self.criteria
+        for value in (c.hold_after_s, c.settle_within_s, self.settling_time_s):
+            if value is not None:
+                return value
+        return 0.0
+
+
+@dataclass(frozen=True)
+class Campaign:
+    path: str
+    text: str
+    name: str
+    operator: str
+    rig: str
+    description: str
+    period_s: float
+    seed: int
+    initial_displacement: float
+    gains: PiGains
+    safety: SafetyConfig
+    steps: tuple[Step, ...]
+
+    @property
+    def duration_s(self) -> float:
+        return sum(s.duration_s for s in self.steps)
+
+
+def _number(where: str, table: dict, key: str, default=None, *, check=None, problem="", integer=False):
+    if key not in table:
+        if default is _REQUIRED:
+            raise CampaignError(f"{where} {key}: missing")
+        return default
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, int if integer else (int, float)):
+        raise CampaignError(f"{where} {key}: must be {'an integer' if integer else 'a number'}, got {value!r}")
+    if not math.isfinite(value) or (check is not None and not check(value)):
+        raise CampaignError(f"{where} {key}: {problem or 'not finite'}, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def _string(where: str, table: dict, key: str, default=None) -> str:
+    value = table.get(key, default)
+    if value is _REQUIRED:
+        raise CampaignError(f"{where} {key}: missing")
+    if not isinstance(value, str):
+        raise CampaignError(f"{where} {key}: must be a string, got {value!r}")
+    return value
+
+
+def _table(where: str, data: dict, key: str, allowed: tuple[str, ...], required: bool = False) -> dict:
+    table = data.get(key, None)
+    if table is None:
+        if required:
+            raise CampaignError(f"{where}: missing section [{key}]")
+        return {}
+    if not isinstance(table, dict):
+        raise CampaignError(f"{where}: [{key}] must be a table")
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise CampaignError(f"{where} {unknown[0]}: unknown key (expected one of {', '.join(allowed)})")
+    return table
+
+
+_REQUIRED = object()
+_CAMPAIGN_KEYS = ("name", "operator", "rig", "description", "period_s", "seed", "initial_displacement")
+_CONTROLLER_KEYS = ("kp_per_m", "ki_per_m_s", "u_min", "u_max")
+_SAFETY_KEYS = ("safe_valve_command", "stale_periods", "max_actuator_pressure_pa", "displacement_min",
+                "displacement_max", "overrun_budget", "alarm")
+_ALARM_KEYS = tuple(f.name for f in fields(AlarmSpec))
+_STEP_KEYS = ("name", "speed_rpm", "delta_p_pa", "displacement", "duration_s", "settling_time_s", "criteria")
+_CRITERIA_KEYS = tuple(f.name for f in fields(Criteria))
+
+
+def _displacement(where, table, key, default=_REQUIRED):
+    return _number(where, table, key, default, check=lambda v: 0.5 <= v <= 1.0, problem="must lie in [0.5, 1.0]")
+
+
+def load_campaign(path: str | Path) -> Campaign:
+    """Read and check a campaign file; `CampaignError` (one line) on the first problem."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise CampaignError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise CampaignError(f"{path}: not UTF-8 text: {exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise CampaignError(f"{path}: not valid TOML: {exc}") from None
+    unknown = sorted(set(data) - {"campaign", "controller", "safety", "step"})
+    if unknown:
+        raise CampaignError(f"{path}: [{unknown[0]}]: unknown section (expected campaign, controller, safety, step)")
+
+    where = f"{path}: [campaign]"
+    meta = _table(f"{path}: [campaign]", data, "campaign", _CAMPAIGN_KEYS, required=True)
+    name = _string(where, meta, "name", _REQUIRED)
+    if not name.strip():
+        raise CampaignError(f"{where} name: must not be empty")
+    period_s = _number(where, meta, "period_s", 1e-3, check=lambda v: 1e-4 <= v <= 0.1, problem="must lie in [1e-4, 0.1]")
+    seed = _number(where, meta, "seed", 0, check=lambda v: v >= 0, problem="must be >= 0", integer=True)
+    initial = _displacement(where, meta, "initial_displacement", 1.0)
+
+    where = f"{path}: [controller]"
+    ctl = _table(where, data, "controller", _CONTROLLER_KEYS, required=True)
+    values = [_number(where, ctl, "kp_per_m", _REQUIRED), _number(where, ctl, "ki_per_m_s", _REQUIRED),
+              _number(where, ctl, "u_min", -1.0), _number(where, ctl, "u_max", 1.0)]
+    try:
+        gains = PiGains(*values)
+    except ValueError as exc:
+        raise CampaignError(f"{where}: {exc}") from None
+
+    safety = _safety(path, data)
+    steps = _steps(path, data, initial, period_s)
+    return Campaign(str(path), text, name, _string(f"{path}: [campaign]", meta, "operator", ""),
+                    _string(f"{path}: [campaign]", meta, "rig", ""), _string(f"{path}: [campaign]", meta, "description", ""),
+                    period_s, seed, initial, gains, safety, steps)
+
+
+def _safety(path: Path, data: dict) -> SafetyConfig:
+    where = f"{path}: [safety]"
+    table = _table(where, data, "safety", _SAFETY_KEYS)
+    values = {}
+    for key in _SAFETY_KEYS[:-1]:
+        integer = key in ("stale_periods", "overrun_budget")
+        value = _number(where, table, key, None, integer=integer)
+        if value is not None:
+            values[key] = value
+    alarms = table.get("alarm", [])
+    if not isinstance(alarms, list):
+        raise CampaignError(f"{where} alarm: must be an array of tables ([[safety.alarm]])")
+    extra = []
+    for k, entry in enumerate(alarms, start=1):
+        at = f"{path}: [[safety.alarm]] {k}"
+        if not isinstance(entry, dict):
+            raise CampaignError(f"{at}: must be a table")
+        unknown = sorted(set(entry) - set(_ALARM_KEYS))
+        if unknown:
+            raise CampaignError(f"{at} {unknown[0]}: unknown key (expected one of {', '.join(_ALARM_KEYS)})")
+        spec = {"name": _string(at, entry, "name", _REQUIRED), "signal": _string(at, entry, "signal", _REQUIRED),
+                "action": _string(at, entry, "action", "indicate")}
+        for key in ("low", "high", "hysteresis", "persistence_s"):
+            value = _number(at, entry, key, None)
+            if value is not None:
+                spec[key] = value
+        try:
+            extra.append(AlarmSpec(**spec))
+        except ValueError as exc:
+            raise CampaignError(f"{at}: {exc}") from None
+    try:
+        return SafetyConfig(**values, extra=tuple(extra))
+    except ValueError as exc:
+        raise CampaignError(f"{where}: {exc}") from None
+
+
+def _steps(path: Path, data: dict, initial: float, period_s: float) -> tuple[Step, ...]:
+    raw = data.get("step")
+    if not isinstance(raw, list) or not raw:
+        raise CampaignError(f"{path}: [[step]]: needs at least one step")
+    steps = []
+    previous = initial
+    for k, entry in enumerate(raw):
+        at = f"{path}: [[step]] {k + 1}"
+        if not isinstance(entry, dict):
+            raise CampaignError(f"{at}: must be a table")
+        name = entry.get("name", f"step {k + 1}")
+        if isinstance(name, str) and name:
+            at += f" ({name!r})"
+        unknown = sorted(set(entry) - set(_STEP_KEYS))
+        if unknown:
+            raise CampaignError(f"{at} {unknown[0]}: unknown key (expected one of {', '.join(_STEP_KEYS)})")
+        name = _string(at, entry, "name", f"step {k + 1}")
+        speed = _number(at, entry, "speed_rpm", _REQUIRED, check=lambda v: 0 < v <= 300, problem="must lie in (0, 300]")
+        dp = _number(at, entry, "delta_p_pa", _REQUIRED, check=lambda v: 0 <= v <= 4e7, problem="must lie in [0, 4e7]")
+        disp = _displacement(at, entry, "displacement")
+        duration = _number(at, entry, "duration_s", _REQUIRED, check=lambda v: period_s <= v <= MAX_STEP_S,
+                           problem=f"must lie in [period_s, {MAX_STEP_S:g}]")
+        settling = _number(at, entry, "settling_time_s", None, check=lambda v: v > 0, problem="must be > 0")
+        crit = entry.get("criteria", {})
+        if not isinstance(crit, dict):
+            raise CampaignError(f"{at} criteria: must be a table ([step.criteria])")
+        unknown = sorted(set(crit) - set(_CRITERIA_KEYS))
+        if unknown:
+            raise CampaignError(f"{at} criteria.{unknown[0]}: unknown key (expected one of {', '.join(_CRITERIA_KEYS)})")
+        positive = dict(check=lambda v: v > 0, problem="must be > 0")
+        in_criteria = f"{at} criteria:"
+        criteria = Criteria(
+            _number(in_criteria, crit, "hold_within", None, **positive),
+            _number(in_criteria, crit, "hold_after_s", None, check=lambda v: 0 <= v < duration,
+                    problem="must lie in [0, duration_s)"),
+            _number(in_criteria, crit, "settle_within_s", None, **positive),
+            _number(in_criteria, crit, "mean_force_within", None, **positive))
+        step = Step(k, name, speed, dp, disp, duration, settling, criteria, previous)
+        if criteria.settle_within_s is not None and not step.moves:
+            raise CampaignError(f"{at} criteria.settle_within_s: the setpoint does not change in this step")
+        if settling is not None and not step.moves:
+            raise CampaignError(f"{at} settling_time_s: the setpoint does not change in this step")
+        if (criteria.hold_within is not None or criteria.mean_force_within is not None) and step.hold_start_s >= duration:
+            raise CampaignError(f"{at} criteria: the hold window starts at {step.hold_start_s:g} s, "
+                                f"not before the step ends ({duration:g} s)")
+        steps.append(step)
+        previous = disp
+    return tuple(steps)

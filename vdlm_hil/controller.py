@@ -1,0 +1,96 @@
+"""PI displacement controller and its references.
+
+The controller works on the actuator length l14 [m] (what the Hall sensor measures, and what the
+paper's Eq 7 moves), its output is the servo valve command (−1 … 1). Integral by forward Euler at
+the loop period; anti-windup by conditional integration (the integral does not grow while the output
+is saturated in the direction the error pushes); bumpless start: `reset` sets the integral so that
+the first output equals the valve command already applied.
+
+References are arrays over a step's periods, computed before the run starts (no work or allocation
+in the loop): a held value, or the paper's critically damped step (Eq 7, `plant.reference_motion`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant.reference_motion import step_motion
+
+
+@dataclass(frozen=True)
+class PiGains:
+    """kp [1/m of l14 error], ki [1/(m·s)]; output limits of the valve command."""
+
+    kp_per_m: float
+    ki_per_m_s: float
+    u_min: float = -1.0
+    u_max: float = 1.0
+
+    def __post_init__(self):
+        if not (self.kp_per_m >= 0 and self.ki_per_m_s >= 0):
+            raise ValueError(f"PI gains must be >= 0, got kp={self.kp_per_m!r}, ki={self.ki_per_m_s!r}")
+        if not -1.0 <= self.u_min < self.u_max <= 1.0:
+            raise ValueError(f"output limits must satisfy -1 <= u_min < u_max <= 1, got {self.u_min!r}, {self.u_max!r}")
+
+
+class PiController:
+    """Discrete PI at a fixed period; `update` once per period."""
+
+    def __init__(self, gains: PiGains, period_s: float):
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s!r}")
+        self.gains = gains
+        self.period_s = period_s
+        self.p = 0.0
+        self.i = 0.0
+        self.u = 0.0
+
+    def reset(self, reference_m: float, measured_m: float, applied_command: float) -> None:
+        """Bumpless start: the next output with this error equals `applied_command`."""
+        g = self.gains
+        self.p = g.kp_per_m * (reference_m - measured_m)
+        self.i = min(max(applied_command, g.u_min), g.u_max) - self.p
+        self.u = applied_command
+
+    def update(self, reference_m: float, measured_m: float) -> float:
+        g = self.gains
+        error = reference_m - measured_m
+        p = g.kp_per_m * error
+        i = self.i + g.ki_per_m_s * self.period_s * error
+        u = p + i
+        if u > g.u_max:
+            u = g.u_max
+            if error > 0.0:
+                i = self.i  # conditional integration: hold the integral while saturated high
+        elif u < g.u_min:
+            u = g.u_min
+            if error < 0.0:
+                i = self.i
+        self.p, self.i, self.u = p, i, u
+        return u
+
+
+def hold_reference(l14_m: float, n_periods: int) -> np.ndarray:
+    """The actuator held at l14_m for n_periods."""
+    return np.full(n_periods, float(l14_m))
+
+
+def eq7_reference(start_m: float, end_m: float, settling_time_s: float, n_periods: int, period_s: float,
+                  tolerance_fraction: float = 0.02) -> np.ndarray:
+    """The paper's critically damped adjustment (Eq 7) from start_m to end_m, sampled at each period."""
+    t = np.arange(n_periods) * period_s
+    return step_motion(t, start_m, end_m, settling_time_s, 0.0, tolerance_fraction).l14_m
+
+
+def settling_time(t_s: np.ndarray, y: np.ndarray, start: float, target: float, tolerance_fraction: float = 0.02) -> float:
+    """Time from t_s[0] after which y stays within tolerance_fraction·|target − start| of target
+    (the 2 % band of Eq 9 and of python-control's step_info); NaN if the last sample is outside."""
+    band = tolerance_fraction * abs(target - start)
+    outside = np.flatnonzero(np.abs(np.asarray(y) - target) > band)
+    if outside.size == 0:
+        return 0.0
+    if outside[-1] == len(y) - 1:
+        return float("nan")
+    return float(t_s[outside[-1] + 1] - t_s[0])

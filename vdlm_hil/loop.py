@@ -1,0 +1,173 @@
+"""The fixed-rate loop: read → estimate → safety → control → write, once per period, on absolute deadlines.
+
+Pacing. Real time: period k's deadline is start + k·period on `time.perf_counter_ns`; the loop sleeps
+until `spin_s` before it and spins the rest (plain `sleep` here wakes ~90 µs late at the median).
+Simulated time: the deadline is k·period of simulated time and the loop does not wait (as fast as the
+computer allows). Both run the same period function; only the clock differs.
+
+Per period the record in the `SampleRing` holds lateness (wake-up − deadline) and work time
+(read → write). Overrun policy: a period overruns when its work ends after the next period's
+deadline. The loop counts it, logs an `overrun` event, and skips the deadlines already missed rather
+than running them back to back (the record's `period` numbers jump, the schedule keeps its phase);
+the safety's `loop_overruns` alarm aborts the run once the count exceeds its budget. Simulated time
+never overruns.
+
+Hot path: no file I/O and no array allocation; the record is written through column views made once.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.daq import CHANNELS, DaqBackend
+from vdlm_hil.controller import PiController
+from vdlm_hil.estimator import Estimator
+from vdlm_hil.safety import Safety
+from vdlm_hil.samples import Event, EventLog, SampleRing
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop rate and pacing: `realtime` False runs in simulated time."""
+
+    period_s: float = 1e-3
+    realtime: bool = False
+    spin_s: float = 200e-6  # the last part of each wait is spent spinning
+
+    def __post_init__(self):
+        if not self.period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {self.period_s!r}")
+        if not 0 <= self.spin_s <= self.period_s:
+            raise ValueError(f"spin_s must lie in [0, period_s], got {self.spin_s!r}")
+
+
+def wait_until(deadline_ns: int, spin_ns: int) -> int:
+    """Sleep until spin_ns before the deadline, spin the rest; returns the wake-up time [ns]."""
+    now = time.perf_counter_ns()
+    if deadline_ns - now > spin_ns:
+        time.sleep((deadline_ns - now - spin_ns) * 1e-9)
+    now = time.perf_counter_ns()
+    while now < deadline_ns:
+        now = time.perf_counter_ns()
+    return now
+
+
+class ControlLoop:
+    """One run's loop; `run_step` runs the periods of one campaign step (see the module docstring)."""
+
+    def __init__(self, daq: DaqBackend, estimator: Estimator, safety: Safety, controller: PiController,
+                 ring: SampleRing, events: EventLog, config: LoopConfig):
+        self.daq, self.est, self.safety, self.ctrl = daq, estimator, safety, controller
+        self.ring, self.events, self.config = ring, events, config
+        self.period_ns = int(round(config.period_s * 1e9))
+        self.spin_ns = int(round(config.spin_s * 1e9))
+        self.k = 0  # the next period's number
+        self.start_ns = 0
+        self.applied = 0.0  # the valve command written last
+        self.overruns = 0
+        self.skipped = 0
+        self.stop_requested = ""  # set from a signal handler: the loop stops after the current period
+        self._started = False
+        self._reset_pending = True
+        buf = ring.buffer
+        self._cols = {name: buf[name] for name in buf.dtype.names}
+        first = buf.dtype.fields[CHANNELS[0]][1]
+        assert all(buf.dtype.fields[c][1] == first + 8 * k for k, c in enumerate(CHANNELS))
+        self._channels = np.ndarray((ring.capacity, len(CHANNELS)), np.float64, buf, first, (buf.itemsize, 8))
+
+    def start(self) -> None:
+        """Fix the schedule's origin (call once, just before the first step)."""
+        self.start_ns = time.perf_counter_ns()
+        self._started = True
+
+    def request_reset(self) -> None:
+        """Bumpless restart of the controller at the next period (after a safe state)."""
+        self._reset_pending = True
+
+    def run_step(self, reference_m: np.ndarray, step: int) -> str:
+        """Run one period per entry of `reference_m` (actuator length [m]); returns "completed",
+        "aborted: <cause>" (an abort alarm) or "stopped: <reason>" (`stop_requested`)."""
+        if not self._started:
+            self.start()
+        cfg = self.config
+        realtime = cfg.realtime
+        period_ns, spin_ns = self.period_ns, self.spin_ns
+        daq, est, safety, ctrl, ring = self.daq, self.est, self.safety, self.ctrl, self.ring
+        fraction_at = est.map.fraction_at
+        c = self._cols
+        c_period, c_t, c_daq_t, c_late, c_work, c_step = (c[n] for n in ("period", "t_s", "daq_t_s", "lateness_s",
+                                                                         "work_s", "step"))
+        c_fresh, c_disp, c_set, c_f, c_f1, c_f2 = (c[n] for n in ("fresh_mask", "displacement", "setpoint", "force_n",
+                                                                  "force1_n", "force2_n"))
+        c_u, c_p, c_i, c_bits, c_safe = (c[n] for n in ("valve_command", "pi_p", "pi_i", "alarm_bits", "safe_state"))
+        channels = self._channels
+        n_channels = len(CHANNELS)
+        capacity = ring.capacity
+        for j in range(len(reference_m)):
+            k = self.k
+            deadline_ns = self.start_ns + k * period_ns
+            if realtime:
+                wake_ns = wait_until(deadline_ns, spin_ns)
+                t_s = (deadline_ns - self.start_ns) * 1e-9
+            else:
+                wake_ns = time.perf_counter_ns()
+                t_s = k * cfg.period_s
+            m = daq.read()
+            est.update(m)
+            reference = float(reference_m[j])
+            safe = safety.check(t_s, step, m)
+            if safe is not None:
+                u = safe
+                self._reset_pending = True
+            elif self._reset_pending:
+                ctrl.reset(reference, est.l14_m, self.applied)
+                self._reset_pending = False
+                u = ctrl.update(reference, est.l14_m)
+            else:
+                u = ctrl.update(reference, est.l14_m)
+            daq.write(u)
+            self.applied = u
+            end_ns = time.perf_counter_ns()
+            i = ring.count % capacity
+            c_period[i] = k
+            c_t[i] = t_s
+            c_daq_t[i] = m.t_s
+            c_late[i] = (wake_ns - deadline_ns) * 1e-9 if realtime else 0.0
+            c_work[i] = (end_ns - wake_ns) * 1e-9
+            c_step[i] = step
+            channels[i] = m.values
+            fresh = m.fresh
+            mask = 0
+            for b in range(n_channels):
+                if fresh[b]:
+                    mask |= 1 << b
+            c_fresh[i] = mask
+            c_disp[i] = est.displacement
+            c_set[i] = fraction_at(reference)
+            c_f[i] = est.force_n
+            c_f1[i] = est.force1_n
+            c_f2[i] = est.force2_n
+            c_u[i] = u
+            c_p[i] = ctrl.p
+            c_i[i] = ctrl.i
+            c_bits[i] = safety.alarm_bits
+            c_safe[i] = safe is not None
+            ring.commit()
+            self.k = k + 1
+            if realtime and end_ns > deadline_ns + period_ns:
+                missed = (end_ns - deadline_ns) // period_ns  # deadlines already behind us
+                self.overruns += 1
+                self.skipped += missed
+                self.k = k + missed + 1
+                safety.overruns = self.overruns
+                self.events.append(Event(t_s, "overrun", f"period {k} ended {(end_ns - deadline_ns) * 1e-6:.3f} ms "
+                                         f"after its deadline; {missed} deadline(s) skipped",
+                                         value=(end_ns - deadline_ns) * 1e-9, action="indicate", step=step))
+            if safety.abort:
+                return f"aborted: {safety.abort_cause}"
+            if self.stop_requested:
+                return f"stopped: {self.stop_requested}"
+        return "completed"

@@ -1,0 +1,182 @@
+"""Alarms checked every period, before the controller, and the actions they take.
+
+An alarm watches one signal (a measured channel, an estimate, a channel's age in periods, the loop's
+overrun count, the rig's heartbeat) against a low and a high limit. It trips when the signal has been
+outside [low, high] for `persistence_s` (at least the period it is first seen in; NaN counts as outside)
+and clears when the signal is back inside by the hysteresis. Actions:
+
+- `indicate`: an event and the alarm's bit in the sample, nothing else;
+- `safe_state`: the valve command of this same period is the safe value (centred valve: the
+  zero-lapped servo holds the actuator where it is); latched until the runner releases it at the
+  next step with no such alarm active;
+- `abort`: safe state, and the run stops after this period.
+
+Every trip and clear goes into the `EventLog` with time, channel, value, cause and action.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from drivers.daq import CHANNEL_INDEX, CHANNELS, Measurement
+from vdlm_hil.estimator import Estimator
+from vdlm_hil.samples import Event, EventLog
+
+ACTIONS = ("indicate", "safe_state", "abort")
+ESTIMATES = ("displacement", "l14_m", "force_n", "force1_n", "force2_n")
+"""Estimator outputs an alarm may watch."""
+ACTUATOR_PRESSURES = ("actuator1_cap_pa", "actuator1_rod_pa", "actuator2_cap_pa", "actuator2_rod_pa")
+CONTROL_CHANNELS = ("actuator_stroke_m", *ACTUATOR_PRESSURES)
+"""Channels the controller and the force estimate need: a stale one takes the safe state."""
+
+
+def signal_names() -> tuple[str, ...]:
+    """Every signal an alarm can watch."""
+    return (*CHANNELS, *ESTIMATES, *(f"age_periods:{c}" for c in CHANNELS), "overruns", "rig_alive")
+
+
+@dataclass(frozen=True)
+class AlarmSpec:
+    """One alarm: see the module docstring; limits in the signal's SI unit."""
+
+    name: str
+    signal: str
+    low: float = -math.inf
+    high: float = math.inf
+    hysteresis: float = 0.0
+    persistence_s: float = 0.0
+    action: str = "indicate"
+
+    def __post_init__(self):
+        if self.signal not in signal_names():
+            raise ValueError(f"alarm {self.name!r}: unknown signal {self.signal!r}")
+        if self.action not in ACTIONS:
+            raise ValueError(f"alarm {self.name!r}: action must be one of {', '.join(ACTIONS)}, got {self.action!r}")
+        if not self.low < self.high:
+            raise ValueError(f"alarm {self.name!r}: low must be < high, got {self.low!r}, {self.high!r}")
+        if not (self.hysteresis >= 0 and self.persistence_s >= 0):
+            raise ValueError(f"alarm {self.name!r}: hysteresis and persistence_s must be >= 0")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The standard alarms of the stand (built by `alarms()`) plus any extra ones."""
+
+    safe_valve_command: float = 0.0
+    stale_periods: int = 5  # a channel not updated for more than this many periods is stale
+    max_actuator_pressure_pa: float = 12.0e6  # absolute; the supply is 10.44 MPa
+    displacement_min: float = 0.45
+    displacement_max: float = 1.05
+    overrun_budget: int = 10  # abort once more periods than this overran
+    extra: tuple[AlarmSpec, ...] = field(default_factory=tuple)
+
+    def __post_init__(self):
+        if not -1.0 <= self.safe_valve_command <= 1.0:
+            raise ValueError(f"safe_valve_command must lie in [-1, 1], got {self.safe_valve_command!r}")
+        if self.stale_periods < 1 or self.overrun_budget < 0:
+            raise ValueError("stale_periods must be >= 1 and overrun_budget >= 0")
+
+    def alarms(self) -> list[AlarmSpec]:
+        out = [AlarmSpec(f"over_pressure:{c}", c, high=self.max_actuator_pressure_pa, hysteresis=0.2e6,
+                         action="safe_state") for c in ACTUATOR_PRESSURES]
+        out.append(AlarmSpec("displacement_range", "displacement", self.displacement_min, self.displacement_max,
+                             hysteresis=0.01, action="abort"))
+        out += [AlarmSpec(f"stale:{c}", f"age_periods:{c}", high=self.stale_periods,
+                          action="safe_state" if c in CONTROL_CHANNELS else "indicate") for c in CHANNELS]
+        out.append(AlarmSpec("rig_heartbeat", "rig_alive", low=0.5, action="safe_state"))
+        out.append(AlarmSpec("loop_overruns", "overruns", high=self.overrun_budget + 0.5, action="abort"))
+        return out + list(self.extra)
+
+
+class _Alarm:
+    __slots__ = ("spec", "bit", "read", "needed", "count", "active")
+
+    def __init__(self, spec: AlarmSpec, bit: int, read, needed: int):
+        self.spec, self.bit, self.read, self.needed = spec, bit, read, needed
+        self.count = 0
+        self.active = False
+
+
+class Safety:
+    """Checks every alarm once per period; `check` returns the valve override or None."""
+
+    def __init__(self, config: SafetyConfig, estimator: Estimator, events: EventLog, period_s: float):
+        specs = config.alarms()
+        if len(specs) > 32:
+            raise ValueError(f"at most 32 alarms (one bit each in the sample), got {len(specs)}")
+        self.config = config
+        self.events = events
+        self.period_s = period_s
+        self.overruns = 0
+        self._est = estimator
+        self._m: Measurement | None = None
+        self._alarms = [_Alarm(s, k, self._reader(s.signal), max(1, math.ceil(s.persistence_s / period_s - 1e-9)))
+                        for k, s in enumerate(specs)]
+        self.alarm_bits = 0
+        self.safe_state = False
+        self.abort = False
+        self.abort_cause = ""
+
+    def _reader(self, signal: str):
+        if signal in CHANNEL_INDEX:
+            k = CHANNEL_INDEX[signal]
+            return lambda: float(self._m.values[k])
+        if signal in ESTIMATES:
+            return lambda: getattr(self._est, signal)
+        if signal.startswith("age_periods:"):
+            k = CHANNEL_INDEX[signal.split(":", 1)[1]]
+            inv = 1.0 / self.period_s
+            return lambda: float(self._m.age_s[k]) * inv
+        if signal == "overruns":
+            return lambda: float(self.overruns)
+        return lambda: 1.0 if self._m.rig_alive else 0.0
+
+    @property
+    def specs(self) -> list[AlarmSpec]:
+        return [a.spec for a in self._alarms]
+
+    def release(self) -> bool:
+        """Leave the latched safe state if no safe-state alarm is active; True if released."""
+        if any(a.active and a.spec.action != "indicate" for a in self._alarms):
+            return False
+        self.safe_state = False
+        return True
+
+    def check(self, t_s: float, step: int, m: Measurement) -> float | None:
+        """Evaluate every alarm on this period's measurement and estimate; the safe valve command if
+        the safe state holds, else None."""
+        self._m = m
+        bits = self.alarm_bits
+        for a in self._alarms:
+            s = a.spec
+            value = a.read()
+            if a.active:
+                h = s.hysteresis
+                if s.low + h <= value <= s.high - h:
+                    a.active, a.count = False, 0
+                    bits &= ~(1 << a.bit)
+                    self.events.append(Event(t_s, "alarm_cleared", f"{s.name} back within limits", s.signal, value,
+                                             s.action, step))
+                continue
+            if s.low <= value <= s.high:
+                a.count = 0
+                continue
+            a.count += 1
+            if a.count < a.needed:
+                continue
+            a.active = True
+            bits |= 1 << a.bit
+            if value < s.low:
+                cause = f"{s.name}: {value:.6g} below {s.low:.6g}"
+            elif value > s.high:
+                cause = f"{s.name}: {value:.6g} above {s.high:.6g}"
+            else:
+                cause = f"{s.name}: not a number"
+            self.events.append(Event(t_s, "alarm", cause, s.signal, value, s.action, step))
+            if s.action != "indicate":
+                self.safe_state = True
+            if s.action == "abort" and not self.abort:
+                self.abort, self.abort_cause = True, cause
+        self.alarm_bits = bits
+        return self.config.safe_valve_command if self.safe_state else None
