@@ -6,7 +6,8 @@ and what the campaign held (Δp). The model predicts the instrumented cylinder's
 
 - kinematics (`MotorKinematics.solve`) along the measured l14 and shaft angle;
 - the five cylinder pressures (`integrate_pressures`, Eq 12) in chunks, each starting from the
-  previous chunk's end, so that memory stays bounded on long runs and Δp may change per step;
+  previous chunk's end, so that memory stays bounded on long runs and Δp may change per step; the
+  integration step is set by shaft angle (`PRESSURE_STEP_RAD`);
 - the force from the DAM load tables (`DamLoadMaps`, the frictionless balances): F = M·l̈14 + rest.
   That is the middle of the friction band, the paper's §3.1 convention; the band's half-width comes
   from the balances with friction (`InverseDynamics`) at the DAM held still, on a subsample.
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import savgol_filter
 
-from plant.cylinder_pressure import integrate_pressures
+from plant.cylinder_pressure import DEFAULT_MAX_STEP_S, integrate_pressures
 from plant.dam_dynamics import DamLoadMaps
 from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
@@ -37,6 +38,11 @@ SMOOTHING_WINDOW_S = 0.021
 quantisation steps of the Hall sensor; the DAM's limit cycle (tens of ms) passes."""
 PRESSURE_CHUNK_S = 5.0
 """Cylinder pressures are integrated in chunks of this length (arrays of 5 × 250 000 fine steps)."""
+PRESSURE_STEP_RAD = DEFAULT_MAX_STEP_S * 96.0 * 2 * math.pi / 60
+"""Shaft angle per integration step of the cylinder pressures: that of the integrator's default step
+at 96 rpm, where it is within 15 kPa of converged (plant.cylinder_pressure); at 40 rpm a 48 µs step,
+within 18 kPa of the default 20 µs (measured), 2.7× faster."""
+PRESSURE_MAX_STEP_S = 1e-4
 FRICTION_SUBSAMPLE = 20
 """The friction band is solved on every 20th sample (it follows the load, which varies per lobe)."""
 
@@ -139,8 +145,10 @@ class CompareModel:
                 continue
             if not delta_p[a] > 0:
                 raise ValueError(f"Δp must be > 0 at t = {t[a]:.3f} s, got {delta_p[a]!r} Pa")
+            speed = max(float(np.max(np.abs(omega[a:end]))), 1e-6)
             res = integrate_pressures(self.proto, t[a:end], s[:, a:end], s_dot[:, a:end], angle[a:end], int(rotation[a]),
-                                      p_low + float(delta_p[a]), p_low, p_start_pa=p_start)
+                                      p_low + float(delta_p[a]), p_low, p_start_pa=p_start,
+                                      max_step_s=min(PRESSURE_MAX_STEP_S, PRESSURE_STEP_RAD / speed))
             out[:, a:end] = res.pressure_pa
             p_start = res.pressure_pa[:, -1]
         return out

@@ -1,0 +1,44 @@
+"""Comparing a 60 s, 1 kHz run with the model (goal: a few seconds of wall time).
+
+The run comes from the simulated rig (40 rpm, Δp 5 MPa, 100 % then 75 %, 30 s each). Timed, each
+the median of 3: building the model (cam synthesis, load tables; once per command), the comparison
+(model re-run, alignment, scores) and writing the outputs (md, json, png, rrd).
+"""
+
+import statistics
+import tempfile
+import time
+
+from plant.parameters import load_prototype
+from vdlm_hil.compare import compare, record_from_samples
+from vdlm_hil.compare_model import CompareModel, SimStep, simulated_record
+from vdlm_hil.compare_report import write_outputs
+
+
+def timed(fn, repeats=3):
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def main():
+    proto = load_prototype()
+    build_s, model = timed(lambda: CompareModel(proto), repeats=1)
+    samples, _, metadata = simulated_record(model, [SimStep(40.0, 5e6, 1.0, 30.0), SimStep(40.0, 5e6, 0.75, 30.0)])
+    record = record_from_samples(samples, metadata, "bench")
+    compare(record, model)  # compile and warm the caches once
+    compare_s, result = timed(lambda: compare(record, model))
+    with tempfile.TemporaryDirectory() as out:
+        write_s, _ = timed(lambda: write_outputs(result, out))
+    print(f"run: {samples.size} samples ({samples.size / 1000:.0f} s at 1 kHz), {result.passed=}")
+    print(f"model build (once per command): {build_s:6.2f} s")
+    print(f"compare (median of 3):          {compare_s:6.2f} s")
+    print(f"write outputs (median of 3):    {write_s:6.2f} s")
+    print(f"total for the command:          {build_s + compare_s + write_s:6.2f} s  (goal: a few seconds)")
+
+
+if __name__ == "__main__":
+    main()
