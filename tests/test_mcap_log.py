@@ -146,6 +146,6 @@ def test_reserved_metadata_key_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize("reason, status", [("completed", "success"), ("aborted: operator", "abort"),
-                                            ("SIGTERM", "abort"), ("fault: rig heartbeat lost", "fail")])
+                                            ("SIGTERM", "abort"), ("stopped: SIGINT", "abort"), ("fault: rig heartbeat lost", "fail")])
 def test_exit_status(reason, status):
     assert exit_status(reason) == status

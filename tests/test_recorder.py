@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -175,20 +176,50 @@ def test_sim_run_mcap_holds_every_sample_and_event(sim_run):
     assert kinds["alarm"].channel == "actuator_stroke_m" and np.isfinite(kinds["alarm"].value)
 
 
+def test_logger_process_writes_what_the_thread_writes(tmp_path):
+    """process=True: the same MCAP content from sink factories run in a child process, and a
+    recording that rerun verifies."""
+    ring, events = SampleRing(), EventLog()
+    rec = Recorder(ring, events, [partial(McapSink, tmp_path / "child" / "run.mcap"),
+                                  partial(RerunSink.from_parameters, tmp_path / "child" / "run.rrd")], process=True)
+    rec.start({"run_id": "child"})
+    produce(ring, events, 2000, 0.001, batch=20)
+    report = rec.stop("completed")
+    assert report.samples == 2000 and not report.errors and report.write_s["McapSink"] > 0
+    samples, got_events, meta = read_run(tmp_path / "child" / "run.mcap")
+    assert samples.tobytes() == synthetic_samples(2000).tobytes()
+    assert [e.cause for e in got_events] == [f"at {k}" for k in range(0, 2000, 500)]
+    assert meta["complete"] and meta["stop"]["reason"] == "completed"
+    out = subprocess.run([RERUN, "rrd", "verify", str(tmp_path / "child" / "run.rrd")], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+
+
+def test_logger_process_reports_a_sink_that_cannot_open(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    rec = Recorder(SampleRing(), EventLog(), [partial(McapSink, blocker / "run.mcap")], process=True)
+    with pytest.raises(OSError):  # the run folder's parent is a file
+        rec.start({})
+
+
 CHILD = """
 import sys, time
+from functools import partial
 sys.path.insert(0, {tests!r})
 from log_streams import synthetic_samples
 from vdlm_hil.mcap_log import McapSink
 from vdlm_hil.recorder import Recorder
 from vdlm_hil.samples import EventLog, SampleRing
-ring, events = SampleRing(), EventLog()
-rec = Recorder(ring, events, [McapSink({path!r})])
-rec.start({{"run_id": "killed"}})
-block = synthetic_samples(60000)
-t0 = time.monotonic()
-last_report = 0.0
-while True:  # 1 kHz on the wall clock: commit what is due, ~1 ms sleeps
+if __name__ == "__main__":
+  ring, events = SampleRing(), EventLog()
+  sink = partial(McapSink, {path!r}) if {process!r} else McapSink({path!r})
+  rec = Recorder(ring, events, [sink], process={process!r})
+  rec.start({{"run_id": "killed"}})
+  block = synthetic_samples(60000)
+  t0 = time.monotonic()
+  last_report = 0.0
+  while True:  # 1 kHz on the wall clock: commit what is due, ~1 ms sleeps
     due = min(int((time.monotonic() - t0) * 1000), len(block))
     while ring.count < due:
         ring.buffer[ring.count % ring.capacity] = block[ring.count]
@@ -200,15 +231,15 @@ while True:  # 1 kHz on the wall clock: commit what is due, ~1 ms sleeps
 """
 
 
-def test_killed_process_loses_at_most_about_a_second(tmp_path):
-    """SIGKILL while logging at 1 kHz: NonSeekingReader reads every complete chunk; the periods read
-    are gapless from 0 and at most 1 s (1000 records, +20 for the child's report cadence) short of
-    what the loop had committed when it was killed."""
+def run_and_kill(tmp_path, process: bool) -> tuple[Path, int]:
+    """Run the CHILD script with the recorder (in-thread or with its logger process) until ~3 s of
+    records are committed, SIGKILL it; the MCAP path and the last count it reported."""
     path = tmp_path / "killed" / "run.mcap"
-    script = CHILD.format(tests=str(ROOT / "tests"), path=str(path))
-    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    script = tmp_path / "child.py"
+    script.write_text(CHILD.format(tests=str(ROOT / "tests"), path=str(path), process=process))
+    child = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=ROOT)
     committed = 0
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 120
     try:
         while committed < 3000 and time.monotonic() < deadline:  # ~3 s of run
             line = child.stdout.readline()
@@ -219,6 +250,14 @@ def test_killed_process_loses_at_most_about_a_second(tmp_path):
         os.kill(child.pid, signal.SIGKILL)
         child.wait(timeout=30)
     assert committed >= 3000, "the child did not run"
+    return path, committed
+
+
+def test_killed_process_loses_at_most_about_a_second(tmp_path):
+    """SIGKILL while logging at 1 kHz: NonSeekingReader reads every complete chunk; the periods read
+    are gapless from 0 and at most 1 s (1000 records, +20 for the child's report cadence) short of
+    what the loop had committed when it was killed."""
+    path, committed = run_and_kill(tmp_path, process=False)
     periods = {g.topic: [] for g in GROUPS}
     with open(path, "rb") as f, pytest.raises((McapError, struct.error)):  # no footer: the cut shows
         for _, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False):
@@ -228,7 +267,26 @@ def test_killed_process_loses_at_most_about_a_second(tmp_path):
     for topic, got in periods.items():
         assert got == list(range(len(got))), topic
     read = len(periods["/timing"])
-    print(f"killed at {committed} records committed, {read} read back")
     assert committed - 20 - 1000 <= read <= committed + 20
     samples, _, meta = read_run(path)
     assert len(samples) == read and meta["stop"] is None and not meta["complete"]
+
+
+def test_killed_loop_process_leaves_a_finished_file(tmp_path):
+    """SIGKILL of the loop's process only: its logger process sees the pipe close, writes what it
+    had and finishes the file (footer, stop document "fail: …"); at most ~0.1 s is missing (the
+    last undrained batch and the child's report cadence)."""
+    path, committed = run_and_kill(tmp_path, process=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # the logger process finishes on its own
+        try:
+            samples, _, meta = read_run(path)
+            if meta["complete"]:
+                break
+        except Exception:
+            pass
+        time.sleep(0.2)
+    assert meta["complete"] and meta["stop"]["exit_status"] == "fail"
+    assert "ended without stopping the recorder" in meta["stop"]["reason"]
+    assert np.array_equal(samples["period"], np.arange(len(samples)))
+    assert committed - 20 - 100 <= len(samples) <= committed + 20

@@ -47,7 +47,7 @@ MAX_CHUNK_SPAN_S = 0.5
 CHUNK_SIZE_BYTES = 4 << 20
 """The writer's own size limit, only a backstop: chunks are closed by time (~250 kB at 1 kHz)."""
 
-_EXIT_STATUS_ABORT = ("aborted", "abort", "sigterm", "sigint", "interrupted", "keyboardinterrupt")
+_EXIT_STATUS_ABORT = ("aborted", "abort", "stopped", "sigterm", "sigint", "interrupted", "keyboardinterrupt")
 
 
 class _Json:
@@ -118,8 +118,8 @@ EVENT_SCHEMA = {
 
 
 def exit_status(stop_reason: str) -> str:
-    """Bluesky's exit status of a stop reason: "success" for "completed", "abort" for an operator's or
-    a signal's stop, "fail" for anything else (a fault)."""
+    """Bluesky's exit status of a stop reason: "success" for "completed", "abort" for an abort alarm, an
+    operator's or a signal's stop ("aborted: …", "stopped: …", "SIGTERM"), "fail" for anything else."""
     reason = stop_reason.strip().lower()
     if reason == "completed":
         return "success"

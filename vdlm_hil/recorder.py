@@ -1,42 +1,62 @@
-"""The logger thread: drains the loop's sample ring and event log in batches and feeds the sinks.
+"""The recorder: drains the loop's sample ring and event log every 50 ms and feeds the run's sinks.
 
-Every `period_s` (50 ms) the thread copies what is new from the ring and the event log and hands it
-to each sink's `write`, in slices of at most `slice_samples` records; between slices it sleeps for
-`yield_s`, so the loop thread, which shares the interpreter lock, waits at most one slice's work when
-it wakes (a slice of 50 records costs both sinks ~2 ms; see bench/bench_logging.py). The loop never
-waits for the thread: if the thread falls more than the ring's capacity behind, the oldest records
-are lost, counted (`lost`) and reported as a `log_lost` event. A sink that raises is dropped from
-the run (the others go on) and reported as a `fault` event naming it; `stop` returns what failed,
-so the caller decides whether a run without that log is worth keeping.
+A thread in the loop's process copies what is new from the ring and the event log every `period_s`.
+The sinks' work (JSON, compression, Arrow) then runs either
 
-Sinks are called from the thread only: `open` when the recorder starts (start() waits for it and
-re-raises its error), `write` per slice, `close` with the stop reason after the final drain.
+- in that thread (`Recorder(ring, events, sinks)`), or
+- in a child process (`Recorder(ring, events, factories, process=True)`): the thread only pickles
+  the raw records down a pipe, ~30 µs per batch, and a child with its own interpreter builds the
+  sinks from the factories and runs them. This is what a real-time run uses: the sinks are mostly
+  Python, and Python work in a thread holds the interpreter lock the loop needs when it wakes (for
+  up to the 5 ms switch interval); see bench/bench_logging.py.
+
+In-thread, writes go in slices of at most `slice_samples` records with a `yield_s` sleep between.
+The loop never waits for the recorder: if it falls more than the ring's capacity behind, the oldest
+records are lost, counted (`lost`) and reported as a `log_lost` event. A sink that raises is dropped
+from the run (the others go on, and get a `fault` event naming it); `stop` returns what failed, so
+the caller decides whether a run without that log is worth keeping. If the loop's process dies, the
+child sees its pipe close and finishes the files with the stop reason "fail: …".
+
+Sinks are called from one thread: `open` when the recorder starts (start() waits for it and
+re-raises its error), `write` per batch, `close` with the stop reason after the final drain.
 """
 
 from __future__ import annotations
 
+import multiprocessing
+import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from vdlm_hil.samples import Event, EventLog, SampleRing, SampleSink
+import numpy as np
+
+from vdlm_hil.samples import SAMPLE_DTYPE, Event, EventLog, SampleRing, SampleSink
 
 DRAIN_PERIOD_S = 0.05
 SLICE_SAMPLES = 50
 YIELD_S = 2e-4
+CHILD_START_TIMEOUT_S = 120.0
+"""The child imports numpy, mcap, rerun and builds the kinematics (a few seconds; more on a busy machine)."""
 
 
 @dataclass
 class RecorderReport:
     """What the recorder did: records and events handed to the sinks, records lost, sink failures,
-    and the time spent inside each sink's `write` (for throughput)."""
+    the time spent inside each sink's `write` (throughput) and the longest single call."""
 
     samples: int = 0
     events: int = 0
     lost: int = 0
     batches: int = 0
     write_s: dict[str, float] = field(default_factory=dict)
+    max_write_s: dict[str, float] = field(default_factory=dict)
     errors: dict[str, str] = field(default_factory=dict)
+
+
+class RecorderError(Exception):
+    """The logger process could not be started or did not answer: one line with the cause."""
 
 
 def sink_names(sinks: list[SampleSink]) -> list[str]:
@@ -45,23 +65,86 @@ def sink_names(sinks: list[SampleSink]) -> list[str]:
     return [f"{n}#{names[:k].count(n) + 1}" if names.count(n) > 1 else n for k, n in enumerate(names)]
 
 
-class Recorder:
-    """Feeds `sinks` from `ring` and `events` in a background thread; see the module docstring."""
+class SinkGroup:
+    """The sinks of one run, called together; a sink that raises is dropped and the others are told."""
 
-    def __init__(self, ring: SampleRing, events: EventLog, sinks: list[SampleSink], *, period_s: float = DRAIN_PERIOD_S,
-                 slice_samples: int = SLICE_SAMPLES, yield_s: float = YIELD_S):
+    def __init__(self, sinks: list[SampleSink], report: RecorderReport):
+        self.sinks = list(sinks)
+        self.names = sink_names(self.sinks)
+        self.report = report
+        report.write_s.update(dict.fromkeys(self.names, 0.0))
+        report.max_write_s.update(dict.fromkeys(self.names, 0.0))
+        self._faults: list[Event] = []  # for the sinks still working, with their next write
+        self._last_t = 0.0
+
+    def open(self, metadata: dict) -> None:
+        """Open every sink; if one cannot, close those opened with that cause and re-raise."""
+        for k, sink in enumerate(self.sinks):
+            try:
+                sink.open(metadata)
+            except BaseException as exc:
+                for opened in self.sinks[:k]:
+                    self._call(k, opened.close, f"fail: {self.names[k]} could not open: {exc}")
+                raise
+
+    def write(self, samples: np.ndarray, events: list[Event]) -> None:
+        if len(samples):
+            self._last_t = float(samples["t_s"][-1])
+        events, self._faults = self._faults + list(events), []
+        for k, sink in enumerate(self.sinks):
+            t0 = time.perf_counter()
+            self._call(k, sink.write, samples, events)
+            spent, name = time.perf_counter() - t0, self.names[k]
+            self.report.write_s[name] += spent
+            self.report.max_write_s[name] = max(self.report.max_write_s[name], spent)
+        self.report.samples += len(samples)
+
+    def close(self, stop_reason: str) -> None:
+        if self._faults:
+            self.write(samples=np.zeros(0, SAMPLE_DTYPE), events=[])
+        for k, sink in enumerate(self.sinks):
+            error = self.report.errors.get(self.names[k])
+            if error is None:
+                self._call(k, sink.close, stop_reason)
+            else:  # finish its file if it still can, with its own failure as the reason
+                try:
+                    sink.close(f"fail: {error}")
+                except Exception:
+                    pass
+
+    def _call(self, k: int, method, *args) -> None:
+        name = self.names[k]
+        if name in self.report.errors:
+            return
+        try:
+            method(*args)
+        except Exception as exc:
+            self.report.errors[name] = f"{type(exc).__name__}: {exc}"
+            self._faults.append(Event(self._last_t, "fault", f"{name} stopped logging: {type(exc).__name__}: {exc}",
+                                      action="indicate"))
+
+
+class Recorder:
+    """Feeds the run's sinks from `ring` and `events`; see the module docstring.
+
+    `sinks`: `SampleSink`s (in-thread), or with `process=True` picklable callables that build them
+    in the child: `functools.partial(McapSink, run_dir / "run.mcap")`,
+    `functools.partial(RerunSink.from_parameters, run_dir / "run.rrd", params_file)`.
+    """
+
+    def __init__(self, ring: SampleRing, events: EventLog, sinks: list, *, process: bool = False,
+                 period_s: float = DRAIN_PERIOD_S, slice_samples: int = SLICE_SAMPLES, yield_s: float = YIELD_S):
         if not period_s > 0 or slice_samples < 1:
             raise ValueError(f"period_s must be > 0 and slice_samples >= 1, got {period_s!r}, {slice_samples!r}")
         self.ring, self.events = ring, events
-        self.sinks = list(sinks)
+        self.process = process
         self.period_s, self.slice_samples, self.yield_s = period_s, slice_samples, yield_s
-        self._names = {id(s): name for s, name in zip(self.sinks, sink_names(self.sinks))}
-        self.report = RecorderReport(write_s=dict.fromkeys(self._names.values(), 0.0))
+        self.report = RecorderReport()
+        self._sinks = list(sinks)
+        self._target: SinkGroup | _ChildLink | None = None
         self._cursor = ring.cursor()
         self._event_cursor = events.cursor()
         self._stop = threading.Event()
-        self._opened = threading.Event()
-        self._open_error: BaseException | None = None
         self._stop_reason = ""
         self._last_t = 0.0  # loop time of the newest record drained: the time of the recorder's own events
         self._thread: threading.Thread | None = None
@@ -72,53 +155,51 @@ class Recorder:
         return self._cursor.lost
 
     def start(self, metadata: dict) -> None:
-        """Open every sink with the run's metadata (in the thread) and start draining."""
+        """Open every sink with the run's metadata (in the thread or the child) and start draining."""
         if self._thread is not None:
             raise RuntimeError("recorder already started")
-        self._thread = threading.Thread(target=self._run, args=(metadata,), name="vdlm-hil recorder", daemon=True)
+        if self.process:
+            self._target = _ChildLink(self._sinks, metadata)  # raises if the child cannot open its sinks
+        else:
+            self._target = SinkGroup(self._sinks, self.report)
+        opened = threading.Event()
+        failure: list[BaseException] = []
+        self._thread = threading.Thread(target=self._run, args=(metadata, opened, failure), name="vdlm-hil recorder",
+                                        daemon=True)
         self._thread.start()
-        self._opened.wait()
-        if self._open_error is not None:
+        opened.wait()
+        if failure:
             self._thread.join()
-            raise self._open_error
+            raise failure[0]
 
     def stop(self, stop_reason: str) -> RecorderReport:
-        """Drain what is left, close every sink with `stop_reason`, end the thread; the report."""
+        """Drain what is left, close every sink with `stop_reason`, end the thread (and child); the report."""
         if self._thread is None:
             raise RuntimeError("recorder not started")
         self._stop_reason = stop_reason
         self._stop.set()
         self._thread.join()
+        if isinstance(self._target, _ChildLink):
+            child = self._target.report
+            self.report.write_s, self.report.max_write_s, self.report.errors = child.write_s, child.max_write_s, child.errors
         return self.report
 
     # ------------------------------------------------------------------ the thread
-    def _run(self, metadata: dict) -> None:
-        opened = []
-        try:
-            for sink in self.sinks:
-                sink.open(metadata)
-                opened.append(sink)
-        except BaseException as exc:  # re-raised by start() in the caller's thread
-            failed = self._names[id(self.sinks[len(opened)])]
-            for sink in opened:
-                self._call(sink, sink.close, f"fail: {failed} could not open: {exc}")
-            self._open_error = exc
-            self._opened.set()
-            return
-        self._opened.set()
+    def _run(self, metadata: dict, opened: threading.Event, failure: list) -> None:
+        target = self._target
+        if isinstance(target, SinkGroup):
+            try:
+                target.open(metadata)
+            except BaseException as exc:  # re-raised by start() in the caller's thread
+                failure.append(exc)
+                opened.set()
+                return
+        opened.set()
         while not self._stop.wait(self.period_s):
             self._drain()
         while self._drain():
             pass
-        for sink in self.sinks:
-            error = self.report.errors.get(self._names[id(sink)])
-            if error is None:
-                self._call(sink, sink.close, self._stop_reason)
-            else:  # finish its file if it still can, with its own failure as the reason
-                try:
-                    sink.close(f"fail: {error}")
-                except Exception:
-                    pass
+        target.close(self._stop_reason)
 
     def _drain(self) -> bool:
         """Hand everything new to the sinks; whether there was anything."""
@@ -128,9 +209,8 @@ class Recorder:
         if self._cursor.lost > lost_before:
             gap = self._cursor.lost - lost_before
             t = float(samples["t_s"][0]) if len(samples) else self._last_t
-            event = Event(t, "log_lost", f"recorder fell behind the ring (capacity {self.ring.capacity}): "
-                                         f"{gap} records lost before this time", action="indicate")
-            self.events.append(event)
+            self.events.append(Event(t, "log_lost", f"recorder fell behind the ring (capacity {self.ring.capacity}): "
+                                                    f"{gap} records lost before this time", action="indicate"))
         if not len(samples) and not new_events:
             return False
         if len(samples):
@@ -138,25 +218,100 @@ class Recorder:
         self.report.batches += 1
         self.report.lost = self._cursor.lost
         self.report.events += len(new_events)
+        if isinstance(self._target, _ChildLink):
+            self._target.write(samples, new_events)
+            self.report.samples += len(samples)
+            return True
         for k in range(0, max(len(samples), 1), self.slice_samples):
-            part = samples[k:k + self.slice_samples]
-            for sink in self.sinks:
-                t0 = time.perf_counter()
-                self._call(sink, sink.write, part, new_events if k == 0 else [])
-                self.report.write_s[self._names[id(sink)]] += time.perf_counter() - t0
-            self.report.samples += len(part)
+            self._target.write(samples[k:k + self.slice_samples], new_events if k == 0 else [])
             if self.yield_s:
                 time.sleep(self.yield_s)
         return True
 
-    def _call(self, sink, method, *args) -> None:
-        """Call a sink; one that raises is dropped and reported (other sinks go on)."""
-        if self._names[id(sink)] in self.report.errors:
-            return
+
+# ---------------------------------------------------------------------- the logger process
+class _ChildLink:
+    """The parent's end of the logger process: starts it, forwards batches, collects its report."""
+
+    def __init__(self, factories: list[Callable[[], SampleSink]], metadata: dict):
+        ctx = multiprocessing.get_context("spawn")  # no fork of a threaded, numba-laden process
+        self._conn, child_conn = ctx.Pipe()
+        self._proc = ctx.Process(target=_child_main, args=(child_conn, factories, metadata), name="vdlm-hil logger",
+                                 daemon=True)
+        self._proc.start()
+        child_conn.close()
+        self.report = RecorderReport()
+        answer = self._receive(CHILD_START_TIMEOUT_S)
+        if answer[0] != "opened":
+            self._proc.join(timeout=10)
+            raise answer[1]
+
+    def _receive(self, timeout_s: float):
+        if not self._conn.poll(timeout_s):
+            self._proc.kill()
+            raise RecorderError(f"the logger process did not answer within {timeout_s:g} s")
         try:
-            method(*args)
-        except Exception as exc:
-            name = self._names[id(sink)]
-            self.report.errors[name] = f"{type(exc).__name__}: {exc}"
-            self.events.append(Event(self._last_t, "fault", f"{name} stopped logging: {type(exc).__name__}: {exc}",
-                                     action="indicate"))
+            return self._conn.recv()
+        except EOFError:
+            raise RecorderError(f"the logger process ended (exit code {self._proc.exitcode})") from None
+
+    def write(self, samples: np.ndarray, events: list[Event]) -> None:
+        try:
+            self._conn.send(("write", samples.tobytes(), events))
+        except (BrokenPipeError, ConnectionError, OSError):
+            if "logger process" not in self.report.errors:
+                self.report.errors["logger process"] = f"ended (exit code {self._proc.exitcode}); records since lost"
+
+    def close(self, stop_reason: str) -> None:
+        try:
+            self._conn.send(("stop", stop_reason))
+            kind, report = self._receive(CHILD_START_TIMEOUT_S)
+            self.report = report
+        except (BrokenPipeError, ConnectionError, OSError, RecorderError) as exc:
+            self.report.errors["logger process"] = f"no report: {exc}"
+        self._proc.join(timeout=30)
+        self._conn.close()
+
+
+def _exit_on_sigterm(signum, frame):
+    raise SystemExit("SIGTERM")
+
+
+def _child_main(conn, factories, metadata) -> None:
+    """The logger process: build and open the sinks, write what arrives, close on "stop" or when the
+    parent's end of the pipe closes (the loop's process died)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle; it then stops us
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    report = RecorderReport()
+    try:
+        group = SinkGroup([make() for make in factories], report)
+        group.open(metadata)
+    except BaseException as exc:
+        try:
+            conn.send(("error", exc))
+        except Exception:  # an exception that does not pickle
+            conn.send(("error", RecorderError(f"{type(exc).__name__}: {exc}")))
+        return
+    conn.send(("opened", None))
+    reason = "fail: the loop's process ended without stopping the recorder"
+    try:
+        while True:
+            try:
+                message = conn.recv()
+            except EOFError:
+                break
+            if message[0] == "stop":
+                reason = message[1]
+                break
+            _, raw, events = message
+            group.write(np.frombuffer(raw, dtype=SAMPLE_DTYPE), events)
+            report.batches += 1
+            report.events += len(events)
+    except SystemExit as exc:
+        reason = f"fail: logger process {exc}"
+    finally:
+        group.close(reason)
+        try:
+            conn.send(("report", report))
+        except (BrokenPipeError, OSError):
+            pass

@@ -180,6 +180,14 @@ class RerunSink:
         self._pending_n = 0
         self._last_send = 0.0
 
+    @classmethod
+    def from_parameters(cls, path: str | Path, params_file: str | Path | None = None, **kwargs) -> RerunSink:
+        """A sink with the kinematics of a parameter file (default: the prototype's); picklable as a
+        factory (`functools.partial(RerunSink.from_parameters, path)`) for the logger process."""
+        from plant.parameters import DEFAULT_PARAMETER_FILE, load_prototype
+
+        return cls(path, MotorKinematics(load_prototype(params_file or DEFAULT_PARAMETER_FILE)), **kwargs)
+
     def open(self, metadata: dict) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         run_id = self.recording_id or self.path.parent.name  # logs/<run-id>/run.rrd
