@@ -3,8 +3,10 @@ linkage drawn at the display rate with the mechanism's true link lengths, model 
 
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -126,3 +128,43 @@ def test_blueprint_shows_fig8_rows_with_model_slots():
     assert [title for title, _ in FIG8_ROWS] == ["piston position", "cylinder pressure", "cap/rod pressures",
                                                  "displacement", "actuator force"]
     default_blueprint()  # builds
+
+
+def test_live_stream_reaches_a_running_viewer_server(kin, tmp_path):
+    """`connect`: a headless rerun server on 127.0.0.1 (`rerun --bind 127.0.0.1 --port P --save`)
+    receives the same series the file gets."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    live = tmp_path / "live.rrd"
+    server = subprocess.Popen([RERUN, "--bind", "127.0.0.1", "--port", str(port), "--save", str(live)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # until it listens
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        sink = RerunSink(tmp_path / "run-live" / "run.rrd", kin, connect=f"rerun+http://127.0.0.1:{port}/proxy")
+        sink.open({})
+        for start in range(0, 500, 50):
+            sink.write(synthetic_samples(50, start), [])
+        sink.close("completed")
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and rows_per_entity_lenient(live)[entity("cylinder_pa")] < 500:
+            time.sleep(0.2)
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.wait(timeout=30)
+    assert rows_per_entity(live)[entity("cylinder_pa")] == 500 == rows_per_entity(sink.path)[entity("cylinder_pa")]
+
+
+def rows_per_entity_lenient(path) -> Counter:
+    """rows_per_entity of a file still being written (none yet if it cannot be read)."""
+    try:
+        return rows_per_entity(path)
+    except (AssertionError, FileNotFoundError):
+        return Counter()

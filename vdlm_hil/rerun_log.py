@@ -158,17 +158,20 @@ def log_linkage_style(rec: rr.RecordingStream, kin: MotorKinematics, prefix: str
 class RerunSink:
     """`SampleSink` writing the run's recording to `path` (and to a spawned viewer with `spawn`).
 
-    The recording id is the run folder's name (`logs/<run-id>/run.rrd`) unless given.
+    The recording id is the run folder's name (`logs/<run-id>/run.rrd`) unless given. Live: `spawn`
+    starts a local viewer on `port` and streams to it; `connect` streams to a viewer or server already
+    running (a gRPC URL, e.g. `rerun+http://127.0.0.1:9876/proxy`). The file is written either way.
     `kin` draws the linkage from the measured shaft angle and actuator stroke (l14 = stroke +
     [servo] actuator_retracted_l14_m); every numeric field is a series (see the module docstring).
     """
 
     def __init__(self, path: str | Path, kin: MotorKinematics, *, spawn: bool = False, port: int = 9876,
-                 recording_id: str | None = None, linkage_rate_hz: float = LINKAGE_RATE_HZ):
+                 connect: str | None = None, recording_id: str | None = None, linkage_rate_hz: float = LINKAGE_RATE_HZ):
         self.path = Path(path)
         self.kin = kin
         self.spawn = spawn
         self.port = port
+        self.connect = connect
         self.recording_id = recording_id
         self.linkage_period_s = 1.0 / linkage_rate_hz
         self.retracted_l14_m = kin.proto.servo.actuator_retracted_l14_m
@@ -193,9 +196,12 @@ class RerunSink:
         run_id = self.recording_id or self.path.parent.name  # logs/<run-id>/run.rrd
         rec = self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
         sinks = [rr.FileSink(str(self.path))]
-        if self.spawn:
+        url = self.connect
+        if self.spawn:  # a local viewer process, then stream to it as to any other
             rr.spawn(port=self.port, connect=False)
-            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{self.port}/proxy"))
+            url = url or f"rerun+http://127.0.0.1:{self.port}/proxy"
+        if url:
+            sinks.append(rr.GrpcSink(url))
         rec.set_sinks(*sinks, default_blueprint=default_blueprint())
         rec.send_recording_name(run_id)
         rec.log("/run/start", rr.TextDocument(_document("run start", metadata), media_type=rr.MediaType.MARKDOWN), static=True)
