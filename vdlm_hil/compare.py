@@ -12,7 +12,9 @@ the model under the measured conditions (`vdlm_hil.compare_model`), aligns, resa
   ±half a lobe period: the signals repeat every lobe, so without an angle τ is only known modulo
   the lobe period. The correlation at the peak is the confidence; below `MIN_CONFIDENCE` the
   record is reported as not aligned and no lag is applied.
-- Per signal: mean and peak difference (absolute and % of the model), RMSE, NRMSE (RMSE over the
+- Per signal: mean difference (absolute and % of the model's RMS value: its mean where it keeps
+  one sign, and still meaningful where it changes sign), peak difference (absolute and % of the
+  model's peak), RMSE, NRMSE (RMSE over the
   model's range), max error, correlation; per revolution and per cam lobe (the lobe facing the
   instrumented cylinder, module 0); a tolerance band in the Simulink Data Inspector's sense:
   tolerance = max(abs, rel·|model|), widened in time by ±time (the band's upper edge is the
@@ -435,7 +437,7 @@ def _score(name, meas, mod, t, angle, inside, tol: Tolerance, model: CompareMode
     return SignalResult(
         name=name, unit=UNITS[name], n=int(m.size),
         mean_measured=float(m.mean()), mean_model=float(p.mean()), mean_diff=float(e.mean()),
-        mean_diff_pct=_pct(e.mean(), abs(float(p.mean())) or scale),
+        mean_diff_pct=_pct(e.mean(), float(np.sqrt(np.mean(p**2))) or scale),
         peak_measured=float(m[i_m]), peak_model=float(p[i_p]), peak_diff=float(m[i_m] - p[i_p]),
         peak_diff_pct=_pct(m[i_m] - p[i_p], abs(float(p[i_p]))),
         rmse=float(np.sqrt(np.mean(e**2))), nrmse=float(np.sqrt(np.mean(e**2)) / rng) if rng > 0 else math.nan,

@@ -59,7 +59,7 @@ def markdown(result: Comparison) -> str:
         + f"; confidence {a.confidence:.3f} — {'aligned' if a.aligned else '**not aligned**'}: {a.note}",
         f"- largest mean difference: **{result.largest}** {result.signals[result.largest].mean_diff_pct:+.1f} % of the model",
         "",
-        "Differences are measured − model; % of the model's mean (peak: of its peak by magnitude). NRMSE is RMSE over",
+        "Differences are measured − model; % of the model's RMS value (peak: of its peak by magnitude). NRMSE is RMSE over",
         "the model's range. Band: Simulink Data Inspector tolerance max(abs, rel·|model|), widened by ±time;",
         "pass when every compared sample lies inside.", "",
         "| signal | unit | mean meas. | mean model | mean diff | mean diff % | peak diff % | RMSE | NRMSE | max error | r | band abs / rel / time | outside | result |",
