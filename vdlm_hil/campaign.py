@@ -3,8 +3,8 @@
     [campaign]      name, operator, rig, description; period_s (loop period), seed and
                     initial_displacement (sim backend: the sensor units' seed and where the rig starts)
     [controller]    kp_per_m, ki_per_m_s, u_min, u_max        (vdlm_hil.controller.PiGains)
-    [safety]        safe_valve_command, stale_periods, max_actuator_pressure_pa, displacement_min,
-                    displacement_max, overrun_budget; [[safety.alarm]] extra alarms
+    [safety]        safe_valve_command, stale_periods, max_actuator_pressure_pa, position_margin_m,
+                    overrun_budget (vdlm_hil.safety.SafetyConfig); [[safety.alarm]] extra alarms
                     (name, signal, low, high, hysteresis, persistence_s, action)
     [[step]]        name, speed_rpm, delta_p_pa, displacement (fraction of full), duration_s,
                     settling_time_s (optional: the move from the previous setpoint follows the paper's
@@ -131,8 +131,8 @@ def _table(where: str, data: dict, key: str, allowed: tuple[str, ...], required:
 _REQUIRED = object()
 _CAMPAIGN_KEYS = ("name", "operator", "rig", "description", "period_s", "seed", "initial_displacement")
 _CONTROLLER_KEYS = ("kp_per_m", "ki_per_m_s", "u_min", "u_max")
-_SAFETY_KEYS = ("safe_valve_command", "stale_periods", "max_actuator_pressure_pa", "displacement_min",
-                "displacement_max", "overrun_budget", "alarm")
+_SAFETY_KEYS = ("safe_valve_command", "stale_periods", "max_actuator_pressure_pa", "position_margin_m",
+                "overrun_budget", "alarm")
 _ALARM_KEYS = tuple(f.name for f in fields(AlarmSpec))
 _STEP_KEYS = ("name", "speed_rpm", "delta_p_pa", "displacement", "duration_s", "settling_time_s", "criteria")
 _CRITERIA_KEYS = tuple(f.name for f in fields(Criteria))

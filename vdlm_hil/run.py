@@ -164,7 +164,7 @@ def wait_for_rig(daq, safe_command: float, period_s: float, timeout_s: float = S
         time.sleep(period_s)
 
 
-def metadata(campaign, proto, rig_config, backend: str, bus: dict | None, pacing: str, run_id: str) -> dict:
+def metadata(campaign, proto, kin, rig_config, backend: str, bus: dict | None, pacing: str, run_id: str) -> dict:
     """The run's start document: who, what, with which configuration and software."""
     from drivers.daq import CHANNELS
     from vdlm_hil import __version__
@@ -181,9 +181,9 @@ def metadata(campaign, proto, rig_config, backend: str, bus: dict | None, pacing
         "period_s": campaign.period_s,
         "campaign": {"name": campaign.name, "operator": campaign.operator, "rig": campaign.rig,
                      "description": campaign.description, "path": str(Path(campaign.path).resolve()),
-                     "text": campaign.text},
+                     "text": campaign.text, "steps": [asdict(s) for s in campaign.steps]},
         "controller": asdict(campaign.gains),
-        "alarms": [asdict(a) for a in campaign.safety.alarms()],
+        "alarms": [asdict(a) for a in campaign.safety.alarms(kin.l14_range_m)],
         "parameters": str(proto.source),
         "rig_config": {"path": rig_config.source, "bus": rig_config.bus, "node": asdict(rig_config.node)},
         "calibration": {c: {"coefficients": list(cal.coefficients[k]), "certificate": cal.certificates[k]}
@@ -269,7 +269,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             from vdlm_hil.rerun_log import RerunSink
 
             recorder = Recorder(ring, events, [McapSink(run_dir / "run.mcap"), RerunSink(run_dir / "run.rrd", kin)])
-            recorder.start(metadata(campaign, proto, rig_config, backend, bus, pacing, run_dir.name))
+            recorder.start(metadata(campaign, proto, kin, rig_config, backend, bus, pacing, run_dir.name))
         previous = {s: signal.signal(s, lambda sig, _f: setattr(loop, "stop_requested", signal.Signals(sig).name))
                     for s in (signal.SIGINT, signal.SIGTERM)}
         bar = _Progress(ring, sum(len(r) for r in plan.references_m), disable=not progress)

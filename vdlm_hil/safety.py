@@ -65,9 +65,8 @@ class SafetyConfig:
 
     safe_valve_command: float = 0.0
     stale_periods: int = 5  # a channel not updated for more than this many periods is stale
-    max_actuator_pressure_pa: float = 12.0e6  # absolute; the supply is 10.44 MPa
-    displacement_min: float = 0.45
-    displacement_max: float = 1.05
+    max_actuator_pressure_pa: float = 16.0e6  # absolute; the supply is 10.44 MPa, braking raises the cap side above it
+    position_margin_m: float = 1.5e-3  # the Hall reading beyond an end stop by more than this is wrong
     overrun_budget: int = 10  # abort once more periods than this overran
     extra: tuple[AlarmSpec, ...] = field(default_factory=tuple)
 
@@ -76,12 +75,18 @@ class SafetyConfig:
             raise ValueError(f"safe_valve_command must lie in [-1, 1], got {self.safe_valve_command!r}")
         if self.stale_periods < 1 or self.overrun_budget < 0:
             raise ValueError("stale_periods must be >= 1 and overrun_budget >= 0")
+        if not (self.max_actuator_pressure_pa > 0 and self.position_margin_m >= 0):
+            raise ValueError("max_actuator_pressure_pa must be > 0 and position_margin_m >= 0")
 
-    def alarms(self) -> list[AlarmSpec]:
+    def alarms(self, l14_range_m: tuple[float, float]) -> list[AlarmSpec]:
+        """The standard alarms for an actuator with end stops at l14_range_m, then the extra ones.
+        Displacement out of range is watched on the actuator length: the map from length to
+        displacement is flat near 100 %, and a length beyond an end stop can only be a bad reading."""
+        lo, hi = l14_range_m
         out = [AlarmSpec(f"over_pressure:{c}", c, high=self.max_actuator_pressure_pa, hysteresis=0.2e6,
                          action="safe_state") for c in ACTUATOR_PRESSURES]
-        out.append(AlarmSpec("displacement_range", "displacement", self.displacement_min, self.displacement_max,
-                             hysteresis=0.01, action="abort"))
+        out.append(AlarmSpec("displacement_range", "l14_m", lo - self.position_margin_m, hi + self.position_margin_m,
+                             hysteresis=0.5e-3, action="abort"))
         out += [AlarmSpec(f"stale:{c}", f"age_periods:{c}", high=self.stale_periods,
                           action="safe_state" if c in CONTROL_CHANNELS else "indicate") for c in CHANNELS]
         out.append(AlarmSpec("rig_heartbeat", "rig_alive", low=0.5, action="safe_state"))
@@ -102,7 +107,7 @@ class Safety:
     """Checks every alarm once per period; `check` returns the valve override or None."""
 
     def __init__(self, config: SafetyConfig, estimator: Estimator, events: EventLog, period_s: float):
-        specs = config.alarms()
+        specs = config.alarms((float(estimator.map.l14_m[0]), float(estimator.map.l14_m[-1])))
         if len(specs) > 32:
             raise ValueError(f"at most 32 alarms (one bit each in the sample), got {len(specs)}")
         self.config = config
