@@ -126,9 +126,7 @@ class CanDaq(DaqBackend):
     def read(self) -> Measurement:
         d = self.decoder
         d.begin_read()
-        local = time.time()
-        offset = self._offset_s + CLOCK_DRIFT * (local - self._local_s)
-        self._local_s = local
+        newest = -math.inf
         recorder = self.recorder
         while True:
             try:
@@ -138,11 +136,14 @@ class CanDaq(DaqBackend):
                 break
             if msg is None:
                 break
-            offset = min(offset, local - msg.timestamp)
+            newest = max(newest, msg.timestamp)
             d.apply(msg)
             if recorder is not None:
                 recorder.put(msg)
-        self._offset_s = offset
+        # Every frame taken was received by now: local - newest bounds the offset from above.
+        local = time.time()
+        offset = min(self._offset_s + CLOCK_DRIFT * (local - self._local_s), local - newest)
+        self._offset_s, self._local_s = offset, local
         return d.end_read(local - offset if math.isfinite(offset) else local)
 
     def write(self, valve_command: float) -> None:

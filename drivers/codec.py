@@ -116,7 +116,8 @@ class FrameCodec:
         unknown = set(receives) - set(self._by_name)
         if unknown:
             raise ValueError(f"{DBC_PATH.name}: no message named {sorted(unknown)}")
-        self._receives = {self._by_name[name].message.frame_id for name in receives}
+        self.receives = frozenset(self._by_name[name].message.frame_id for name in receives)
+        """Ids of the messages this node consumes."""
         self._tx_counter: dict[int, int] = {}
         self._rx_counter: dict[int, int] = {}
 
@@ -131,9 +132,9 @@ class FrameCodec:
         counter = self._tx_counter.get(m.frame_id, 0)
         self._tx_counter[m.frame_id] = (counter + 1) & 0xF
         values = {**signals, "Counter": counter, "Checksum": 0}
-        values["Checksum"] = checksum(m.frame_id, m.encode(values, scaling=scaling))
+        values["Checksum"] = checksum(m.frame_id, m.encode(values, scaling=scaling))  # strict: ranges checked
         return can.Message(timestamp=timestamp, arbitration_id=m.frame_id, is_extended_id=False,
-                           data=m.encode(values, scaling=scaling))
+                           data=m.encode(values, scaling=scaling, strict=False))  # the same values again
 
     def decode(self, msg: can.Message) -> tuple[str, dict] | None:
         """(message name, physical signal values) of a good frame this node consumes, else None.
@@ -145,7 +146,7 @@ class FrameCodec:
         if f is None:
             self.errors["unknown_id"] += 1
             return None
-        if msg.arbitration_id not in self._receives or msg.is_remote_frame:
+        if msg.arbitration_id not in self.receives or msg.is_remote_frame:
             return None
         m = f.message
         data = msg.data

@@ -3,7 +3,9 @@ played back into the same `Measurement` as the live `can` backend, on the trace'
 
 Each `read()` advances the trace clock by `period_s` and applies every frame stamped up to it. The
 clock starts half a period after the first frame, so that each read takes one whole group of
-frames the rig sent together (they span tens of µs). `seek(t_s)` moves the clock to any time
+frames the rig sent together (they span tens of µs); frames the application sent do not hold the
+clock back (they are stamped when sent, so a trace may hold them before frames received earlier,
+and they change no channel). `seek(t_s)` moves the clock to any time
 (forward only), e.g. to line the trace up with a model run. Ages are on the trace clock. `write()`
 and `set_operating_point()` cannot change a recording: they are kept (`last_command`) and ignored.
 A file that cannot be read gives one `DaqError` line; a file corrupt part-way ends the replay there
@@ -30,6 +32,9 @@ class ReplayDaq(DaqBackend):
         self.path = Path(path)
         self.period_s = period_s
         self.decoder = MeasurementDecoder(calibration, heartbeat_timeout_s)
+        # The application's own frames (known ids it does not consume) are taken whenever they come:
+        # stamped at sending, they may sit in the file before frames received earlier.
+        self._ignored_ids = {m.frame_id for m in self.decoder.codec.db.messages} - self.decoder.codec.receives
         self.last_command: float | None = None
         self.finished = False
         try:
@@ -56,7 +61,9 @@ class ReplayDaq(DaqBackend):
         d = self.decoder
         d.begin_read()
         self.clock_s = max(self.clock_s, t_s)
-        while self._pending is not None and self._pending.timestamp <= self.clock_s:
+        ignored = self._ignored_ids
+        while self._pending is not None and (self._pending.timestamp <= self.clock_s
+                                             or self._pending.arbitration_id in ignored):
             d.apply(self._pending)
             try:
                 self._pending = next(self._frames, None)

@@ -37,9 +37,18 @@ def rig_factory(proto):
     return lambda seed=1: Rig(proto, seed=seed, kin=kin)
 
 
-def _node(rig, channel, **settings):
-    bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-    return RigNode(bus, rig, NodeSettings(**settings), keep_truth=True)
+@pytest.fixture
+def make_node():
+    """A rig node on a virtual bus channel, the node's timestamps kept; shut down after the test."""
+    buses = []
+
+    def make(rig, channel, **settings):
+        buses.append(can.Bus(interface="virtual", channel=channel, preserve_timestamps=True))
+        return RigNode(buses[-1], rig, NodeSettings(**settings), keep_truth=True)
+
+    yield make
+    for bus in buses:
+        bus.shutdown()
 
 
 def _nominal(node):
@@ -49,10 +58,10 @@ def _nominal(node):
     return node.rig.suite.to_si(Readings(t_s=0.0, **counts, shaft_window_s=row[-1]))
 
 
-def test_measurement_equals_the_rig_readings(rig_factory, channel):
+def test_measurement_equals_the_rig_readings(make_node, rig_factory, channel):
     """Every channel decodes to exactly the nominal SI value of the counts the rig read (the speed
     to the DBC's 1 mrad/s step), fresh each period; heartbeat seen; nothing rejected."""
-    node = _node(rig_factory(), channel)
+    node = make_node(rig_factory(), channel)
     with CanDaq("virtual", channel) as daq:
         t0 = time.time()
         for k in range(40):
@@ -70,8 +79,8 @@ def test_measurement_equals_the_rig_readings(rig_factory, channel):
         assert np.all(m.age_s < 1.0)
 
 
-def test_commands_and_operating_point_reach_the_rig(rig_factory, channel):
-    node = _node(rig_factory(), channel)
+def test_commands_and_operating_point_reach_the_rig(make_node, rig_factory, channel):
+    node = make_node(rig_factory(), channel)
     with CanDaq("virtual", channel) as daq:
         daq.write(0.5)
         daq.set_operating_point(96.0, 8e6)
@@ -158,10 +167,10 @@ def test_an_empty_bus_reads_no_rig():
 
 
 @pytest.mark.parametrize("suffix", [".blf", ".asc"])
-def test_a_recorded_trace_replays_to_the_same_measurements(rig_factory, channel, tmp_path, suffix):
+def test_a_recorded_trace_replays_to_the_same_measurements(make_node, rig_factory, channel, tmp_path, suffix):
     """The live backend records the trace with python-can's writer; the replay backend, one
     period per read(), gives the same values, freshness and errors period by period."""
-    node = _node(rig_factory(seed=2), channel)
+    node = make_node(rig_factory(seed=2), channel)
     trace = tmp_path / f"run{suffix}"
     live = []
     with CanDaq("virtual", channel, trace_path=trace) as daq:
@@ -171,9 +180,10 @@ def test_a_recorded_trace_replays_to_the_same_measurements(rig_factory, channel,
             live.append(daq.read().copy())
             daq.write(0.1)  # sent frames are in the trace too; replay ignores them
     frames = list(can.LogReader(str(trace)))
-    # sensor frames, the rig's heartbeat; sent: commands, the application's heartbeat, its closing one
-    assert len(frames) == 60 * 4 + 1 + 60 + 1 + 1
-    assert sum(not f.is_rx for f in frames) == 60 + 1 + 1
+    received = [f.arbitration_id for f in frames if f.is_rx]
+    sent = [f.arbitration_id for f in frames if not f.is_rx]
+    assert len(received) == 60 * 4 + 1  # sensor frames and the rig's first heartbeat
+    assert sent.count(0x080) == 60 and sent.count(0x702) >= 2  # commands; heartbeats every 100 ms and at close
     with ReplayDaq(trace) as replay:
         for k, expected in enumerate(live):
             m = replay.read()
@@ -218,13 +228,13 @@ def _config(tmp_path, calibration):
     return load_rig_config(path)
 
 
-def test_the_rig_configs_calibration_is_applied_on_top_of_the_dbc(rig_factory, channel, tmp_path):
+def test_the_rig_configs_calibration_is_applied_on_top_of_the_dbc(make_node, rig_factory, channel, tmp_path):
     """A certificate's offset and gain (and a polynomial) act on the DBC's SI value, in the can
     backend and the sim backend alike; the identity leaves values untouched."""
     config = _config(tmp_path, {"actuator1_cap_pa": ["offset = 1000.0", "scale = 2.0"],
                                 "piston_travel_m": ["coefficients = [1e-4, 1.0, 3.0]"]})
     assert config.calibration.coefficients[CHANNEL_INDEX["actuator1_cap_pa"]] == (1000.0, 2.0)
-    node = _node(rig_factory(), channel)
+    node = make_node(rig_factory(), channel)
     with open_daq("can", interface="virtual", channel=channel, config=config) as daq:
         node.tick(time.time())
         m = daq.read()

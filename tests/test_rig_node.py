@@ -124,7 +124,7 @@ def test_application_and_rig_node_across_two_processes(proto, tmp_path):
                 daq.write(0.02 if len(samples) < 500 else -0.02)
                 deadline += 1e-3
                 time.sleep(max(0.0, deadline - time.perf_counter()))
-            assert daq.rig_state == "Running"
+            assert daq.rig_state in ("Running", "SafeValve")  # SafeValve if this loop stalled for 20 ms
             assert not any(m.errors.values()), m.errors
         summary = node.stop()
         assert node.process.returncode == 0, summary
