@@ -159,3 +159,18 @@ def test_cli_compares_a_run_folder(model, nominal, tmp_path, capsys):
     assert main(["compare", str(run_dir)]) == 0
     assert capsys.readouterr().out.startswith("PASS")
     assert {p.name for p in run_dir.iterdir()} >= {"compare.md", "compare.json", "compare.png", "model.rrd"}
+
+
+def test_a_given_tolerance_replaces_the_default(model, nominal, capsys):
+    """`--tol force_n:abs=1` (here through `compare`) narrows the force band to 1 N: the force fails,
+    the other bands stay; a malformed --tol is one line."""
+    from vdlm_hil.cli import main
+    from vdlm_hil.compare import parse_tolerance
+
+    name, fields = parse_tolerance("force_n:abs=1,time=0")
+    r = compare(record_from_samples(*nominal, "narrow"), model, {name: fields})
+    assert r.signals["force_n"].tolerance.abs == 1.0 and not r.signals["force_n"].passed
+    assert r.signals["piston_travel_m"].passed and not r.passed
+    assert main(["compare", "nowhere", "--tol", "force:abs=1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--tol 'force:abs=1'" in err

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
+from scipy.signal import correlate
 
 from vdlm_hil.compare_model import SMOOTHING_WINDOW_S, CompareModel, ModelInputs, Prediction, actuator_areas_m2
 
@@ -389,7 +390,7 @@ def _align(ch, model_sig, t, start, lobe_s, has_angle) -> Alignment:
     if norm == 0.0:
         return Alignment(method, ref, 0.0, 0.0, False, modulo, f"{ref}: constant, nothing to correlate")
     lags = np.arange(-max_lag, max_lag + 1)
-    r = np.array([float(a[max(0, k):a.size + min(0, k)] @ b[max(0, -k):b.size - max(0, k)]) for k in lags])
+    r = correlate(a, b, mode="full", method="fft")[a.size - 1 + lags]  # r[k] = Σ a[i + k]·b[i]
     r *= a.size / (a.size - np.abs(lags)) / norm
     i = int(np.argmax(r))
     peak = float(r[i])
@@ -457,30 +458,47 @@ def _pct(diff, base) -> float:
     return float(100.0 * diff / base) if base else math.nan
 
 
+def _group_stats(group, n_groups, e, m, p) -> list[dict]:
+    """Per group (non-negative ints): samples, mean difference, RMSE, max |error|, range difference."""
+    n = np.bincount(group, minlength=n_groups)
+    total = np.bincount(group, e, n_groups)
+    squares = np.bincount(group, e * e, n_groups)
+    worst = np.zeros(n_groups)
+    np.maximum.at(worst, group, np.abs(e))
+    ranges = []
+    for x in (m, p):
+        hi, lo = np.full(n_groups, -np.inf), np.full(n_groups, np.inf)
+        np.maximum.at(hi, group, x)
+        np.minimum.at(lo, group, x)
+        ranges.append(hi - lo)
+    return [{"n": int(n[g]), "mean_diff": float(total[g] / n[g]), "rmse": float(np.sqrt(squares[g] / n[g])),
+             "max_error": float(worst[g]), "range_diff": float(ranges[0][g] - ranges[1][g])} if n[g] else None
+            for g in range(n_groups)]
+
+
 def _cycles(e, m, p, angle, model: CompareModel, tol: Tolerance):
     """Per revolution and per cam lobe (facing module 0): mean difference, RMSE, max error, and the
     difference of the peak-to-peak ranges (a lobe's lift error shows there); whether the lobes differ."""
     n_lobes = model.kin.n_lobes
     turn = (angle - angle[0]) * (1.0 if angle[-1] >= angle[0] else -1.0)
     rev = np.floor(turn / (2 * math.pi)).astype(int)
+    rev -= rev.min()
     lobe = np.floor(np.mod(angle, 2 * math.pi) / (2 * math.pi / n_lobes)).astype(int) % n_lobes
-
-    def stats(mask):
-        em = e[mask]
-        return {"n": int(mask.sum()), "mean_diff": float(em.mean()), "rmse": float(np.sqrt(np.mean(em**2))),
-                "max_error": float(np.max(np.abs(em))), "range_diff": float(np.ptp(m[mask]) - np.ptp(p[mask]))}
-
-    per_rev = [dict(revolution=int(r), **stats(rev == r)) for r in np.unique(rev)]
-    per_lobe = [dict(lobe=int(k), **stats(lobe == k)) for k in range(n_lobes) if np.any(lobe == k)]
+    n_rev = int(rev.max()) + 1
+    per_rev = [dict(revolution=r, **d) for r, d in enumerate(_group_stats(rev, n_rev, e, m, p)) if d]
+    per_lobe = [dict(lobe=k, **d) for k, d in enumerate(_group_stats(lobe, n_lobes, e, m, p)) if d]
     # Lobe-periodicity: per-lobe mean difference in each complete revolution; the lobes' means against
     # the scatter between revolutions.
-    full = [r for r in np.unique(rev) if all(np.count_nonzero((rev == r) & (lobe == k)) > 2 for k in range(n_lobes))]
-    if len(full) < 2:
+    cells = rev * n_lobes + lobe
+    count = np.bincount(cells, minlength=n_rev * n_lobes).reshape(n_rev, n_lobes)
+    mean = (np.bincount(cells, e, n_rev * n_lobes).reshape(n_rev, n_lobes) / np.maximum(count, 1))
+    full = np.all(count > 2, axis=1)
+    if np.count_nonzero(full) < 2:
         means = np.array([d["mean_diff"] for d in per_lobe])
         return per_rev, per_lobe, False, float(np.ptp(means)) if means.size else 0.0
-    cell = np.array([[e[(rev == r) & (lobe == k)].mean() for k in range(n_lobes)] for r in full])
+    cell = mean[full]
     lobe_mean = cell.mean(axis=0)
-    sem = float(np.sqrt(np.mean(np.var(cell, axis=0, ddof=1)) / len(full)))
+    sem = float(np.sqrt(np.mean(np.var(cell, axis=0, ddof=1)) / cell.shape[0]))
     spread = float(np.ptp(lobe_mean))
     periodic = spread > LOBE_PERIODIC_SIGMAS * sem and spread > 0.1 * tol.abs
     for d in per_lobe:
