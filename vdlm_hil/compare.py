@@ -308,7 +308,7 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
     alignment = _align(ch, model_sig, t, start, lobe_s, has_angle)
     lag = alignment.lag_s if alignment.aligned else 0.0
     shifted = t + lag
-    # The smoothing fits the last half window one-sidedly: its derivatives, hence the model, are rough there.
+    # The smoothing fits the last window one-sidedly: its derivatives, hence the model, are rough there.
     inside = (t >= start) & (t <= t[-1] - SMOOTHING_WINDOW_S) & (shifted >= t[0]) & (shifted <= t[-1])
     measured = {k: np.interp(shifted, t, v) for k, v in ch.items()}
     tol = default_tolerances(model, pred)
