@@ -146,7 +146,13 @@ class SocketcandServerBus(can.BusABC):
         self._wake()
         self._thread.join(timeout=2.0)
         with self._clients_lock:
-            for c in self._clients:
+            for c in self._clients:  # what was sent before the stop still goes out (the last heartbeat)
+                with c.lock:
+                    try:
+                        c.sock.settimeout(0.5)
+                        c.sock.sendall(c.outbox)
+                    except OSError:
+                        pass
                 c.sock.close()
             self._clients.clear()
         self._listener.close()

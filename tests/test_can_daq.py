@@ -193,6 +193,9 @@ def test_a_recorded_trace_replays_to_the_same_measurements(make_node, rig_factor
             assert m.t_s - replay.start_s == pytest.approx(expected.t_s - t0, abs=1e-6)
         replay.read()
         assert replay.finished
+    with ReplayDaq(trace) as replay:  # seek: straight to a time, the state there
+        m = replay.seek(replay.start_s + 30.2e-3)
+        np.testing.assert_array_equal(m.values, live[30].values)
 
 
 def test_replay_of_a_missing_or_foreign_file_is_one_line(tmp_path):

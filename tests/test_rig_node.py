@@ -2,6 +2,7 @@
 over the socketcand bus on 127.0.0.1, measured against the rig's truth."""
 
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -80,6 +81,39 @@ def test_socketcand_server_binds_loopback_by_default():
         bus.shutdown()
 
 
+def test_socketcand_server_is_a_bus():
+    """A frame from one client reaches the server's node and the other client; the node's frame
+    reaches both; a malformed command is counted and the connection goes on."""
+    server = SocketcandServerBus(port=0)
+    host, port = server.address
+    a = can.Bus(interface="socketcand", channel="can0", host=host, port=port)
+    b = can.Bus(interface="socketcand", channel="can0", host=host, port=port)
+    try:
+        time.sleep(0.2)  # past the server's guard after the handshake
+        a.send(can.Message(arbitration_id=0x080, data=b"\x01\x02\x03\x04", is_extended_id=False))
+        assert server.recv(2.0).data == b"\x01\x02\x03\x04"
+        assert b.recv(2.0).arbitration_id == 0x080
+        server.send(can.Message(arbitration_id=0x12345, data=b"\xff", is_extended_id=True, timestamp=123.25))
+        for client in (a, b):
+            msg = client.recv(2.0)
+            assert (msg.arbitration_id, msg.is_extended_id, msg.data, msg.timestamp) == (0x12345, True, b"\xff", 123.25)
+        with socket.create_connection((host, port)) as raw:
+            assert raw.recv(64) == b"< hi >"
+            raw.sendall(b"< open can9 >")
+            assert raw.recv(64).startswith(b"< error")
+            raw.sendall(b"< open can0 >")
+            assert raw.recv(64) == b"< ok >"
+            raw.sendall(b"< rawmode >")
+            assert raw.recv(64) == b"< ok >"
+            raw.sendall(b"< send 101 3 1 2 >< send 101 1 7 >")  # a DLC that does not match, then a good one
+            assert server.recv(2.0).data == b"\x07"
+            assert server.bad_commands == 1
+    finally:
+        a.shutdown()
+        b.shutdown()
+        server.shutdown()
+
+
 def _truth_tolerances(proto):
     """± sensor accuracy per channel: the datasheet accuracy (the unit's errors, 5 sigma of noise
     and half a count stay within it by construction, plant/sensors.py); the encoder's accuracy plus
@@ -126,9 +160,12 @@ def test_application_and_rig_node_across_two_processes(proto, tmp_path):
                 time.sleep(max(0.0, deadline - time.perf_counter()))
             assert daq.rig_state in ("Running", "SafeValve")  # SafeValve if this loop stalled for 20 ms
             assert not any(m.errors.values()), m.errors
-        summary = node.stop()
-        assert node.process.returncode == 0, summary
-        assert "stopped after" in summary and "bad frames: none" in summary
+            summary = node.stop()
+            assert node.process.returncode == 0, summary
+            assert "stopped after" in summary and "bad frames: none" in summary
+            time.sleep(daq.decoder.heartbeat_timeout_s)
+            m = daq.read()  # the node is gone: no exception, the rig is not alive, the ages grow
+            assert not m.rig_alive and daq.rig_state == "Stopping" and m.age_s.min() >= 0.3
     assert len(samples) >= 900
     log = np.load(truth_log)
     stamps = log["t_bus_s"]
@@ -149,6 +186,7 @@ def test_application_and_rig_node_across_two_processes(proto, tmp_path):
             if channel == "actuator1_cap_pa":
                 a = spec.analog["actuator1_cap"]
                 assert m.values[k] == a.to_si(log["actuator1_cap_counts"][i])
+    print("largest error / tolerance per channel:", {k: round(v, 3) for k, v in worst.items()})
     assert all(w <= 1.0 for w in worst.values()), worst
     assert all(w > 0.0 for w in worst.values()), worst  # every channel was compared
     commanded = log["valve_command"]
