@@ -161,6 +161,7 @@ def _solve_step(phi_star, c, volume, piston_flow, k_in, k_out, p_high, p_low, gu
     air, p_ref, oil, poly = fluid
     lo, hi = 0.0, math.inf
     p = guess
+    last = math.inf
     for _ in range(NEWTON_MAX_ITERATIONS):
         phi, compliance = fluid_state(p, air, p_ref, oil, poly)
         r_in, d_in = signed_root(p_high - p, transition)
@@ -174,9 +175,14 @@ def _solve_step(phi_star, c, volume, piston_flow, k_in, k_out, p_high, p_low, gu
             hi = p
         else:
             lo = p
-        p = p - step
-        if not lo < p < hi:
-            p = 0.5 * (lo + hi)
+        newton = p - step
+        # Newton while it converges; bisect when it leaves the bracket or stalls (it can ping-pong
+        # across the kink of the orifice flow at p = p_high or p_low); widen an open bracket.
+        if lo < newton < hi and abs(residual) < 0.5 * last:
+            p = newton
+        else:
+            p = 0.5 * (lo + hi) if hi < math.inf else 2.0 * max(lo, p)
+        last = abs(residual)
     return math.nan
 
 

@@ -28,7 +28,7 @@ from plant.dam_dynamics import DamLoadMaps
 from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
 from plant.parameters import AsBuilt, Prototype
-from plant.rig_kernel import A, CAM, DAM_FIELDS, FRICTION, L14, OK, STUCK, T, V, advance, pistons
+from plant.rig_kernel import A, CAM, DAM_FIELDS, FRICTION, L14, LOAD, OK, STUCK, T, V, advance, pistons
 from plant.sensors import Readings, SensorSuite, Truth
 from plant.servo_hydraulics import ServoCircuit, initial_state
 
@@ -53,6 +53,7 @@ class RigState:
     hydraulic_force_n: float
     friction_force_n: float
     stuck: bool
+    load_force_n: float  # what the mechanism needs from the actuators, DAM friction aside: M·l̈14 + rest
     cylinder_pressure_pa: np.ndarray
     piston_s_m: np.ndarray
 
@@ -74,6 +75,9 @@ class Rig:
         self.p_low = proto.cylinder.low_pressure_pa
         self.set_operating_point(speed_rpm, delta_p_pa)
         self.substep_s = substep_s
+        self.locked = False
+        """True pins the DAM where it is, as a locking pin on the stand would for constant-displacement
+        reference runs: the mechanism's force (`load_force_n`) is then the inverse model's."""
         seal_n, pin_ratio = self._friction_model(delta_p_pa)
         self.seal_n, self.pin_ratio = seal_n * self.as_built.friction_scale, pin_ratio * self.as_built.friction_scale
         self.dam = np.zeros(len(DAM_FIELDS))
@@ -136,7 +140,7 @@ class Rig:
         tables = (m.l14_grid, m.period, self.kin.lobe_period, self.kin.module_angles, self.lift_factor, m.mass, m.c_ll,
                   m.c_lw, m.c_ww, m.pressure_coefficient, m.piston_s, m.piston_s_per_rad, m.area_m2, m.case_pa)
         lo, hi = self.kin.l14_range_m
-        friction = (self.seal_n, self.pin_ratio, STICK_SPEED_M_S, lo, hi)
+        friction = (self.seal_n, self.pin_ratio, STICK_SPEED_M_S, lo, hi)  # the lock goes in per call
         cylinder = (cyl.dead_volume_m3, cyl.discharge_coefficient * math.sqrt(2.0 / cyl.density_kg_m3),
                     cyl.inlet_area_max_m2, cyl.outlet_area_max_m2, cyl.inlet_open_rad, cyl.inlet_close_rad,
                     cyl.outlet_open_rad, cyl.outlet_close_rad, cyl.valve_ramp_rad,
@@ -148,7 +152,7 @@ class Rig:
         """n substeps of h_s seconds at one valve command (the compiled kernel)."""
         servo, tables, friction, cylinder = self._args
         status = advance(n, h_s, command, self.dam, self.servo, self.cylinder_p, self.piston_s, self.piston_v,
-                         *servo, *tables, *friction, self.omega, self.rotation, self.p_high, self.p_low, *cylinder)
+                         *servo, *tables, *friction, self.locked, self.omega, self.rotation, self.p_high, self.p_low, *cylinder)
         if status != OK:
             raise RuntimeError(f"rig at t = {self.t:.6f} s: a cylinder pressure step found no solution")
 
@@ -169,7 +173,7 @@ class Rig:
         d = self.dam
         return RigState(self.t, self.cam, self.l14, self.v, float(d[A]), float(self.servo[2]), float(self.servo[3]),
                         float(self.servo[0]), c.force_n(self.servo[2], self.servo[3]), float(d[FRICTION]),
-                        bool(d[STUCK]), self.cylinder_p.copy(), self.piston_s.copy())
+                        bool(d[STUCK]), float(d[LOAD]), self.cylinder_p.copy(), self.piston_s.copy())
 
     def sensors(self) -> Readings:
         """Raw readings of every sensor at the current time (both actuators see the same chambers)."""

@@ -2,7 +2,8 @@
 → piston travel → cylinder pressures, for n substeps in one call (`plant.rig` holds the physics'
 description and the Python side). One call per 1 ms step keeps Python out of the 10 substeps.
 
-State arrays, updated in place: `dam` = (t, cam angle, l14, l̇14, l̈14, friction force, stuck),
+State arrays, updated in place: `dam` = (t, cam angle, l14, l̇14, l̈14, friction force, stuck, the
+mechanism's required force M·l̈14 + rest without DAM friction),
 `servo` = (spool, spool rate, cap and rod pressure), `cyl_p`, `piston_s`, `piston_v` per module.
 
 As-built lobe errors scale each lobe's lift about its value at the lobe's start (lobe phase 0, the
@@ -23,8 +24,9 @@ from plant.cylinder_pressure import _pressure_step
 from plant.dam_dynamics import bilinear, row_fraction
 from plant.servo_hydraulics import _step as servo_step
 
-T, CAM, L14, V, A, FRICTION, STUCK = range(7)
-DAM_FIELDS = ("t_s", "cam_angle_rad", "l14_m", "l14_dot_m_s", "l14_ddot_m_s2", "friction_force_n", "stuck")
+T, CAM, L14, V, A, FRICTION, STUCK, LOAD = range(8)
+DAM_FIELDS = ("t_s", "cam_angle_rad", "l14_m", "l14_dot_m_s", "l14_ddot_m_s2", "friction_force_n", "stuck",
+              "load_force_n")
 OK, PRESSURE_FAILED = 0, 2
 
 
@@ -54,9 +56,10 @@ def pistons(l14, v, cam, w, grid, lobe, module_angles, lift_factor, s_t, s_theta
 def advance(n, h, command, dam, servo, cyl_p, piston_s, piston_v,
             ps, pt, gain, wn, zeta, leak, a_cap, a_rod, retracted, stroke, v_cap0, v_rod0, transition_servo,
             grid, period, lobe, module_angles, lift_factor, m_t, ll_t, lw_t, ww_t, p_t, s_t, s_theta_t, area, case_pa,
-            seal_n, pin_ratio, stick_speed, lo, hi, omega, rotation, p_high, p_low,
+            seal_n, pin_ratio, stick_speed, lo, hi, locked, omega, rotation, p_high, p_low,
             dead, orifice_gain, in_max, out_max, in_open, in_close, out_open, out_close, ramp, fluid, transition):
-    """n substeps of h seconds; returns OK or PRESSURE_FAILED (a cylinder step found no root)."""
+    """n substeps of h seconds; returns OK or PRESSURE_FAILED (a cylinder step found no root).
+    `locked`: the DAM is pinned where it is (no motion; the pin takes the net force)."""
     air, p_ref, oil, poly = fluid
     flows = np.zeros(4)
     coef = np.empty(module_angles.size)
@@ -81,7 +84,9 @@ def advance(n, h, command, dam, servo, cyl_p, piston_s, piston_v,
             rest += coef[m] * (cyl_p[m] - case_pa)
         net = hydraulic - rest
         limit = seal_n + pin_ratio * abs(rest)
-        if abs(v) < stick_speed and abs(net) <= limit:
+        if locked:
+            dam[V], dam[A], dam[FRICTION], dam[STUCK] = 0.0, 0.0, 0.0, 1.0
+        elif abs(v) < stick_speed and abs(net) <= limit:
             dam[V], dam[A], dam[FRICTION], dam[STUCK] = 0.0, 0.0, net, 1.0
         else:
             direction = math.copysign(1.0, v if abs(v) >= stick_speed else net)
@@ -94,7 +99,8 @@ def advance(n, h, command, dam, servo, cyl_p, piston_s, piston_v,
         dam[L14] += dam[V] * h
         if dam[L14] < lo or dam[L14] > hi:
             dam[L14] = min(max(dam[L14], lo), hi)
-            dam[V] = 0.0  # inelastic end stop
+            dam[V], dam[A] = 0.0, 0.0  # inelastic end stop: the stop takes the net force
+        dam[LOAD] = mass * dam[A] + rest
         dam[T] += h
         dam[CAM] += omega * h
         pistons(dam[L14], dam[V], dam[CAM], omega, grid, lobe, module_angles, lift_factor, s_t, s_theta_t, p_t, area,

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from plant.parameters import AsBuilt, ParameterError
 from plant.rig import Rig
 
 
@@ -45,18 +46,136 @@ def test_end_stop_holds_the_actuator(rig_args):
     assert tr.l14_m == pytest.approx(rig.kin.l14_range_m[1]) and tr.l14_dot_m_s == 0.0
 
 
-def test_proportional_control_settles_100_to_50_percent(rig_args):
-    """A proportional controller at 1 kHz (gain 150 per metre of l14 error) takes the DAM from 100 %
-    to 50 % and holds it within ±0.3 % of displacement over the last 0.5 s. The paper's experiment
-    held ±0.2 %; here the load's ripple against the DAM's friction leaves a limit cycle of ±0.1 mm."""
+def run_pi(rig, target_l14_m, steps, kp=150.0, ki=2000.0):
+    """A PI on the Hall sensor's reading at 1 kHz (gains per metre of l14 error, anti-windup by
+    conditional integration); returns the true and the measured l14 of every period."""
+    retracted = rig.proto.servo.actuator_retracted_l14_m
+    integral, true, measured = 0.0, [], []
+    for _ in range(steps):
+        l14 = rig.suite.to_si(rig.sensors()).actuator_stroke_m + retracted
+        error = target_l14_m - l14
+        u = kp * error + integral
+        command = float(np.clip(u, -1.0, 1.0))
+        if command == u:
+            integral += ki * error * 1e-3
+        rig.step(command, 1e-3)
+        true.append(rig.l14)
+        measured.append(l14)
+    return np.array(true), np.array(measured)
+
+
+def test_pi_holds_100_percent_within_the_papers_band(rig_args):
+    """At 100 %, 40 rpm (the paper's Fig 8 run) a simple PI holds the measured displacement within
+    ±0.2 % of the setpoint, as the paper's controller did; the Hall reading's noise and steps are
+    0.04 % each."""
     rig = Rig(**rig_args, l14_m=0.121)
-    target = rig.proto.motor.l14_half_m
-    history = []
-    for _ in range(2000):
-        rig.step(float(np.clip(150.0 * (target - rig.l14), -1, 1)), 1e-3)
-        history.append(rig.l14)
-    frac = rig.kin.fractional_displacement(np.array(history[-500::5]))
-    assert np.max(np.abs(frac - 0.5)) < 0.003
+    lo, hi = rig.kin.l14_range_m
+    _, measured = run_pi(rig, rig.proto.motor.l14_full_m, 1500)
+    frac = rig.kin.fractional_displacement(np.clip(measured[-1000::4], lo, hi))
+    assert np.max(np.abs(frac - 1.0)) < 0.002
+
+
+def test_pi_settles_100_to_50_percent(rig_args):
+    """The same PI takes the DAM from 100 % to 50 % within 60 ms and then holds the measured
+    displacement within ±0.4 %: at 50 % the chosen geometry's trapped-oil force spikes (up to 14 kN
+    against a mean of 8 kN, see the README) push the DAM against its oil springs, three times the
+    ripple of 100 %."""
+    rig = Rig(**rig_args, l14_m=0.121)
+    lo, hi = rig.kin.l14_range_m
+    true, measured = run_pi(rig, rig.proto.motor.l14_half_m, 2000)
+    frac = rig.kin.fractional_displacement(np.clip(measured[::4], lo, hi))
+    settled = np.flatnonzero(np.abs(frac - 0.5) > 0.004)[-1] * 4e-3
+    assert settled < 1.0  # no late excursion beyond the band
+    assert np.max(np.abs(frac[60 // 4:] - 0.5)) < 0.02  # within 60 ms
+    assert np.max(np.abs(frac[-250:] - 0.5)) < 0.004
+
+
+def test_locked_dam_needs_the_inverse_models_force(proto, kin):
+    """DAM pinned at 100 %, 40 rpm, 22 MPa (the paper's case): the force the rig's mechanism needs,
+    sampled every 100 µs substep, has the inverse model's mean and extremes (within 0.5 %: the
+    rig's backward-Euler cylinder steps against the model's BDF2; the tables' interpolation is 2e-5)
+    and its ripple's strongest harmonic is the 35th per revolution."""
+    from plant.analysis import MotorModel, analyse
+    from plant.dynamics import InverseDynamics
+
+    rig = Rig(proto, speed_rpm=40.0, delta_p_pa=22e6, l14_m=0.121, kin=kin)
+    rig.locked = True
+    rig.step(0.0, 0.3)  # the pressures forget their start
+    rev = int(round(1.5 / 1e-4))  # one revolution at 40 rpm
+    force = np.empty(rev)
+    for k in range(rev):
+        rig.step(0.0, 1e-4)
+        force[k] = rig.truth().load_force_n
+    model = analyse(MotorModel(proto, kin, InverseDynamics(kin)), 40.0, 22e6, 0.121, dt_s=1e-4)
+    ref = model.actuator_force_no_friction_n[model.window(model.t_step_s)]
+    assert force.mean() == pytest.approx(ref.mean(), rel=5e-3)
+    assert force.max() == pytest.approx(ref.max(), rel=5e-3)
+    assert force.min() == pytest.approx(ref.min(), rel=5e-3)
+    spectrum = np.abs(np.fft.rfft(force - force.mean()))
+    assert np.argmax(spectrum) == 35
+
+
+def test_centred_valve_holds_a_balanced_load(rig_args):
+    """Shaft still and no pressure difference: the initial chambers balance the load and the
+    centred valve keeps them; the DAM does not move in 2 s."""
+    rig = Rig(**dict(rig_args, speed_rpm=0.0, delta_p_pa=0.0), l14_m=0.135)
+    start = rig.l14
+    rig.step(0.0, 2.0)
+    assert rig.l14 == start and rig.truth().stuck
+
+
+def test_centred_valve_creeps_at_the_leakage_rate(rig_args):
+    """Shaft still at Δp = 5 MPa: the centred valve's four leaking lands let the chambers move to
+    p_m ∓ A·v/(2·C_l) (p_m mid-way supply/tank), so the DAM creeps at
+    v = 2·C_l·(p_m·(A_cap - A_rod) - F_h)/(A_cap² + A_rod²), F_h = load - friction; measured over
+    the last second of 4 s within 5 % (the chambers' compression takes the rest). The assumed
+    leakage gives ~0.3 mm/s here; 10× the friction holds the 1.7 kN the relaxed chambers leave."""
+    rig = Rig(**dict(rig_args, speed_rpm=0.0, delta_p_pa=5e6), l14_m=0.135)
+    rig.step(0.0, 3.0)
+    start, t0 = rig.l14, rig.t
+    rig.step(0.0, 1.0)
+    tr, c = rig.truth(), rig.circuit
+    creep = (rig.l14 - start) / (rig.t - t0)
+    mid = 0.5 * (c.supply_pa + c.tank_pa)
+    f_h = tr.load_force_n - tr.friction_force_n
+    expected = 2 * c.leakage * (mid * (c.cap_area_m2 - c.rod_area_m2) - f_h) / (c.cap_area_m2**2 + c.rod_area_m2**2)
+    assert abs(creep) > 1e-4 and creep == pytest.approx(expected, rel=0.05)
+    held = Rig(**dict(rig_args, speed_rpm=0.0, delta_p_pa=5e6), l14_m=0.135, as_built=AsBuilt(friction_scale=10.0))
+    held.step(0.0, 4.0)
+    assert held.l14 == 0.135
+
+
+def test_lobe_lift_errors_and_lengthening_show_lobe_by_lobe(proto, kin):
+    """As built with lobe 2's lift 3 % high and every stroke 1 % long: module 0's piston, DAM
+    pinned at 100 %, strokes 1.03·1.01 times the nominal rig's on lobe 2 and 1.01 times on the
+    others (to 1e-3: the lobes' windows are cut at the nominal lobe boundaries)."""
+    def strokes(as_built):
+        rig = Rig(proto, speed_rpm=40.0, delta_p_pa=5e6, l14_m=0.121, kin=kin, as_built=as_built)
+        rig.locked = True
+        s, cam = [], []
+        for _ in range(15000):
+            rig.step(0.0, 1e-4)
+            s.append(rig.piston_s[0])
+            cam.append(rig.cam)
+        lobe = (np.mod(np.array(cam), 2 * np.pi) // kin.lobe_period).astype(int)
+        s = np.array(s)
+        return np.array([np.ptp(s[lobe == k]) for k in range(kin.n_lobes)])
+
+    errors = [0.0, 0.0, 0.03, 0.0, 0.0, 0.0, 0.0]
+    ratio = strokes(AsBuilt(lobe_lift_errors=tuple(errors), stroke_lengthening=0.01)) / strokes(None)
+    assert ratio == pytest.approx((1 + np.array(errors)) * 1.01, abs=1e-3)
+
+
+@pytest.mark.parametrize("table, message", [
+    ({"lobe_lift_errors": [0.01, 0.02]}, "lobe_lift_errors: must be a list of 7 numbers"),
+    ({"friction_scale": -1}, "friction_scale: must be a number in [0.0, 10.0]"),
+    ({"stroke_gain": 0.1}, "stroke_gain: unknown key"),
+])
+def test_bad_as_built_table_is_one_line(table, message):
+    with pytest.raises(ParameterError) as err:
+        AsBuilt.from_table(table, "rigs/sim.toml", n_lobes=7)
+    assert message in str(err.value) and str(err.value).startswith("rigs/sim.toml: [as_built]")
+    assert "\n" not in str(err.value)
 
 
 def test_substep_refinement_converges(rig_args):
