@@ -16,7 +16,7 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
 from vdlm_hil.log_channels import EVENTS_TOPIC, GROUPS
-from vdlm_hil.mcap_log import McapSink, RunLogError, exit_status, read_run
+from vdlm_hil.mcap_log import RESERVED_START_KEYS, McapSink, RunLogError, exit_status, read_run
 from vdlm_hil.samples import SAMPLE_DTYPE, Event
 
 RERUN = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
@@ -50,6 +50,7 @@ def test_samples_events_and_metadata_come_back_exactly(tmp_path):
     assert [e.cause for e in events] == [e.cause for e in EVENTS]
     for key, value in METADATA.items():
         assert meta[key] == value
+    assert set(meta) == set(METADATA) | set(RESERVED_START_KEYS) | {"stop", "complete"}
     assert meta["complete"] and meta["stop"]["reason"] == "completed" and meta["stop"]["exit_status"] == "success"
     assert meta["stop"]["run_start"] == meta["uid"] == path.parent.name  # the run id, as rerun's recording id
 

@@ -20,6 +20,7 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
 from plant.rig import Rig
+from vdlm_hil.cli import main
 from vdlm_hil.log_channels import EVENTS_TOPIC, GROUPS
 from vdlm_hil.mcap_log import McapSink, read_run
 from vdlm_hil.recorder import Recorder
@@ -270,6 +271,15 @@ def test_killed_process_loses_at_most_about_a_second(tmp_path):
     assert committed - 20 - 1000 <= read <= committed + 20
     samples, _, meta = read_run(path)
     assert len(samples) == read and meta["stop"] is None and not meta["complete"]
+    # vdlm-hil recover: a finished file with the same records, the cut one kept beside it
+    assert main(["recover", str(path.parent)]) == 0
+    recovered, _, meta2 = read_run(path)
+    assert recovered.tobytes() == samples.tobytes() and meta2["complete"]
+    assert meta2["uid"] == meta["uid"] and meta2["time_origin_ns"] == meta["time_origin_ns"]
+    assert meta2["stop"]["exit_status"] == "fail" and "recovered" in meta2["stop"]["reason"]
+    assert meta2["recovered"]["periods"] == read and (path.parent / "run.partial.mcap").exists()
+    out = subprocess.run([RERUN, "mcap", "check", str(path)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
 
 
 def test_killed_loop_process_leaves_a_finished_file(tmp_path):

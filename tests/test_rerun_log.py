@@ -15,6 +15,7 @@ import pytest
 from log_streams import synthetic_samples
 
 from vdlm_hil.log_channels import GROUPS
+from vdlm_hil.recover import recover_rrd
 from vdlm_hil.rerun_log import (FIG8_ROWS, LOOP_PANELS, MODEL, RerunSink, default_blueprint, entity, linkage_parts,
                                 linkage_strips, write_model_recording)
 from vdlm_hil.samples import Event
@@ -168,3 +169,32 @@ def rows_per_entity_lenient(path) -> Counter:
         return rows_per_entity(path)
     except (AssertionError, FileNotFoundError):
         return Counter()
+
+
+KILLED = """
+import os, signal, sys
+sys.path.insert(0, {tests!r})
+from log_streams import synthetic_samples
+from vdlm_hil.rerun_log import RerunSink
+sink = RerunSink.from_parameters({path!r})
+sink.open({{}})
+for start in range(0, 3000, 50):
+    sink.write(synthetic_samples(50, start), [])
+sink.rec.flush()
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_recover_rewrites_a_killed_recording(tmp_path):
+    """A recording whose process was SIGKILLed has no footer (verify refuses it); recover rewrites
+    it with rerun's own tool and keeps every row it had."""
+    path = tmp_path / "run-killed" / "run.rrd"
+    script = KILLED.format(tests=str(Path(__file__).parent), path=str(path))
+    subprocess.run([sys.executable, "-c", script], timeout=120)
+    assert subprocess.run([RERUN, "rrd", "verify", str(path)], capture_output=True).returncode != 0
+    before = rows_per_entity(path)
+    line, changed = recover_rrd(path)
+    assert changed and "verifies" in line
+    rerun_cli("rrd", "verify", path)
+    after = rows_per_entity(path)
+    assert after[entity("cylinder_pa")] == before[entity("cylinder_pa")] == 3000

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from plant.parameters import DEFAULT_PARAMETER_FILE, ParameterError, load_prototype
-from vdlm_hil import rig_command
+from vdlm_hil import recover as recover_command, rig_command
 from vdlm_hil import run as run_command, tune as tune_command
 
 
@@ -94,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_compare_parser(sub)
     run_command.add_parser(sub)
     tune_command.add_parser(sub)
+    recover_command.add_parser(sub)
     return parser
 
 

@@ -47,6 +47,9 @@ MAX_CHUNK_SPAN_S = 0.5
 CHUNK_SIZE_BYTES = 4 << 20
 """The writer's own size limit, only a backstop: chunks are closed by time (~250 kB at 1 kHz)."""
 
+RESERVED_START_KEYS = ("uid", "time", "time_origin_ns", "log_format", "software", "sample_dtype", "channels")
+"""Keys of the start document the log writes itself; the run's metadata may not use them."""
+
 _EXIT_STATUS_ABORT = ("aborted", "abort", "stopped", "sigterm", "sigint", "interrupted", "keyboardinterrupt")
 
 
@@ -182,7 +185,7 @@ class McapSink:
             "channels": {g.topic: list(g.names) for g in GROUPS} | {EVENTS_TOPIC: list(EVENT_SCHEMA["properties"])},
         }
         for key, value in metadata.items():
-            if key in start:
+            if key in RESERVED_START_KEYS:
                 raise ValueError(f"run metadata key {key!r} is reserved by the run log's start document")
             start[key] = value
         w.add_metadata("run_start", {k: json.dumps(v, default=str) for k, v in start.items()})
