@@ -67,17 +67,26 @@ def _crc8_table() -> tuple[int, ...]:
 _CRC8 = _crc8_table()
 
 
+def _crc8_update(crc: int, data) -> int:
+    table = _CRC8
+    for byte in data:
+        crc = table[crc ^ byte]
+    return crc
+
+
 def crc8_sae_j1850(data) -> int:
     """CRC-8 SAE J1850: polynomial 0x1D, initial value 0xFF, final XOR 0xFF (check value 0x4B)."""
-    crc = 0xFF
-    for byte in data:
-        crc = _CRC8[crc ^ byte]
-    return crc ^ 0xFF
+    return _crc8_update(0xFF, data) ^ 0xFF
+
+
+def _id_crc(frame_id: int) -> int:
+    """The CRC register after the id's two bytes: where every frame of that id starts."""
+    return _crc8_update(0xFF, (frame_id & 0xFF, (frame_id >> 8) & 0xFF))
 
 
 def checksum(frame_id: int, payload: bytes | bytearray) -> int:
     """The frames' checksum: CRC-8 SAE J1850 over the id's two low bytes, little-endian, then the payload."""
-    return crc8_sae_j1850((frame_id & 0xFF, (frame_id >> 8) & 0xFF, *payload))
+    return _crc8_update(_id_crc(frame_id), payload) ^ 0xFF
 
 
 @dataclass(frozen=True)
@@ -87,6 +96,8 @@ class _Frame:
     message: cantools.database.can.Message
     checksum_byte: int  # index of the Checksum signal's byte in the payload
     ranges: tuple[tuple[str, float, float], ...]  # (signal, low, high) with half a raw step of slack
+    id_crc: int  # the CRC register after the frame id
+    has_choices: bool  # some signal has named values (decoded as names)
 
 
 def _frame(message) -> _Frame:
@@ -98,7 +109,7 @@ def _frame(message) -> _Frame:
         raise ValueError(f"{DBC_PATH.name}: {message.name}: Checksum must be one whole byte")
     ranges = tuple((s.name, s.minimum - abs(s.scale) / 2, s.maximum + abs(s.scale) / 2)
                    for s in message.signals if s.name not in _BOOKKEEPING and s.minimum is not None and s.maximum is not None)
-    return _Frame(message, crc.start // 8, ranges)
+    return _Frame(message, crc.start // 8, ranges, _id_crc(message.frame_id), any(s.choices for s in message.signals))
 
 
 class FrameCodec:
@@ -154,13 +165,13 @@ class FrameCodec:
             self.errors["wrong_dlc"] += 1
             return None
         try:
-            values = m.decode(data, decode_choices=True)
+            values = m.decode(data, decode_choices=f.has_choices)
         except Exception:  # cantools raises several types for payloads it cannot unpack
             self.errors["decode_error"] += 1
             return None
-        payload = bytearray(data)
-        payload[f.checksum_byte] = 0
-        if values["Checksum"] != checksum(m.frame_id, payload):
+        k = f.checksum_byte
+        crc = _crc8_update(_crc8_update(f.id_crc, data[:k]), b"\x00")
+        if values["Checksum"] != _crc8_update(crc, data[k + 1:]) ^ 0xFF:
             self.errors["bad_checksum"] += 1
             return None
         counter, last = values["Counter"], self._rx_counter.get(m.frame_id)
@@ -186,7 +197,7 @@ class MeasurementDecoder:
 
     def __init__(self, calibration=None, heartbeat_timeout_s: float = 0.35):
         self.codec = FrameCodec(receives=(*SENSOR_FRAMES, "RigHeartbeat"))
-        self.calibration = calibration
+        self.calibration = None if calibration is None or calibration.is_identity else calibration
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.measurement = Measurement()
         self.measurement.errors = self.codec.errors  # the codec's counters are the measurement's

@@ -156,8 +156,13 @@ class RigNode:
         """Tick at the fixed period on the wall clock until `stop` is set (or duration_s has passed),
         then send a last heartbeat saying Stopping."""
         period = self.settings.period_s
+        self.tick(time.time())  # the first step may load compiled code: the schedule starts after it
         start = next_t = time.perf_counter()
         while not stop.is_set() and (duration_s is None or next_t - start < duration_s):
+            next_t += period
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
             now = time.perf_counter()
             if now - next_t > MAX_LAG_PERIODS * period:
                 next_t = now
@@ -165,8 +170,4 @@ class RigNode:
             elif now - next_t > period:
                 self.late_periods += 1
             self.tick(time.time())
-            next_t += period
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
         self.send_heartbeat(time.time(), "Stopping")

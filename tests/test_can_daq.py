@@ -126,7 +126,6 @@ BAD_FRAMES = {
 def test_each_bad_frame_kind_is_counted_and_read_keeps_working(kind, channel):
     """Inject one kind of bad traffic; it is counted under its kind only, the frame's bad part is
     not applied, and a good frame after it is read as usual."""
-    codec = FrameCodec(receives=())
     stroke = CHANNEL_INDEX["actuator_stroke_m"]
     with can.Bus(interface="virtual", channel=channel) as injector, CanDaq("virtual", channel) as daq:
         for msg in BAD_FRAMES[kind]():
@@ -142,7 +141,7 @@ def test_each_bad_frame_kind_is_counted_and_read_keeps_working(kind, channel):
         m = daq.read()
         assert m["actuator_stroke_m"] == pytest.approx(1234 * 2.5e-5, abs=1e-12) and m.fresh[stroke]
         assert sum(m.errors.values()) == 1, m.errors
-    assert codec.errors == dict.fromkeys(ERROR_KINDS, 0)
+        assert set(m.errors) == set(ERROR_KINDS)
 
 
 def test_random_traffic_never_raises(channel):
