@@ -78,7 +78,9 @@ class RunResult:
 
 def plan_campaign(campaign, proto, kin, displacement_map, *, predict_settling: bool = True) -> Plan:
     """References per step (Eq 7 or a held setpoint, as l14 [m]), the model's mean actuator force for
-    steps judged on it, and the linear model's settling time for steps that move the setpoint."""
+    steps judged on it, and the linear model's settling time for steps that move the setpoint (the
+    rig linearised half-way through the move, in its direction; at the target instead the 50 -> 100 %
+    prediction was 40 % off, against 2 % here)."""
     from vdlm_hil.controller import eq7_reference, hold_reference, settling_time
 
     period = campaign.period_s

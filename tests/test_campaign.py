@@ -1,0 +1,109 @@
+"""Campaign files: the shipped ones load; a bad file is one line naming the file, the step and the
+key, exit code 2, and no run folder."""
+
+import subprocess
+import sys
+
+import pytest
+
+from vdlm_hil.campaign import CAMPAIGNS_DIR, DEFAULT_CAMPAIGN, CampaignError, load_campaign
+from vdlm_hil.cli import main
+
+GOOD = """
+[campaign]
+name = "t"
+[controller]
+kp_per_m = 50.0
+ki_per_m_s = 1000.0
+[[step]]
+name = "hold"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 1.0
+duration_s = 0.5
+[[step]]
+name = "move"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 0.5
+settling_time_s = 0.15
+duration_s = 0.5
+[step.criteria]
+settle_within_s = 0.3
+hold_within = 0.005
+"""
+
+
+def test_shipped_campaigns_load():
+    c = load_campaign(DEFAULT_CAMPAIGN)
+    assert c.name == "default" and c.period_s == 1e-3 and len(c.steps) == 5
+    assert c.duration_s < 10.0  # simulated seconds: a few seconds of wall time
+    assert [s.moves for s in c.steps] == [False, True, False, True, False]
+    assert c.steps[1].previous_displacement == 1.0 and c.steps[1].hold_start_s == 0.25
+    paper = load_campaign(CAMPAIGNS_DIR / "paper_experiment.toml")
+    assert paper.steps[0].speed_rpm == 40.0 and not paper.steps[0].moves
+    assert {s.displacement for s in paper.steps[1:]} == {0.5, 1.0} and all(s.moves for s in paper.steps[1:])
+
+
+def test_good_text_loads(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text(GOOD)
+    c = load_campaign(path)
+    assert c.gains.kp_per_m == 50.0 and c.safety.stale_periods == 5 and c.text == GOOD
+    assert c.steps[1].settling_time_s == 0.15 and c.steps[1].criteria.hold_within == 0.005
+
+
+BAD = [
+    ("duration_s = 0.5\n[[step]]", "duration_s = -1.0\n[[step]]", "[[step]] 1 ('hold') duration_s: must lie in"),
+    ('name = "move"\n', 'name = "move"\nspeed = 3\n', "[[step]] 2 ('move') speed: unknown key"),
+    ("displacement = 0.5", "displacement = 0.3", "[[step]] 2 ('move') displacement: must lie in [0.5, 1.0]"),
+    ("displacement = 0.5", 'displacement = "half"', "[[step]] 2 ('move') displacement: must be a number"),
+    ("kp_per_m = 50.0\n", "", "[controller] kp_per_m: missing"),
+    ("ki_per_m_s = 1000.0", "ki_per_m_s = -1.0", "[controller]: PI gains must be >= 0"),
+    ("hold_within = 0.005", "hold_within = 0.005\nhold_for = 1", "[[step]] 2 ('move') criteria.hold_for: unknown key"),
+    ("settle_within_s = 0.3", "settle_within_s = -0.3", "[[step]] 2 ('move') criteria: settle_within_s: must be > 0"),
+    ('name = "hold"\n', 'name = "hold"\nsettling_time_s = 0.1\n',
+     "[[step]] 1 ('hold') settling_time_s: the setpoint does not change"),
+    ("[controller]\n", '[[safety.alarm]]\nname = "a"\nsignal = "force_n"\naction = "panic"\n[controller]\n',
+     "[[safety.alarm]] 1: alarm 'a': action must be one of"),
+    ("[campaign]\n", "[campain]\n", "[campain]: unknown section"),
+    ('name = "t"', "name = ", "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("old, new, message", BAD, ids=[b[2][:40] for b in BAD])
+def test_bad_campaign_is_one_line(tmp_path, old, new, message):
+    path = tmp_path / "bad.toml"
+    assert old in GOOD
+    path.write_text(GOOD.replace(old, new, 1))
+    with pytest.raises(CampaignError) as err:
+        load_campaign(path)
+    text = str(err.value)
+    assert text.startswith(f"{path}: ") and message in text and "\n" not in text
+
+
+def test_missing_steps(tmp_path):
+    path = tmp_path / "none.toml"
+    path.write_text(GOOD.split("[[step]]")[0])
+    with pytest.raises(CampaignError, match=r"\[\[step\]\]: needs at least one step"):
+        load_campaign(path)
+
+
+def test_run_with_a_bad_campaign_exits_2_and_creates_nothing(tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text(GOOD.replace("duration_s = 0.5\n[[step]]", "duration_s = 0\n[[step]]", 1))
+    out = tmp_path / "logs"
+    assert main(["run", str(path), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"vdlm-hil: {path}: [[step]] 1 ('hold') duration_s")
+    assert not out.exists()
+
+
+def test_missing_file_through_the_console_script(tmp_path):
+    """The installed command: exit code 2, one line on stderr, nothing in --out."""
+    out = tmp_path / "logs"
+    proc = subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "run", str(tmp_path / "nope.toml"), "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "nope.toml: cannot read" in proc.stderr
+    assert not out.exists()

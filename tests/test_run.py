@@ -1,0 +1,152 @@
+"""`vdlm-hil run`: the default campaign passes on the sim backend in simulated time and on the can
+backend with the rig node in another process; failing, aborted and signalled runs exit non-zero and
+still leave their summary and logs."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from vdlm_hil.campaign import DEFAULT_CAMPAIGN, load_campaign
+from vdlm_hil.mcap_log import read_run
+from vdlm_hil.run import execute
+
+SHORT = """
+[campaign]
+name = "short"
+[controller]
+kp_per_m = 49.29
+ki_per_m_s = 1446.0
+{safety}
+[[step]]
+name = "hold"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 1.0
+duration_s = 0.3
+[step.criteria]
+hold_within = {hold}
+[[step]]
+name = "later"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 1.0
+duration_s = 0.2
+"""
+
+
+def short(tmp_path, hold=0.002, safety=""):
+    path = tmp_path / "short.toml"
+    path.write_text(SHORT.format(hold=hold, safety=safety))
+    return load_campaign(path)
+
+
+def test_default_campaign_passes_on_sim_in_simulated_time(tmp_path):
+    """Every step passes: the hold at constant conditions within ±0.2 % (100 %, 40 and 96 rpm), the
+    100 → 50 % and 50 → 100 % adjustments settle within 250 ms, the force within 10 % of the model.
+    The run folder holds both summaries and both logs; the MCAP file carries the run's metadata."""
+    result = execute(load_campaign(DEFAULT_CAMPAIGN), out=tmp_path)
+    s = json.loads((result.run_dir / "summary.json").read_text())
+    assert result.exit_code == 0 and s["status"] == "passed" and s["stop_reason"] == "completed"
+    assert [st["status"] for st in s["steps"]] == ["pass"] * 5
+    hold = {st["name"]: st["criteria"][0]["measured"] for st in s["steps"] if st["criteria"][0]["criterion"].startswith("hold")}
+    assert hold["hold 100 % at 40 rpm"] <= 0.002 and hold["hold 100 % at 96 rpm"] <= 0.002
+    down = s["steps"][1]
+    assert down["settling"]["measured_s"] <= 0.25 and down["settling"]["predicted_s"] > 0
+    assert s["pacing"] == "simulated" and s["timing"]["overruns"] == 0 and s["realtime_factor"] > 1.0
+    assert s["loop_time_s"] == pytest.approx(6.0)
+    md = (result.run_dir / "summary.md").read_text()
+    assert "PASSED" in md and md.count("| pass |") == 5
+    samples, events, meta = read_run(result.run_dir / "run.mcap")
+    assert len(samples) == 6000 and meta["complete"] and meta["stop"]["reason"] == "completed"
+    assert meta["campaign"]["text"] == DEFAULT_CAMPAIGN.read_text() and meta["backend"] == "sim"
+    for key in ("software_version", "host", "start_time", "rig_config", "calibration", "controller", "alarms"):
+        assert meta[key], key
+    assert [e.cause for e in events if e.kind == "phase"][0] == "step 1: hold 100 % at 40 rpm"
+    assert (result.run_dir / "run.rrd").stat().st_size > 0
+
+
+def test_failed_step_exits_1(tmp_path):
+    result = execute(short(tmp_path, hold=1e-6), out=tmp_path, logs=False)
+    s = result.summary
+    assert result.exit_code == 1 and s["status"] == "failed"
+    assert [st["status"] for st in s["steps"]] == ["fail", "pass"]  # a failed criterion does not stop the run
+    row = s["steps"][0]["criteria"][0]
+    assert row["criterion"] == "hold within ±" and row["measured"] > row["limit"] == 1e-6
+    assert (result.run_dir / "summary.md").exists()
+
+
+def test_abort_stops_the_run_and_exits_3(tmp_path):
+    """An abort alarm (here an extra one that trips at once) ends the run in its first period; the rest
+    of the campaign is not run, and the summary and the MCAP file say why."""
+    safety = '[[safety.alarm]]\nname = "always"\nsignal = "shaft_angle_rad"\nhigh = -1e9\naction = "abort"\n'
+    result = execute(short(tmp_path, safety=safety), out=tmp_path)
+    s = result.summary
+    assert result.exit_code == 3 and s["status"] == "aborted" and s["stop_reason"].startswith("aborted: always")
+    assert [st["status"] for st in s["steps"]] == ["fail", "not run"]
+    assert s["timing"]["periods"] == 1
+    samples, events, meta = read_run(result.run_dir / "run.mcap")
+    assert meta["stop"]["exit_status"] == "abort" and samples["safe_state"][0]
+    assert any(e.kind == "alarm" and e.action == "abort" for e in events)
+
+
+def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path):
+    """The command in real time, SIGTERM once it runs: exit 3, the summary and a closed MCAP file."""
+    path = tmp_path / "long.toml"
+    tolerant = "[safety]\noverrun_budget = 1000000\nstale_periods = 1000\n"  # the shared machine's hiccups are not the point here
+    path.write_text(SHORT.format(hold=0.002, safety=tolerant).replace("duration_s = 0.3", "duration_s = 30.0"))
+    out = tmp_path / "logs"
+    proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "run", str(path), "--pacing", "realtime",
+                             "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(out.glob("*/run.mcap")) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 3, stderr
+    run_dir = next(out.iterdir())
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["status"] == "aborted" and s["stop_reason"] == "SIGTERM" and 0.5 < s["loop_time_s"] < 25
+    _, _, meta = read_run(run_dir / "run.mcap")
+    assert meta["complete"] and meta["stop"]["reason"] == "SIGTERM"
+
+
+def machine_keeps_time(periods: int = 500) -> tuple[bool, str]:
+    """Whether a bare sleep-and-spin loop keeps 1 ms deadlines here: at most 1 % of its periods more
+    than a period late. On an overloaded shared machine no real-time loop can pass the campaign."""
+    from vdlm_hil.loop import wait_until
+
+    start = time.perf_counter_ns()
+    late = []
+    for k in range(1, periods + 1):
+        deadline = start + k * 1_000_000
+        late.append(wait_until(deadline, 200_000) - deadline)
+    late.sort()
+    missed = sum(x > 1_000_000 for x in late)
+    return missed <= periods // 100, f"a bare 1 kHz loop missed {missed} of {periods} deadlines by a period " \
+                                     f"(p99 lateness {late[int(0.99 * periods)] / 1e6:.1f} ms): the machine is overloaded"
+
+
+def test_default_campaign_passes_on_can_with_the_rig_node_in_another_process(tmp_path):
+    """The same campaign over the cross-process bus: the rig emulator node serves socketcand on
+    127.0.0.1 in a child process, the application runs in real time with the `can` backend.
+    Skipped (with the figures) when a bare loop cannot keep 1 ms deadlines on the machine at the time."""
+    from vdlm_hil.rig_command import start_rig_process
+
+    with start_rig_process() as node:
+        keeps_time, why = machine_keeps_time()
+        if not keeps_time:
+            pytest.skip(why)
+        result = execute(load_campaign(DEFAULT_CAMPAIGN), backend="can", out=tmp_path, bus_options=node.daq_options,
+                         logs=False)
+    s = result.summary
+    assert s["pacing"] == "realtime" and s["backend"] == "can"
+    assert result.exit_code == 0, [(st["name"], st.get("criteria"), st.get("alarms", [])[:3]) for st in s["steps"]]
+    assert (result.run_dir / "bus.blf").stat().st_size > 0  # python-can's own trace of the bus
