@@ -6,8 +6,9 @@
   (`SimDaq`); without `rig`, one is built from the parameter file and the rig config's [node]
   (speed, Δp, seed);
 - `open_daq("can", interface=None, channel=None, config=..., trace_path=None, period_s=1e-3, **bus_options)`
-  — the rig's DAQ on a python-can bus (`CanDaq`); interface, channel and bus options default to the
-  rig config's [bus] (rigs/sim.toml: the rig node's socketcand server on 127.0.0.1:29536);
+  — the rig's DAQ on a python-can bus (`CanDaq`); without `interface`, interface, channel and bus
+  options are the rig config's [bus] (rigs/sim.toml: the rig node's socketcand server on
+  127.0.0.1:29536); with it, only the options given here go to python-can;
 - `open_daq("replay", path=..., config=..., period_s=1e-3)` — a recorded trace (`ReplayDaq`).
 
 `config` is a rig config file (default rigs/sim.toml) or a loaded `RigConfig`; its calibration is

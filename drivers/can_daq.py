@@ -147,7 +147,8 @@ class CanDaq(DaqBackend):
         return d.end_read(local - offset if math.isfinite(offset) else local)
 
     def write(self, valve_command: float) -> None:
-        command = min(max(float(valve_command), -1.0), 1.0) if valve_command == valve_command else 0.0
+        command = float(valve_command)
+        command = 0.0 if math.isnan(command) else min(max(command, -1.0), 1.0)  # NaN: the valve's null
         now = time.time()
         self._send("HilValveCommand", {"ValveCommand": command}, now)
         if now >= self._heartbeat_due_s:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from drivers import open_daq
-from drivers.calibration import Calibration, NodeSettings, load_rig_config
+from drivers.calibration import RIGS_DIR, Calibration, NodeSettings, load_rig_config
 from drivers.can_daq import CanDaq
 from drivers.codec import FrameCodec, checksum
 from drivers.daq import CHANNEL_INDEX, CHANNELS, ERROR_KINDS, DaqError
@@ -268,6 +268,12 @@ def test_rig_config_errors_are_one_line(tmp_path, edit, said):
     with pytest.raises(ParameterError) as exc:
         load_rig_config(path)
     assert said in str(exc.value) and str(path) in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_the_prototype_rig_config_loads():
+    config = load_rig_config(RIGS_DIR / "prototype.toml")
+    assert config.bus == {"interface": "socketcan", "channel": "can0", "bitrate": 1000000}
+    assert config.calibration.is_identity and all(config.calibration.certificates)
 
 
 def test_open_daq_names_its_backends():

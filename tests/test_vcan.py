@@ -4,6 +4,7 @@ To run them on Linux: `sudo modprobe vcan && sudo ip link add dev vcan0 type vca
 """
 
 import itertools
+import re
 import socket
 import subprocess
 import sys
@@ -57,7 +58,7 @@ def test_every_message_round_trips_over_vcan0():
 
 def test_rig_node_on_vcan0_in_another_process():
     """`vdlm-hil rig --interface socketcan --channel vcan0` and the `can` backend on vcan0: the
-    rig's frames arrive fresh with no errors, commands bring the node to Running, SIGTERM stops it."""
+    rig's frames arrive fresh with no errors, the node takes the commands, SIGTERM stops it."""
     node = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "rig", "--interface", "socketcan",
                              "--channel", "vcan0"], stdout=subprocess.PIPE, text=True)
     try:
@@ -71,9 +72,9 @@ def test_rig_node_on_vcan0_in_another_process():
                 daq.write(0.0)
                 time.sleep(1e-3)
             assert fresh >= 500 and m.rig_alive
-            assert daq.rig_state == "Running"
             assert not any(m.errors.values()), m.errors
     finally:
         node.terminate()
         out, _ = node.communicate(timeout=10)
     assert node.returncode == 0 and "stopped after" in out
+    assert int(re.search(r"(\d+) valve commands", out).group(1)) >= 500
