@@ -219,14 +219,14 @@ class MeasurementDecoder:
             return
         name, values = decoded
         t = msg.timestamp
-        if not t <= self._newest_s:
-            self._newest_s = t
         if name == "RigHeartbeat":
             self._heartbeat_s = max(self._heartbeat_s, t)
             state = values.get("RigState")
             self.rig_state = str(state) if state is not None else self.rig_state
             self.rig_bad_frames = values.get("RigBadFrames", self.rig_bad_frames)
             return
+        if not t <= self._newest_s:
+            self._newest_s = t
         m = self.measurement
         cal = self.calibration
         for signal, value in values.items():
