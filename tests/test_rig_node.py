@@ -147,12 +147,9 @@ def test_application_and_rig_node_across_two_processes(proto, tmp_path):
     with start_rig_process("--seed", "7", truth_log=truth_log) as node:
         assert node.host == "127.0.0.1"
         with open_daq("can", **node.daq_options) as daq:
-            deadline = time.perf_counter()
-            first_rig = None
-            while len(samples) < 1000 and time.perf_counter() - deadline < 20:
+            start = deadline = time.perf_counter()
+            while len(samples) < 1000 and time.perf_counter() - start < 20:
                 m = daq.read()
-                if first_rig is None and m.rig_alive:
-                    first_rig = len(samples)
                 if m.fresh.any():
                     samples.append((m.copy(), daq.decoder.stamp_s.copy()))
                 daq.write(0.02 if len(samples) < 500 else -0.02)
