@@ -1,7 +1,6 @@
 """`vdlm-hil tune`: the discrete models match the controller and the plant they stand for, the design
 meets its request, and the settling time it predicts is what the simulated rig then does."""
 
-
 import numpy as np
 import pytest
 from scipy.signal import lfilter

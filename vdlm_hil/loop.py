@@ -88,7 +88,8 @@ class ControlLoop:
         self._reset_pending = True
 
     def run_step(self, reference_m: np.ndarray, step: int) -> str:
-        """Run one period per entry of `reference_m` (actuator length [m]); returns "completed",
+        """Run the step's periods, `reference_m` holding the actuator length [m] for each (a skipped
+        deadline skips its entry, so the step lasts its duration on the schedule); returns "completed",
         "aborted: <cause>" (an abort alarm) or "stopped: <reason>" (`stop_requested`)."""
         if not self._started:
             self.start()
@@ -106,8 +107,10 @@ class ControlLoop:
         channels = self._channels
         n_channels = len(CHANNELS)
         capacity = ring.capacity
-        for j in range(len(reference_m)):
+        k0, n = self.k, len(reference_m)
+        while self.k - k0 < n:
             k = self.k
+            j = k - k0  # the reference keeps the schedule: skipped deadlines skip their entries too
             deadline_ns = self.start_ns + k * period_ns
             if realtime:
                 wake_ns = wait_until(deadline_ns, spin_ns)
