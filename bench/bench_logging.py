@@ -4,7 +4,7 @@ size of a minute of files at 1 kHz.
 
 The loop here is a stand-in for the application's: absolute deadlines, sleep to 200 µs before the
 deadline then spin, read → fill the ring slot → write on the in-process simulated rig (SimDaq), a
-proportional valve command. Run: python bench/bench_logging.py [--block-s 5] [--rounds 3] [--minutes 1] [--switch-interval-s 1e-4]
+proportional valve command. Run: python bench/bench_logging.py [--block-s 2] [--rounds 8] [--minutes 1] [--switch-interval-s 1e-4]
 """
 
 from __future__ import annotations
@@ -119,10 +119,13 @@ def lateness(kin, proto, block_s: float, rounds: int, out: Path) -> None:
         late = np.concatenate(blocks) * 1e6
         stats[mode] = np.percentile(late, [50, 99, 99.9]), late.max(), int(np.sum(late > PERIOD_S * 1e6))
         (p50, p99, p999), worst, overruns = stats[mode]
+        block_p99 = float(np.median([np.percentile(b, 99) for b in blocks])) * 1e6
+        stats[mode] = stats[mode] + (block_p99,)
         print(f"  loggers {mode:>7}: {late.size:6d} periods  p50 {p50:7.1f} µs   p99 {p99:7.1f} µs   p99.9 {p999:8.1f} µs"
-              f"   max {worst:8.1f} µs   late > 1 ms: {overruns}")
+              f"   max {worst:8.1f} µs   late > 1 ms: {overruns:4d}   median of block p99s {block_p99:7.1f} µs")
     for mode in MODES[1:]:
-        print(f"  p99 {mode}/off: {stats[mode][0][1] / stats['off'][0][1]:.2f}x (goal <= 1.2x)")
+        print(f"  p99 {mode}/off: {stats[mode][0][1] / stats['off'][0][1]:.2f}x pooled, "
+              f"{stats[mode][3] / stats['off'][3]:.2f}x median of blocks (goal <= 1.2x)")
     print("  longest single sink write in the thread (the loop may wait that long for the interpreter lock, "
           "less with a short switch interval): "
           + ", ".join(f"{k} {v * 1e3:.2f} ms" for k, v in longest.items()))
@@ -154,8 +157,9 @@ def throughput_and_size(kin, proto, minutes: float, out: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--block-s", type=float, default=5.0)
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--block-s", type=float, default=2.0)
+    parser.add_argument("--rounds", type=int, default=8, help="rounds of off/thread/process blocks, alternating "
+                        "so that the shared machine's load falls on every mode alike")
     parser.add_argument("--switch-interval-s", type=float, default=1e-4,
                         help="interpreter switch interval, as `vdlm-hil run` sets it in real time (default 1e-4)")
     parser.add_argument("--minutes", type=float, default=1.0)

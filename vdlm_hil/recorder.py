@@ -8,7 +8,8 @@ The sinks' work (JSON, compression, Arrow) then runs either
   the raw records down a pipe, ~30 µs per batch, and a child with its own interpreter builds the
   sinks from the factories and runs them. This is what a real-time run uses: the sinks are mostly
   Python, and Python work in a thread holds the interpreter lock the loop needs when it wakes (for
-  up to the 5 ms switch interval); see bench/bench_logging.py.
+  up to the 5 ms switch interval). The child runs at a lower priority (nice +10), so on a busy
+  machine the loop gets the CPU first; see bench/bench_logging.py.
 
 In-thread, writes go in slices of at most `slice_samples` records with a `yield_s` sleep between.
 The loop never waits for the recorder: if it falls more than the ring's capacity behind, the oldest
@@ -24,6 +25,7 @@ re-raises its error), `write` per batch, `close` with the stop reason after the 
 from __future__ import annotations
 
 import multiprocessing
+import os
 import signal
 import threading
 import time
@@ -37,6 +39,9 @@ from vdlm_hil.samples import SAMPLE_DTYPE, Event, EventLog, SampleRing, SampleSi
 DRAIN_PERIOD_S = 0.05
 SLICE_SAMPLES = 50
 YIELD_S = 2e-4
+LOGGER_NICE = 19
+"""Niceness the logger process adds to itself: on a busy machine the loop's process gets the CPU first
+(the logger has ~50 ms of slack per batch and a ring of ~65 s behind it)."""
 CHILD_START_TIMEOUT_S = 120.0
 """The child imports numpy, mcap, rerun and builds the kinematics (a few seconds; more on a busy machine)."""
 
@@ -282,6 +287,10 @@ def _child_main(conn, factories, metadata) -> None:
     parent's end of the pipe closes (the loop's process died)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle; it then stops us
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    try:  # the logger yields the CPU to the loop when they compete (its threads inherit this)
+        os.nice(LOGGER_NICE)
+    except OSError:
+        pass
     report = RecorderReport()
     try:
         group = SinkGroup([make() for make in factories], report)
