@@ -1,5 +1,5 @@
 """CAN path figures: frame latency sender → application over the cross-process socketcand bus and
-over python-can's `virtual` bus (median, p99); throughput of the cross-process bus; with the rig
+over python-can's `virtual` bus (median, p99), bare and from the rig node; throughput of the cross-process bus; with the rig
 node in another process at 1 kHz, the application's CPU time per period in `read()`; the codec's
 cost per frame. The machine is shared: compare figures within one run.
 
@@ -111,6 +111,45 @@ def latency_virtual() -> list[float]:
     return latency
 
 
+def latency_from_the_node(bus: can.BusABC, n: int = N_LATENCY) -> list[float]:
+    """Receive time minus stamp of the rig node's sensor frames: the node stamps a period's frames
+    when it starts it, so this includes its rig step and encoding besides the bus."""
+    latency = []
+    while len(latency) < n:
+        msg = bus.recv(timeout=5.0)
+        if msg is None:
+            break
+        if msg.arbitration_id in (0x101, 0x102, 0x103, 0x104):
+            latency.append(time.time() - msg.timestamp)
+    return latency
+
+
+def latency_node_socketcand() -> list[float]:
+    with start_rig_process() as node, can.Bus(**node.daq_options) as bus:
+        return latency_from_the_node(bus)
+
+
+def latency_node_virtual() -> list[float]:
+    from drivers.calibration import NodeSettings
+    from drivers.rig_node import RigNode
+    from plant.parameters import load_prototype
+    from plant.rig import Rig
+
+    node_bus = can.Bus(interface="virtual", channel="bench_node", preserve_timestamps=True)
+    app_bus = can.Bus(interface="virtual", channel="bench_node")
+    node = RigNode(node_bus, Rig(load_prototype()), NodeSettings())
+    stop = threading.Event()
+    runner = threading.Thread(target=node.run, args=(stop,))
+    runner.start()
+    try:
+        return latency_from_the_node(app_bus)
+    finally:
+        stop.set()
+        runner.join()
+        node_bus.shutdown()
+        app_bus.shutdown()
+
+
 def read_cost_against_the_node(periods: int = 3000):
     """A 1 kHz read/write loop against `vdlm-hil rig` in another process: CPU and wall time per
     read(), frames per read, and the age of the newest sensor frame when read."""
@@ -151,6 +190,9 @@ def main() -> None:
     print("frame latency, sender stamp -> application recv, 1 kHz, blocking recv:")
     print(f"  socketcand over 127.0.0.1 (two processes)  {_stats(latency_socketcand())}")
     print(f"  python-can virtual (two threads)           {_stats(latency_virtual())}")
+    print("rig node's sensor frames, period start -> application recv (blocking):")
+    print(f"  socketcand, node in another process        {_stats(latency_node_socketcand())}")
+    print(f"  virtual, node in a thread                  {_stats(latency_node_virtual())}")
     print(f"socketcand bus throughput, one client: {throughput_socketcand() / 1e3:7.1f} k frames/s")
     enc, dec = codec_cost()
     print(f"codec per frame: encode (counter, checksum) {enc * 1e6:5.1f} µs, check + decode into the measurement "
