@@ -80,6 +80,9 @@ def test_standard_reader_counts_timestamps_and_schemas(tmp_path):
             units = json.loads(channel.metadata["units"])
             assert schema["properties"]["cylinder_pa" if channel.topic == "/motor/cylinder" else "t_s"]["unit"] in ("Pa", "s")
             assert set(units) == set(schema["properties"]) == set(schema["required"])
+        for schema in summary.schemas.values():  # the types Foxglove's JSON Schema reader takes
+            properties = json.loads(schema.data)["properties"].values()
+            assert all(p["type"] in ("number", "integer", "boolean", "string") for p in properties), schema.name
         pressures = json.loads(next(s for s in summary.schemas.values() if s.name == "/actuator/pressures").data)
         assert "PX4201" in pressures["properties"]["actuator1_cap_pa"]["description"]
         assert "[Pa]" in pressures["properties"]["actuator1_cap_pa"]["description"]

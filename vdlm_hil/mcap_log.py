@@ -68,12 +68,15 @@ class _Json:
 _NULL, _TRUE, _FALSE = _Json("null"), _Json("true"), _Json("false")
 
 
-def _json_type(dtype: np.dtype) -> str | list[str]:
+def _json_type(dtype: np.dtype) -> str:
+    """One JSON Schema type per field: Foxglove's schema reader takes no type lists (such as
+    ["number", "null"]), so a float field is "number" and its description says that null stands for
+    a value that is not a number."""
     if dtype.kind == "b":
         return "boolean"
     if dtype.kind in "iu":
         return "integer"
-    return ["number", "null"]
+    return "number"
 
 
 def _field_schema(f: Field) -> dict:
@@ -95,7 +98,7 @@ def group_schema(group: Group) -> dict:
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": group.topic,
         "description": f"{group.title}; one message per loop period, SI units, pressures absolute; "
-                       f"null where a value is not a number",
+                       f"a number field is null where its value is not a number (NaN, inf)",
         "type": "object",
         "properties": {f.name: _field_schema(f) for f in fields},
         "required": [f.name for f in fields],
@@ -112,7 +115,7 @@ EVENT_SCHEMA = {
         "kind": {"type": "string", "description": "alarm, alarm_cleared, phase, fault, overrun, stop, log_lost, ..."},
         "cause": {"type": "string", "description": "what happened, one line"},
         "channel": {"type": "string", "description": "the signal concerned, if any"},
-        "value": {"type": ["number", "null"], "description": "the signal's value, if any (SI)"},
+        "value": {"type": "number", "description": "the signal's value, if any (SI); null if none"},
         "action": {"type": "string", "description": "what the loop did: indicate, safe_state, abort, ..."},
         "step": {"type": "integer", "description": "campaign step index, -1 outside steps"},
     },
