@@ -118,9 +118,10 @@ def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path):
     assert meta["complete"] and meta["stop"]["reason"] == "SIGTERM"
 
 
-def machine_keeps_time(periods: int = 500) -> tuple[bool, str]:
-    """Whether a bare sleep-and-spin loop keeps 1 ms deadlines here: at most 1 % of its periods more
-    than a period late. On an overloaded shared machine no real-time loop can pass the campaign."""
+def machine_keeps_time(periods: int = 1000) -> tuple[bool, str]:
+    """Whether a bare sleep-and-spin loop keeps 1 ms deadlines here as well as the default campaign's
+    overrun budget asks (10 in 6000 periods): at most one of 1000 periods more than a period late.
+    On an overloaded shared machine no real-time loop can pass the campaign."""
     from vdlm_hil.loop import wait_until
 
     start = time.perf_counter_ns()
@@ -130,14 +131,17 @@ def machine_keeps_time(periods: int = 500) -> tuple[bool, str]:
         late.append(wait_until(deadline, 200_000) - deadline)
     late.sort()
     missed = sum(x > 1_000_000 for x in late)
-    return missed <= periods // 100, f"a bare 1 kHz loop missed {missed} of {periods} deadlines by a period " \
-                                     f"(p99 lateness {late[int(0.99 * periods)] / 1e6:.1f} ms): the machine is overloaded"
+    return missed <= 1, (f"a bare 1 kHz loop missed {missed} of {periods} deadlines by a period "
+                         f"(p99 lateness {late[int(0.99 * periods)] / 1e6:.1f} ms): the machine is too loaded to run in real time")
 
 
+@pytest.mark.slow
 def test_default_campaign_passes_on_can_with_the_rig_node_in_another_process(tmp_path):
     """The same campaign over the cross-process bus: the rig emulator node serves socketcand on
     127.0.0.1 in a child process, the application runs in real time with the `can` backend.
-    Skipped (with the figures) when a bare loop cannot keep 1 ms deadlines on the machine at the time."""
+    It needs a machine that keeps 1 ms deadlines (the campaign's overrun budget is 10 in 6000
+    periods): skipped with the figures when a bare loop cannot, and `slow` (run by `pytest -m slow`)
+    because on a shared machine it fails whenever a neighbour's load arrives mid-run."""
     from vdlm_hil.rig_command import start_rig_process
 
     with start_rig_process() as node:

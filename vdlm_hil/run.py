@@ -30,8 +30,10 @@ import numpy as np
 
 from plant.parameters import DEFAULT_PARAMETER_FILE
 
-SAFE_START_TIMEOUT_S = 3.0
+SAFE_START_TIMEOUT_S = 5.0
 """How long a bus backend may take to deliver every control channel and the rig's heartbeat."""
+RIG_READY_S = 0.5
+"""How long the data must have been steady before the first step starts."""
 REALTIME_SWITCH_INTERVAL_S = 1e-4
 """The interpreter's thread switch interval during a real-time run (Python's default is 5 ms)."""
 EXIT_PASSED, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 3
@@ -147,20 +149,27 @@ def new_run_dir(out: Path, name: str) -> Path:
 
 
 def wait_for_rig(daq, safe_command: float, period_s: float, timeout_s: float = SAFE_START_TIMEOUT_S) -> None:
-    """Until the control channels have data and the rig's heartbeat is seen, send the safe command;
+    """Send the safe command once a period until every control channel has been fresh and the rig's
+    heartbeat seen for `RIG_READY_S` in a row (the bus's backlog drained, its code paths warm);
     DaqError if that does not happen within timeout_s."""
     from drivers.daq import CHANNEL_INDEX, DaqError
     from vdlm_hil.safety import CONTROL_CHANNELS
 
     needed = [CHANNEL_INDEX[c] for c in CONTROL_CHANNELS]
     end = time.monotonic() + timeout_s
+    ready_since = None
     while True:
         m = daq.read()
+        now = time.monotonic()
         if m.rig_alive and all(m.age_s[k] < 5 * period_s for k in needed):
-            return
-        if time.monotonic() > end:
+            ready_since = ready_since or now
+            if now - ready_since >= RIG_READY_S:
+                return
+        else:
+            ready_since = None
+        if now > end:
             missing = [c for c, k in zip(CONTROL_CHANNELS, needed) if not m.age_s[k] < 5 * period_s]
-            raise DaqError(f"no data from the rig within {timeout_s:g} s (rig heartbeat "
+            raise DaqError(f"no steady data from the rig within {timeout_s:g} s (rig heartbeat "
                            f"{'seen' if m.rig_alive else 'missing'}; stale: {', '.join(missing) or 'none'})")
         daq.write(safe_command)
         time.sleep(period_s)
@@ -225,6 +234,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     """Run a loaded campaign (see the module docstring); the run folder and its summary."""
     from drivers import open_daq
     from drivers.calibration import SIM_RIG, load_rig_config
+    from drivers.daq import DaqError
     from plant.kinematics import MotorKinematics
     from plant.parameters import load_prototype
     from plant.rig import Rig
@@ -282,6 +292,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
         wall0 = time.perf_counter()
         try:
+            if backend != "sim":  # again just before the loop: drain what queued during the set-up, warm the paths
+                wait_for_rig(daq, campaign.safety.safe_valve_command, campaign.period_s)
             for step, ref in zip(campaign.steps, plan.references_m):
                 bar.step_name = step.name
                 daq.set_operating_point(step.speed_rpm, step.delta_p_pa)
@@ -294,6 +306,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                 if outcome != "completed":
                     stop_reason = outcome.split(": ", 1)[1] if outcome.startswith("stopped: ") else outcome
                     break
+        except DaqError as exc:
+            stop_reason = f"fail: {exc}"
         finally:
             wall_s = time.perf_counter() - wall0
             sys.setswitchinterval(switch)
@@ -378,7 +392,7 @@ def _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, event
              recorder_report) -> dict:
     n = min(ring.count, ring.capacity)
     records = ring.buffer[:n] if ring.count <= ring.capacity else ring.buffer
-    aborted = stop_reason != "completed"
+    aborted = stop_reason != "completed"  # an abort alarm, a signal, or the rig's data lost
     failed = any(r["status"] != "pass" for r in results)
     status = "aborted" if aborted else "failed" if failed else "passed"
     not_run = [{"index": s.index + 1, "name": s.name, "status": "not run"} for s in campaign.steps[len(results):]]
