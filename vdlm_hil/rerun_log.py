@@ -87,6 +87,19 @@ def _label(f: Field, prefix: str) -> str:
     return f"{f.name} ({prefix.strip('/')})"
 
 
+_PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75))
+_COLOUR = {f: _PALETTE[k] for _, fields in FIG8_ROWS + LOOP_PANELS for k, f in enumerate(fields)}
+
+
+def series_style(field: str, prefix: str = MEASURED, name: str | None = None) -> rr.SeriesLines:
+    """A series' name and colour: distinct within its panel; the model's the same hue, lighter and thinner."""
+    colour = _COLOUR.get(field, _PALETTE[0])
+    if prefix == MEASURED:
+        return rr.SeriesLines(names=name or _label(FIELDS[field], prefix), colors=[colour], widths=[1.5])
+    light = tuple(int(c + 0.55 * (255 - c)) for c in colour)
+    return rr.SeriesLines(names=name or _label(FIELDS[field], prefix), colors=[light], widths=[1.0])
+
+
 def _indexes(t_s: np.ndarray) -> list:
     return [rr.TimeColumn("time", duration=t_s)]
 
@@ -206,7 +219,7 @@ class RerunSink:
         rec.send_recording_name(run_id)
         rec.log("/run/start", rr.TextDocument(_document("run start", metadata), media_type=rr.MediaType.MARKDOWN), static=True)
         for f in self._fields:
-            rec.log(entity(f.name), rr.SeriesLines(names=_label(f, MEASURED)), static=True)
+            rec.log(entity(f.name), series_style(f.name), static=True)
         log_linkage_style(rec, self.kin)
         self._last_send = time.monotonic()
 
@@ -280,7 +293,7 @@ def send_model_series(rec: rr.RecordingStream, field: str, t_s, values, *, name:
     """Add a model prediction of sample field `field` at loop times t_s [s] to a recording, beside
     the measured series (entity `entity(field, MODEL)`)."""
     path = entity(field, MODEL)
-    rec.log(path, rr.SeriesLines(names=name or _label(FIELDS[field], MODEL)), static=True)
+    rec.log(path, series_style(field, MODEL, name), static=True)
     rec.send_columns(path, indexes=_indexes(np.asarray(t_s, dtype=float)),
                      columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
 
