@@ -89,7 +89,10 @@ class SinkGroup:
                 sink.open(metadata)
             except BaseException as exc:
                 for opened in self.sinks[:k]:
-                    self._call(k, opened.close, f"fail: {self.names[k]} could not open: {exc}")
+                    try:
+                        opened.close(f"fail: {self.names[k]} could not open: {exc}")
+                    except Exception:
+                        pass  # the error that matters is the one re-raised
                 raise
 
     def write(self, samples: np.ndarray, events: list[Event]) -> None:
@@ -270,7 +273,7 @@ class _ChildLink:
     def close(self, stop_reason: str) -> None:
         try:
             self._conn.send(("stop", stop_reason))
-            kind, report = self._receive(CHILD_START_TIMEOUT_S)
+            _, report = self._receive(CHILD_START_TIMEOUT_S)
             self.report = report
         except (BrokenPipeError, ConnectionError, OSError, RecorderError) as exc:
             self.report.errors["logger process"] = f"no report: {exc}"
