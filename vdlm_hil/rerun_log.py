@@ -246,17 +246,24 @@ class RerunSink:
         self._last_send = time.monotonic()
 
     def _send_linkage(self, samples: np.ndarray) -> None:
-        """Frames at the display rate: the first sample at or after each frame time."""
-        t = samples["t_s"]
+        """Frames at the display rate: the first sample at or after each frame time (after a gap in
+        the records, the schedule restarts at the next sample). A frame the kinematics cannot solve
+        (a reading far off the mechanism) is left out: the drawing is for the eye, the data is in the
+        series."""
+        t = samples["t_s"].tolist()
         picks = []
-        for k in range(len(t)):
-            if t[k] >= self._next_frame_t:
+        for k, tk in enumerate(t):
+            if tk >= self._next_frame_t:
                 picks.append(k)
-                self._next_frame_t = max(self._next_frame_t + self.linkage_period_s, t[k])
-        picks = [k for k in picks if np.isfinite(samples["shaft_angle_rad"][k]) and np.isfinite(samples["actuator_stroke_m"][k])]
-        if picks:
-            s = samples[picks]
-            send_linkage(self.rec, self.kin, s["t_s"], s["shaft_angle_rad"], s["actuator_stroke_m"] + self.retracted_l14_m)
+                step = self._next_frame_t + self.linkage_period_s
+                self._next_frame_t = step if step > tk else tk + self.linkage_period_s
+        s = samples[picks]
+        s = s[np.isfinite(s["shaft_angle_rad"]) & np.isfinite(s["actuator_stroke_m"])]
+        if len(s):
+            try:
+                send_linkage(self.rec, self.kin, s["t_s"], s["shaft_angle_rad"], s["actuator_stroke_m"] + self.retracted_l14_m)
+            except ValueError:
+                pass
 
     def _send_events(self, events: list[Event]) -> None:
         text = [_event_text(e) for e in events]
