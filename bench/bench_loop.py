@@ -46,16 +46,23 @@ duration_s = {seconds}
 
 
 def bare_loop(seconds: float, period_ns: int = 1_000_000, spin_ns: int = 200_000) -> dict:
-    """Lateness [µs] of a loop that only waits for its deadlines (the same wait as the control loop)."""
+    """Lateness [µs] of a loop that only waits for its deadlines: the control loop's wait and its
+    overrun policy (a wake-up after the next deadline counts one overrun and skips what it missed)."""
     n = int(seconds * 1e9 / period_ns)
-    late = np.empty(n)
+    late, overruns, k = [], 0, 0
     start = time.perf_counter_ns() + period_ns
-    for k in range(n):
+    while k < n:
         deadline = start + k * period_ns
-        late[k] = wait_until(deadline, spin_ns) - deadline
+        wake = wait_until(deadline, spin_ns)
+        late.append(wake - deadline)
+        if wake > deadline + period_ns:
+            overruns += 1
+            k += (wake - deadline) // period_ns
+        k += 1
+    late = np.array(late)
     q = np.percentile(late, [50, 99, 99.9]) / 1e3
-    return {"periods": n, "p50": q[0], "p99": q[1], "p99.9": q[2], "max": late.max() / 1e3,
-            "overruns": int(np.sum(late > period_ns))}
+    return {"periods": len(late), "p50": q[0], "p99": q[1], "p99.9": q[2], "max": late.max() / 1e3,
+            "overruns": overruns}
 
 
 def row(name: str, s: dict, bare: dict | None = None) -> str:

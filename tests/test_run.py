@@ -120,19 +120,24 @@ def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path):
 
 def machine_keeps_time(periods: int = 1000) -> tuple[bool, str]:
     """Whether a bare sleep-and-spin loop keeps 1 ms deadlines here as well as the default campaign's
-    overrun budget asks (10 in 6000 periods): at most one of 1000 periods more than a period late.
+    overrun budget asks (10 in 6000 periods): at most one overrun in 1000 periods, counted as the
+    loop counts them (a wake-up after the next deadline is one, and skips what it missed).
     On an overloaded shared machine no real-time loop can pass the campaign."""
     from vdlm_hil.loop import wait_until
 
     start = time.perf_counter_ns()
-    late = []
-    for k in range(1, periods + 1):
-        deadline = start + k * 1_000_000
-        late.append(wait_until(deadline, 200_000) - deadline)
+    late, overruns, k = [], 0, 0
+    while k < periods:
+        deadline = start + (k + 1) * 1_000_000
+        wake = wait_until(deadline, 200_000)
+        late.append(wake - deadline)
+        if wake > deadline + 1_000_000:
+            overruns += 1
+            k += (wake - deadline) // 1_000_000
+        k += 1
     late.sort()
-    missed = sum(x > 1_000_000 for x in late)
-    return missed <= 1, (f"a bare 1 kHz loop missed {missed} of {periods} deadlines by a period "
-                         f"(p99 lateness {late[int(0.99 * periods)] / 1e6:.1f} ms): the machine is too loaded to run in real time")
+    return overruns <= 1, (f"a bare 1 kHz loop overran {overruns} times in {periods} periods (p99 lateness "
+                           f"{late[int(0.99 * len(late))] / 1e6:.1f} ms): the machine is too loaded to run in real time")
 
 
 @pytest.mark.slow

@@ -31,8 +31,8 @@ from vdlm_hil.safety import AlarmSpec, SafetyConfig
 
 CAMPAIGNS_DIR = Path(__file__).resolve().parent.parent / "campaigns"
 DEFAULT_CAMPAIGN = CAMPAIGNS_DIR / "default.toml"
-MAX_STEP_S = 120.0
-"""Longest step: the loop's ring holds a whole step for its evaluation (120 s ≈ 24 MB at 1 kHz)."""
+MAX_CAMPAIGN_S = 600.0
+"""Longest campaign: the loop's ring holds the whole run, judged after it (600 s at 1 kHz: 117 MB)."""
 
 
 class CampaignError(ValueError):
@@ -240,8 +240,8 @@ def _steps(path: Path, data: dict, initial: float, period_s: float) -> tuple[Ste
         speed = _number(at, entry, "speed_rpm", _REQUIRED, check=lambda v: 0 < v <= 300, problem="must lie in (0, 300]")
         dp = _number(at, entry, "delta_p_pa", _REQUIRED, check=lambda v: 0 <= v <= 4e7, problem="must lie in [0, 4e7]")
         disp = _displacement(at, entry, "displacement")
-        duration = _number(at, entry, "duration_s", _REQUIRED, check=lambda v: period_s <= v <= MAX_STEP_S,
-                           problem=f"must lie in [period_s, {MAX_STEP_S:g}]")
+        duration = _number(at, entry, "duration_s", _REQUIRED, check=lambda v: period_s <= v <= MAX_CAMPAIGN_S,
+                           problem=f"must lie in [period_s, {MAX_CAMPAIGN_S:g}]")
         settling = _number(at, entry, "settling_time_s", None, check=lambda v: v > 0, problem="must be > 0")
         crit = entry.get("criteria", {})
         if not isinstance(crit, dict):
@@ -267,4 +267,8 @@ def _steps(path: Path, data: dict, initial: float, period_s: float) -> tuple[Ste
                                 f"not before the step ends ({duration:g} s)")
         steps.append(step)
         previous = disp
+    total = sum(s.duration_s for s in steps)
+    if total > MAX_CAMPAIGN_S:
+        raise CampaignError(f"{path}: [[step]]: the steps last {total:g} s, more than {MAX_CAMPAIGN_S:g} s "
+                            "(split the campaign)")
     return tuple(steps)

@@ -55,6 +55,7 @@ def add_parser(sub) -> None:
     p.add_argument("--pacing", choices=("simulated", "realtime"), help="default: simulated on sim, realtime on can")
     p.add_argument("--out", default="logs", help="folder of the run folders (default: logs)")
     p.add_argument("--no-logs", action="store_true", help="no run.mcap / run.rrd (summary files only)")
+    p.add_argument("--viewer", action="store_true", help="also show the run live in a spawned rerun viewer")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_command)
 
@@ -230,7 +231,7 @@ class _Progress:
 
 def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params: str | Path = DEFAULT_PARAMETER_FILE,
             rig_config_path: str | Path | None = None, bus_options: dict | None = None, pacing: str | None = None,
-            logs: bool = True, progress: bool = False) -> RunResult:
+            logs: bool = True, viewer: bool = False, progress: bool = False) -> RunResult:
     """Run a loaded campaign (see the module docstring); the run folder and its summary."""
     from drivers import open_daq
     from drivers.calibration import SIM_RIG, load_rig_config
@@ -262,14 +263,15 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     else:
         options = dict(bus_options or {})
         daq = open_daq("can", config=rig_config, period_s=campaign.period_s, trace_path=run_dir / "bus.blf", **options)
-        bus = {"interface": daq.interface, "channel": daq.channel, **{k: v for k, v in options.items()}}
+        bus = {**options, "interface": daq.interface, "channel": daq.channel}
     stop_reason = "completed"
     with daq:
         if backend != "sim":
             wait_for_rig(daq, campaign.safety.safe_valve_command, campaign.period_s)
         run_dir.mkdir(parents=True, exist_ok=True)
-        capacity = 1 << max(16, math.ceil(math.log2(max(len(r) for r in plan.references_m) + 4096)))
-        ring, events = SampleRing(capacity), EventLog()
+        # The ring holds the whole run, so that the steps are judged after it, off the schedule
+        # (np.zeros is lazy: memory is taken as records are written).
+        ring, events = SampleRing(sum(len(r) for r in plan.references_m) + 4096), EventLog()
         est = Estimator(kin, dmap)
         safety = Safety(campaign.safety, est, events, campaign.period_s)
         loop = ControlLoop(daq, est, safety, PiController(campaign.gains, campaign.period_s), ring, events,
@@ -280,13 +282,13 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             from vdlm_hil.recorder import Recorder
             from vdlm_hil.rerun_log import RerunSink
 
-            recorder = Recorder(ring, events, [McapSink(run_dir / "run.mcap"), RerunSink(run_dir / "run.rrd", kin)])
+            sinks = [McapSink(run_dir / "run.mcap"), RerunSink(run_dir / "run.rrd", kin, spawn=viewer)]
+            recorder = Recorder(ring, events, sinks)
             recorder.start(metadata(campaign, proto, kin, rig_config, backend, bus, pacing, run_dir.name))
         previous = {s: signal.signal(s, lambda sig, _f: setattr(loop, "stop_requested", signal.Signals(sig).name))
                     for s in (signal.SIGINT, signal.SIGTERM)}
         bar = _Progress(ring, sum(len(r) for r in plan.references_m), disable=not progress)
-        cursor = ring.cursor()
-        results = []
+        ran = []
         switch = sys.getswitchinterval()
         if pacing == "realtime":  # a logger thread holding the GIL then hands it over within 0.1 ms, not 5 ms
             sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
@@ -294,6 +296,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         try:
             if backend != "sim":  # again just before the loop: drain what queued during the set-up, warm the paths
                 wait_for_rig(daq, campaign.safety.safe_valve_command, campaign.period_s)
+                wall0 = time.perf_counter()
             for step, ref in zip(campaign.steps, plan.references_m):
                 bar.step_name = step.name
                 daq.set_operating_point(step.speed_rpm, step.delta_p_pa)
@@ -301,8 +304,9 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                     loop.request_reset()
                 t_now = loop.k * campaign.period_s
                 events.append(Event(t_now, "phase", f"step {step.index + 1}: {step.name}", step=step.index))
+                first = ring.count
                 outcome = loop.run_step(ref, step.index)
-                results.append(_judge(campaign, step, ring.drain(cursor), events, plan, proto, outcome))
+                ran.append((step, first, ring.count, outcome))
                 if outcome != "completed":
                     stop_reason = outcome.split(": ", 1)[1] if outcome.startswith("stopped: ") else outcome
                     break
@@ -317,6 +321,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             bar.close()
             events.append(Event(loop.k * campaign.period_s, "stop", stop_reason))
             recorder_report = recorder.stop(stop_reason) if recorder else None
+    results = [_judge(campaign, step, ring.buffer[a:b], events, plan, proto, outcome) for step, a, b, outcome in ran]
     summary = _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
                        recorder_report)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
@@ -348,8 +353,6 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
     from vdlm_hil.controller import settling_time
 
     k = step.index
-    period = campaign.period_s
-    records = records[records["step"] == k]
     t = records["t_s"] - (records["t_s"][0] if len(records) else 0.0)
     l14 = records["actuator_stroke_m"] + proto.servo.actuator_retracted_l14_m
     hold = records[t >= step.hold_start_s - 1e-9]
@@ -390,8 +393,7 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
 
 def _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
              recorder_report) -> dict:
-    n = min(ring.count, ring.capacity)
-    records = ring.buffer[:n] if ring.count <= ring.capacity else ring.buffer
+    records = ring.buffer[:ring.count]
     aborted = stop_reason != "completed"  # an abort alarm, a signal, or the rig's data lost
     failed = any(r["status"] != "pass" for r in results)
     status = "aborted" if aborted else "failed" if failed else "passed"
@@ -468,7 +470,7 @@ def _command(args: argparse.Namespace) -> int:
     try:
         result = execute(campaign, backend=args.backend, out=args.out, params=args.params,
                          rig_config_path=args.rig_config, bus_options=bus_options, pacing=args.pacing,
-                         logs=not args.no_logs, progress=not args.quiet)
+                         logs=not args.no_logs, viewer=args.viewer, progress=not args.quiet)
     except DaqError as exc:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
