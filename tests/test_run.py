@@ -159,3 +159,58 @@ def test_default_campaign_passes_on_can_with_the_rig_node_in_another_process(tmp
     assert s["pacing"] == "realtime" and s["backend"] == "can"
     assert result.exit_code == 0, [(st["name"], st.get("criteria"), st.get("alarms", [])[:3]) for st in s["steps"]]
     assert (result.run_dir / "bus.blf").stat().st_size > 0  # python-can's own trace of the bus
+
+
+CAN_SHORT = """
+[campaign]
+name = "can-short"
+[controller]
+kp_per_m = 49.29
+ki_per_m_s = 1446.0
+[safety]
+stale_periods = 50          # a shared machine stalls processes for tens of ms: not what this test is about
+overrun_budget = 1000000
+[[step]]
+name = "hold 100 %"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 1.0
+duration_s = 1.5
+[step.criteria]
+hold_after_s = 0.5
+hold_within = 0.002
+[[step]]
+name = "100 -> 50 %"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 0.5
+settling_time_s = 0.15
+duration_s = 1.0
+[step.criteria]
+settle_within_s = 0.3
+"""
+
+
+def test_campaign_over_can_with_the_rig_node_in_another_process(tmp_path):
+    """The cross-process path on any machine: the loop over the `can` backend against the rig node's
+    process settles the Eq 7 move to 50 % within 300 ms (measured 170-205 ms, also on a loaded
+    machine) and holds 100 % within ±0.2 % (measured 0.09-0.15 %), staleness and overrun limits opened
+    up. The hold is asserted only if no period of it stalled for the rig node's command timeout (20 ms):
+    a stalled loop leaves its last valve command applied that long (1.3 % seen here), which is the
+    machine, not the controller; the strict, whole-campaign test is the slow one above."""
+    from drivers.calibration import load_rig_config
+    from vdlm_hil.rig_command import start_rig_process
+
+    path = tmp_path / "can.toml"
+    path.write_text(CAN_SHORT)
+    with start_rig_process() as node:
+        result = execute(load_campaign(path), backend="can", out=tmp_path, bus_options=node.daq_options, logs=False)
+    s = result.summary
+    assert s["backend"] == "can" and s["pacing"] == "realtime" and s["bus"]["interface"] == "socketcand"
+    assert s["stop_reason"] == "completed" and [st["outcome"] for st in s["steps"]] == ["completed"] * 2
+    hold, move = s["steps"]
+    assert move["status"] == "pass" and move["settling"]["measured_s"] <= 0.3
+    timeout_us = 1e6 * load_rig_config().node.command_timeout_s
+    if max(hold["timing"]["lateness_us"]["max"], hold["timing"]["work_us"]["max"]) < timeout_us:
+        assert hold["status"] == "pass", hold["criteria"]
+    assert (result.run_dir / "bus.blf").stat().st_size > 0  # python-can's own trace of the bus
