@@ -15,6 +15,7 @@ signal; 2 bad input or a rig that cannot be reached (nothing run).
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import signal
@@ -259,6 +260,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         first = campaign.steps[0]
         rig = Rig(proto, first.speed_rpm, first.delta_p_pa, dmap.l14_at(campaign.initial_displacement),
                   seed=campaign.seed, kin=kin)
+        copy.deepcopy(rig).step(0.0, campaign.period_s)  # loads the rig's compiled kernels (~10 ms) off the schedule
         daq = open_daq("sim", rig=rig, config=rig_config, period_s=campaign.period_s)
     else:
         options = dict(bus_options or {})
