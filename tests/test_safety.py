@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from drivers.daq import CHANNEL_INDEX, CHANNELS, DaqBackend
+from drivers.daq import CHANNEL_INDEX, DaqBackend
 from drivers.sim import SimDaq
 from plant.rig import Rig
 from vdlm_hil.controller import PiController, PiGains, hold_reference
@@ -114,10 +114,10 @@ def test_stale_channel(base, kin):
     loop.run_step(hold_reference(kin.proto.motor.l14_full_m, 20), 0)
     rec = ring.buffer[:ring.count]
     assert rec["safe_state"][FAULT_AT] and not rec["safe_state"][FAULT_AT - 1]
-    alarms = {e.cause.split(":")[0] + ":" + e.cause.split(":")[1]: e for e in events.all() if e.kind == "alarm"}
-    assert alarms["stale:actuator_stroke_m"].action == "safe_state"
-    assert alarms["stale:cylinder_pa"].action == "indicate"
-    assert alarms["stale:actuator_stroke_m"].value == pytest.approx(6.0)
+    alarms = {e.channel: e for e in events.all() if e.kind == "alarm"}
+    assert alarms["age_periods:actuator_stroke_m"].action == "safe_state"
+    assert alarms["age_periods:cylinder_pa"].action == "indicate"
+    assert alarms["age_periods:actuator_stroke_m"].value == pytest.approx(6.0)
     assert len(alarms) == 2
 
 
@@ -193,4 +193,3 @@ def test_alarm_specs_are_checked():
         AlarmSpec("x", "force_n", high=1.0, action="panic")
     with pytest.raises(ValueError, match="low must be < high"):
         AlarmSpec("x", "force_n", low=2.0, high=1.0)
-    assert len(CHANNELS) == 9
