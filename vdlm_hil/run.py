@@ -485,7 +485,8 @@ def _command(args: argparse.Namespace) -> int:
             detail += f"; settling {_fmt(settle['measured_s'], 's')} measured, {_fmt(settle['predicted_s'], 's')} predicted"
         print(f"step {step['index']} {step['name']}: {step['status']}" + (f" — {detail.lstrip('; ')}" if detail else ""))
     t = s["timing"]
-    print(f"{s['status']}: {s['stop_reason']}; {s['loop_time_s']:.2f} s of loop time in {s['wall_time_s']:.2f} s; "
+    print(f"{s['status']}: {s['stop_reason'].removeprefix('aborted: ')}; {s['loop_time_s']:.2f} s of loop time in "
+          f"{s['wall_time_s']:.2f} s; "
           f"lateness p99 {_fmt(t['lateness_us']['p99'])} µs, overruns {t['overruns']}")
     print(f"run folder: {result.run_dir}")
     return result.exit_code
