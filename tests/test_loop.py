@@ -105,7 +105,7 @@ def test_overrun_skips_the_missed_deadlines(parts, kin):
     """A period whose work ends 2.5 ms late: counted, an `overrun` event, and the deadlines it overran
     are skipped (the next record is period k + 3 or later), not run back to back."""
     loop, daq, ring, events = make(parts, kin, realtime=True, slow_from=20, delay_s=2.5e-3)
-    loop.run_step(hold_reference(0.121, 40), 0)
+    loop.run_step(hold_reference(0.121, 150), 0)  # room for the machine's own stalls before and after
     rec = ring.buffer[:ring.count]
     k = int(np.flatnonzero((rec["period"] >= 20) & (rec["work_s"] >= 2.5e-3))[0])
     slow = int(rec["period"][k])
