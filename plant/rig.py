@@ -98,7 +98,8 @@ class Rig:
         return (1.0 + errors) * (1.0 + as_built.stroke_lengthening)
 
     def _balanced_chambers(self) -> np.ndarray:
-        """Spool centred, the rod side mid-way and the cap side balancing the initial load: the DAM starts at rest."""
+        """Spool centred, the chambers balancing the initial load (the rod side mid-way where the cap side
+        can take the rest): the DAM starts at rest wherever the servo can hold it."""
         c, m, coef = self.circuit, self.maps, np.empty(self.kin.n_modules)
         pistons(self.l14, 0.0, self.cam, self.omega, m.l14_grid, self.kin.lobe_period, self.kin.module_angles,
                 self.lift_factor, m.piston_s, m.piston_s_per_rad, m.pressure_coefficient, m.area_m2, self.piston_s,
@@ -106,7 +107,10 @@ class Rig:
         still = np.full((self.kin.n_modules, 1), m.case_pa)
         rest = float(m.load([self.l14], 0.0, self.cam, self.omega, still).rest_n[0]) + coef @ (self.cylinder_p - m.case_pa)
         rod = 0.5 * (c.supply_pa + c.tank_pa)
-        cap = min(max((rest + rod * c.rod_area_m2) / c.cap_area_m2, c.tank_pa), c.supply_pa)
+        cap = (rest + rod * c.rod_area_m2) / c.cap_area_m2
+        if not c.tank_pa <= cap <= c.supply_pa:  # the cap side at its limit, the rod side takes the rest
+            cap = min(max(cap, c.tank_pa), c.supply_pa)
+            rod = min(max((cap * c.cap_area_m2 - rest) / c.rod_area_m2, c.tank_pa), c.supply_pa)
         return initial_state(c, cap, rod)
 
     def set_operating_point(self, speed_rpm: float, delta_p_pa: float) -> None:

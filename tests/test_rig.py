@@ -194,3 +194,17 @@ def test_substep_refinement_converges(rig_args):
     errors = [np.max(np.abs(run(h) - ref)) for h in (200e-6, 100e-6, 50e-6)]
     assert errors[0] > errors[1] > errors[2]
     assert errors[1] < 1e-4
+
+
+@pytest.mark.parametrize("l14_m", [0.121, 0.150])
+def test_rig_starts_with_its_load_balanced(rig_args, l14_m):
+    """At 100 % and at 50 % (a load the cap side alone cannot take with the rod side mid-way) the
+    chambers start within tank … supply and their force equals the mechanism's load after the first
+    substep (0.1 %: the cylinder pressures move in those 100 µs)."""
+    rig = Rig(**rig_args, l14_m=l14_m)
+    c = rig.circuit
+    cap, rod = rig.servo[2], rig.servo[3]
+    assert c.tank_pa <= cap <= c.supply_pa and c.tank_pa <= rod <= c.supply_pa
+    rig.step(0.0, 1e-4)
+    tr = rig.truth()
+    assert tr.stuck and tr.hydraulic_force_n == pytest.approx(tr.load_force_n, rel=1e-3)

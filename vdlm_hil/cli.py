@@ -76,7 +76,7 @@ def _paper(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vdlm-hil", description="Test-stand software for the variable displacement linkage motor.")
     sub = parser.add_subparsers(dest="command", required=True)
-    mech = sub.add_parser("mechanism", help="print the displacement table and draw the linkage at 100 % and 50 %")
+    mech = sub.add_parser("mechanism", help="print the displacement table and draw the linkage at 100 %% and 50 %%")
     mech.add_argument("--params", default=str(DEFAULT_PARAMETER_FILE), help="parameter file (TOML)")
     mech.add_argument("--out", default="logs", help="folder for mechanism.png (default: logs)")
     mech.add_argument("--choose-geometry", action="store_true",
