@@ -39,7 +39,8 @@ def open_daq(backend: str, **options):
             from plant.rig import Rig
 
             n = config.node
-            rig = Rig(load_prototype(params or DEFAULT_PARAMETER_FILE), n.speed_rpm, n.delta_p_pa, seed=n.seed)
+            rig = Rig(load_prototype(params or DEFAULT_PARAMETER_FILE), n.speed_rpm, n.delta_p_pa, seed=n.seed,
+                      as_built=config.as_built)
         return SimDaq(rig, period_s, config.calibration)
     if backend == "can":
         from drivers.can_daq import CanDaq

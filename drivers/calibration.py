@@ -13,14 +13,13 @@ missing or unknown key raises `plant.parameters.ParameterError`: one line naming
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from drivers.daq import CHANNELS
-from plant.parameters import ParameterError
+from plant.parameters import AsBuilt, ParameterError, read_toml
 
 RIGS_DIR = Path(__file__).resolve().parent.parent / "rigs"
 SIM_RIG = RIGS_DIR / "sim.toml"
@@ -78,6 +77,7 @@ class RigConfig:
     bus: dict
     node: NodeSettings = field(default_factory=NodeSettings)
     calibration: Calibration = field(default_factory=Calibration)
+    as_built: AsBuilt = field(default_factory=AsBuilt)  # the simulated rig's deviations from the model
 
     @property
     def bus_options(self) -> dict:
@@ -99,17 +99,12 @@ _NODE_CHECKS = {
 def load_rig_config(path: str | Path = SIM_RIG) -> RigConfig:
     """Read a rig config; raise `ParameterError` (one line) on anything wrong with it."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ParameterError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ParameterError(f"{path}: not valid TOML: {exc}") from None
-    unknown = sorted(set(data) - {"bus", "node", "calibration"})
+    data = read_toml(path)
+    unknown = sorted(set(data) - {"bus", "node", "calibration", "as_built"})
     if unknown:
-        raise ParameterError(f"{path}: [{unknown[0]}]: unknown section (expected bus, node, calibration)")
+        raise ParameterError(f"{path}: [{unknown[0]}]: unknown section (expected bus, node, calibration, as_built)")
     return RigConfig(str(path), _bus(data.get("bus"), path), _node(data.get("node", {}), path),
-                     _calibration(data.get("calibration"), path))
+                     _calibration(data.get("calibration"), path), AsBuilt.from_table(data.get("as_built", {}), str(path)))
 
 
 def _bus(table, path) -> dict:

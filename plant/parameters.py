@@ -293,19 +293,17 @@ class AsBuilt:
     stroke_lengthening: float = 0.0  # every stroke this fraction longer: a linkage that yields under load
     friction_scale: float = 1.0  # the DAM's seal and pin friction times this
 
+    source: str = ""  # where it was read, for errors found later (the lobe count is the motor's)
+
     @classmethod
-    def from_table(cls, table: object, path: str, n_lobes: int, section: str = "as_built") -> "AsBuilt":
-        """Validated deviations; `ParameterError` (one line naming file and key) on anything wrong."""
-        if not isinstance(table, dict):
-            raise ParameterError(f"{path}: [{section}]: must be a table")
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(table) - set(names))
-        if unknown:
-            raise ParameterError(f"{path}: [{section}] {unknown[0]}: unknown key (expected one of {', '.join(names)})")
+    def from_table(cls, table: object, path: str, n_lobes: int | None = None, section: str = "as_built") -> "AsBuilt":
+        """Validated deviations; `ParameterError` (one line naming file and key) on anything wrong.
+        Without `n_lobes` any non-empty list of lobe errors passes here; the rig checks its length."""
+        check_table(table, [f.name for f in dataclasses.fields(cls) if f.name != "source"], section, path)
         errors = table.get("lobe_lift_errors", [])
         where = f"{path}: [{section}] lobe_lift_errors"
-        if not isinstance(errors, list) or len(errors) not in (0, n_lobes):
-            raise ParameterError(f"{where}: must be a list of {n_lobes} numbers (one per lobe), got {errors!r}")
+        if not isinstance(errors, list) or (n_lobes is not None and len(errors) not in (0, n_lobes)):
+            raise ParameterError(f"{where}: must be a list of {n_lobes or 'n_lobes'} numbers (one per lobe), got {errors!r}")
         for e in errors:
             if isinstance(e, bool) or not isinstance(e, (int, float)) or not -0.5 < e < 0.5:
                 raise ParameterError(f"{where}: each must be a number in (-0.5, 0.5), got {e!r}")
@@ -315,7 +313,7 @@ class AsBuilt:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
                 raise ParameterError(f"{path}: [{section}] {name}: must be a number in [{low}, {high}], got {value!r}")
             values[name] = float(value)
-        return cls(**values)
+        return cls(**values, source=f"{path}: [{section}]")
 
 
 _SECTIONS = {"motor": Motor, "links": Links, "inertia": Inertia, "geometry": Geometry, "cam": Cam, "dynamics": Dynamics, "servo": Servo, "cylinder": Cylinder, "sensors": Sensors}
@@ -323,12 +321,7 @@ _MOTION_LAWS = ("harmonic",)
 
 
 def _build(cls, table: object, section: str, path: str):
-    if not isinstance(table, dict):
-        raise ParameterError(f"{path}: [{section}]: must be a table")
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(table) - set(names))
-    if unknown:
-        raise ParameterError(f"{path}: [{section}] {unknown[0]}: unknown key (expected one of {', '.join(names)})")
+    check_table(table, [f.name for f in dataclasses.fields(cls)], section, path)
     values = {}
     for f in dataclasses.fields(cls):
         where = f"{path}: [{section}] {f.name}"
@@ -354,15 +347,29 @@ def _build(cls, table: object, section: str, path: str):
     return cls(**values)
 
 
-def load_prototype(path: str | Path = DEFAULT_PARAMETER_FILE) -> Prototype:
-    """Read a parameter file; raise `ParameterError` (one line) on anything wrong with it."""
-    path = Path(path)
+def read_toml(path: Path) -> dict:
+    """A TOML file's tables; `ParameterError` (one line naming the file) if it cannot be read or parsed."""
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except OSError as exc:
         raise ParameterError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ParameterError(f"{path}: not valid TOML: {exc}") from None
+
+
+def check_table(table: object, names, section: str, path) -> None:
+    """`table` is a TOML table whose keys are among `names`, else one-line `ParameterError`."""
+    if not isinstance(table, dict):
+        raise ParameterError(f"{path}: [{section}]: must be a table")
+    unknown = sorted(set(table) - set(names))
+    if unknown:
+        raise ParameterError(f"{path}: [{section}] {unknown[0]}: unknown key (expected one of {', '.join(names)})")
+
+
+def load_prototype(path: str | Path = DEFAULT_PARAMETER_FILE) -> Prototype:
+    """Read a parameter file; raise `ParameterError` (one line) on anything wrong with it."""
+    path = Path(path)
+    data = read_toml(path)
     unknown = sorted(set(data) - set(_SECTIONS))
     if unknown:
         raise ParameterError(f"{path}: [{unknown[0]}]: unknown section (expected {', '.join(_SECTIONS)})")

@@ -27,7 +27,7 @@ from plant.cylinder_pressure import stroke_phase
 from plant.dam_dynamics import DamLoadMaps
 from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
-from plant.parameters import AsBuilt, Prototype
+from plant.parameters import AsBuilt, ParameterError, Prototype
 from plant.rig_kernel import A, CAM, DAM_FIELDS, FRICTION, L14, LOAD, OK, STUCK, T, V, advance, pistons
 from plant.sensors import Readings, SensorSuite, Truth
 from plant.servo_hydraulics import ServoCircuit, initial_state
@@ -94,7 +94,8 @@ class Rig:
     def _lift_factor(self, as_built: AsBuilt) -> np.ndarray:
         errors = np.asarray(as_built.lobe_lift_errors or (0.0,) * self.kin.n_lobes, dtype=float)
         if errors.size != self.kin.n_lobes:
-            raise ValueError(f"as_built.lobe_lift_errors: needs {self.kin.n_lobes} values, got {errors.size}")
+            where = as_built.source or "as_built"
+            raise ParameterError(f"{where} lobe_lift_errors: needs {self.kin.n_lobes} values (one per lobe), got {errors.size}")
         return (1.0 + errors) * (1.0 + as_built.stroke_lengthening)
 
     def _balanced_chambers(self) -> np.ndarray:

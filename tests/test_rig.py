@@ -208,3 +208,23 @@ def test_rig_starts_with_its_load_balanced(rig_args, l14_m):
     rig.step(0.0, 1e-4)
     tr = rig.truth()
     assert tr.stuck and tr.hydraulic_force_n == pytest.approx(tr.load_force_n, rel=1e-3)
+
+
+def test_rig_config_as_built_reaches_the_rig_and_names_its_file(tmp_path, proto, kin):
+    """A rig config's [as_built] table is validated where it is read and, for the lobe count only
+    the motor knows, where the rig is built: both errors name the file and the key."""
+    from drivers.calibration import SIM_RIG, load_rig_config
+
+    text = SIM_RIG.read_text()
+    bad = tmp_path / "rig.toml"
+    bad.write_text(text.replace("friction_scale = 1.0", "friction_scale = -2"))
+    with pytest.raises(ParameterError, match=r"rig.toml: \[as_built\] friction_scale: must be a number"):
+        load_rig_config(bad)
+    bad.write_text(text.replace("lobe_lift_errors = []", "lobe_lift_errors = [0.01, 0.02]"))
+    config = load_rig_config(bad)
+    with pytest.raises(ParameterError, match=r"rig.toml: \[as_built\] lobe_lift_errors: needs 7 values"):
+        Rig(proto, kin=kin, as_built=config.as_built)
+    good = tmp_path / "lobe.toml"
+    good.write_text(text.replace("lobe_lift_errors = []", "lobe_lift_errors = [0, 0, 0.03, 0, 0, 0, 0]"))
+    rig = Rig(proto, kin=kin, as_built=load_rig_config(good).as_built)
+    assert rig.lift_factor[2] == pytest.approx(1.03) and rig.lift_factor[0] == 1.0

@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        rig = Rig(proto, node.speed_rpm, node.delta_p_pa, seed=node.seed)
+        rig = Rig(proto, node.speed_rpm, node.delta_p_pa, seed=node.seed, as_built=config.as_built)
         emulator = RigNode(bus, rig, node, keep_truth=args.truth_log is not None)
         print(f"vdlm-hil rig: {where}, period {node.period_s * 1e3:g} ms, seed {node.seed}", flush=True)
         emulator.run(stop, args.duration_s)

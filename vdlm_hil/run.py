@@ -259,7 +259,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     if backend == "sim":
         first = campaign.steps[0]
         rig = Rig(proto, first.speed_rpm, first.delta_p_pa, dmap.l14_at(campaign.initial_displacement),
-                  seed=campaign.seed, kin=kin)
+                  seed=campaign.seed, kin=kin, as_built=rig_config.as_built)
         copy.deepcopy(rig).step(0.0, campaign.period_s)  # loads the rig's compiled kernels (~10 ms) off the schedule
         daq = open_daq("sim", rig=rig, config=rig_config, period_s=campaign.period_s)
     else:
