@@ -9,6 +9,12 @@
   — the rig's DAQ on a python-can bus (`CanDaq`); without `interface`, interface, channel and bus
   options are the rig config's [bus] (rigs/sim.toml: the rig node's socketcand server on
   127.0.0.1:29536); with it, only the options given here go to python-can;
+- `open_daq("virtual", rig=None, config=..., params=..., period_s=1e-3, faults=(), on_event=None)` — the
+  rig node and the `can` backend on an in-process python-can `virtual` bus in simulated time
+  (`VirtualRigDaq`), with the node's frame faults (`drivers.faults`);
+- `open_daq("virtual", rig=None, config=..., params=..., period_s=1e-3, faults=(), on_event=None)` — the
+  rig node and the `can` backend on an in-process python-can `virtual` bus in simulated time
+  (`VirtualRigDaq`), with the node's frame faults (`drivers.faults`);
 - `open_daq("replay", path=..., config=..., period_s=1e-3)` — a recorded trace (`ReplayDaq`).
 
 `config` is a rig config file (default rigs/sim.toml) or a loaded `RigConfig`; its calibration is
@@ -18,7 +24,7 @@ config raises `plant.parameters.ParameterError` (one line).
 
 from __future__ import annotations
 
-BACKENDS = ("sim", "can", "replay")
+BACKENDS = ("sim", "can", "virtual", "replay")
 
 
 def open_daq(backend: str, **options):
@@ -28,11 +34,10 @@ def open_daq(backend: str, **options):
     config = options.pop("config", SIM_RIG)
     config = config if isinstance(config, RigConfig) else load_rig_config(config)
     period_s = options.pop("period_s", config.node.period_s)
-    if backend == "sim":
-        from drivers.sim import SimDaq
-
+    if backend in ("sim", "virtual"):
         rig = options.pop("rig", None)
         params = options.pop("params", None)
+        faults, on_event = (options.pop("faults", ()), options.pop("on_event", None)) if backend == "virtual" else ((), None)
         _no_more(backend, options)
         if rig is None:
             from plant.parameters import DEFAULT_PARAMETER_FILE, load_prototype
@@ -41,6 +46,12 @@ def open_daq(backend: str, **options):
             n = config.node
             rig = Rig(load_prototype(params or DEFAULT_PARAMETER_FILE), n.speed_rpm, n.delta_p_pa, seed=n.seed,
                       as_built=config.as_built)
+        if backend == "virtual":
+            from drivers.virtual_rig import VirtualRigDaq
+
+            return VirtualRigDaq(rig, config.node, period_s, config.calibration, faults, on_event)
+        from drivers.sim import SimDaq
+
         return SimDaq(rig, period_s, config.calibration)
     if backend == "can":
         from drivers.can_daq import CanDaq

@@ -94,11 +94,13 @@ class CanDaq(DaqBackend):
     """
 
     def __init__(self, interface: str, channel: str, *, period_s: float = 1e-3, calibration=None,
-                 trace_path: str | Path | None = None, heartbeat_timeout_s: float = 0.35, **bus_options):
+                 trace_path: str | Path | None = None, heartbeat_timeout_s: float = 0.35, clock=time.time,
+                 **bus_options):
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
         self.period_s = period_s
         self.interface, self.channel = interface, channel
+        self.clock = clock  # the local clock [s]: the wall clock, or a simulated one (drivers.virtual_rig)
         self.decoder = MeasurementDecoder(calibration, heartbeat_timeout_s)
         self.codec = self.decoder.codec
         self.bus = open_bus(interface, channel, **bus_options)
@@ -108,7 +110,7 @@ class CanDaq(DaqBackend):
             self.bus.shutdown()
             raise
         self._offset_s = math.inf  # local clock minus the frames' clock
-        self._local_s = time.time()
+        self._local_s = clock()
         self._heartbeat_due_s = -math.inf
         self._operating_point: dict | None = None
         self._operating_point_due_s = math.inf
@@ -141,7 +143,7 @@ class CanDaq(DaqBackend):
             if recorder is not None:
                 recorder.put(msg)
         # Every frame taken was received by now: local - newest bounds the offset from above.
-        local = time.time()
+        local = self.clock()
         offset = min(self._offset_s + CLOCK_DRIFT * (local - self._local_s), local - newest)
         self._offset_s, self._local_s = offset, local
         return d.end_read(local - offset if math.isfinite(offset) else local)
@@ -149,7 +151,7 @@ class CanDaq(DaqBackend):
     def write(self, valve_command: float) -> None:
         command = float(valve_command)
         command = 0.0 if math.isnan(command) else min(max(command, -1.0), 1.0)  # NaN: the valve's null
-        now = time.time()
+        now = self.clock()
         self._send("HilValveCommand", {"ValveCommand": command}, now)
         if now >= self._heartbeat_due_s:
             self._send("HilHeartbeat", {"HilState": HIL_STATES["Running"]}, now)
@@ -164,7 +166,7 @@ class CanDaq(DaqBackend):
             raise ValueError(f"operating point outside the DBC's range: speed_rpm {speed_rpm!r} "
                              f"[{speed.minimum:g}, {speed.maximum:g}], delta_p_pa {delta_p_pa!r} [{dp.minimum:g}, {dp.maximum:g}]")
         self._operating_point = {"SpeedSetpoint": float(speed_rpm), "DeltaPressureSetpoint": float(delta_p_pa)}
-        self._send_operating_point(time.time())
+        self._send_operating_point(self.clock())
 
     def _send_operating_point(self, now: float) -> None:
         self._send("HilOperatingPoint", self._operating_point, now)
@@ -186,7 +188,7 @@ class CanDaq(DaqBackend):
         if self._closed:
             return
         self._closed = True
-        self._send("HilHeartbeat", {"HilState": HIL_STATES["Stopping"]}, time.time())
+        self._send("HilHeartbeat", {"HilState": HIL_STATES["Stopping"]}, self.clock())
         if self.recorder is not None:
             self.recorder.close()
         self.bus.shutdown()

@@ -13,7 +13,9 @@
                     hold_after_s (start of the hold window in the step; default settle_within_s,
                     else settling_time_s, else 0), settle_within_s (2 % settling of the measured l14
                     after the step's start), mean_force_within (|mean force − model's| / |model's|
-                    over the hold window).
+                    over the hold window). [step.fault] (or [[step.fault]] for several): a fault
+                    injected during the step (`drivers.faults.Fault`: kind, channel, start_s and
+                    duration_s from the step's start, delay_s, value, rate_hz, every_s).
 
 `load_campaign` checks everything before a run starts; the first problem raises `CampaignError`
 with one line naming the file, the step and the key.
@@ -26,6 +28,7 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from drivers.faults import Fault, FaultError, fault_from_table
 from vdlm_hil.controller import PiGains
 from vdlm_hil.safety import AlarmSpec, SafetyConfig
 
@@ -58,6 +61,7 @@ class Step:
     settling_time_s: float | None
     criteria: Criteria
     previous_displacement: float  # the setpoint before this step (the rig's start for the first one)
+    faults: tuple[Fault, ...] = ()  # injected during the step, times from its start
 
     @property
     def moves(self) -> bool:
@@ -132,9 +136,9 @@ _REQUIRED = object()
 _CAMPAIGN_KEYS = ("name", "operator", "rig", "description", "period_s", "seed", "initial_displacement")
 _CONTROLLER_KEYS = ("kp_per_m", "ki_per_m_s", "u_min", "u_max")
 _SAFETY_KEYS = ("safe_valve_command", "stale_periods", "max_actuator_pressure_pa", "position_margin_m",
-                "overrun_budget", "alarm")
+                "overrun_budget", "frozen_periods", "foreign_frames_per_period", "alarm")
 _ALARM_KEYS = tuple(f.name for f in fields(AlarmSpec))
-_STEP_KEYS = ("name", "speed_rpm", "delta_p_pa", "displacement", "duration_s", "settling_time_s", "criteria")
+_STEP_KEYS = ("name", "speed_rpm", "delta_p_pa", "displacement", "duration_s", "settling_time_s", "criteria", "fault")
 _CRITERIA_KEYS = tuple(f.name for f in fields(Criteria))
 
 
@@ -189,7 +193,7 @@ def _safety(path: Path, data: dict) -> SafetyConfig:
     table = _table(where, data, "safety", _SAFETY_KEYS)
     values = {}
     for key in _SAFETY_KEYS[:-1]:
-        integer = key in ("stale_periods", "overrun_budget")
+        integer = key in ("stale_periods", "overrun_budget", "frozen_periods")
         value = _number(where, table, key, None, integer=integer)
         if value is not None:
             values[key] = value
@@ -218,6 +222,24 @@ def _safety(path: Path, data: dict) -> SafetyConfig:
         return SafetyConfig(**values, extra=tuple(extra))
     except ValueError as exc:
         raise CampaignError(f"{where}: {exc}") from None
+
+
+def _faults(at: str, entry: dict, duration_s: float) -> tuple[Fault, ...]:
+    raw = entry.get("fault", [])
+    tables = [raw] if isinstance(raw, dict) else raw
+    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
+        raise CampaignError(f"{at} fault: must be a table ([step.fault]) or an array of tables ([[step.fault]])")
+    out = []
+    for j, table in enumerate(tables, start=1):
+        where = f"{at} fault" + (f" {j}" if len(tables) > 1 else "") + ":"
+        try:
+            fault = fault_from_table(where, table)
+        except FaultError as exc:
+            raise CampaignError(str(exc)) from None
+        if fault.start_s >= duration_s:
+            raise CampaignError(f"{where} start_s: {fault.start_s:g} s is not before the step ends ({duration_s:g} s)")
+        out.append(fault)
+    return tuple(out)
 
 
 def _steps(path: Path, data: dict, initial: float, period_s: float) -> tuple[Step, ...]:
@@ -257,7 +279,7 @@ def _steps(path: Path, data: dict, initial: float, period_s: float) -> tuple[Ste
                     problem="must lie in [0, duration_s)"),
             _number(in_criteria, crit, "settle_within_s", None, **positive),
             _number(in_criteria, crit, "mean_force_within", None, **positive))
-        step = Step(k, name, speed, dp, disp, duration, settling, criteria, previous)
+        step = Step(k, name, speed, dp, disp, duration, settling, criteria, previous, _faults(at, entry, duration))
         if criteria.settle_within_s is not None and not step.moves:
             raise CampaignError(f"{at} criteria.settle_within_s: the setpoint does not change in this step")
         if settling is not None and not step.moves:

@@ -95,6 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     run_command.add_parser(sub)
     tune_command.add_parser(sub)
     recover_command.add_parser(sub)
+    __import__("vdlm_hil.faults_command", fromlist=["add_parser"]).add_parser(sub)  # vdlm-hil faults
     return parser
 
 

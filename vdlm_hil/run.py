@@ -7,7 +7,18 @@ run's metadata, the loop runs each step (the operating point is set between step
 follows the ring from its own thread, and summary.json / summary.md are written, also after an
 abort or a SIGINT/SIGTERM (the loop stops after the current period; the valve gets its safe value).
 
-Pacing: simulated time on the sim backend (as fast as the computer goes), real time on can.
+Backends: `sim` (the rig in-process), `virtual` (the rig node and the CAN backend on an in-process
+python-can bus, in simulated time: the frame path, deterministic), `can` (a rig over a bus).
+Pacing: simulated time on sim and virtual (as fast as the computer goes), real time on can.
+
+Faults (`drivers.faults`): a step's `[step.fault]` tables (times from the step's start) and
+`--fault SPEC` (times from the run's start) are injected by the layer that can apply them: frame
+faults in the virtual rig node (or in front of the application on can), value faults on the
+measurement (every backend); each start and end is an event of kind `fault`.
+
+Log folder: before anything is run the folder must be writable and hold `MIN_FREE_BYTES` plus
+`LOG_BYTES_PER_S` per second of campaign; a sink that fails during the run (disk full) stops the
+run within `_Progress`'s 0.2 s, the valve safe, with the stop reason "log write failed: …".
 Exit codes: 0 every step passed; 1 a step failed; 3 the run aborted (alarm) or was stopped by a
 signal; 2 bad input or a rig that cannot be reached (nothing run).
 """
@@ -38,6 +49,33 @@ RIG_READY_S = 0.5
 REALTIME_SWITCH_INTERVAL_S = 1e-4
 """The interpreter's thread switch interval during a real-time run (Python's default is 5 ms)."""
 EXIT_PASSED, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 3
+MIN_FREE_BYTES = 100 << 20
+"""Free space the log folder's file system must keep beyond the run's own files (100 MiB)."""
+LOG_BYTES_PER_S = 2 << 20
+"""Room asked for per second of campaign: run.mcap + run.rrd at 1 kHz take ~0.6 MB/s (measured on
+the default campaign), the bus trace on can about as much again; 2 MiB/s leaves a margin."""
+
+
+class LogFolderError(OSError):
+    """The log folder cannot take the run: one line naming it and why."""
+
+
+def check_log_folder(out: Path, duration_s: float) -> None:
+    """The run's folder can be written and its file system has room for the run (see the module docstring)."""
+    import shutil
+    import tempfile
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-check-"):
+            pass
+    except OSError as exc:
+        raise LogFolderError(f"log folder {out}: not writable: {exc.strerror or exc}") from None
+    need = MIN_FREE_BYTES + int(LOG_BYTES_PER_S * duration_s)
+    free = shutil.disk_usage(out).free
+    if free < need:
+        raise LogFolderError(f"log folder {out}: {free / 2**20:.0f} MiB free, the run needs {need / 2**20:.0f} MiB "
+                             f"({duration_s:g} s × {LOG_BYTES_PER_S / 2**20:g} MiB/s + {MIN_FREE_BYTES / 2**20:g} MiB)")
 
 
 def add_parser(sub) -> None:
@@ -46,7 +84,8 @@ def add_parser(sub) -> None:
 
     p = sub.add_parser("run", help="run a test campaign on the simulated rig or on a rig over CAN")
     p.add_argument("campaign", nargs="?", default=str(DEFAULT_CAMPAIGN), help="campaign file (default: campaigns/default.toml)")
-    p.add_argument("--backend", choices=("sim", "can"), default="sim", help="sim: the rig in-process (default); can: over a CAN bus")
+    p.add_argument("--backend", choices=("sim", "virtual", "can"), default="sim",
+                   help="sim: the rig in-process (default); virtual: the rig node on an in-process CAN bus; can: over a CAN bus")
     p.add_argument("--interface", help="python-can interface (default: the rig config's)")
     p.add_argument("--channel", help="python-can channel (default: the rig config's)")
     p.add_argument("--host", help="socketcand host (default: the rig config's)")
@@ -58,6 +97,8 @@ def add_parser(sub) -> None:
     p.add_argument("--no-logs", action="store_true", help="no run.mcap / run.rrd (summary files only)")
     p.add_argument("--viewer", action="store_true", help="also show the run live in a spawned rerun viewer")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault, KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value] (repeatable; see drivers/faults.py)")
     p.set_defaults(func=_command)
 
 
@@ -78,6 +119,8 @@ class RunResult:
     status: str  # "passed", "failed", "aborted"
     exit_code: int
     summary: dict = field(default_factory=dict)
+    records: np.ndarray | None = None  # every period's record (SAMPLE_DTYPE)
+    events: list = field(default_factory=list)  # every Event
 
 
 def plan_campaign(campaign, proto, kin, displacement_map, *, predict_settling: bool = True) -> Plan:
@@ -207,10 +250,10 @@ def metadata(campaign, proto, kin, rig_config, backend: str, bus: dict | None, p
 class _Progress:
     """A tqdm bar over the campaign's periods, updated from its own thread (no terminal I/O in the loop)."""
 
-    def __init__(self, ring, total: int, disable: bool):
+    def __init__(self, ring, total: int, disable: bool, watch=None):
         from tqdm import tqdm
 
-        self.ring, self.step_name = ring, ""
+        self.ring, self.step_name, self.watch = ring, "", watch
         self.bar = tqdm(total=total, unit="period", unit_scale=True, disable=disable, file=sys.stderr, leave=False)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="vdlm-hil progress", daemon=True)
@@ -219,6 +262,8 @@ class _Progress:
     def _run(self):
         shown = 0
         while not self._stop.wait(0.2):
+            if self.watch is not None:
+                self.watch()
             count = self.ring.count
             self.bar.set_description(self.step_name, refresh=False)
             self.bar.update(count - shown)
@@ -232,11 +277,13 @@ class _Progress:
 
 def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params: str | Path = DEFAULT_PARAMETER_FILE,
             rig_config_path: str | Path | None = None, bus_options: dict | None = None, pacing: str | None = None,
-            logs: bool = True, viewer: bool = False, progress: bool = False) -> RunResult:
-    """Run a loaded campaign (see the module docstring); the run folder and its summary."""
+            logs: bool = True, viewer: bool = False, progress: bool = False, faults=()) -> RunResult:
+    """Run a loaded campaign (see the module docstring); the run folder and its summary. `faults`:
+    `drivers.faults.Fault`s on the run's clock, beside the campaign steps' own."""
     from drivers import open_daq
     from drivers.calibration import SIM_RIG, load_rig_config
     from drivers.daq import DaqError
+    from drivers.faults import FRAME_KINDS, FaultyBus, FaultyDaq
     from plant.kinematics import MotorKinematics
     from plant.parameters import load_prototype
     from plant.rig import Rig
@@ -246,34 +293,59 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from vdlm_hil.safety import Safety
     from vdlm_hil.samples import Event, EventLog, SampleRing
 
-    pacing = pacing or ("simulated" if backend == "sim" else "realtime")
-    if backend != "sim" and pacing == "simulated":
-        raise ValueError("--pacing simulated needs the sim backend (a rig on a bus runs on its own clock)")
+    pacing = pacing or ("realtime" if backend == "can" else "simulated")
+    if backend == "can" and pacing == "simulated":
+        raise ValueError("--pacing simulated needs the sim or virtual backend (a rig on a bus runs on its own clock)")
     proto = load_prototype(params)
     rig_config = load_rig_config(rig_config_path or SIM_RIG)
     kin = MotorKinematics(proto)
     dmap = DisplacementMap(kin)
     plan = plan_campaign(campaign, proto, kin, dmap)
+    check_log_folder(Path(out), campaign.duration_s)
     run_dir = new_run_dir(Path(out), campaign.name)
+    faults = [*faults, *campaign_faults(campaign)]
+    events = EventLog()
+    loop = None
+    current_step = [-1]
+
+    def on_fault(t_s, fault, started):
+        events.append(Event(t_s, "fault", f"{fault.describe()}: {'injected' if started else 'cleared'}",
+                            fault.channel, action="inject" if started else "clear", step=current_step[0]))
+
+    def loop_time() -> float:
+        return (loop.k if loop is not None else 0) * campaign.period_s
+
     bus = None
-    if backend == "sim":
+    if backend in ("sim", "virtual"):
         first = campaign.steps[0]
         rig = Rig(proto, first.speed_rpm, first.delta_p_pa, dmap.l14_at(campaign.initial_displacement),
                   seed=campaign.seed, kin=kin, as_built=rig_config.as_built)
         copy.deepcopy(rig).step(0.0, campaign.period_s)  # loads the rig's compiled kernels (~10 ms) off the schedule
-        daq = open_daq("sim", rig=rig, config=rig_config, period_s=campaign.period_s)
+        if backend == "sim":
+            daq = open_daq("sim", rig=rig, config=rig_config, period_s=campaign.period_s)
+        else:
+            daq = open_daq("virtual", rig=rig, config=rig_config, period_s=campaign.period_s, faults=faults,
+                           on_event=on_fault)
+            bus = {"interface": daq.interface, "channel": daq.channel}
     else:
         options = dict(bus_options or {})
         daq = open_daq("can", config=rig_config, period_s=campaign.period_s, trace_path=run_dir / "bus.blf", **options)
         bus = {**options, "interface": daq.interface, "channel": daq.channel}
+        if any(f.kind in FRAME_KINDS for f in faults):  # in front of the application: on frames as received
+            daq.bus = FaultyBus(daq.bus, faults, loop_time, side="recv", on_event=on_fault)
+    value_kinds = {"sim": None, "virtual": frozenset(("nan",)), "can": frozenset(("nan", "stop_rig"))}[backend]
+    if faults:
+        daq = FaultyDaq(daq, faults, loop_time, on_fault, kinds=value_kinds)
     stop_reason = "completed"
     with daq:
-        if backend != "sim":
+        if backend == "can":
             wait_for_rig(daq, campaign.safety.safe_valve_command, campaign.period_s)
         run_dir.mkdir(parents=True, exist_ok=True)
         # The ring holds the whole run, so that the steps are judged after it, off the schedule
         # (np.zeros is lazy: memory is taken as records are written).
-        ring, events = SampleRing(sum(len(r) for r in plan.references_m) + 4096), EventLog()
+        ring = SampleRing(sum(len(r) for r in plan.references_m) + 4096)
+        for f in faults:
+            events.append(Event(0.0, "fault", f"planned: {f.describe()}", f.channel, action="planned"))
         est = Estimator(kin, dmap)
         safety = Safety(campaign.safety, est, events, campaign.period_s)
         loop = ControlLoop(daq, est, safety, PiController(campaign.gains, campaign.period_s), ring, events,
@@ -289,18 +361,24 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             recorder.start(metadata(campaign, proto, kin, rig_config, backend, bus, pacing, run_dir.name))
         previous = {s: signal.signal(s, lambda sig, _f: setattr(loop, "stop_requested", signal.Signals(sig).name))
                     for s in (signal.SIGINT, signal.SIGTERM)}
-        bar = _Progress(ring, sum(len(r) for r in plan.references_m), disable=not progress)
+        def watch_logs():  # a sink that failed (disk full, folder gone) stops the run, the valve safe
+            if recorder is not None and recorder.report.errors and not loop.stop_requested:
+                name, error = next(iter(recorder.report.errors.items()))
+                loop.stop_requested = f"log write failed: {name}: {error}"
+
+        bar = _Progress(ring, sum(len(r) for r in plan.references_m), disable=not progress, watch=watch_logs)
         ran = []
         switch = sys.getswitchinterval()
         if pacing == "realtime":  # a logger thread holding the GIL then hands it over within 0.1 ms, not 5 ms
             sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
         wall0 = time.perf_counter()
         try:
-            if backend != "sim":  # again just before the loop: drain what queued during the set-up, warm the paths
+            if backend == "can":  # again just before the loop: drain what queued during the set-up, warm the paths
                 wait_for_rig(daq, campaign.safety.safe_valve_command, campaign.period_s)
                 wall0 = time.perf_counter()
             for step, ref in zip(campaign.steps, plan.references_m):
                 bar.step_name = step.name
+                current_step[0] = step.index
                 daq.set_operating_point(step.speed_rpm, step.delta_p_pa)
                 if safety.safe_state and safety.release():
                     loop.request_reset()
@@ -328,7 +406,16 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                        recorder_report)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
     (run_dir / "summary.md").write_text(summary_markdown(summary), encoding="utf-8")
-    return RunResult(run_dir, summary["status"], summary["exit_code"], summary)
+    return RunResult(run_dir, summary["status"], summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
+
+
+def campaign_faults(campaign) -> list:
+    """The steps' faults on the run's clock (a step's times count from its start on the schedule)."""
+    out, start = [], 0.0
+    for step in campaign.steps:
+        out += [f.shifted(start) for f in step.faults]
+        start += round(step.duration_s / campaign.period_s) * campaign.period_s
+    return out
 
 
 def _json_default(value):
@@ -409,7 +496,7 @@ def _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, event
         "loop_time_s": loop_s, "wall_time_s": wall_s, "realtime_factor": loop_s / wall_s if wall_s > 0 else None,
         "timing": timing(records, loop.overruns) | {"skipped_periods": loop.skipped},
         "steps": results + not_run,
-        "events": [e.to_dict() for e in events.all() if e.kind in ("alarm", "alarm_cleared", "overrun", "stop")][:200],
+        "events": [e.to_dict() for e in events.all() if e.kind in ("alarm", "alarm_cleared", "overrun", "fault", "stop")][:200],
         "recorder": asdict(recorder_report) if recorder_report else None,
     }
 
@@ -461,9 +548,11 @@ def summary_markdown(summary: dict) -> str:
 
 def _command(args: argparse.Namespace) -> int:
     from drivers.daq import DaqError
+    from drivers.faults import parse_fault
     from vdlm_hil.campaign import load_campaign
 
     campaign = load_campaign(args.campaign)  # a bad file: CampaignError, one line, exit 2 (cli.main)
+    faults = [parse_fault(spec) for spec in args.fault]  # FaultError: one line, exit 2
     bus_options = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("host", args.host),
                                      ("port", args.port)) if v is not None}
     if args.backend == "sim" and bus_options:
@@ -472,8 +561,8 @@ def _command(args: argparse.Namespace) -> int:
     try:
         result = execute(campaign, backend=args.backend, out=args.out, params=args.params,
                          rig_config_path=args.rig_config, bus_options=bus_options, pacing=args.pacing,
-                         logs=not args.no_logs, viewer=args.viewer, progress=not args.quiet)
-    except DaqError as exc:
+                         logs=not args.no_logs, viewer=args.viewer, progress=not args.quiet, faults=faults)
+    except (DaqError, LogFolderError) as exc:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     s = result.summary

@@ -1,7 +1,8 @@
 """Alarms checked every period, before the controller, and the actions they take.
 
-An alarm watches one signal (a measured channel, an estimate, a channel's age in periods, the loop's
-overrun count, the rig's heartbeat) against a low and a high limit. It trips when the signal has been
+An alarm watches one signal (a measured channel, an estimate, a channel's age in periods, how many
+periods in a row a channel has read exactly the same value, the bad and the foreign frames received
+in the period, the loop's overrun count, the rig's heartbeat) against a low and a high limit. It trips when the signal has been
 outside [low, high] for `persistence_s` (at least the period it is first seen in; NaN counts as outside)
 and clears when the signal is back inside by the hysteresis. Actions:
 
@@ -28,12 +29,15 @@ ESTIMATES = ("displacement", "l14_m", "force_n", "force1_n", "force2_n")
 """Estimator outputs an alarm may watch."""
 ACTUATOR_PRESSURES = ("actuator1_cap_pa", "actuator1_rod_pa", "actuator2_cap_pa", "actuator2_rod_pa")
 CONTROL_CHANNELS = ("actuator_stroke_m", *ACTUATOR_PRESSURES)
-"""Channels the controller and the force estimate need: a stale one takes the safe state."""
+"""Channels the controller and the force estimate need: a stale or frozen one takes the safe state."""
+BAD_FRAME_KINDS = ("wrong_dlc", "bad_checksum", "counter_stale", "out_of_range", "decode_error", "error_frame")
+"""Error kinds (`drivers.daq.ERROR_KINDS`) that mean a rig frame arrived broken: the `bad_frames` signal."""
 
 
 def signal_names() -> tuple[str, ...]:
     """Every signal an alarm can watch."""
-    return (*CHANNELS, *ESTIMATES, *(f"age_periods:{c}" for c in CHANNELS), "overruns", "rig_alive")
+    return (*CHANNELS, *ESTIMATES, *(f"age_periods:{c}" for c in CHANNELS), *(f"frozen_periods:{c}" for c in CHANNELS),
+            "bad_frames", "foreign_frames", "overruns", "rig_alive")
 
 
 @dataclass(frozen=True)
@@ -68,13 +72,20 @@ class SafetyConfig:
     max_actuator_pressure_pa: float = 16.0e6  # absolute; the supply is 10.44 MPa, braking raises the cap side above it
     position_margin_m: float = 1.5e-3  # the Hall reading beyond an end stop by more than this is wrong
     overrun_budget: int = 10  # abort once more periods than this overran
+    # A control channel reading exactly the same value this many periods in a row is frozen: the
+    # simulated transducers' noise (2 kPa, 0.8 Hall steps rms) changes the reading nearly every period,
+    # so 50 identical ones (0.4^50 for the Hall sensor at rest) are a stuck sensor, not a still rig.
+    frozen_periods: int = 50
+    foreign_frames_per_period: float = 4.0  # more frames of ids not in the DBC than the rig's own: a flooded bus
     extra: tuple[AlarmSpec, ...] = field(default_factory=tuple)
 
     def __post_init__(self):
         if not -1.0 <= self.safe_valve_command <= 1.0:
             raise ValueError(f"safe_valve_command must lie in [-1, 1], got {self.safe_valve_command!r}")
-        if self.stale_periods < 1 or self.overrun_budget < 0:
-            raise ValueError("stale_periods must be >= 1 and overrun_budget >= 0")
+        if self.stale_periods < 1 or self.overrun_budget < 0 or self.frozen_periods < 2:
+            raise ValueError("stale_periods must be >= 1, overrun_budget >= 0 and frozen_periods >= 2")
+        if not self.foreign_frames_per_period >= 0:
+            raise ValueError("foreign_frames_per_period must be >= 0")
         if not (self.max_actuator_pressure_pa > 0 and self.position_margin_m >= 0):
             raise ValueError("max_actuator_pressure_pa must be > 0 and position_margin_m >= 0")
 
@@ -89,6 +100,10 @@ class SafetyConfig:
                              hysteresis=0.5e-3, action="abort"))
         out += [AlarmSpec(f"stale:{c}", f"age_periods:{c}", high=self.stale_periods,
                           action="safe_state" if c in CONTROL_CHANNELS else "indicate") for c in CHANNELS]
+        out += [AlarmSpec(f"frozen:{c}", f"frozen_periods:{c}", high=self.frozen_periods - 0.5, action="safe_state")
+                for c in CONTROL_CHANNELS]
+        out.append(AlarmSpec("bad_frames", "bad_frames", high=0.5, action="indicate"))
+        out.append(AlarmSpec("foreign_frames", "foreign_frames", high=self.foreign_frames_per_period, action="indicate"))
         out.append(AlarmSpec("rig_heartbeat", "rig_alive", low=0.5, action="safe_state"))
         out.append(AlarmSpec("loop_overruns", "overruns", high=self.overrun_budget + 0.5, action="abort"))
         return out + list(self.extra)
@@ -118,6 +133,12 @@ class Safety:
         self._m: Measurement | None = None
         self._alarms = [_Alarm(s, k, self._reader(s.signal), max(1, math.ceil(s.persistence_s / period_s - 1e-9)))
                         for k, s in enumerate(specs)]
+        self._frozen = [CHANNEL_INDEX[a.spec.signal.split(":", 1)[1]] for a in self._alarms
+                        if a.spec.signal.startswith("frozen_periods:")]
+        self._same = [0] * len(CHANNELS)  # periods in a row each watched channel read the same value
+        self._last = [math.nan] * len(CHANNELS)
+        self._bad_total = self._foreign_total = 0
+        self.bad_frames = self.foreign_frames = 0  # received in the last period checked
         self.alarm_bits = 0
         self.safe_state = False
         self.abort = False
@@ -133,6 +154,13 @@ class Safety:
             k = CHANNEL_INDEX[signal.split(":", 1)[1]]
             inv = 1.0 / self.period_s
             return lambda: float(self._m.age_s[k]) * inv
+        if signal.startswith("frozen_periods:"):
+            k = CHANNEL_INDEX[signal.split(":", 1)[1]]
+            return lambda: float(self._same[k] + 1)
+        if signal == "bad_frames":
+            return lambda: float(self.bad_frames)
+        if signal == "foreign_frames":
+            return lambda: float(self.foreign_frames)
         if signal == "overruns":
             return lambda: float(self.overruns)
         return lambda: 1.0 if self._m.rig_alive else 0.0
@@ -152,6 +180,19 @@ class Safety:
         """Evaluate every alarm on this period's measurement and estimate; the safe valve command if
         the safe state holds, else None."""
         self._m = m
+        values, fresh = m.values, m.fresh
+        for k in self._frozen:
+            if fresh[k]:
+                v = values[k]
+                self._same[k] = self._same[k] + 1 if v == self._last[k] else 0
+                self._last[k] = v
+        errors = m.errors
+        bad = 0
+        for kind in BAD_FRAME_KINDS:
+            bad += errors[kind]
+        foreign = errors["unknown_id"]
+        self.bad_frames, self._bad_total = bad - self._bad_total, bad
+        self.foreign_frames, self._foreign_total = foreign - self._foreign_total, foreign
         bits = self.alarm_bits
         for a in self._alarms:
             s = a.spec

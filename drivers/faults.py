@@ -1,0 +1,375 @@
+"""Fault injection between the bus and the application, and in the rig node.
+
+A `Fault` is one kind of trouble on one channel over a time window (optionally repeating):
+
+    drop          the frames carrying the channel are not delivered
+    delay         they are delivered `delay_s` late (stamped on delivery, as a receiving interface would)
+    bad_checksum  their checksum byte is inverted
+    wrong_dlc     they lose their last byte (DLC one short)
+    freeze        the channel keeps the value it had when the fault began (counter and checksum stay good)
+    out_of_range  the channel reads `value`, by default the end of its range (a transducer saturated,
+                  a broken wire: full scale)
+    nan           the channel reads NaN (value layer only: a CAN signal cannot carry NaN)
+    flood         foreign ids (not in the DBC) at `rate_hz`, 10 kHz by default: ten times the 1 kHz
+                  sensor rate (already more than a 1 Mbit/s bus carries beside the rig's own frames)
+    stop_rig      the rig node stops: no frames at all, no heartbeat
+
+Two layers apply them. `FaultyBus` wraps a python-can bus and works on frames (drop, delay,
+bad_checksum, wrong_dlc, freeze, out_of_range, flood): on what the rig node sends (`side="send"`, the
+node's own faults) or on what the application receives (`side="recv"`, in front of `CanDaq` on a real
+bus). `FaultyDaq` wraps any `DaqBackend` and works on the `Measurement` (freeze, out_of_range, nan,
+drop, stop_rig), so the in-process `sim` backend has them too. A layer ignores kinds it cannot apply
+(`FRAME_KINDS`, `VALUE_KINDS`). Each fault's start and end are reported through `on_event(t_s, fault,
+started)`, for the run's event log. Times are on the clock the layer is given.
+
+A fault is written on the command line as `KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value...]`
+(keys: delay_s, value, rate_hz, every_s), e.g. `drop:actuator_stroke_m@0.5+0.2`, `flood@0+0.5,every_s=1`.
+Nothing in a fault spec is evaluated: numbers are parsed as floats, names checked against fixed lists.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from collections import deque
+from dataclasses import dataclass, fields, replace
+
+import can
+
+from drivers.codec import SENSOR_SIGNALS, checksum, load_database
+from drivers.daq import CHANNEL_INDEX, CHANNELS, DaqBackend, Measurement
+
+KINDS = ("drop", "delay", "bad_checksum", "wrong_dlc", "freeze", "out_of_range", "nan", "flood", "stop_rig")
+FRAME_KINDS = frozenset(("drop", "delay", "bad_checksum", "wrong_dlc", "freeze", "out_of_range", "flood"))
+VALUE_KINDS = frozenset(("freeze", "out_of_range", "nan", "drop", "stop_rig"))
+NO_CHANNEL_KINDS = frozenset(("flood", "stop_rig"))
+FLOOD_RATE_HZ = 10_000.0
+FOREIGN_IDS = tuple(range(0x300, 0x340))
+"""Ids the flood uses: none of them is in drivers/vdlm_rig.dbc."""
+HEARTBEAT_TIMEOUT_S = 0.35
+"""A stopped rig's heartbeat is missed after this long (the `can` backend's default)."""
+
+
+class FaultError(ValueError):
+    """A fault spec that cannot be used: one line naming it and what is wrong."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault over [start_s, start_s + duration_s), repeated every `every_s` if given."""
+
+    kind: str
+    channel: str = ""
+    start_s: float = 0.0
+    duration_s: float = math.inf
+    delay_s: float = 0.05
+    value: float | None = None
+    rate_hz: float = FLOOD_RATE_HZ
+    every_s: float | None = None
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise FaultError(f"fault kind {self.kind!r}: expected one of {', '.join(KINDS)}")
+        if self.kind in NO_CHANNEL_KINDS:
+            if self.channel:
+                raise FaultError(f"fault {self.kind}: takes no channel, got {self.channel!r}")
+        elif self.channel not in CHANNEL_INDEX:
+            raise FaultError(f"fault {self.kind}: channel {self.channel!r}: expected one of {', '.join(CHANNELS)}")
+        for name in ("start_s", "duration_s", "delay_s", "rate_hz"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or math.isnan(v) or v < 0:
+                raise FaultError(f"fault {self.kind}: {name} must be a number >= 0, got {v!r}")
+        if not (self.duration_s > 0 and math.isfinite(self.start_s) and math.isfinite(self.delay_s)
+                and 0 < self.rate_hz <= 1e6):
+            raise FaultError(f"fault {self.kind}: needs duration_s > 0, finite start_s and delay_s, rate_hz in (0, 1e6]")
+        if self.every_s is not None and not (isinstance(self.every_s, (int, float)) and self.every_s > self.duration_s
+                                             and math.isfinite(self.every_s)):
+            raise FaultError(f"fault {self.kind}: every_s must be a finite number > duration_s, got {self.every_s!r}")
+        if self.value is not None and (not isinstance(self.value, (int, float)) or isinstance(self.value, bool)):
+            raise FaultError(f"fault {self.kind}: value must be a number, got {self.value!r}")
+
+    @property
+    def label(self) -> str:
+        return f"{self.kind}:{self.channel}" if self.channel else self.kind
+
+    def active(self, t_s: float) -> bool:
+        dt = t_s - self.start_s
+        if dt < 0:
+            return False
+        if self.every_s is not None:
+            dt %= self.every_s
+        return dt < self.duration_s
+
+    def shifted(self, offset_s: float) -> Fault:
+        """The same fault with its window moved by offset_s (a step's faults onto the run's clock)."""
+        return replace(self, start_s=self.start_s + offset_s)
+
+    def describe(self) -> str:
+        extra = {"delay": f", {self.delay_s * 1e3:g} ms late", "flood": f", {self.rate_hz:g} frames/s",
+                 "out_of_range": f", reads {self.value:g}" if self.value is not None else ", reads full scale"}
+        end = f" for {self.duration_s:g} s" if math.isfinite(self.duration_s) else ""
+        every = f" every {self.every_s:g} s" if self.every_s else ""
+        return f"fault {self.label} from t = {self.start_s:g} s{end}{every}{extra.get(self.kind, '')}"
+
+
+_SPEC_KEYS = ("delay_s", "value", "rate_hz", "every_s")
+
+
+def parse_fault(text: str) -> Fault:
+    """`KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value...]` (see the module docstring)."""
+    head, *options = text.strip().split(",")
+    where, _, window = head.partition("@")
+    kind, _, channel = where.partition(":")
+    values: dict = {"kind": kind.strip(), "channel": channel.strip()}
+    try:
+        if window:
+            start, _, duration = window.partition("+")
+            values["start_s"] = float(start)
+            if duration:
+                values["duration_s"] = float(duration)
+        for option in options:
+            key, eq, value = option.partition("=")
+            key = key.strip()
+            if key not in _SPEC_KEYS or not eq:
+                raise FaultError(f"fault {text!r}: option {option!r}: expected key=value with key one of {', '.join(_SPEC_KEYS)}")
+            values[key] = float(value)
+    except ValueError as exc:
+        if isinstance(exc, FaultError):
+            raise
+        raise FaultError(f"fault {text!r}: not a number: {exc}".splitlines()[0]) from None
+    try:
+        return Fault(**values)
+    except FaultError as exc:
+        raise FaultError(f"fault {text!r}: {str(exc).removeprefix('fault ')}") from None
+
+
+def fault_from_table(where: str, table: dict) -> Fault:
+    """A fault from a campaign's `[step.fault]` table; FaultError naming `where` and the key."""
+    allowed = tuple(f.name for f in fields(Fault))
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise FaultError(f"{where} {unknown[0]}: unknown key (expected one of {', '.join(allowed)})")
+    if "kind" not in table:
+        raise FaultError(f"{where} kind: missing")
+    values = dict(table)
+    for key in ("kind", "channel"):
+        if key in values and not isinstance(values[key], str):
+            raise FaultError(f"{where} {key}: must be a string, got {values[key]!r}")
+    for key in ("start_s", "duration_s", "delay_s", "value", "rate_hz", "every_s"):
+        v = values.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise FaultError(f"{where} {key}: must be a number, got {v!r}")
+        if v is not None:
+            values[key] = float(v)
+    try:
+        return Fault(**values)
+    except FaultError as exc:
+        raise FaultError(f"{where}: {exc}") from None
+
+
+class _Windows:
+    """The faults a layer applies, and their start/end reported once each."""
+
+    def __init__(self, faults, kinds: frozenset, on_event):
+        self.faults = [f for f in faults if f.kind in kinds]
+        self.on_event = on_event
+        self.state = [False] * len(self.faults)
+
+    def update(self, t_s: float) -> list[Fault]:
+        active = []
+        for k, f in enumerate(self.faults):
+            now = f.active(t_s)
+            if now != self.state[k]:
+                self.state[k] = now
+                if self.on_event is not None:
+                    self.on_event(t_s, f, now)
+            if now:
+                active.append(f)
+        return active
+
+
+def _channel_frames() -> dict[str, tuple[int, str]]:
+    """Channel → (frame id, DBC signal) of the sensor frame that carries it."""
+    db = load_database()
+    out = {}
+    for signal, channel in SENSOR_SIGNALS.items():
+        for m in db.messages:
+            if any(s.name == signal for s in m.signals):
+                out[channel] = (m.frame_id, signal)
+    return out
+
+
+class FaultyBus:
+    """A python-can bus with frame faults applied on one side (see the module docstring); any other
+    attribute is the wrapped bus's. `clock()` gives the time the faults' windows are on."""
+
+    def __init__(self, bus: can.BusABC, faults, clock, *, side: str = "send", on_event=None, seed: int = 0):
+        if side not in ("send", "recv"):
+            raise ValueError(f"side must be 'send' or 'recv', got {side!r}")
+        self.bus, self.side, self.clock = bus, side, clock
+        self.windows = _Windows(faults, FRAME_KINDS, on_event)
+        self._db = load_database()
+        self._where = _channel_frames()
+        self._held: deque[tuple[float, can.Message]] = deque()  # delayed frames: (due, frame)
+        self._frozen: dict[tuple[int, str], int] = {}
+        self._flood_sent: dict[Fault, tuple[float, int]] = {}
+        self._ready: deque[can.Message] = deque()  # recv side: frames waiting to be handed out
+        self._rng = random.Random(seed)
+        self.injected = 0  # foreign frames put on the bus / into the receive path
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+    # ------------------------------------------------------------------ the two sides
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.side != "send":
+            self.bus.send(msg, timeout)
+            return
+        for out in self._through(msg, self.clock()):
+            self.bus.send(out, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.side != "recv":
+            return self.bus.recv(timeout)
+        while not self._ready:
+            now = self.clock()
+            msg = self.bus.recv(timeout=0.0)
+            if msg is None:
+                self._ready.extend(self._through(None, now))
+                if not self._ready:
+                    return None
+                break
+            self._ready.extend(self._through(msg, now))
+        return self._ready.popleft()
+
+    def pump(self) -> None:
+        """Send side: put out what is due (delayed frames, the flood) without a frame of one's own."""
+        if self.side == "send":
+            for out in self._through(None, self.clock()):
+                self.bus.send(out)
+
+    def shutdown(self) -> None:
+        self.bus.shutdown()
+
+    # ------------------------------------------------------------------ the faults
+    def _through(self, msg: can.Message | None, now: float) -> list[can.Message]:
+        """What leaves for `msg` arriving at `now`: due delayed frames, the flood, then msg as the faults make it."""
+        active = self.windows.update(now)
+        out: list[can.Message] = []
+        while self._held and self._held[0][0] <= now:
+            due, held = self._held.popleft()
+            held.timestamp = max(held.timestamp, due)
+            out.append(held)
+        for f in active:
+            if f.kind == "flood":
+                out.extend(self._flood(f, now))
+        for f in [f for f in self._flood_sent if f not in active]:
+            del self._flood_sent[f]  # a repeating flood counts its frames afresh in each window
+        if msg is None:
+            return out
+        for f in active:
+            if f.kind == "flood":
+                continue
+            frame_id, signal = self._where[f.channel]
+            if msg.arbitration_id != frame_id or msg.is_extended_id:
+                continue
+            if f.kind == "drop":
+                return out
+            if f.kind == "delay":
+                self._held.append((now + f.delay_s, msg))
+                return out
+            msg = self._changed(msg, f, frame_id, signal)
+        out.append(msg)
+        return out
+
+    def _flood(self, f: Fault, now: float) -> list[can.Message]:
+        t0, sent = self._flood_sent.setdefault(f, (now, 0))
+        due = int((now - t0) * f.rate_hz) + 1 - sent
+        self._flood_sent[f] = (t0, sent + max(due, 0))
+        frames = []
+        for _ in range(max(due, 0)):
+            data = bytes(self._rng.getrandbits(8) for _ in range(8))
+            frames.append(can.Message(timestamp=now, arbitration_id=self._rng.choice(FOREIGN_IDS), is_extended_id=False,
+                                      data=data))
+        self.injected += len(frames)
+        return frames
+
+    def _changed(self, msg: can.Message, f: Fault, frame_id: int, signal: str) -> can.Message:
+        m = self._db.get_message_by_frame_id(frame_id)
+        data = bytes(msg.data)
+        if f.kind == "bad_checksum":
+            k = m.get_signal_by_name("Checksum").start // 8
+            data = data[:k] + bytes([data[k] ^ 0xFF]) + data[k + 1:]
+        elif f.kind == "wrong_dlc":
+            data = data[:-1]
+        elif f.kind in ("freeze", "out_of_range"):
+            try:
+                raw = m.decode(data, decode_choices=False, scaling=False)
+            except Exception:  # a frame already broken by another fault: leave it as it is
+                return msg
+            s = m.get_signal_by_name(signal)
+            if f.kind == "freeze":
+                raw[signal] = self._frozen.setdefault((frame_id, signal), raw[signal])
+            else:
+                physical = f.value if f.value is not None else s.maximum
+                raw[signal] = int(round(s.conversion.numeric_scaled_to_raw(physical)))
+            raw["Checksum"] = 0
+            raw["Checksum"] = checksum(frame_id, m.encode(raw, scaling=False, strict=False))
+            data = m.encode(raw, scaling=False, strict=False)
+        return can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id, is_extended_id=False,
+                           data=data, is_rx=msg.is_rx, channel=msg.channel)
+
+
+class FaultyDaq(DaqBackend):
+    """Any DAQ backend with value faults applied to its `Measurement` (see the module docstring).
+    `clock()` gives the time the faults' windows are on (the loop's)."""
+
+    def __init__(self, daq: DaqBackend, faults, clock, on_event=None, kinds: frozenset | None = None):
+        """`kinds`: the fault kinds applied here (default `VALUE_KINDS`); on a bus backend only what
+        the frame layer cannot do (nan)."""
+        self.daq, self.clock = daq, clock
+        self.period_s = daq.period_s
+        self.windows = _Windows(faults, VALUE_KINDS if kinds is None else kinds & VALUE_KINDS, on_event)
+        self._held: dict[tuple[Fault, int], tuple[float, float, float]] = {}  # (fault, channel) → (start, value, age)
+        db = load_database()
+        frames = _channel_frames()
+        self._full_scale = {c: db.get_message_by_frame_id(i).get_signal_by_name(s).maximum for c, (i, s) in frames.items()}
+
+    def __getattr__(self, name):
+        return getattr(self.daq, name)
+
+    def read(self) -> Measurement:
+        m = self.daq.read()
+        t = self.clock()
+        active = self.windows.update(t)
+        for key in [key for key in self._held if key[0] not in active]:
+            del self._held[key]
+        for f in active:
+            channels = range(len(CHANNELS)) if f.kind == "stop_rig" else (CHANNEL_INDEX[f.channel],)
+            for k in channels:
+                key = (f, k)
+                if key not in self._held:
+                    self._held[key] = (t, float(m.values[k]), float(m.age_s[k]))
+                t0, value, age0 = self._held[key]
+                if f.kind == "freeze":
+                    m.values[k] = value
+                elif f.kind == "out_of_range":
+                    m.values[k] = f.value if f.value is not None else self._full_scale[CHANNELS[k]]
+                elif f.kind == "nan":
+                    m.values[k] = math.nan
+                else:  # drop, stop_rig: no new data, the last value ageing
+                    m.values[k] = value
+                    m.fresh[k] = False
+                    m.age_s[k] = age0 + (t - t0)
+            if f.kind == "stop_rig" and t - self._held[(f, 0)][0] > HEARTBEAT_TIMEOUT_S:
+                m.rig_alive = False
+        return m
+
+    def write(self, valve_command: float) -> None:
+        self.daq.write(valve_command)
+
+    def set_operating_point(self, speed_rpm: float, delta_p_pa: float) -> None:
+        self.daq.set_operating_point(speed_rpm, delta_p_pa)
+
+    def close(self) -> None:
+        self.daq.close()
