@@ -214,7 +214,10 @@ class FaultyBus:
         self._frozen: dict[tuple[int, str], int] = {}
         self._flood_sent: dict[Fault, tuple[float, int]] = {}
         self._ready: deque[can.Message] = deque()  # recv side: frames waiting to be handed out
-        self._rng = random.Random(seed)
+        rng = random.Random(seed)
+        self._pool = [can.Message(arbitration_id=rng.choice(FOREIGN_IDS), is_extended_id=False,
+                                  data=bytes(rng.getrandbits(8) for _ in range(8))) for _ in range(256)]
+        self._pool_next = 0
         self.injected = 0  # foreign frames put on the bus / into the receive path
 
     def __getattr__(self, name):
@@ -227,6 +230,20 @@ class FaultyBus:
             return
         for out in self._through(msg, self.clock()):
             self.bus.send(out, timeout)
+
+    def send_batch(self, msgs: list[can.Message]) -> None:
+        """Several frames at once: through the faults, then in one write where the bus has `send_batch`."""
+        if self.side != "send":
+            out = list(msgs)
+        else:
+            now = self.clock()
+            out = [o for msg in msgs for o in self._through(msg, now)]
+        batch = getattr(self.bus, "send_batch", None)
+        if batch is not None:
+            batch(out)
+        else:
+            for msg in out:
+                self.bus.send(msg)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         if self.side != "recv":
@@ -287,10 +304,12 @@ class FaultyBus:
         due = int((now - t0) * f.rate_hz) + 1 - sent
         self._flood_sent[f] = (t0, sent + max(due, 0))
         frames = []
+        pool = self._pool
         for _ in range(max(due, 0)):
-            data = bytes(self._rng.getrandbits(8) for _ in range(8))
-            frames.append(can.Message(timestamp=now, arbitration_id=self._rng.choice(FOREIGN_IDS), is_extended_id=False,
-                                      data=data))
+            template = pool[self._pool_next % len(pool)]
+            self._pool_next += 1
+            frames.append(can.Message(timestamp=now, arbitration_id=template.arbitration_id, is_extended_id=False,
+                                      data=template.data))
         self.injected += len(frames)
         return frames
 

@@ -59,6 +59,8 @@ class RigNode:
         self._last_command_s = -math.inf
         self._next_heartbeat_s = -math.inf
         self._truth: list[tuple] | None = [] if keep_truth else None
+        self._batch: list[can.Message] | None = None  # a tick's frames, sent together where the bus can
+        self._send_batch = getattr(bus, "send_batch", None)
 
     @property
     def bad_frames(self) -> int:
@@ -89,6 +91,8 @@ class RigNode:
     def tick(self, now_s: float) -> None:
         """One period at wall time now_s: frames in, safe-state check, rig step, frames out."""
         self.poll(now_s)
+        if self._send_batch is not None:
+            self._batch = []
         if now_s - self._last_command_s > self.settings.command_timeout_s:
             self.valve_command = self.settings.safe_valve_command
             self.state = "SafeValve"
@@ -101,6 +105,12 @@ class RigNode:
             self._record(readings, now_s)
         if now_s >= self._next_heartbeat_s:
             self.send_heartbeat(now_s)
+        if self._batch is not None:
+            batch, self._batch = self._batch, None
+            try:
+                self._send_batch(batch)
+            except can.CanError:
+                self.codec.errors["bus_error"] += len(batch)
         self.ticks += 1
 
     def send_heartbeat(self, now_s: float, state: str | None = None) -> None:
@@ -130,6 +140,9 @@ class RigNode:
         self._transmit(self.codec.encode(name, values, timestamp=now_s))
 
     def _transmit(self, msg: can.Message) -> None:
+        if self._batch is not None:
+            self._batch.append(msg)
+            return
         try:
             self.bus.send(msg)
         except can.CanError:

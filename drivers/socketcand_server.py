@@ -131,6 +131,11 @@ class SocketcandServerBus(can.BusABC):
         """Put a frame on the bus: every client in raw mode gets it."""
         self._broadcast(frame_line(msg), exclude=None)
 
+    def send_batch(self, msgs: list[can.Message]) -> None:
+        """Put several frames on the bus in one write to each client (one TCP segment, not one each)."""
+        if msgs:
+            self._broadcast(b"".join(frame_line(m) for m in msgs), exclude=None)
+
     def _recv_internal(self, timeout: float | None):
         try:
             if timeout is not None and timeout <= 0:

@@ -114,7 +114,7 @@ def judge_row(exp: Expected, result, campaign, start_s: float, end_s: float, ref
         after = (r["t_s"] >= safe_alarm.t_s - 1e-9) & (r["t_s"] < end_s - 1e-9)
         first_rec = r[np.argmax(r["t_s"] >= safe_alarm.t_s - 1e-9)]
         in_band = bool(np.all(np.abs(r["valve_command"][after] - safe_u) <= 1e-12)) and bool(first_rec["safe_state"])
-        safe_within_period = bool(first_rec["safe_state"]) and abs(first_rec["valve_command"] - safe_u) <= 1e-12
+        safe_within_period = bool(first_rec["safe_state"]) and bool(abs(first_rec["valve_command"] - safe_u) <= 1e-12)
     else:
         err = _hold_error(r, start_s, end_s)
         in_band = err <= reference_error + HOLD_MARGIN and not bool(np.any(r["safe_state"][in_fault]))

@@ -6,7 +6,10 @@ kept as `run.partial.mcap`, and `run.mcap` is written anew with the same start d
 time origin, the run's metadata), every sample and event read, a `recovered` entry saying from what,
 and the stop reason "fail: the run did not close; recovered …". What the run recorded after the
 last complete chunk is lost (at the default cadence at most ~0.3 s; the rest of the ring, never
-drained, is gone with the process).
+drained, is gone with the process). How much: on a real-time run, the time from the last sample kept
+to the run folder's last write (the newest modification time of its files, within the recorder's
+50 ms drain of the process's end), said in the output and kept as `recovered.lost_s`; on a run in
+simulated time loop time and wall time differ, so only the last time kept is said.
 run.rrd that `rerun rrd verify` refuses (no footer): kept as `run.partial.rrd`, and rerun's own
 `rrd merge --continue-on-error` writes `run.rrd` again from what it can decode.
 """
@@ -47,11 +50,16 @@ def recover_mcap(path: Path) -> tuple[str, bool]:
     partial = path.with_name("run.partial.mcap")
     if partial.exists():
         raise RunLogError(f"{partial}: exists already; move it away to recover {path} again")
+    last_t = float(samples["t_s"][-1]) if len(samples) else 0.0
+    last_write_s = max(p.stat().st_mtime for p in path.parent.iterdir() if p.is_file())
+    lost_s = None
+    if meta.get("pacing") == "realtime":
+        lost_s = max(0.0, last_write_s - (int(meta["time_origin_ns"]) / 1e9 + last_t))
     path.rename(partial)
-    last_t = float(samples["t_s"][-1]) if len(samples) else float("nan")
     gaps = int(np.sum(np.diff(samples["period"]) != 1)) if len(samples) > 1 else 0
     run_meta = {k: v for k, v in meta.items() if k not in RESERVED_START_KEYS and k not in ("stop", "complete")}
-    run_meta["recovered"] = {"from": partial.name, "periods": len(samples), "last_t_s": last_t, "events": len(events)}
+    run_meta["recovered"] = {"from": partial.name, "periods": len(samples), "last_t_s": last_t, "events": len(events),
+                             "lost_s": lost_s}
     sink = McapSink(path, time_origin_ns=int(meta["time_origin_ns"]))
     sink.open(run_meta)
     e = 0
@@ -67,8 +75,10 @@ def recover_mcap(path: Path) -> tuple[str, bool]:
         sink.write(samples[:0], events[e:])
     sink.close(f"fail: the run did not close; recovered by vdlm-hil recover from {partial.name}: "
                f"{len(samples)} periods up to t = {last_t:.3f} s, what followed is lost")
+    lost = (f"lost: the last {lost_s:.2f} s of the run (after t = {last_t:.3f} s, to the folder's last write)"
+            if lost_s is not None else f"lost: what the run did after t = {last_t:.3f} s (simulated time: not measurable)")
     return (f"{path}: recovered {len(samples)} periods up to t = {last_t:.3f} s and {len(events)} events"
-            f"{f' ({gaps} gaps in the periods)' if gaps else ''}; the cut file is {partial.name}"), True
+            f"{f' ({gaps} gaps in the periods)' if gaps else ''}; {lost}; the cut file is {partial.name}"), True
 
 
 def recover_rrd(path: Path) -> tuple[str, bool]:

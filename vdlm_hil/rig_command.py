@@ -7,7 +7,9 @@ test.
 `--interface socketcand` makes the node the socketcand server itself (drivers/socketcand_server.py)
 on --host/--port (127.0.0.1 unless another address is asked for): the bus across processes on a
 machine without SocketCAN. Any other python-can interface is opened as a client of that bus.
-The first line on stdout says where the node is (`start_rig_process` reads it); SIGINT/SIGTERM
+`--fault SPEC` (repeatable, `drivers.faults`; times from the node's start) puts a frame fault on
+what the node sends: drop, delay or corrupt a channel's frames, freeze it or push it out of range,
+flood the bus with foreign ids. The first line on stdout says where the node is (`start_rig_process` reads it); SIGINT/SIGTERM
 stop it cleanly with a summary line.
 """
 
@@ -20,6 +22,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -41,6 +44,8 @@ def add_parser(sub) -> None:
     p.add_argument("--delta-p-pa", type=float, help="initial motor pressure difference (default: the config's)")
     p.add_argument("--duration-s", type=float, help="stop after this long (default: run until SIGINT/SIGTERM)")
     p.add_argument("--truth-log", help="on stop, write the rig's true values per period to this .npz")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="a frame fault on what the node sends, KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value] (repeatable)")
     p.set_defaults(func=run)
 
 
@@ -48,11 +53,22 @@ def run(args: argparse.Namespace) -> int:
     from drivers.calibration import load_rig_config
     from drivers.can_daq import open_bus
     from drivers.daq import DaqError
+    from drivers.faults import FRAME_KINDS, FaultError, FaultyBus, parse_fault
     from drivers.rig_node import RigNode
     from drivers.socketcand_server import SocketcandServerBus
     from plant.parameters import load_prototype
     from plant.rig import Rig
 
+    try:
+        faults = [parse_fault(spec) for spec in args.fault]
+    except FaultError as exc:
+        print(f"vdlm-hil rig: {exc}", file=sys.stderr)
+        return 2
+    unsupported = [f.label for f in faults if f.kind not in FRAME_KINDS]
+    if unsupported:
+        print(f"vdlm-hil rig: --fault {unsupported[0]}: the node applies frame faults only "
+              f"({', '.join(sorted(FRAME_KINDS))}); stop the node itself to stop it", file=sys.stderr)
+        return 2
     config = load_rig_config(args.config)
     proto = load_prototype(args.params)
     node = config.node
@@ -81,8 +97,10 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
+        start = time.time()
+        node_bus = FaultyBus(bus, faults, lambda: time.time() - start, side="send") if faults else bus
         rig = Rig(proto, node.speed_rpm, node.delta_p_pa, seed=node.seed, as_built=config.as_built)
-        emulator = RigNode(bus, rig, node, keep_truth=args.truth_log is not None)
+        emulator = RigNode(node_bus, rig, node, keep_truth=args.truth_log is not None)
         print(f"vdlm-hil rig: {where}, period {node.period_s * 1e3:g} ms, seed {node.seed}", flush=True)
         emulator.run(stop, args.duration_s)
     finally:

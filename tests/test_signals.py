@@ -1,0 +1,150 @@
+"""Crash-safe logs: `vdlm-hil run` stopped by SIGINT/SIGTERM finishes both files; killed by SIGKILL,
+`vdlm-hil recover` salvages them losing at most about a second; a log folder that cannot take the
+run is refused before anything runs."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from vdlm_hil.campaign import load_campaign
+from vdlm_hil.mcap_log import read_run
+from vdlm_hil.recover import rerun_cli
+
+FAULTS_CAMPAIGN = Path(__file__).resolve().parent.parent / "campaigns" / "faults.toml"
+LOSS_BOUND_S = 1.0
+"""The issue's "at most about one second" after a SIGKILL (the design's own bound is ~0.3 s)."""
+
+
+def long_campaign(tmp_path: Path) -> Path:
+    """campaigns/faults.toml held for 30 s, tolerant of this machine's stalls (not the point here)."""
+    text = (FAULTS_CAMPAIGN.read_text().replace("duration_s = 1.0", "duration_s = 30.0")
+            .replace("overrun_budget = 10", "overrun_budget = 1000000").replace("stale_periods = 20", "stale_periods = 1000"))
+    path = tmp_path / "long.toml"
+    path.write_text(text)
+    return path
+
+
+def start_run(tmp_path: Path) -> tuple[subprocess.Popen, Path, float]:
+    """`vdlm-hil run` in real time on the sim backend; returns once its run.mcap exists, with the
+    monotonic time it appeared (the loop starts just after)."""
+    out = tmp_path / "logs"
+    proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "run", str(long_campaign(tmp_path)), "--pacing",
+                             "realtime", "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        found = list(out.glob("*/run.mcap"))
+        if found:
+            return proc, found[0].parent, time.monotonic()
+        time.sleep(0.02)
+    proc.kill()
+    raise AssertionError(f"the run did not start: {proc.communicate()[1][-500:]}")
+
+
+def rerun_checks(run_dir: Path) -> None:
+    for cmd in (["mcap", "check", str(run_dir / "run.mcap")], ["rrd", "verify", str(run_dir / "run.rrd")]):
+        done = subprocess.run([rerun_cli(), *cmd], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, f"rerun {' '.join(cmd[:2])}: {done.stderr[-500:]}"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_stops_the_run_with_finished_files(tmp_path, sig):
+    proc, run_dir, _ = start_run(tmp_path)
+    try:
+        time.sleep(1.0)
+        sent = time.monotonic()
+        proc.send_signal(sig)
+        _, stderr = proc.communicate(timeout=60)
+        stopped_s = time.monotonic() - sent
+    finally:
+        proc.kill()
+    assert proc.returncode == 3, stderr
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["status"] == "aborted" and s["stop_reason"] == sig.name
+    assert s["loop_time_s"] < 25 and stopped_s < 30  # stopped, not run out; closing both files takes a moment
+    stop = [e for e in s["events"] if e["kind"] == "stop"]
+    assert stop and stop[-1]["cause"] == sig.name
+    samples, _, meta = read_run(run_dir / "run.mcap")
+    assert meta["complete"] and meta["stop"]["reason"] == sig.name
+    assert len(samples) == s["timing"]["periods"]  # every period recorded
+    rerun_checks(run_dir)
+
+
+def test_sigkill_mid_campaign_is_recovered_losing_at_most_a_second(tmp_path):
+    proc, run_dir, appeared = start_run(tmp_path)
+    try:
+        time.sleep(2.5)
+        proc.send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    ran_s = killed - appeared  # the loop started after the file appeared: this over-states what ran
+    _, _, before = read_run(run_dir / "run.mcap")
+    assert not before["complete"]
+    done = subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "recover", str(run_dir)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "recovered" in done.stdout and "lost" in done.stdout
+    samples, events, meta = read_run(run_dir / "run.mcap")
+    assert meta["complete"] and meta["stop"]["reason"].startswith("fail: the run did not close")
+    last_t = float(samples["t_s"][-1])
+    assert ran_s - last_t <= LOSS_BOUND_S, f"ran ≤ {ran_s:.2f} s, recovered up to {last_t:.2f} s"
+    assert meta["recovered"]["periods"] == len(samples)
+    assert 0 <= meta["recovered"]["lost_s"] <= LOSS_BOUND_S  # what recover says it lost
+    rerun_checks(run_dir)
+    again = subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "recover", str(run_dir)], capture_output=True,
+                           text=True, timeout=120)
+    assert again.returncode == 0 and "left as it is" in again.stdout
+
+
+def test_unwritable_log_folder_is_refused_before_the_run(tmp_path):
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    proc = subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "run", str(FAULTS_CAMPAIGN), "--out", str(blocked / "logs"),
+                           "--quiet"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "not writable" in proc.stderr
+
+
+def test_too_little_free_space_is_refused_before_the_run(tmp_path, monkeypatch):
+    import shutil
+
+    from vdlm_hil import run
+
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10 << 30, 10 << 30, 50 << 20))
+    with pytest.raises(run.LogFolderError, match=r"50 MiB free, the run needs 102 MiB") as info:
+        run.execute(load_campaign(FAULTS_CAMPAIGN), out=tmp_path / "logs", logs=False)
+    assert "\n" not in str(info.value)
+    assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir())
+
+
+def test_a_sink_failing_mid_run_stops_the_run_safely(tmp_path, monkeypatch):
+    """The disk filling up during a run: the MCAP sink's write raises ENOSPC; the run stops with the
+    valve safe and says why, and the other file is finished."""
+    import errno
+
+    from vdlm_hil import mcap_log, run
+
+    original = mcap_log.McapSink.write
+    calls = [0]
+
+    def failing(self, samples, events):
+        calls[0] += 1
+        if calls[0] > 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        original(self, samples, events)
+
+    monkeypatch.setattr(mcap_log.McapSink, "write", failing)
+    campaign = load_campaign(long_campaign(tmp_path))
+    result = run.execute(campaign, out=tmp_path / "logs", pacing="realtime")
+    assert result.summary["stop_reason"].startswith("log write failed: McapSink: OSError")
+    assert result.exit_code == 3 and result.summary["loop_time_s"] < 5
+    done = subprocess.run([rerun_cli(), "rrd", "verify", str(result.run_dir / "run.rrd")], capture_output=True, text=True)
+    assert done.returncode == 0
