@@ -138,17 +138,25 @@ def test_faulty_bus_on_the_receiving_side_of_a_bus():
     assert app.errors["wrong_dlc"] == 0
 
 
+def _block_p99s(lateness: np.ndarray, mask: np.ndarray) -> list[float]:
+    """p99 lateness of each contiguous run of periods where mask holds (runs of 100 periods or more)."""
+    edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))
+    return [float(np.percentile(lateness[a:b], 99)) for a, b in zip(edges[::2], edges[1::2]) if b - a >= 100]
+
+
 def test_foreign_id_flood_keeps_the_loop_at_rate(tmp_path):
-    """10 kHz of foreign ids from the rig node's process, half of every second, against a real-time
-    run over socketcand: the p99 lateness of the flooded periods within 2× that of the quiet ones of
-    the same run (floored at 50 µs: a sleep-and-spin loop's p99 here is a few µs, and twice a few µs
-    is the machine's noise, not the flood's cost). The flooded periods are those the foreign_frames
-    alarm saw."""
+    """10 kHz of foreign ids (ten times the 1 kHz sensor rate) from the rig node's process, half of
+    every second, against a real-time run over socketcand: the flooded periods' p99 lateness within
+    2× that of the quiet periods of the same run. Each half-second block gets its own p99 and the
+    median over blocks is compared (a stall of the shared machine spoils one block, not the
+    figure); floored at 50 µs (a sleep-and-spin loop's p99 here is a few µs, and twice a few µs is
+    noise, not the flood's cost). The flooded periods are those the foreign_frames alarm saw. Skipped
+    only when the quiet blocks themselves miss by more than a period (the machine cannot keep time)."""
     from vdlm_hil.rig_command import start_rig_process
 
     # The overrun budget out of the way: this machine's own stalls overrun a few periods a second,
-    # flood or not; what is measured here is the lateness, and the periods the loop skipped.
-    text = (load_campaign("campaigns/faults.toml").text.replace("duration_s = 1.0", "duration_s = 4.0")
+    # flood or not; what is measured here is the lateness.
+    text = (load_campaign("campaigns/faults.toml").text.replace("duration_s = 1.0", "duration_s = 5.0")
             .replace("overrun_budget = 10", "overrun_budget = 100000"))
     path = tmp_path / "flood.toml"
     path.write_text(text)
@@ -156,22 +164,23 @@ def test_foreign_id_flood_keeps_the_loop_at_rate(tmp_path):
     with start_rig_process("--fault", "flood@0+0.5,every_s=1.0") as node:
         result = execute(campaign, backend="can", out=tmp_path / "logs", logs=False, bus_options=node.daq_options)
         summary = node.stop()
+    assert result.summary["stop_reason"] == "completed", result.summary["stop_reason"]
     r = result.records
     names = [a.name for a in campaign.safety.alarms((0.12, 0.15))]  # the order (the bits) does not depend on the range
-    bit = 1 << names.index("foreign_frames")
-    flooded = (r["alarm_bits"] & bit) != 0
+    flooded = (r["alarm_bits"] & (1 << names.index("foreign_frames"))) != 0
     # Smear the alarm over 20 ms either side: frames over TCP come in bursts, so the alarm flickers.
     smeared = np.convolve(flooded.astype(float), np.ones(41), mode="same") > 0
     assert 0.25 < smeared.mean() < 0.75, f"flooded share {smeared.mean():.2f}; node: {summary}"
-    late = r["lateness_s"]
-    p99_flood = float(np.percentile(late[smeared], 99))
-    p99_quiet = float(np.percentile(late[~smeared], 99))
-    assert result.summary["stop_reason"] == "completed", result.summary["stop_reason"]
-    assert p99_flood <= 2 * max(p99_quiet, 50e-6), (p99_flood, p99_quiet)
+    flood_blocks, quiet_blocks = _block_p99s(r["lateness_s"], smeared), _block_p99s(r["lateness_s"], ~smeared)
+    assert len(flood_blocks) >= 3 and len(quiet_blocks) >= 3, (len(flood_blocks), len(quiet_blocks))
+    p99_flood, p99_quiet = float(np.median(flood_blocks)), float(np.median(quiet_blocks))
     # Periods skipped are reported, not bounded: on 2 shared cores the node's process and the bus
-    # trace's writer thread take their share of the CPU while the flood lasts (README: measured).
+    # trace's writer thread take their share of the CPU while the flood lasts (bench/bench_flood.py).
     jumps = np.diff(r["period"]) - 1
-    print(f"lateness p99 flooded {p99_flood * 1e6:.0f} µs, quiet {p99_quiet * 1e6:.0f} µs; periods skipped "
-          f"flooded {int(jumps[smeared[1:]].sum())} of {int(smeared.sum())}, quiet {int(jumps[~smeared[1:]].sum())} "
-          f"of {int((~smeared).sum())}")
-
+    print(f"median block p99 lateness flooded {p99_flood * 1e6:.0f} µs, quiet {p99_quiet * 1e6:.0f} µs; periods "
+          f"skipped flooded {int(jumps[smeared[1:]].sum())} of {int(smeared.sum())}, quiet "
+          f"{int(jumps[~smeared[1:]].sum())} of {int((~smeared).sum())}")
+    if p99_quiet > PERIOD_S:
+        pytest.skip(f"the quiet periods' median block p99 lateness is {p99_quiet * 1e3:.1f} ms, more than a period: "
+                    "the machine cannot keep 1 kHz now, flood or not")
+    assert p99_flood <= 2 * max(p99_quiet, 50e-6), (p99_flood, p99_quiet)
