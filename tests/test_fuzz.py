@@ -180,3 +180,28 @@ def test_any_single_bit_flip_in_a_good_frame_is_caught(byte, mask):
     data[byte] ^= mask
     bad = can.Message(arbitration_id=good.arbitration_id, is_extended_id=False, data=bytes(data))
     assert FrameCodec(receives=("RigActuator1",)).decode(bad) is None
+
+
+def test_no_config_value_is_executed_or_unpickled():
+    """Config files are read with tomllib and checked field by field: no module of the software
+    evaluates text or unpickles a file (the logger process's pipe carries the application's own
+    sample arrays, never file contents)."""
+    import re
+
+    root = Path(__file__).resolve().parent.parent
+    pattern = re.compile(r"\b(eval|exec)\(|pickle\.loads?\(|marshal\.loads?\(|yaml\.load\(|shelve\.open\(")
+    hits = [f"{p.relative_to(root)}:{n}" for folder in ("plant", "drivers", "vdlm_hil") for p in (root / folder).glob("*.py")
+            for n, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
+    assert hits == []
+
+
+def test_listeners_bind_loopback_unless_told_otherwise():
+    """The rig node's socketcand server listens on 127.0.0.1 by default, and so does rigs/sim.toml."""
+    from drivers.socketcand_server import SocketcandServerBus
+
+    bus = SocketcandServerBus("can0", port=0)
+    try:
+        assert bus.address[0] == "127.0.0.1"
+    finally:
+        bus.shutdown()
+    assert load_rig_config(SIM_RIG).bus_options["host"] == "127.0.0.1"

@@ -148,7 +148,8 @@ def test_no_allocation_per_period(parts, kin):
     and never hold more than a few kilobytes at once: nothing grows per sample."""
     est = Estimator(kin, parts[1])
     events, ring = EventLog(), SampleRing(4096)
-    loop = ControlLoop(StillDaq(), est, Safety(SafetyConfig(), est, events, T), PiController(PiGains(49.3, 1446.0), T),
+    still = SafetyConfig(frozen_periods=10**9)  # a DAQ that never changes is a frozen sensor: that alarm off here
+    loop = ControlLoop(StillDaq(), est, Safety(still, est, events, T), PiController(PiGains(49.3, 1446.0), T),
                        ring, events, LoopConfig(T))
     ref = hold_reference(0.121, 2000)
     loop.run_step(ref[:200], 0)  # warm up
