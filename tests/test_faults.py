@@ -184,3 +184,10 @@ def test_foreign_id_flood_keeps_the_loop_at_rate(tmp_path):
         pytest.skip(f"the quiet periods' median block p99 lateness is {p99_quiet * 1e3:.1f} ms, more than a period: "
                     "the machine cannot keep 1 kHz now, flood or not")
     assert p99_flood <= 2 * max(p99_quiet, 50e-6), (p99_flood, p99_quiet)
+
+
+def test_a_frame_fault_on_the_sim_backend_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="bad_checksum:actuator_stroke_m: works on frames") as info:
+        execute(load_campaign("campaigns/faults.toml"), backend="sim", out=tmp_path / "logs", logs=False,
+                faults=[parse_fault("bad_checksum:actuator_stroke_m@0.1")])
+    assert "\n" not in str(info.value) and not (tmp_path / "logs").exists()

@@ -4,7 +4,7 @@
                     initial_displacement (sim backend: the sensor units' seed and where the rig starts)
     [controller]    kp_per_m, ki_per_m_s, u_min, u_max        (vdlm_hil.controller.PiGains)
     [safety]        safe_valve_command, stale_periods, max_actuator_pressure_pa, position_margin_m,
-                    overrun_budget (vdlm_hil.safety.SafetyConfig); [[safety.alarm]] extra alarms
+                    overrun_budget, frozen_periods, foreign_frames_per_period (vdlm_hil.safety.SafetyConfig); [[safety.alarm]] extra alarms
                     (name, signal, low, high, hysteresis, persistence_s, action)
     [[step]]        name, speed_rpm, delta_p_pa, displacement (fraction of full), duration_s,
                     settling_time_s (optional: the move from the previous setpoint follows the paper's

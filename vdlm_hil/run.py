@@ -283,7 +283,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from drivers import open_daq
     from drivers.calibration import SIM_RIG, load_rig_config
     from drivers.daq import DaqError
-    from drivers.faults import FRAME_KINDS, FaultyBus, FaultyDaq
+    from drivers.faults import FRAME_KINDS, VALUE_KINDS, FaultyBus, FaultyDaq
     from plant.kinematics import MotorKinematics
     from plant.parameters import load_prototype
     from plant.rig import Rig
@@ -301,9 +301,12 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     kin = MotorKinematics(proto)
     dmap = DisplacementMap(kin)
     plan = plan_campaign(campaign, proto, kin, dmap)
-    check_log_folder(Path(out), campaign.duration_s)
-    run_dir = new_run_dir(Path(out), campaign.name)
     faults = [*faults, *campaign_faults(campaign)]
+    frame_only = sorted({f.label for f in faults if backend == "sim" and f.kind not in VALUE_KINDS})
+    if frame_only:
+        raise ValueError(f"fault {frame_only[0]}: works on frames; the sim backend has none (use --backend virtual)")
+    check_log_folder(Path(out), campaign.duration_s)  # the summary files need it too, with or without logs
+    run_dir = new_run_dir(Path(out), campaign.name)
     events = EventLog()
     loop = None
     current_step = [-1]
