@@ -26,6 +26,9 @@ from vdlm_hil.faults_command import FAULTS_CAMPAIGN  # noqa: E402
 from vdlm_hil.rig_command import start_rig_process  # noqa: E402
 from vdlm_hil.run import execute  # noqa: E402
 
+NODE_NICE = 10
+"""The rig node at nice +10: the emulator stands in for separate hardware (see tests/test_faults.py)."""
+
 
 def one_run(folder: Path, seconds: float) -> dict:
     text = (FAULTS_CAMPAIGN.read_text().replace("duration_s = 1.0", f"duration_s = {seconds}")
@@ -34,7 +37,7 @@ def one_run(folder: Path, seconds: float) -> dict:
     path = folder / "flood.toml"
     path.write_text(text)
     campaign = load_campaign(path)
-    with start_rig_process("--fault", "flood@0+0.5,every_s=1.0") as node:
+    with start_rig_process("--fault", "flood@0+0.5,every_s=1.0", nice=NODE_NICE) as node:
         result = execute(campaign, backend="can", out=folder / "logs", logs=False, bus_options=node.daq_options)
     r = result.records
     names = [a.name for a in campaign.safety.alarms((0.12, 0.15))]

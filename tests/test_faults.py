@@ -18,6 +18,9 @@ from vdlm_hil.faults_command import FAULT_DURATION_S, run_matrix
 from vdlm_hil.run import execute
 
 PERIOD_S = 1e-3
+NODE_NICE = 10
+"""The flood test's rig node runs at nice +10: the emulator stands in for separate hardware, whose
+CPU the loop would not share (on these 2 cores it otherwise delays the loop's wake-ups, flood or not)."""
 
 
 @pytest.fixture(scope="module")
@@ -161,7 +164,7 @@ def test_foreign_id_flood_keeps_the_loop_at_rate(tmp_path):
     path = tmp_path / "flood.toml"
     path.write_text(text)
     campaign = load_campaign(path)
-    with start_rig_process("--fault", "flood@0+0.5,every_s=1.0") as node:
+    with start_rig_process("--fault", "flood@0+0.5,every_s=1.0", nice=NODE_NICE) as node:
         result = execute(campaign, backend="can", out=tmp_path / "logs", logs=False, bus_options=node.daq_options)
         summary = node.stop()
     assert result.summary["stop_reason"] == "completed", result.summary["stop_reason"]

@@ -16,6 +16,7 @@ stop it cleanly with a summary line.
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import signal
 import subprocess
@@ -148,9 +149,11 @@ class RigProcess:
 
 
 def start_rig_process(*extra_args: str, truth_log: str | Path | None = None, channel: str = "can0",
-                      timeout_s: float = 60.0) -> RigProcess:
+                      timeout_s: float = 60.0, nice: int = 0) -> RigProcess:
     """Start `vdlm-hil rig` serving socketcand on 127.0.0.1 at a free port in a child process and
-    wait until it publishes. `extra_args` go to the command line (e.g. "--seed", "3"). Use as a
+    wait until it publishes. `extra_args` go to the command line (e.g. "--seed", "3"). `nice` > 0 runs
+    the node at that niceness: on a machine with few cores the emulator then takes the CPU from the
+    application's loop as little as the separate hardware it stands in for would. Use as a
     context manager, or call `stop()`; `daq_options` opens the application's side:
 
         with start_rig_process() as node, open_daq("can", **node.daq_options) as daq: ...
@@ -160,7 +163,8 @@ def start_rig_process(*extra_args: str, truth_log: str | Path | None = None, cha
     if truth_log is not None:
         cmd += ["--truth-log", str(truth_log)]
     errors = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe: a chatty stderr cannot block the node
-    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=errors, text=True)
+    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=errors, text=True,
+                               preexec_fn=(lambda: os.nice(nice)) if nice else None)
     timer = threading.Timer(timeout_s, process.kill)
     timer.start()
     try:
