@@ -558,7 +558,7 @@ def _command(args: argparse.Namespace) -> int:
     faults = [parse_fault(spec) for spec in args.fault]  # FaultError: one line, exit 2
     bus_options = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("host", args.host),
                                      ("port", args.port)) if v is not None}
-    if args.backend == "sim" and bus_options:
+    if args.backend != "can" and bus_options:
         print("vdlm-hil: --interface/--channel/--host/--port need --backend can", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
