@@ -12,9 +12,6 @@
 - `open_daq("virtual", rig=None, config=..., params=..., period_s=1e-3, faults=(), on_event=None)` — the
   rig node and the `can` backend on an in-process python-can `virtual` bus in simulated time
   (`VirtualRigDaq`), with the node's frame faults (`drivers.faults`);
-- `open_daq("virtual", rig=None, config=..., params=..., period_s=1e-3, faults=(), on_event=None)` — the
-  rig node and the `can` backend on an in-process python-can `virtual` bus in simulated time
-  (`VirtualRigDaq`), with the node's frame faults (`drivers.faults`);
 - `open_daq("replay", path=..., config=..., period_s=1e-3)` — a recorded trace (`ReplayDaq`).
 
 `config` is a rig config file (default rigs/sim.toml) or a loaded `RigConfig`; its calibration is
