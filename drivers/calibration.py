@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.daq import CHANNELS
-from plant.parameters import AsBuilt, ParameterError, read_toml
+from plant.parameters import AsBuilt, ParameterError, check_table, read_toml
 
 RIGS_DIR = Path(__file__).resolve().parent.parent / "rigs"
 SIM_RIG = RIGS_DIR / "sim.toml"
@@ -117,11 +117,7 @@ def _bus(table, path) -> dict:
 
 
 def _node(table, path) -> NodeSettings:
-    if not isinstance(table, dict):
-        raise ParameterError(f"{path}: [node]: must be a table")
-    unknown = sorted(set(table) - set(_NODE_CHECKS))
-    if unknown:
-        raise ParameterError(f"{path}: [node] {unknown[0]}: unknown key (expected one of {', '.join(_NODE_CHECKS)})")
+    check_table(table, _NODE_CHECKS, "node", path)
     values = {}
     for key, value in table.items():
         kind, check, problem = _NODE_CHECKS[key]
