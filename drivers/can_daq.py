@@ -24,7 +24,7 @@ from pathlib import Path
 
 import can
 
-from drivers.codec import HIL_STATES, MeasurementDecoder
+from drivers.codec import HEARTBEAT_TIMEOUT_S, HIL_STATES, MeasurementDecoder
 from drivers.daq import DaqBackend, DaqError, Measurement
 
 CLOCK_DRIFT = 1e-4
@@ -94,7 +94,7 @@ class CanDaq(DaqBackend):
     """
 
     def __init__(self, interface: str, channel: str, *, period_s: float = 1e-3, calibration=None,
-                 trace_path: str | Path | None = None, heartbeat_timeout_s: float = 0.35, clock=time.time,
+                 trace_path: str | Path | None = None, heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S, clock=time.time,
                  **bus_options):
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s!r}")

@@ -45,6 +45,8 @@ SENSOR_FRAMES = ("RigActuator1", "RigActuator2", "RigMotorCylinder", "RigShaft")
 """The rig's 1 kHz sensor frames."""
 RIG_STATES = {"Starting": 0, "Running": 1, "SafeValve": 2, "Stopping": 3}
 HIL_STATES = {"Starting": 0, "Running": 1, "Stopping": 2}
+HEARTBEAT_TIMEOUT_S = 0.35
+"""The rig is not alive when its heartbeat (every 100 ms) has not come for this long."""
 _BOOKKEEPING = ("Counter", "Checksum")
 
 
@@ -195,7 +197,7 @@ class MeasurementDecoder:
     place, with the calibration of the rig config applied on top of the DBC's conversion, and the
     rig's heartbeat. Times are the frames' timestamps (the bus clock)."""
 
-    def __init__(self, calibration=None, heartbeat_timeout_s: float = 0.35):
+    def __init__(self, calibration=None, heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S):
         self.codec = FrameCodec(receives=(*SENSOR_FRAMES, "RigHeartbeat"))
         self.calibration = None if calibration is None or calibration.is_identity else calibration
         self.heartbeat_timeout_s = heartbeat_timeout_s

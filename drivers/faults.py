@@ -36,7 +36,7 @@ from dataclasses import dataclass, fields, replace
 
 import can
 
-from drivers.codec import SENSOR_SIGNALS, checksum, load_database
+from drivers.codec import HEARTBEAT_TIMEOUT_S, SENSOR_SIGNALS, checksum, load_database
 from drivers.daq import CHANNEL_INDEX, CHANNELS, DaqBackend, Measurement
 
 KINDS = ("drop", "delay", "bad_checksum", "wrong_dlc", "freeze", "out_of_range", "nan", "flood", "stop_rig")
@@ -46,8 +46,6 @@ NO_CHANNEL_KINDS = frozenset(("flood", "stop_rig"))
 FLOOD_RATE_HZ = 10_000.0
 FOREIGN_IDS = tuple(range(0x300, 0x340))
 """Ids the flood uses: none of them is in drivers/vdlm_rig.dbc."""
-HEARTBEAT_TIMEOUT_S = 0.35
-"""A stopped rig's heartbeat is missed after this long (the `can` backend's default)."""
 
 
 class FaultError(ValueError):

@@ -19,14 +19,15 @@ from pathlib import Path
 
 import can
 
-from drivers.codec import MeasurementDecoder
+from drivers.codec import HEARTBEAT_TIMEOUT_S, MeasurementDecoder
 from drivers.daq import DaqBackend, DaqError, Measurement
 
 
 class ReplayDaq(DaqBackend):
     """A recorded trace behind the DAQ interface; see the module docstring."""
 
-    def __init__(self, path: str | Path, *, period_s: float = 1e-3, calibration=None, heartbeat_timeout_s: float = 0.35):
+    def __init__(self, path: str | Path, *, period_s: float = 1e-3, calibration=None,
+                 heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S):
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
         self.path = Path(path)
