@@ -219,27 +219,12 @@ def _integrate(t, volume, piston_flow, k_in, k_out, p_high, p_low, p_start, flui
     return True
 
 
-def pressure_step(cyl: Cylinder, area_m2: float, p_old_pa, s_m, s_dot_m_s, stroke_phase_rad, dt_s: float,
-                  p_high_pa: float, p_low_pa: float) -> np.ndarray:
-    """One backward-Euler step of Eq 12 for every cylinder, for callers that own the clock (the rig):
-    the state at the step's end (piston travel, rate, stroke phase) and the pressures at its start."""
-    out = np.empty(len(p_old_pa))
-    ok = _pressure_step(
-        np.asarray(p_old_pa, dtype=float), np.asarray(s_m, dtype=float), np.asarray(s_dot_m_s, dtype=float),
-        np.asarray(stroke_phase_rad, dtype=float), dt_s, area_m2, cyl.dead_volume_m3,
-        cyl.discharge_coefficient * math.sqrt(2.0 / cyl.density_kg_m3), cyl.inlet_area_max_m2, cyl.outlet_area_max_m2,
-        cyl.inlet_open_rad, cyl.inlet_close_rad, cyl.outlet_open_rad, cyl.outlet_close_rad, cyl.valve_ramp_rad,
-        p_high_pa, p_low_pa, (cyl.air_fraction, cyl.reference_pressure_pa, cyl.oil_bulk_modulus_pa, cyl.polytropic_index),
-        cyl.laminar_transition_pa, out,
-    )
-    if not ok:
-        raise RuntimeError("cylinder pressure step did not converge")
-    return out
-
-
 @njit(cache=True)
-def _pressure_step(p_old, s, s_dot, phase, dt, area, dead, gain, in_max, out_max, in_open, in_close, out_open,
-                   out_close, ramp, p_high, p_low, fluid, transition, out):
+def pressure_step(p_old, s, s_dot, phase, dt, area, dead, gain, in_max, out_max, in_open, in_close, out_open,
+                  out_close, ramp, p_high, p_low, fluid, transition, out):
+    """One backward-Euler step of Eq 12 for every cylinder into `out`, for callers that own the clock
+    (the rig): the state at the step's end (travel, rate, stroke phase), pressures at its start;
+    `gain` = C_d·sqrt(2/rho). False if a cylinder's step found no root."""
     air, p_ref, oil, poly = fluid
     for i in range(p_old.size):
         k_in = gain * in_max * _open(phase[i], in_open, in_close, ramp)

@@ -89,12 +89,13 @@ class DamLoadMaps:
 
     def pistons(self, l14_m: float, l14_dot_m_s: float, cam_angle_rad: float, omega_rad_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Every module's piston travel s [m] and speed ds/dt [m/s] at one state, from the tables."""
-        s, s_dot = np.empty(self.kin.n_modules), np.empty(self.kin.n_modules)
-        inside = _pistons_kernel(float(l14_m), float(l14_dot_m_s), float(cam_angle_rad), float(omega_rad_s), self.l14_grid,
-                        self.kin.lobe_period, self.kin.module_angles, self.piston_s, self.piston_s_per_rad,
-                        self.pressure_coefficient, -1.0 / self.area_m2, s, s_dot)
-        if not inside:
+        if not self.l14_grid[0] <= l14_m <= self.l14_grid[-1]:
             self._out_of_range()
+        n = self.kin.n_modules
+        s, s_dot, coef = np.empty(n), np.empty(n), np.empty(n)
+        pistons_at(float(l14_m), float(l14_dot_m_s), float(cam_angle_rad), float(omega_rad_s), self.l14_grid,
+                   self.kin.lobe_period, self.kin.module_angles, np.ones(self.kin.n_lobes), self.piston_s,
+                   self.piston_s_per_rad, self.pressure_coefficient, self.area_m2, s, s_dot, coef)
         return s, s_dot
 
     def _out_of_range(self):
@@ -132,9 +133,7 @@ def _load_kernel(l14, v, cam, w, gauge, grid, period, lobe, module_angles, m_t, 
             return False
         j, fy = row_fraction(grid, l14[k])
         a = cam[k] % period
-        mass[k] = bilinear(m_t, j, fy, a, angle_step)
-        r = (bilinear(ll_t, j, fy, a, angle_step) * v[k] * v[k] + bilinear(lw_t, j, fy, a, angle_step) * v[k] * w[k]
-             + bilinear(ww_t, j, fy, a, angle_step) * w[k] * w[k])
+        mass[k], r = velocity_terms(m_t, ll_t, lw_t, ww_t, j, fy, a, angle_step, v[k], w[k])
         for m in range(module_angles.size):
             r += bilinear(p_t, j, fy, (cam[k] - module_angles[m]) % lobe, phase_step) * gauge[m, k]
         rest[k] = r
@@ -142,13 +141,36 @@ def _load_kernel(l14, v, cam, w, gauge, grid, period, lobe, module_angles, m_t, 
 
 
 @njit(cache=True)
-def _pistons_kernel(l14, v, cam, w, grid, lobe, module_angles, s_t, s_theta_t, p_t, to_ds_dl14, s, s_dot):
-    if not grid[0] <= l14 <= grid[-1]:
-        return False
-    phase_step = lobe / s_t.shape[1]
+def velocity_terms(m_t, ll_t, lw_t, ww_t, j, fy, angle, step, v, w):
+    """Effective mass and the velocity part of the required force, C_ll·v² + C_lw·v·w + C_ww·w²."""
+    mass = bilinear(m_t, j, fy, angle, step)
+    rest = (bilinear(ll_t, j, fy, angle, step) * v * v + bilinear(lw_t, j, fy, angle, step) * v * w
+            + bilinear(ww_t, j, fy, angle, step) * w * w)
+    return mass, rest
+
+
+@njit(cache=True)
+def _column0(table, j, fy):
+    return table[j, 0] * (1.0 - fy) + table[j + 1, 0] * fy
+
+
+@njit(cache=True)
+def pistons_at(l14, v, cam, w, grid, lobe, module_angles, lift_factor, s_t, s_theta_t, p_t, area, s, s_dot, coef):
+    """Each module's piston travel s, speed ds/dt and pressure coefficient P at one state.
+
+    `lift_factor` (one per lobe, 1 for the nominal cam) scales each lobe's lift about its value at
+    the lobe's start (lobe phase 0, the top dead centre within 4°, so the travel stays continuous
+    from lobe to lobe): s' = s0 + f·(s - s0), and with it P and the piston speed.
+    """
     j, fy = row_fraction(grid, l14)
+    step = lobe / s_t.shape[1]
+    n_lobes = lift_factor.size
     for m in range(module_angles.size):
-        a = (cam - module_angles[m]) % lobe
-        s[m] = bilinear(s_t, j, fy, a, phase_step)
-        s_dot[m] = bilinear(s_theta_t, j, fy, a, phase_step) * w + bilinear(p_t, j, fy, a, phase_step) * to_ds_dl14 * v
-    return True
+        local = (cam - module_angles[m]) % (2.0 * math.pi)
+        f = lift_factor[int(local // lobe) % n_lobes]
+        a = local % lobe
+        s0 = _column0(s_t, j, fy)
+        p = f * bilinear(p_t, j, fy, a, step) + (1.0 - f) * _column0(p_t, j, fy)
+        s[m] = s0 + f * (bilinear(s_t, j, fy, a, step) - s0)
+        s_dot[m] = f * bilinear(s_theta_t, j, fy, a, step) * w - p / area * v
+        coef[m] = p

@@ -24,11 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant.cylinder_pressure import stroke_phase
-from plant.dam_dynamics import DamLoadMaps
+from plant.dam_dynamics import DamLoadMaps, pistons_at
 from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
 from plant.parameters import AsBuilt, ParameterError, Prototype
-from plant.rig_kernel import A, CAM, DAM_FIELDS, FRICTION, L14, LOAD, OK, STUCK, T, V, advance, pistons
+from plant.rig_kernel import A, CAM, DAM_FIELDS, FRICTION, L14, LOAD, OK, STUCK, T, V, advance
 from plant.sensors import Readings, SensorSuite, Truth
 from plant.servo_hydraulics import ServoCircuit, initial_state
 
@@ -84,7 +84,7 @@ class Rig:
         self.dam[L14] = proto.motor.l14_full_m if l14_m is None else l14_m
         self.dam[STUCK] = 1.0
         n = self.kin.n_modules
-        self.piston_s, self.piston_v = np.empty(n), np.empty(n)
+        self.piston_s, self.piston_v, self.coef = np.empty(n), np.empty(n), np.empty(n)
         phase = stroke_phase(np.array([0.0]), n, self.kin.n_lobes, self.rotation)[:, 0]
         self.cylinder_p = np.where(np.sin(phase) > 0, self.p_high, self.p_low)
         self.servo = initial_state(self.circuit)
@@ -101,12 +101,12 @@ class Rig:
     def _balanced_chambers(self) -> np.ndarray:
         """Spool centred, the chambers balancing the initial load (the rod side mid-way where the cap side
         can take the rest): the DAM starts at rest wherever the servo can hold it."""
-        c, m, coef = self.circuit, self.maps, np.empty(self.kin.n_modules)
-        pistons(self.l14, 0.0, self.cam, self.omega, m.l14_grid, self.kin.lobe_period, self.kin.module_angles,
-                self.lift_factor, m.piston_s, m.piston_s_per_rad, m.pressure_coefficient, m.area_m2, self.piston_s,
-                self.piston_v, coef)
+        c, m = self.circuit, self.maps
+        pistons_at(self.l14, 0.0, self.cam, self.omega, m.l14_grid, self.kin.lobe_period, self.kin.module_angles,
+                   self.lift_factor, m.piston_s, m.piston_s_per_rad, m.pressure_coefficient, m.area_m2, self.piston_s,
+                   self.piston_v, self.coef)
         still = np.full((self.kin.n_modules, 1), m.case_pa)
-        rest = float(m.load([self.l14], 0.0, self.cam, self.omega, still).rest_n[0]) + coef @ (self.cylinder_p - m.case_pa)
+        rest = float(m.load([self.l14], 0.0, self.cam, self.omega, still).rest_n[0]) + self.coef @ (self.cylinder_p - m.case_pa)
         rod = 0.5 * (c.supply_pa + c.tank_pa)
         cap = (rest + rod * c.rod_area_m2) / c.cap_area_m2
         if not c.tank_pa <= cap <= c.supply_pa:  # the cap side at its limit, the rod side takes the rest
@@ -156,7 +156,7 @@ class Rig:
     def advance_substeps(self, n: int, h_s: float, command: float) -> None:
         """n substeps of h_s seconds at one valve command (the compiled kernel)."""
         servo, tables, friction, cylinder = self._args
-        status = advance(n, h_s, command, self.dam, self.servo, self.cylinder_p, self.piston_s, self.piston_v,
+        status = advance(n, h_s, command, self.dam, self.servo, self.cylinder_p, self.piston_s, self.piston_v, self.coef,
                          *servo, *tables, *friction, self.locked, self.omega, self.rotation, self.p_high, self.p_low, *cylinder)
         if status != OK:
             raise RuntimeError(f"rig at t = {self.t:.6f} s: a cylinder pressure step found no solution")

@@ -4,13 +4,12 @@ description and the Python side). One call per 1 ms step keeps Python out of the
 
 State arrays, updated in place: `dam` = (t, cam angle, l14, l̇14, l̈14, friction force, stuck, the
 mechanism's required force M·l̈14 + rest without DAM friction),
-`servo` = (spool, spool rate, cap and rod pressure), `cyl_p`, `piston_s`, `piston_v` per module.
+`servo` = (spool, spool rate, cap and rod pressure), `cyl_p`, `piston_s`, `piston_v` and the
+pressure coefficients `coef` per module (travel, speed and coefficients at the current state, as
+`plant.dam_dynamics.pistons_at` gives them with the lobes' lift factors).
 
-As-built lobe errors scale each lobe's lift about its value at the lobe's start (lobe phase 0, the
-top dead centre within 4°, so the travel stays continuous from lobe to lobe): s' = s0 + f·(s − s0),
-and with it the pressure coefficient and the piston speed. The DAM's effective mass and velocity
-terms keep their nominal tables (the lift errors of a few per cent change them by as much, against
-a load dominated by the pressures).
+The DAM's effective mass and velocity terms keep their nominal tables under as-built lobe errors
+(lift errors of a few per cent change them by as much, against a load dominated by the pressures).
 """
 
 from __future__ import annotations
@@ -20,8 +19,8 @@ import math
 import numpy as np
 from numba import njit
 
-from plant.cylinder_pressure import _pressure_step
-from plant.dam_dynamics import bilinear, row_fraction
+from plant.cylinder_pressure import pressure_step
+from plant.dam_dynamics import pistons_at, row_fraction, velocity_terms
 from plant.servo_hydraulics import _step as servo_step
 
 T, CAM, L14, V, A, FRICTION, STUCK, LOAD = range(8)
@@ -31,29 +30,7 @@ OK, PRESSURE_FAILED = 0, 2
 
 
 @njit(cache=True)
-def _column0(table, j, fy):
-    return table[j, 0] * (1.0 - fy) + table[j + 1, 0] * fy
-
-
-@njit(cache=True)
-def pistons(l14, v, cam, w, grid, lobe, module_angles, lift_factor, s_t, s_theta_t, p_t, area, s, s_dot, coef):
-    """Each module's travel, speed and pressure coefficient with the lobes' lift factors applied."""
-    j, fy = row_fraction(grid, l14)
-    step = lobe / s_t.shape[1]
-    n_lobes = lift_factor.size
-    for m in range(module_angles.size):
-        local = (cam - module_angles[m]) % (2.0 * math.pi)
-        f = lift_factor[int(local // lobe) % n_lobes]
-        a = local % lobe
-        s0 = _column0(s_t, j, fy)
-        p = f * bilinear(p_t, j, fy, a, step) + (1.0 - f) * _column0(p_t, j, fy)
-        s[m] = s0 + f * (bilinear(s_t, j, fy, a, step) - s0)
-        s_dot[m] = f * bilinear(s_theta_t, j, fy, a, step) * w - p / area * v
-        coef[m] = p
-
-
-@njit(cache=True)
-def advance(n, h, command, dam, servo, cyl_p, piston_s, piston_v,
+def advance(n, h, command, dam, servo, cyl_p, piston_s, piston_v, coef,
             ps, pt, gain, wn, zeta, leak, a_cap, a_rod, retracted, stroke, v_cap0, v_rod0, transition_servo,
             grid, period, lobe, module_angles, lift_factor, m_t, ll_t, lw_t, ww_t, p_t, s_t, s_theta_t, area, case_pa,
             seal_n, pin_ratio, stick_speed, lo, hi, locked, omega, rotation, p_high, p_low,
@@ -62,7 +39,6 @@ def advance(n, h, command, dam, servo, cyl_p, piston_s, piston_v,
     `locked`: the DAM is pinned where it is (no motion; the pin takes the net force)."""
     air, p_ref, oil, poly = fluid
     flows = np.zeros(4)
-    coef = np.empty(module_angles.size)
     phase = np.empty(module_angles.size)
     new_p = np.empty(module_angles.size)
     n_lobes = lift_factor.size
@@ -72,14 +48,10 @@ def advance(n, h, command, dam, servo, cyl_p, piston_s, piston_v,
         servo_step(servo, command, l14, v, h, 1, flows, ps, pt, gain, wn, zeta, leak, a_cap, a_rod, retracted, stroke,
                    v_cap0, v_rod0, air, p_ref, oil, poly, transition_servo)
         hydraulic = servo[2] * a_cap - servo[3] * a_rod
-        # The required force without acceleration, at the substep's start (pressures included).
-        pistons(l14, v, cam, omega, grid, lobe, module_angles, lift_factor, s_t, s_theta_t, p_t, area, piston_s,
-                 piston_v, coef)
+        # The required force without acceleration, at the substep's start (pressures included; the
+        # pressure coefficients are those the previous substep left for this state).
         j, fy = row_fraction(grid, l14)
-        a = cam % period
-        mass = bilinear(m_t, j, fy, a, angle_step)
-        rest = (bilinear(ll_t, j, fy, a, angle_step) * v * v + bilinear(lw_t, j, fy, a, angle_step) * v * omega
-                + bilinear(ww_t, j, fy, a, angle_step) * omega * omega)
+        mass, rest = velocity_terms(m_t, ll_t, lw_t, ww_t, j, fy, cam % period, angle_step, v, omega)
         for m in range(module_angles.size):
             rest += coef[m] * (cyl_p[m] - case_pa)
         net = hydraulic - rest
@@ -103,11 +75,11 @@ def advance(n, h, command, dam, servo, cyl_p, piston_s, piston_v,
         dam[LOAD] = mass * dam[A] + rest
         dam[T] += h
         dam[CAM] += omega * h
-        pistons(dam[L14], dam[V], dam[CAM], omega, grid, lobe, module_angles, lift_factor, s_t, s_theta_t, p_t, area,
-                 piston_s, piston_v, coef)
+        pistons_at(dam[L14], dam[V], dam[CAM], omega, grid, lobe, module_angles, lift_factor, s_t, s_theta_t, p_t, area,
+                   piston_s, piston_v, coef)
         for m in range(module_angles.size):
             phase[m] = (rotation * n_lobes * (dam[CAM] - module_angles[m])) % (2.0 * math.pi)
-        if not _pressure_step(cyl_p, piston_s, piston_v, phase, h, area, dead, orifice_gain, in_max, out_max, in_open,
+        if not pressure_step(cyl_p, piston_s, piston_v, phase, h, area, dead, orifice_gain, in_max, out_max, in_open,
                               in_close, out_open, out_close, ramp, p_high, p_low, fluid, transition, new_p):
             return PRESSURE_FAILED
         cyl_p[:] = new_p
