@@ -32,6 +32,7 @@ from plant.dam_dynamics import DamLoadMaps
 from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
 from plant.parameters import AsBuilt, Prototype
+from vdlm_hil.estimator import DisplacementMap
 
 SMOOTHING_WINDOW_S = 0.021
 """Savitzky–Golay window for the Hall stroke and the encoder angle: ~20 samples at 1 kHz, a few
@@ -94,18 +95,16 @@ class CompareModel:
         self.kin = kin or MotorKinematics(proto)
         self.maps = maps or DamLoadMaps(self.kin)
         self.dyn = InverseDynamics(self.kin)
-        lo, hi = self.kin.l14_range_m
-        self._l14_grid = np.linspace(lo, hi, 67)
-        self._fraction_grid = self.kin.fractional_displacement(self._l14_grid)
+        self.map = DisplacementMap(self.kin)
 
     # ------------------------------------------------------------------ displacement
     def fraction(self, l14_m) -> np.ndarray:
-        """Fractional displacement at actuator lengths, from a 0.5 mm table (stroke falls with l14)."""
-        return np.interp(l14_m, self._l14_grid, self._fraction_grid)
+        """Fractional displacement at actuator lengths, from the loop's table (`DisplacementMap`), clamped to the end stops."""
+        return np.interp(l14_m, self.map.l14_m, self.map.fraction)
 
     def l14_at(self, fraction) -> np.ndarray:
-        """Actuator length giving a fractional displacement (the table read backwards)."""
-        return np.interp(fraction, self._fraction_grid[::-1], self._l14_grid[::-1])
+        """Actuator length giving a fractional displacement (the table read backwards; stroke falls with l14)."""
+        return np.interp(fraction, self.map.fraction[::-1], self.map.l14_m[::-1])
 
     def retracted_l14_m(self) -> float:
         return self.proto.servo.actuator_retracted_l14_m
