@@ -3,7 +3,7 @@ counter and checksum, frames in checked and counted by kind, sensor frames into 
 
 The DBC is the one source of truth: every payload is packed and unpacked by cantools. The checksum
 (the DBC's comment says which) is computed over the bytes cantools packed with the Checksum
-signal at 0, and the frame is packed again with it.
+signal at 0 and written into its byte (a whole byte, scale 1: the same bytes as packing it again).
 
 A received frame is rejected, and counted under its kind (`drivers.daq.ERROR_KINDS`), when it is an
 error frame, has an id the DBC does not know (`unknown_id`), a length other than the DBC's
@@ -107,8 +107,8 @@ def _frame(message) -> _Frame:
     if names[-2:] != list(_BOOKKEEPING):
         raise ValueError(f"{DBC_PATH.name}: {message.name}: the last two signals must be Counter, Checksum; got {names[-2:]}")
     crc = message.get_signal_by_name("Checksum")
-    if crc.start % 8 or crc.length != 8 or crc.byte_order != "little_endian":
-        raise ValueError(f"{DBC_PATH.name}: {message.name}: Checksum must be one whole byte")
+    if crc.start % 8 or crc.length != 8 or crc.byte_order != "little_endian" or (crc.scale, crc.offset) != (1, 0):
+        raise ValueError(f"{DBC_PATH.name}: {message.name}: Checksum must be one whole byte, scale 1, offset 0")
     ranges = tuple((s.name, s.minimum - abs(s.scale) / 2, s.maximum + abs(s.scale) / 2)
                    for s in message.signals if s.name not in _BOOKKEEPING and s.minimum is not None and s.maximum is not None)
     return _Frame(message, crc.start // 8, ranges, _id_crc(message.frame_id), any(s.choices for s in message.signals))
@@ -144,10 +144,10 @@ class FrameCodec:
         m = f.message
         counter = self._tx_counter.get(m.frame_id, 0)
         self._tx_counter[m.frame_id] = (counter + 1) & 0xF
-        values = {**signals, "Counter": counter, "Checksum": 0}
-        values["Checksum"] = checksum(m.frame_id, m.encode(values, scaling=scaling))  # strict: ranges checked
-        return can.Message(timestamp=timestamp, arbitration_id=m.frame_id, is_extended_id=False,
-                           data=m.encode(values, scaling=scaling, strict=False))  # the same values again
+        # strict: ranges checked; the Checksum's byte packed as 0, then the checksum written into it
+        data = bytearray(m.encode({**signals, "Counter": counter, "Checksum": 0}, scaling=scaling))
+        data[f.checksum_byte] = _crc8_update(f.id_crc, data) ^ 0xFF
+        return can.Message(timestamp=timestamp, arbitration_id=m.frame_id, is_extended_id=False, data=data)
 
     def decode(self, msg: can.Message) -> tuple[str, dict] | None:
         """(message name, physical signal values) of a good frame this node consumes, else None.
