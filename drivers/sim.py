@@ -26,13 +26,12 @@ class SimDaq(DaqBackend):
         self.calibration = None if calibration is None or calibration.is_identity else calibration
         self.period_s = period_s
         self.measurement = Measurement(rig_alive=True)
-        self._fields = CHANNELS
 
     def read(self) -> Measurement:
         m = self.measurement
         si = self.rig.suite.to_si(self.rig.sensors())
         m.t_s = si.t_s
-        for k, name in enumerate(self._fields):
+        for k, name in enumerate(CHANNELS):
             m.values[k] = getattr(si, name)
         m.age_s[:] = 0.0
         m.fresh[:] = True
