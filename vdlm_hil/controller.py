@@ -45,14 +45,12 @@ class PiController:
         self.period_s = period_s
         self.p = 0.0
         self.i = 0.0
-        self.u = 0.0
 
     def reset(self, reference_m: float, measured_m: float, applied_command: float) -> None:
         """Bumpless start: the next output with this error equals `applied_command`."""
         g = self.gains
         self.p = g.kp_per_m * (reference_m - measured_m)
         self.i = min(max(applied_command, g.u_min), g.u_max) - self.p
-        self.u = applied_command
 
     def update(self, reference_m: float, measured_m: float) -> float:
         g = self.gains
@@ -68,7 +66,7 @@ class PiController:
             u = g.u_min
             if error < 0.0:
                 i = self.i
-        self.p, self.i, self.u = p, i, u
+        self.p, self.i = p, i
         return u
 
 
