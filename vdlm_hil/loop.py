@@ -125,11 +125,10 @@ class ControlLoop:
             if safe is not None:
                 u = safe
                 self._reset_pending = True
-            elif self._reset_pending:
-                ctrl.reset(reference, est.l14_m, self.applied)
-                self._reset_pending = False
-                u = ctrl.update(reference, est.l14_m)
             else:
+                if self._reset_pending:
+                    ctrl.reset(reference, est.l14_m, self.applied)
+                    self._reset_pending = False
                 u = ctrl.update(reference, est.l14_m)
             daq.write(u)
             self.applied = u
