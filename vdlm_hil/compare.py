@@ -35,6 +35,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 from scipy.signal import correlate
 
+from plant.analysis import rpm_to_rad_s
 from vdlm_hil.compare_model import SMOOTHING_WINDOW_S, CompareModel, ModelInputs, Prediction, actuator_areas_m2
 
 SIGNALS = ("piston_travel_m", "cylinder_pa", "displacement", "force_n")
@@ -167,8 +168,7 @@ def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_
     clockwise = bool(metadata.get("clockwise", True))
     dp = _per_step(metadata, step, "delta_p_pa", delta_p_pa, source)
     rpm = _per_step(metadata, step, "speed_rpm", speed_rpm, source)
-    speed = rpm * 2 * math.pi / 60 * (-1.0 if clockwise else 1.0)
-    return Record(source, samples["t_s"].astype(float), channels, dp, speed, step, metadata)
+    return Record(source, samples["t_s"].astype(float), channels, dp, rpm_to_rad_s(rpm, clockwise), step, metadata)
 
 
 def campaign_steps(metadata: dict) -> list[dict]:

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.daq import CHANNELS
+from plant.analysis import rpm_to_rad_s
 from vdlm_hil.compare import CompareError, Record
 
 ATMOSPHERE_PA = 101325.0
@@ -150,6 +151,6 @@ def read_csv_record(path: Path, mapping_path: Path, delta_p_pa: float | None = N
                            f"({t[k - 1] if k else math.nan:g} s, then {t[k]:g} s)")
     dp = delta_p_pa if delta_p_pa is not None else conditions.get("delta_p_pa", math.nan)
     rpm = speed_rpm if speed_rpm is not None else conditions.get("speed_rpm", math.nan)
-    sign = -1.0 if conditions.get("clockwise", True) else 1.0
-    return Record(str(path), t, data, np.full(t.size, float(dp)), np.full(t.size, sign * rpm * 2 * math.pi / 60),
+    speed = rpm_to_rad_s(rpm, conditions.get("clockwise", True))
+    return Record(str(path), t, data, np.full(t.size, float(dp)), np.full(t.size, speed),
                   metadata={"conditions": conditions, "columns": str(mapping_path)})
