@@ -22,8 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -78,15 +77,10 @@ def expected_rows(stale_periods: int, frozen_periods: int, period_s: float) -> l
                  "NaN is outside every limit"),
         Expected("nan:actuator_stroke_m", "displacement_range", now, "abort", "NaN is outside every limit"),
         Expected("flood", "foreign_frames", now, "indicate",
-                 f"10 kHz of foreign ids: counted and ignored, the loop carries on"),
+                 "10 kHz of foreign ids: counted and ignored, the loop carries on"),
         Expected("stop_rig", "stale:actuator_stroke_m", stale, "safe_state",
                  "no frames at all: every channel stale, then the heartbeat (0.35 s)"),
     ]
-
-
-def _channel_of(spec: str) -> str:
-    head = spec.split(",")[0]
-    return head.split(":", 1)[1] if ":" in head else ""
 
 
 def _hold_error(records, start_s: float, end_s: float) -> float:
