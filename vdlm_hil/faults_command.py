@@ -103,6 +103,7 @@ def judge_row(exp: Expected, result, campaign, start_s: float, end_s: float, ref
     action = max((e.action for e in alarms), key=lambda a: ACTION_RANK.get(a, 0), default="")
     safe_alarm = next((e for e in alarms if e.action in ("safe_state", "abort")), None)
     in_fault = (r["t_s"] >= start_s - 1e-9) & (r["t_s"] < end_s - 1e-9)
+    hold_error = _hold_error(r, start_s, end_s)
     safe_u = campaign.safety.safe_valve_command
     if safe_alarm is not None:
         after = (r["t_s"] >= safe_alarm.t_s - 1e-9) & (r["t_s"] < end_s - 1e-9)
@@ -110,8 +111,7 @@ def judge_row(exp: Expected, result, campaign, start_s: float, end_s: float, ref
         in_band = bool(np.all(np.abs(r["valve_command"][after] - safe_u) <= 1e-12)) and bool(first_rec["safe_state"])
         safe_within_period = bool(first_rec["safe_state"]) and bool(abs(first_rec["valve_command"] - safe_u) <= 1e-12)
     else:
-        err = _hold_error(r, start_s, end_s)
-        in_band = err <= reference_error + HOLD_MARGIN and not bool(np.any(r["safe_state"][in_fault]))
+        in_band = hold_error <= reference_error + HOLD_MARGIN and not bool(np.any(r["safe_state"][in_fault]))
         safe_within_period = None
     lost = {}
     for c in CONTROL_CHANNELS:
@@ -138,7 +138,7 @@ def judge_row(exp: Expected, result, campaign, start_s: float, end_s: float, ref
         "action": {"indicate": "carry on (indicate)", "safe_state": "safe state", "abort": "abort"}.get(action, "none"),
         "expected_action": exp.action, "safe_band": "yes" if in_band else "no",
         "safe_within_one_period": safe_within_period, "data_lost": lost_text, "lost_periods": lost,
-        "hold_error": _hold_error(r, start_s, end_s), "fault_events": len(faults_logged), "alarms": [e.cause for e in alarms][:8], "why": exp.why, "ok": bool(ok),
+        "hold_error": hold_error, "fault_events": len(faults_logged), "alarms": [e.cause for e in alarms][:8], "why": exp.why, "ok": bool(ok),
         "stop_reason": result.summary.get("stop_reason"),
     }
 
