@@ -37,3 +37,9 @@ def test_every_subcommand_has_help(capsys):
             parser.parse_args(argv + ["--help"])
         assert done.value.code == 0
     assert "mechanism" in capsys.readouterr().out
+
+
+def test_negative_worker_count_is_one_line(capsys):
+    assert main(["paper", "--workers", "-3"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "vdlm-hil: --workers: must be >= 0 (0: one per core), got -3"

@@ -50,6 +50,8 @@ def _paper(args: argparse.Namespace) -> int:
 
     from vdlm_hil.paper import run_paper
 
+    if args.workers < 0:
+        raise ValueError(f"--workers: must be >= 0 (0: one per core), got {args.workers}")
     load_prototype(args.params)  # a bad file stops here with one line, before any worker starts
     executor = None
     if args.scheduler:
