@@ -126,10 +126,15 @@ def _table(where: str, data: dict, key: str, allowed: tuple[str, ...], required:
         return {}
     if not isinstance(table, dict):
         raise CampaignError(f"{where}: [{key}] must be a table")
+    _known_keys(where, table, allowed)
+    return table
+
+
+def _known_keys(where: str, table: dict, allowed: tuple[str, ...], prefix: str = "") -> None:
+    """CampaignError naming the first key of `table` not in `allowed` (as `{where} {prefix}{key}`)."""
     unknown = sorted(set(table) - set(allowed))
     if unknown:
-        raise CampaignError(f"{where} {unknown[0]}: unknown key (expected one of {', '.join(allowed)})")
-    return table
+        raise CampaignError(f"{where} {prefix}{unknown[0]}: unknown key (expected one of {', '.join(allowed)})")
 
 
 _REQUIRED = object()
@@ -205,9 +210,7 @@ def _safety(path: Path, data: dict) -> SafetyConfig:
         at = f"{path}: [[safety.alarm]] {k}"
         if not isinstance(entry, dict):
             raise CampaignError(f"{at}: must be a table")
-        unknown = sorted(set(entry) - set(_ALARM_KEYS))
-        if unknown:
-            raise CampaignError(f"{at} {unknown[0]}: unknown key (expected one of {', '.join(_ALARM_KEYS)})")
+        _known_keys(at, entry, _ALARM_KEYS)
         spec = {"name": _string(at, entry, "name", _REQUIRED), "signal": _string(at, entry, "signal", _REQUIRED),
                 "action": _string(at, entry, "action", "indicate")}
         for key in ("low", "high", "hysteresis", "persistence_s"):
@@ -255,9 +258,7 @@ def _steps(path: Path, data: dict, initial: float, period_s: float) -> tuple[Ste
         name = entry.get("name", f"step {k + 1}")
         if isinstance(name, str) and name:
             at += f" ({name!r})"
-        unknown = sorted(set(entry) - set(_STEP_KEYS))
-        if unknown:
-            raise CampaignError(f"{at} {unknown[0]}: unknown key (expected one of {', '.join(_STEP_KEYS)})")
+        _known_keys(at, entry, _STEP_KEYS)
         name = _string(at, entry, "name", f"step {k + 1}")
         speed = _number(at, entry, "speed_rpm", _REQUIRED, check=lambda v: 0 < v <= 300, problem="must lie in (0, 300]")
         dp = _number(at, entry, "delta_p_pa", _REQUIRED, check=lambda v: 0 <= v <= 4e7, problem="must lie in [0, 4e7]")
@@ -268,9 +269,7 @@ def _steps(path: Path, data: dict, initial: float, period_s: float) -> tuple[Ste
         crit = entry.get("criteria", {})
         if not isinstance(crit, dict):
             raise CampaignError(f"{at} criteria: must be a table ([step.criteria])")
-        unknown = sorted(set(crit) - set(_CRITERIA_KEYS))
-        if unknown:
-            raise CampaignError(f"{at} criteria.{unknown[0]}: unknown key (expected one of {', '.join(_CRITERIA_KEYS)})")
+        _known_keys(at, crit, _CRITERIA_KEYS, prefix="criteria.")
         positive = dict(check=lambda v: v > 0, problem="must be > 0")
         in_criteria = f"{at} criteria:"
         criteria = Criteria(
