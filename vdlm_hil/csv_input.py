@@ -19,20 +19,21 @@ converted to SI; pressures are absolute unless the unit says gauge (`(g)` or a t
 `bar(g)`, `psig`), which adds `[sensors] atmospheric_pressure_pa`. Angles and speeds count
 counter-clockwise positive, as the rig's encoder (the motor's clockwise motoring counts down).
 Anything wrong — a mapped column not in the CSV, a unit of the wrong kind, a value that is not a
-number, time that does not increase — is one `CompareError` line naming the file, line and column.
+number, time that does not increase — is one line naming the file, line and column (`CompareError`;
+`ParameterError` for a mapping file that is not TOML or has an unknown [conditions] key).
 """
 
 from __future__ import annotations
 
 import csv
 import math
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
 from drivers.daq import CHANNELS
 from plant.analysis import rpm_to_rad_s
+from plant.parameters import check_table, read_toml
 from vdlm_hil.compare import CompareError, Record
 
 ATMOSPHERE_PA = 101325.0
@@ -51,6 +52,9 @@ _KIND = {"t_s": "time", "actuator_stroke_m": "length", "piston_travel_m": "lengt
          "shaft_speed_rad_s": "angular speed", "displacement": "fraction", "setpoint": "fraction", "force_n": "force",
          **{c: "pressure" for c in CHANNELS if c.endswith("_pa")}}
 SIGNALS = tuple(_KIND)
+_CONDITIONS = {"delta_p_pa": lambda v: isinstance(v, (int, float)) and v > 0,
+               "speed_rpm": lambda v: isinstance(v, (int, float)) and v > 0,
+               "clockwise": lambda v: isinstance(v, bool)}
 
 
 def unit_factor(unit: str, kind: str, where: str) -> tuple[float, float]:
@@ -76,12 +80,7 @@ def unit_factor(unit: str, kind: str, where: str) -> tuple[float, float]:
 
 def read_mapping(path: Path) -> tuple[dict[str, tuple[str, float, float]], dict]:
     """{signal: (column, scale, offset)} and the [conditions] table of a mapping file."""
-    try:
-        doc = tomllib.loads(Path(path).read_text())
-    except OSError as exc:
-        raise CompareError(f"{path}: cannot read the column mapping: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CompareError(f"{path}: not valid TOML: {exc}") from None
+    doc = read_toml(path)
     columns = doc.get("columns")
     if not isinstance(columns, dict) or not columns:
         raise CompareError(f"{path}: [columns]: missing (a table of signal = {{ column = ..., unit = ... }})")
@@ -99,15 +98,9 @@ def read_mapping(path: Path) -> tuple[dict[str, tuple[str, float, float]], dict]
     if "t_s" not in mapping:
         raise CompareError(f"{path}: [columns] t_s: missing: the time column is required")
     conditions = doc.get("conditions", {})
-    if not isinstance(conditions, dict):
-        raise CompareError(f"{path}: [conditions]: must be a table")
+    check_table(conditions, _CONDITIONS, "conditions", path)
     for key, value in conditions.items():
-        ok = {"delta_p_pa": lambda v: isinstance(v, (int, float)) and v > 0,
-              "speed_rpm": lambda v: isinstance(v, (int, float)) and v > 0,
-              "clockwise": lambda v: isinstance(v, bool)}.get(key)
-        if ok is None:
-            raise CompareError(f"{path}: [conditions] {key}: unknown key (delta_p_pa, speed_rpm, clockwise)")
-        if isinstance(value, bool) != (key == "clockwise") or not ok(value):
+        if isinstance(value, bool) != (key == "clockwise") or not _CONDITIONS[key](value):
             raise CompareError(f"{path}: [conditions] {key}: {value!r} is not valid "
                                f"({'true or false' if key == 'clockwise' else 'a number > 0'})")
     return mapping, conditions
