@@ -139,9 +139,9 @@ def _known_keys(where: str, table: dict, allowed: tuple[str, ...], prefix: str =
 
 _REQUIRED = object()
 _CAMPAIGN_KEYS = ("name", "operator", "rig", "description", "period_s", "seed", "initial_displacement")
-_CONTROLLER_KEYS = ("kp_per_m", "ki_per_m_s", "u_min", "u_max")
-_SAFETY_KEYS = ("safe_valve_command", "stale_periods", "max_actuator_pressure_pa", "position_margin_m",
-                "overrun_budget", "frozen_periods", "foreign_frames_per_period", "alarm")
+_CONTROLLER_KEYS = tuple(f.name for f in fields(PiGains))
+_SAFETY_FIELDS = tuple(f for f in fields(SafetyConfig) if f.name != "extra")  # [[safety.alarm]] gives `extra`
+_SAFETY_KEYS = (*(f.name for f in _SAFETY_FIELDS), "alarm")
 _ALARM_KEYS = tuple(f.name for f in fields(AlarmSpec))
 _STEP_KEYS = ("name", "speed_rpm", "delta_p_pa", "displacement", "duration_s", "settling_time_s", "criteria", "fault")
 _CRITERIA_KEYS = tuple(f.name for f in fields(Criteria))
@@ -197,11 +197,10 @@ def _safety(path: Path, data: dict) -> SafetyConfig:
     where = f"{path}: [safety]"
     table = _table(where, data, "safety", _SAFETY_KEYS)
     values = {}
-    for key in _SAFETY_KEYS[:-1]:
-        integer = key in ("stale_periods", "overrun_budget", "frozen_periods")
-        value = _number(where, table, key, None, integer=integer)
+    for f in _SAFETY_FIELDS:
+        value = _number(where, table, f.name, None, integer=f.type == "int")
         if value is not None:
-            values[key] = value
+            values[f.name] = value
     alarms = table.get("alarm", [])
     if not isinstance(alarms, list):
         raise CampaignError(f"{where} alarm: must be an array of tables ([[safety.alarm]])")
