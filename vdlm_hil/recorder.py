@@ -8,8 +8,9 @@ The sinks' work (JSON, compression, Arrow) then runs either
   the raw records down a pipe, ~30 µs per batch, and a child with its own interpreter builds the
   sinks from the factories and runs them. This is what a real-time run uses: the sinks are mostly
   Python, and Python work in a thread holds the interpreter lock the loop needs when it wakes (for
-  up to the 5 ms switch interval). The child runs at a lower priority (nice +10), so on a busy
-  machine the loop gets the CPU first; see bench/bench_logging.py.
+  up to the switch interval: 5 ms by default, 0.1 ms in a real-time `vdlm-hil run`). The child
+  runs at a lower priority (nice +19), so on a busy machine the loop gets the CPU first; see
+  bench/bench_logging.py.
 
 In-thread, writes go in slices of at most `slice_samples` records with a `yield_s` sleep between.
 The loop never waits for the recorder: if it falls more than the ring's capacity behind, the oldest
