@@ -1,6 +1,7 @@
 """The loop's sample stream: one record per period in a preallocated ring, plus an event list.
 
-The loop (the only producer) fills `ring.slot()` in place and calls `ring.commit()`; consumers
+The producer (the loop) fills the next record in place (`ring.slot()`, or as the loop does, column
+views of `ring.buffer` at `count % capacity`) and calls `ring.commit()`; consumers
 (loggers, the live display) each hold a `Cursor` and `drain` what is new from their own thread.
 A record is published only by `commit()` advancing the write count, so a consumer never sees a
 half-written record; a consumer that falls more than the ring's capacity behind loses the oldest
