@@ -1,8 +1,8 @@
 """Comparing a 60 s, 1 kHz run with the model (goal: a few seconds of wall time).
 
-The run comes from the simulated rig (40 rpm, Δp 5 MPa, 100 % then 75 %, 30 s each). Timed, each
-the median of 3: building the model (cam synthesis, load tables; once per command), the comparison
-(model re-run, alignment, scores) and writing the outputs (md, json, png, rrd).
+The run comes from the simulated rig (40 rpm, Δp 5 MPa, 100 % then 75 %, 30 s each). Timed:
+building the model (cam synthesis, load tables; once per command, timed once), then the comparison
+(model re-run, alignment, scores) and writing the outputs (md, json, png, rrd), each the median of 3.
 """
 
 import statistics
