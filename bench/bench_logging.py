@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.daq import CHANNELS
+from drivers.daq import CHANNEL_INDEX, CHANNELS
 from drivers.sim import SimDaq
 from plant.kinematics import MotorKinematics
 from plant.parameters import load_prototype
@@ -39,6 +39,7 @@ class StandInLoop:
         self.daq, self.ring, self.setpoint = daq, ring, setpoint_stroke_m
         self.k = 0
         self._index = [(name, i) for i, name in enumerate(CHANNELS)]
+        self._stroke = CHANNEL_INDEX["actuator_stroke_m"]
 
     def period(self, lateness_s: float, t_s: float) -> None:
         t0 = time.perf_counter()
@@ -48,7 +49,7 @@ class StandInLoop:
         values = m.values.tolist()
         for name, i in self._index:
             slot[name] = values[i]
-        error = self.setpoint - values[5]
+        error = self.setpoint - values[self._stroke]
         command = max(-1.0, min(1.0, 150.0 * error))
         slot["valve_command"], slot["pi_p"], slot["setpoint"], slot["step"] = command, command, 0.5, 0
         self.daq.write(command)
