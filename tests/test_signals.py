@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 
 from vdlm_hil.campaign import load_campaign
+from vdlm_hil.faults_command import FAULTS_CAMPAIGN
 from vdlm_hil.mcap_log import read_run
 from vdlm_hil.recover import rerun_cli
 
-FAULTS_CAMPAIGN = Path(__file__).resolve().parent.parent / "campaigns" / "faults.toml"
 LOSS_BOUND_S = 1.0
 """The issue's "at most about one second" after a SIGKILL (the design's own bound is ~0.3 s)."""
 
