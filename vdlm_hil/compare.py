@@ -172,19 +172,9 @@ def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_
 
 
 def campaign_steps(metadata: dict) -> list[dict]:
-    """The campaign's steps from a run's metadata: `campaign.steps`, or the `[[step]]` tables of the
-    campaign file's text that `vdlm-hil run` stores in `campaign.text`."""
-    import tomllib
-
-    campaign = metadata.get("campaign") or {}
-    if campaign.get("steps"):
-        return list(campaign["steps"])
-    if campaign.get("text"):
-        try:
-            return list(tomllib.loads(campaign["text"]).get("step", []))
-        except tomllib.TOMLDecodeError:
-            return []
-    return []
+    """The campaign's steps from a run's metadata: `campaign.steps`, as the campaign loader filled
+    them in (`vdlm-hil run` stores every step with its speed_rpm and delta_p_pa)."""
+    return list((metadata.get("campaign") or {}).get("steps") or [])
 
 
 def _per_step(metadata: dict, step: np.ndarray, key: str, override: float | None, source: str) -> np.ndarray:
