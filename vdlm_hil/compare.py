@@ -166,8 +166,8 @@ def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_
     channels = {name: samples[name].astype(float) for name in (*CHANNELS, "displacement", "setpoint", "force_n")}
     step = samples["step"].astype(int)
     clockwise = bool(metadata.get("clockwise", True))
-    dp = _per_step(metadata, step, "delta_p_pa", delta_p_pa, source)
-    rpm = _per_step(metadata, step, "speed_rpm", speed_rpm, source)
+    dp = _per_step(metadata, step, "delta_p_pa", delta_p_pa)
+    rpm = _per_step(metadata, step, "speed_rpm", speed_rpm)
     return Record(source, samples["t_s"].astype(float), channels, dp, rpm_to_rad_s(rpm, clockwise), step, metadata)
 
 
@@ -177,7 +177,7 @@ def campaign_steps(metadata: dict) -> list[dict]:
     return list((metadata.get("campaign") or {}).get("steps") or [])
 
 
-def _per_step(metadata: dict, step: np.ndarray, key: str, override: float | None, source: str) -> np.ndarray:
+def _per_step(metadata: dict, step: np.ndarray, key: str, override: float | None) -> np.ndarray:
     if override is not None:
         return np.full(step.size, float(override))
     steps = campaign_steps(metadata)
