@@ -220,8 +220,9 @@ def wait_for_rig(daq, safe_command: float, period_s: float, timeout_s: float = S
         time.sleep(period_s)
 
 
-def metadata(campaign, proto, kin, rig_config, backend: str, bus: dict | None, pacing: str, run_id: str) -> dict:
-    """The run's start document: who, what, with which configuration and software."""
+def metadata(campaign, proto, alarms, rig_config, backend: str, bus: dict | None, pacing: str, run_id: str) -> dict:
+    """The run's start document: who, what, with which configuration and software; `alarms` the
+    `AlarmSpec`s the run checks (`Safety.specs`, in the order of their bits)."""
     from drivers.daq import CHANNELS
     from vdlm_hil import __version__
 
@@ -239,7 +240,7 @@ def metadata(campaign, proto, kin, rig_config, backend: str, bus: dict | None, p
                      "description": campaign.description, "path": str(Path(campaign.path).resolve()),
                      "text": campaign.text, "steps": [asdict(s) for s in campaign.steps]},
         "controller": asdict(campaign.gains),
-        "alarms": [asdict(a) for a in campaign.safety.alarms(kin.l14_range_m)],
+        "alarms": [asdict(a) for a in alarms],
         "parameters": str(proto.source),
         "rig_config": {"path": rig_config.source, "bus": rig_config.bus, "node": asdict(rig_config.node)},
         "calibration": {c: {"coefficients": list(cal.coefficients[k]), "certificate": cal.certificates[k]}
@@ -361,7 +362,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
 
             sinks = [McapSink(run_dir / "run.mcap"), RerunSink(run_dir / "run.rrd", kin, spawn=viewer)]
             recorder = Recorder(ring, events, sinks)
-            recorder.start(metadata(campaign, proto, kin, rig_config, backend, bus, pacing, run_dir.name))
+            recorder.start(metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name))
         previous = {s: signal.signal(s, lambda sig, _f: setattr(loop, "stop_requested", signal.Signals(sig).name))
                     for s in (signal.SIGINT, signal.SIGTERM)}
         def watch_logs():  # a sink that failed (disk full, folder gone) stops the run, the valve safe
