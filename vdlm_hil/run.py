@@ -123,7 +123,7 @@ class RunResult:
     events: list = field(default_factory=list)  # every Event
 
 
-def plan_campaign(campaign, proto, kin, displacement_map, *, predict_settling: bool = True) -> Plan:
+def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
     """References per step (Eq 7 or a held setpoint, as l14 [m]), the model's mean actuator force for
     steps judged on it, and the linear model's settling time for steps that move the setpoint (the
     rig linearised half-way through the move, in its direction; at the target instead the 50 -> 100 %
@@ -155,7 +155,7 @@ def plan_campaign(campaign, proto, kin, displacement_map, *, predict_settling: b
             force = force_cache[key]
         forces.append(force)
         settle = None
-        if step.moves and predict_settling:
+        if step.moves:
             from vdlm_hil.tune import evaluate, linearise, plant_model, predict
 
             mid = 0.5 * (start + target)
