@@ -188,7 +188,7 @@ class Recorder:
         self._stop_reason = stop_reason
         self._stop.set()
         self._thread.join()
-        if isinstance(self._target, _ChildLink):
+        if isinstance(self._target, _ChildLink):  # the sinks' timings and failures; the counts are ours
             child = self._target.report
             self.report.write_s, self.report.max_write_s, self.report.errors = child.write_s, child.max_write_s, child.errors
         return self.report
@@ -318,8 +318,6 @@ def _child_main(conn, factories, metadata) -> None:
                 break
             _, raw, events = message
             group.write(np.frombuffer(raw, dtype=SAMPLE_DTYPE), events)
-            report.batches += 1
-            report.events += len(events)
     except SystemExit as exc:
         reason = f"fail: logger process {exc}"
     finally:
