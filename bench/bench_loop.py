@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from vdlm_hil.campaign import DEFAULT_CAMPAIGN, load_campaign
-from vdlm_hil.loop import wait_until
+from vdlm_hil.loop import bare_lateness_ns
 from vdlm_hil.run import execute
 
 HOLD = """
@@ -46,20 +46,8 @@ duration_s = {seconds}
 
 
 def bare_loop(seconds: float, period_ns: int = 1_000_000, spin_ns: int = 200_000) -> dict:
-    """Lateness [µs] of a loop that only waits for its deadlines: the control loop's wait and its
-    overrun policy (a wake-up after the next deadline counts one overrun and skips what it missed)."""
-    n = int(seconds * 1e9 / period_ns)
-    late, overruns, k = [], 0, 0
-    start = time.perf_counter_ns() + period_ns
-    while k < n:
-        deadline = start + k * period_ns
-        wake = wait_until(deadline, spin_ns)
-        late.append(wake - deadline)
-        if wake > deadline + period_ns:
-            overruns += 1
-            k += (wake - deadline) // period_ns
-        k += 1
-    late = np.array(late)
+    """Lateness statistics [µs] and overruns of `bare_lateness_ns` over `seconds`."""
+    late, overruns = bare_lateness_ns(int(seconds * 1e9 / period_ns), period_ns, spin_ns)
     q = np.percentile(late, [50, 99, 99.9]) / 1e3
     return {"periods": len(late), "p50": q[0], "p99": q[1], "p99.9": q[2], "max": late.max() / 1e3,
             "overruns": overruns}

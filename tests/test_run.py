@@ -123,18 +123,9 @@ def machine_keeps_time(periods: int = 1000) -> tuple[bool, str]:
     overrun budget asks (10 in 6000 periods): at most one overrun in 1000 periods, counted as the
     loop counts them (a wake-up after the next deadline is one, and skips what it missed).
     On an overloaded shared machine no real-time loop can pass the campaign."""
-    from vdlm_hil.loop import wait_until
+    from vdlm_hil.loop import bare_lateness_ns
 
-    start = time.perf_counter_ns()
-    late, overruns, k = [], 0, 0
-    while k < periods:
-        deadline = start + (k + 1) * 1_000_000
-        wake = wait_until(deadline, 200_000)
-        late.append(wake - deadline)
-        if wake > deadline + 1_000_000:
-            overruns += 1
-            k += (wake - deadline) // 1_000_000
-        k += 1
+    late, overruns = bare_lateness_ns(periods, 1_000_000, 200_000)
     late.sort()
     return overruns <= 1, (f"a bare 1 kHz loop overran {overruns} times in {periods} periods (p99 lateness "
                            f"{late[int(0.99 * len(late))] / 1e6:.1f} ms): the machine is too loaded to run in real time")

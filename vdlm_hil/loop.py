@@ -55,6 +55,22 @@ def wait_until(deadline_ns: int, spin_ns: int) -> int:
     return now
 
 
+def bare_lateness_ns(periods: int, period_ns: int, spin_ns: int) -> tuple[np.ndarray, int]:
+    """A loop that only waits for its deadlines (the control loop's wait and overrun policy, no work):
+    each wake-up's lateness [ns] and the overrun count — what the machine alone gives the loop's pacing."""
+    late, overruns, k = [], 0, 0
+    start = time.perf_counter_ns() + period_ns
+    while k < periods:
+        deadline = start + k * period_ns
+        wake = wait_until(deadline, spin_ns)
+        late.append(wake - deadline)
+        if wake > deadline + period_ns:  # as the loop: one overrun, the deadlines it missed skipped
+            overruns += 1
+            k += (wake - deadline) // period_ns
+        k += 1
+    return np.array(late), overruns
+
+
 class ControlLoop:
     """One run's loop; `run_step` runs the periods of one campaign step (see the module docstring)."""
 
