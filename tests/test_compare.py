@@ -13,6 +13,7 @@ from plant.parameters import AsBuilt
 from vdlm_hil.compare import compare, record_from_samples
 from vdlm_hil.compare_model import CompareModel, SimStep, simulated_record
 from vdlm_hil.compare_report import write_outputs
+from vdlm_hil.recover import rerun_cli
 
 SPEED_RPM, DELTA_P_PA, DURATION_S = 40.0, 5e6, 4.0
 
@@ -65,7 +66,7 @@ def test_outputs_are_written_and_readable(nominal_result, tmp_path):
     assert doc["passed"] is True and len(doc["signals"]["force_n"]["per_lobe"]) == 7
     assert "| force_n |" in paths[0].read_text()
     assert paths[2].stat().st_size > 20_000
-    subprocess.run(["rerun", "rrd", "verify", str(paths[3])], check=True, capture_output=True)
+    subprocess.run([rerun_cli(), "rrd", "verify", str(paths[3])], check=True, capture_output=True)
 
 
 def test_actuator_force_ten_percent_high_is_found(model):

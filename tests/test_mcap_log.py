@@ -3,11 +3,8 @@ file cut short (a killed process) still gives its complete chunks."""
 
 import json
 import math
-import shutil
 import struct
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,9 +14,10 @@ from mcap.reader import NonSeekingReader, make_reader
 
 from vdlm_hil.log_channels import EVENTS_TOPIC, GROUPS
 from vdlm_hil.mcap_log import RESERVED_START_KEYS, McapSink, RunLogError, exit_status, read_run
+from vdlm_hil.recover import rerun_cli
 from vdlm_hil.samples import SAMPLE_DTYPE, Event
 
-RERUN = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+RERUN = rerun_cli()
 METADATA = {"run_id": "test-run", "rig": {"speed_rpm": 40.0}, "calibration": {"actuator1_cap": {"scale": 315.6}},
             "campaign": "campaigns/step.toml", "software_version": "0.1.0", "backend": "sim", "bus": "", "host": "ci"}
 EVENTS = [Event(0.0, "phase", "step 0: hold 100 %", step=0),

@@ -24,11 +24,12 @@ from vdlm_hil.cli import main
 from vdlm_hil.log_channels import EVENTS_TOPIC, GROUPS
 from vdlm_hil.mcap_log import McapSink, read_run
 from vdlm_hil.recorder import Recorder
+from vdlm_hil.recover import rerun_cli
 from vdlm_hil.rerun_log import RerunSink
 from vdlm_hil.samples import SAMPLE_DTYPE, Event, EventLog, SampleRing
 
 ROOT = Path(__file__).resolve().parents[1]
-RERUN = str(Path(sys.executable).with_name("rerun"))
+RERUN = rerun_cli()
 
 
 class ListSink:

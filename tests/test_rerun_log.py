@@ -2,7 +2,6 @@
 linkage drawn at the display rate with the mechanism's true link lengths, model series beside it."""
 
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -16,11 +15,12 @@ from log_streams import synthetic_samples
 
 from vdlm_hil.log_channels import GROUPS
 from vdlm_hil.recover import recover_rrd
+from vdlm_hil.recover import rerun_cli as rerun_executable
 from vdlm_hil.rerun_log import (FIG8_ROWS, LOOP_PANELS, MODEL, RerunSink, default_blueprint, entity, linkage_parts,
                                 linkage_strips, write_model_recording)
 from vdlm_hil.samples import Event
 
-RERUN = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+RERUN = rerun_executable()
 
 
 def rerun_cli(*args) -> str:
