@@ -8,10 +8,10 @@ about `LINKAGE_RATE_HZ`; events are a text log at `/events`; the run's start and
 text at `/run/start` and `/run/stop`. One timeline, `time` (duration: the loop's t_s; period k is
 at k·period_s, so a second `period` timeline would only add 8 bytes per value).
 
-All data goes through `send_columns`, one call per entity per ~250 records from the recorder's
-thread, never per sample (one `log` call costs tens of µs). The recording id is the run id, so a model
-recording written later with `write_model_recording` merges with the run in the viewer
-(`rerun run.rrd model.rrd`) or on disk (`rerun rrd merge`).
+All data goes through `send_columns`, one call per entity per ~250 records from the recorder (its
+thread, or the logger process), never per sample (one `log` call costs tens of µs). The recording
+id is the run id, so a model recording written later with `write_model_recording` merges with the
+run in the viewer (`rerun run.rrd model.rrd`) or on disk (`rerun rrd merge`).
 """
 
 from __future__ import annotations
