@@ -165,8 +165,8 @@ def fault_from_table(where: str, table: dict) -> Fault:
         raise FaultError(f"{where}: {exc}") from None
 
 
-class _Windows:
-    """The faults a layer applies, and their start/end reported once each."""
+class FaultWindows:
+    """The faults of the given kinds, and their start/end reported once each (`update` at each time)."""
 
     def __init__(self, faults, kinds: frozenset, on_event):
         self.faults = [f for f in faults if f.kind in kinds]
@@ -205,7 +205,7 @@ class FaultyBus:
         if side not in ("send", "recv"):
             raise ValueError(f"side must be 'send' or 'recv', got {side!r}")
         self.bus, self.side, self.clock = bus, side, clock
-        self.windows = _Windows(faults, FRAME_KINDS, on_event)
+        self.windows = FaultWindows(faults, FRAME_KINDS, on_event)
         self._db = load_database()
         self._where = _channel_frames()
         self._held: deque[tuple[float, can.Message]] = deque()  # delayed frames: (due, frame)
@@ -346,7 +346,7 @@ class FaultyDaq(DaqBackend):
         the frame layer cannot do (nan)."""
         self.daq, self.clock = daq, clock
         self.period_s = daq.period_s
-        self.windows = _Windows(faults, VALUE_KINDS if kinds is None else kinds & VALUE_KINDS, on_event)
+        self.windows = FaultWindows(faults, VALUE_KINDS if kinds is None else kinds & VALUE_KINDS, on_event)
         self._held: dict[tuple[Fault, int], tuple[float, float, float]] = {}  # (fault, channel) → (start, value, age)
         db = load_database()
         frames = _channel_frames()

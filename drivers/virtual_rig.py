@@ -17,7 +17,7 @@ import can
 
 from drivers.can_daq import CanDaq
 from drivers.daq import DaqBackend, Measurement
-from drivers.faults import FaultyBus
+from drivers.faults import FaultWindows, FaultyBus
 from drivers.rig_node import RigNode
 
 _channels = itertools.count()
@@ -34,9 +34,7 @@ class VirtualRigDaq(DaqBackend):
         self._k = 0
         self.interface, self.channel = "virtual", f"vdlm-virtual-{next(_channels)}"
         faults = tuple(faults)
-        self._stops = [f for f in faults if f.kind == "stop_rig"]
-        self._stopped: object = None  # the stop_rig fault in force
-        self._on_event = on_event
+        self._stops = FaultWindows(faults, frozenset(("stop_rig",)), on_event)
         node_bus = can.Bus(interface="virtual", channel=self.channel, preserve_timestamps=True)
         self.bus = FaultyBus(node_bus, faults, lambda: self.clock_s, side="send", on_event=on_event)
         self.node = RigNode(self.bus, rig, replace(settings, period_s=period_s))
@@ -55,12 +53,7 @@ class VirtualRigDaq(DaqBackend):
         self.daq.write(valve_command)
         self._k += 1
         self.clock_s = self._k * self.period_s
-        stopped = next((f for f in self._stops if f.active(self.clock_s)), None)
-        if stopped is not self._stopped:
-            if self._on_event is not None:
-                self._on_event(self.clock_s, stopped or self._stopped, stopped is not None)
-            self._stopped = stopped
-        if stopped is None:
+        if not self._stops.update(self.clock_s):
             self.node.tick(self.clock_s)
         else:
             self.bus.pump()
