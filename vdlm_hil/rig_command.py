@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     from drivers.daq import DaqError
     from drivers.faults import FRAME_KINDS, FaultError, FaultyBus, parse_fault
     from drivers.rig_node import RigNode
-    from drivers.socketcand_server import SocketcandServerBus
+    from drivers.socketcand_server import DEFAULT_PORT, SocketcandServerBus
     from plant.parameters import load_prototype
     from plant.rig import Rig
 
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     options = config.bus_options if args.interface is None else {}
     if interface == "socketcand":
         host = args.host or options.get("host", "127.0.0.1")
-        port = args.port if args.port is not None else options.get("port", 29536)
+        port = args.port if args.port is not None else options.get("port", DEFAULT_PORT)
         try:
             bus = SocketcandServerBus(channel, host, port)
         except OSError as exc:
