@@ -3,8 +3,9 @@ DAQ would be.
 
 Every period it takes the frames that arrived (valve command, operating point, the application's
 heartbeat), steps the rig one period with the valve command, and publishes the four sensor frames
-(the sensors' raw counts, the DAQ's speed estimate) stamped with the wall clock; every
-`heartbeat_period_s` its RigHeartbeat. When no good valve command has arrived for
+(the sensors' raw counts, the DAQ's speed estimate) stamped with the tick's time (`run`: the wall
+clock; the `virtual` backend: its simulated clock); every `heartbeat_period_s` its RigHeartbeat.
+When no good valve command has arrived for
 `command_timeout_s` (or none yet) the valve is held at `safe_valve_command` and the heartbeat says
 SafeValve; the next good command resumes. `run` keeps absolute deadlines: a late period is caught
 up at once (counted in `late_periods`); more than `MAX_LAG_PERIODS` behind, the schedule restarts
@@ -89,7 +90,7 @@ class RigNode:
                 self.hil_state = str(values.get("HilState"))
 
     def tick(self, now_s: float) -> None:
-        """One period at wall time now_s: frames in, safe-state check, rig step, frames out."""
+        """One period at time now_s: frames in, safe-state check, rig step, frames out."""
         self.poll(now_s)
         if self._send_batch is not None:
             self._batch = []
