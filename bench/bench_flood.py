@@ -43,7 +43,7 @@ def one_run(folder: Path, seconds: float) -> dict:
     names = [a.name for a in campaign.safety.alarms((0.12, 0.15))]
     flooded = (r["alarm_bits"] & (1 << names.index("foreign_frames"))) != 0
     flooded = np.convolve(flooded.astype(float), np.ones(41), mode="same") > 0
-    jumps = np.diff(r["period"], prepend=r["period"][0]) - np.r_[0, np.ones(len(r) - 1, dtype=int)]
+    jumps = np.diff(r["period"], prepend=r["period"][0] - 1) - 1  # periods skipped before each one
     out = {}
     for name, mask in (("flooded", flooded), ("quiet", ~flooded)):
         late, work = r["lateness_s"][mask] * 1e6, r["work_s"][mask] * 1e6
