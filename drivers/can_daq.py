@@ -26,6 +26,7 @@ import can
 
 from drivers.codec import HEARTBEAT_TIMEOUT_S, HIL_STATES, MeasurementDecoder
 from drivers.daq import DaqBackend, DaqError, Measurement
+from drivers.socketcand_server import DEFAULT_PORT
 
 CLOCK_DRIFT = 1e-4
 """How fast the clock-offset estimate may grow [s/s]: 100 ppm, beyond a crystal's drift."""
@@ -46,7 +47,7 @@ def open_bus(interface: str, channel: str, **options) -> can.BusABC:
     where = f"cannot open CAN bus (interface {interface!r}, channel {channel!r})"
     if interface == "socketcand":
         # python-can's client retries a refused connection for 10 s and then loses the OS's reason: ask first.
-        host, port = options.get("host", "127.0.0.1"), options.get("port", 29536)
+        host, port = options.get("host", "127.0.0.1"), options.get("port", DEFAULT_PORT)
         try:
             socket.create_connection((host, port), timeout=2.0).close()
         except OSError as exc:
