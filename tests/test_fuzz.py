@@ -130,8 +130,8 @@ _IDS = [m.frame_id for m in _DB.messages]
 
 @st.composite
 def frames(draw):
-    """Any frame a bus could carry: the DBC's ids or others, standard or extended, any length,
-    error and remote frames; or a good frame of the rig with bits flipped."""
+    """Any frame a bus could carry: the DBC's ids (with any payload) or others, standard or extended,
+    any length, error and remote frames (a good frame with bits flipped: the single-bit-flip test)."""
     if draw(st.booleans()):
         frame_id = draw(st.sampled_from(_IDS))
         data = bytearray(draw(st.binary(min_size=0, max_size=8)))
