@@ -14,10 +14,6 @@ from vdlm_hil.samples import SAMPLE_DTYPE
 RUN_LOG_FORMAT = "vdlm-hil run log 1"
 """Name and version of the layout below; written into every file's start document."""
 
-JOIN_FIELDS = ("period", "t_s")
-"""Fields every group's message carries, so groups join back into samples."""
-
-
 @dataclass(frozen=True)
 class Field:
     name: str
@@ -89,6 +85,8 @@ EVENTS_TOPIC = "/events"
 
 JOIN = (Field("period", "count", "period number from 0"),
         Field("t_s", "s", "loop time at the period's deadline (simulated, or monotonic since the start)"))
+"""Fields every group's message carries, so groups join back into samples."""
+JOIN_FIELDS = tuple(f.name for f in JOIN)
 
 FIELDS: dict[str, Field] = {f.name: f for g in GROUPS for f in (*JOIN, *g.fields)}
 

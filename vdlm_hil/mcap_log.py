@@ -37,7 +37,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from vdlm_hil import __version__
-from vdlm_hil.log_channels import EVENTS_TOPIC, FIELDS, GROUPS, JOIN_FIELDS, RUN_LOG_FORMAT, Field, Group
+from vdlm_hil.log_channels import EVENTS_TOPIC, GROUPS, JOIN, JOIN_FIELDS, RUN_LOG_FORMAT, Field, Group
 from vdlm_hil.samples import SAMPLE_DTYPE, Event
 
 FLUSH_INTERVAL_S = 0.25
@@ -88,7 +88,7 @@ def _field_schema(f: Field) -> dict:
 
 
 def _group_fields(group: Group) -> tuple[Field, ...]:
-    return tuple(FIELDS[name] for name in JOIN_FIELDS) + group.fields
+    return JOIN + group.fields
 
 
 def group_schema(group: Group) -> dict:
