@@ -113,6 +113,9 @@ def _bus(table, path) -> dict:
     for key in ("interface", "channel"):
         if not isinstance(table.get(key), str) or not table[key]:
             raise ParameterError(f"{path}: [bus] {key}: must be a non-empty string, got {table.get(key)!r}")
+    port = table.get("port")
+    if port is not None and (isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536):
+        raise ParameterError(f"{path}: [bus] port: must be an integer in 1 ... 65535, got {port!r}")
     return dict(table)
 
 

@@ -256,6 +256,7 @@ def test_the_rig_configs_calibration_is_applied_on_top_of_the_dbc(make_node, rig
     (("[bus]\n", "[bus]\n[bogus]\n"), "unknown section"),
     (('interface = "socketcand"', "interface = 3"), "[bus] interface: must be a non-empty string"),
     (("seed = 0  ", "seed = -1  "), "[node] seed: must be >= 0"),
+    (("port = 29536", 'port = "x"'), "[bus] port: must be an integer in 1 ... 65535, got 'x'"),
     (("offset = 0.0   # nominal: the DBC's conversion is the datasheet's\nscale = 1.0    # nominal", "scale = 1.0"),
      "[calibration.actuator1_cap_pa]: needs offset and scale"),
     (("[calibration.shaft_speed_rad_s]", "[calibration.shaft_sped]"), "[calibration.shaft_sped]: unknown channel"),

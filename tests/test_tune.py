@@ -96,3 +96,15 @@ def test_tune_command(tmp_path, capsys):
     for text in ("kp_per_m = ", "ki_per_m_s = ", "gain margin", "phase margin", "predicted settling time (2 %) 8"):
         assert text in out
     assert (tmp_path / "tune.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("argv, said", [
+    (["--settling-time-s", "-1"], "--settling-time-s: must be > 0, got -1"),
+    (["--bandwidth-hz", "0"], "--bandwidth-hz: must be > 0, got 0"),
+])
+def test_bad_goal_is_one_line(tmp_path, capsys, argv, said):
+    from vdlm_hil.cli import main
+
+    assert main(["tune", "--out", str(tmp_path / "tune"), *argv]) == 2
+    assert capsys.readouterr().err == f"vdlm-hil: {said}\n"
+    assert not (tmp_path / "tune").exists()

@@ -151,6 +151,10 @@ def run_matrix(out: str | Path = "logs/faults", *, rows: list[str] | None = None
 
     campaign = load_campaign(FAULTS_CAMPAIGN)
     s = campaign.safety
+    specs = [exp.spec for exp in expected_rows(s.stale_periods, s.frozen_periods, campaign.period_s)]
+    for r in rows or ():
+        if not any(spec.startswith(r) for spec in specs):
+            raise ValueError(f"--only {r}: no row of the matrix starts with it (rows: {', '.join(specs)})")
     reference = execute(campaign, backend="virtual", out=Path(out) / "runs", logs=False, progress=False)
     ref_error = _hold_error(reference.records, FAULT_START_S, FAULT_START_S + FAULT_DURATION_S)
     ref_alarms = [e.cause for e in reference.events if e.kind == "alarm" and e.t_s > 0.01]  # the first period: no speed yet

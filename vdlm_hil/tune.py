@@ -228,6 +228,10 @@ def tune_at(proto: Prototype, kin: MotorKinematics, speed_rpm: float, delta_p_pa
 def _command(args: argparse.Namespace) -> int:
     from plant.kinematics import MotorKinematics
 
+    for option, value in (("--settling-time-s", args.settling_time_s), ("--bandwidth-hz", args.bandwidth_hz),
+                          ("--period-s", args.period_s), ("--speed-rpm", args.speed_rpm)):
+        if value is not None and not value > 0:
+            raise ValueError(f"{option}: must be > 0, got {value:g}")
     proto = load_prototype(args.params)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before any work
