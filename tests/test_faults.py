@@ -113,6 +113,15 @@ def test_bad_fault_on_the_command_line_exits_2_with_one_line(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+def test_unknown_matrix_row_is_one_line_before_any_run(tmp_path, capsys):
+    from vdlm_hil.cli import main
+
+    assert main(["faults", "--out", str(tmp_path), "--only", "nothing"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("vdlm-hil: --only nothing: no row of the matrix") and err.count("\n") == 1
+    assert not any(tmp_path.iterdir())
+
+
 def test_faulty_bus_on_the_receiving_side_of_a_bus():
     """In front of the application (side="recv"): bad checksum counted by the codec, the flood's
     foreign ids counted as unknown, the other frames untouched."""
