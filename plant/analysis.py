@@ -161,7 +161,6 @@ def actuator_flow(proto: Prototype, l14_dot_m_s: np.ndarray) -> np.ndarray:
     """Flow the servo valve must supply to all actuators [m³/s]: cap side when extending, rod side
     (annulus) when retracting."""
     d = proto.dynamics
-    cap = math.pi / 4 * d.actuator_bore_d_m**2
-    annulus = cap - math.pi / 4 * d.actuator_rod_d_m**2
+    cap, annulus = d.actuator_cap_area_m2, d.actuator_rod_area_m2
     area = np.where(l14_dot_m_s >= 0, cap, annulus)
     return d.n_actuators * area * np.abs(l14_dot_m_s)

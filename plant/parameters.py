@@ -175,6 +175,16 @@ class Dynamics:
     actuator_seal_cs_m: float = _check(_positive)
     case_pressure_pa: float = _check(_non_negative)
 
+    @property
+    def actuator_cap_area_m2(self) -> float:
+        """Piston (cap side) area of one DAM actuator."""
+        return math.pi / 4 * self.actuator_bore_d_m**2
+
+    @property
+    def actuator_rod_area_m2(self) -> float:
+        """Annulus (rod side) area of one DAM actuator."""
+        return self.actuator_cap_area_m2 - math.pi / 4 * self.actuator_rod_d_m**2
+
 
 @dataclass(frozen=True)
 class Servo:

@@ -55,8 +55,7 @@ class ServoCircuit:
     def from_prototype(cls, proto: Prototype) -> "ServoCircuit":
         sv, d, cyl = proto.servo, proto.dynamics, proto.cylinder
         n = d.n_actuators
-        cap = math.pi / 4 * d.actuator_bore_d_m**2
-        rod = cap - math.pi / 4 * d.actuator_rod_d_m**2
+        cap, rod = d.actuator_cap_area_m2, d.actuator_rod_area_m2
         return cls(
             supply_pa=sv.supply_pressure_pa, tank_pa=sv.tank_pressure_pa,
             gain=sv.rated_flow_m3_s / math.sqrt(sv.rated_pressure_drop_pa / 2.0),

@@ -180,9 +180,7 @@ class SimStep:
 
 def actuator_areas_m2(proto: Prototype) -> tuple[float, float]:
     """Cap and rod (annulus) area of one actuator [m²]."""
-    d = proto.dynamics
-    cap = math.pi / 4 * d.actuator_bore_d_m**2
-    return cap, cap - math.pi / 4 * d.actuator_rod_d_m**2
+    return proto.dynamics.actuator_cap_area_m2, proto.dynamics.actuator_rod_area_m2
 
 
 def simulated_record(model: CompareModel, steps: list[SimStep], seed: int = 0, as_built: AsBuilt | None = None,

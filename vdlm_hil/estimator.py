@@ -65,8 +65,7 @@ class Estimator:
         proto = kin.proto
         self.map = displacement_map or DisplacementMap(kin)
         d = proto.dynamics
-        self.cap_area_m2 = math.pi / 4 * d.actuator_bore_d_m**2
-        self.rod_area_m2 = self.cap_area_m2 - math.pi / 4 * d.actuator_rod_d_m**2
+        self.cap_area_m2, self.rod_area_m2 = d.actuator_cap_area_m2, d.actuator_rod_area_m2
         self.retracted_l14_m = proto.servo.actuator_retracted_l14_m
         self._stroke = CHANNEL_INDEX["actuator_stroke_m"]
         self._p = [CHANNEL_INDEX[n] for n in ("actuator1_cap_pa", "actuator1_rod_pa", "actuator2_cap_pa",
