@@ -155,7 +155,7 @@ class InverseDynamics:
 
     def kinetic_energy_j(self, st: MotorState, inertia: bool = True) -> np.ndarray:
         """Kinetic energy of all moving links [J] per step, from velocities alone (for power checks)."""
-        kin, d, lk, dam, m = self.kin, self.d, st.linkage, st.dam, self.mass
+        d, lk, dam, m = self.d, st.linkage, st.dam, self.mass
         pts = self._points(st)
         o, b = pts["o"], pts["b"]
         v_o = dam.pivot_vel[None, :]

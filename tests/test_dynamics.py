@@ -1,13 +1,10 @@
 """Newton–Euler balances: conservation of power, global equilibrium, friction and ideal torque."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 
 from plant import dynamics as dyn_module
 from plant.dynamics import FrictionDidNotConverge, InverseDynamics, o_ring_friction_n
-from plant.kinematics import MotorKinematics
 from plant.reference_motion import step_motion
 
 P_LOW, DP = 2e6, 33e6

@@ -526,8 +526,8 @@ def summary_markdown(summary: dict) -> str:
              f"- stop reason: {summary['stop_reason']}; exit code {summary['exit_code']}",
              f"- loop time {summary['loop_time_s']:.3f} s in {summary['wall_time_s']:.2f} s wall "
              f"(real-time factor {summary['realtime_factor']:.2f})" if summary["realtime_factor"] else "",
-             f"- lateness p50/p99/p99.9/max: " + " / ".join(_fmt(v) for v in t["lateness_us"].values()) + " µs; "
-             f"work: " + " / ".join(_fmt(v) for v in t["work_us"].values()) + f" µs; overruns {t['overruns']}, "
+             "- lateness p50/p99/p99.9/max: " + " / ".join(_fmt(v) for v in t["lateness_us"].values()) + " µs; "
+             "work: " + " / ".join(_fmt(v) for v in t["work_us"].values()) + f" µs; overruns {t['overruns']}, "
              f"skipped periods {t['skipped_periods']}", "",
              "| # | step | result | criterion | measured | limit | settling measured / predicted | work p99 | overruns |",
              "|---|------|--------|-----------|----------|-------|-------------------------------|----------|----------|"]
