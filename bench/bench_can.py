@@ -19,7 +19,7 @@ import numpy as np
 from drivers import open_daq
 from drivers.can_daq import CanDaq  # noqa: F401 (quiets python-can's socketcand client on partial reads)
 from drivers.codec import SENSOR_FRAMES, FrameCodec, MeasurementDecoder
-from vdlm_hil.rig_command import start_rig_process
+from vdlm_hil.run.rig_command import start_rig_process
 
 N_LATENCY = 3000
 

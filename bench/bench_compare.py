@@ -10,9 +10,10 @@ import tempfile
 import time
 
 from plant.parameters import load_prototype
-from vdlm_hil.compare import compare, record_from_samples
-from vdlm_hil.compare_model import CompareModel, SimStep, simulated_record
-from vdlm_hil.compare_report import write_outputs
+from vdlm_hil.compare.records import record_from_samples
+from vdlm_hil.compare.scoring import compare
+from vdlm_hil.compare.model import CompareModel, SimStep, simulated_record
+from vdlm_hil.compare.report import write_outputs
 
 
 def timed(fn, repeats=3):

@@ -21,10 +21,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from vdlm_hil.campaign import load_campaign  # noqa: E402
-from vdlm_hil.faults_command import FAULTS_CAMPAIGN  # noqa: E402
-from vdlm_hil.rig_command import start_rig_process  # noqa: E402
-from vdlm_hil.run import execute  # noqa: E402
+from vdlm_hil.run.campaign import load_campaign  # noqa: E402
+from vdlm_hil.analysis.fault_matrix import FAULTS_CAMPAIGN  # noqa: E402
+from vdlm_hil.run.rig_command import start_rig_process  # noqa: E402
+from vdlm_hil.run.runner import execute  # noqa: E402
 
 NODE_NICE = 10
 """The rig node at nice +10: the emulator stands in for separate hardware (see tests/test_faults.py)."""

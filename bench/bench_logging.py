@@ -23,10 +23,10 @@ from drivers.sim import SimDaq
 from plant.kinematics import MotorKinematics
 from plant.parameters import load_prototype
 from plant.rig import Rig
-from vdlm_hil.mcap_log import McapSink
-from vdlm_hil.recorder import Recorder
-from vdlm_hil.rerun_log import RerunSink
-from vdlm_hil.samples import EventLog, SampleRing
+from vdlm_hil.recording.mcap_log import McapSink
+from vdlm_hil.recording.recorder import Recorder
+from vdlm_hil.recording.rerun_log import RerunSink
+from vdlm_hil.run.samples import EventLog, SampleRing
 
 PERIOD_S = 1e-3
 SPIN_S = 2e-4

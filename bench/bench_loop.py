@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vdlm_hil.campaign import DEFAULT_CAMPAIGN, load_campaign
-from vdlm_hil.loop import bare_lateness_ns
-from vdlm_hil.run import execute
+from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
+from vdlm_hil.run.loop import bare_lateness_ns
+from vdlm_hil.run.runner import execute
 
 HOLD = """
 [campaign]
@@ -86,7 +86,7 @@ def main() -> None:
     print(row("sim backend, real time", sim, bare))
     works.append(("sim", sim))
     if not args.no_can:
-        from vdlm_hil.rig_command import start_rig_process
+        from vdlm_hil.run.rig_command import start_rig_process
 
         with start_rig_process() as node:
             bare = bare_loop(args.seconds)

@@ -7,7 +7,7 @@ import numpy as np
 
 from drivers.daq import CHANNELS
 from drivers.sim import SimDaq
-from vdlm_hil.samples import SAMPLE_DTYPE, Event, EventLog, SampleRing
+from vdlm_hil.run.samples import SAMPLE_DTYPE, Event, EventLog, SampleRing
 
 
 def synthetic_samples(n: int, start: int = 0, period_s: float = 1e-3) -> np.ndarray:

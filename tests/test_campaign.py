@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from vdlm_hil.campaign import CAMPAIGNS_DIR, DEFAULT_CAMPAIGN, CampaignError, load_campaign
+from vdlm_hil.run.campaign import CAMPAIGNS_DIR, DEFAULT_CAMPAIGN, CampaignError, load_campaign
 from vdlm_hil.cli import main
 
 GOOD = """

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from plant.parameters import AsBuilt
-from vdlm_hil.compare import compare, record_from_samples
-from vdlm_hil.compare_model import CompareModel, SimStep, simulated_record
-from vdlm_hil.compare_report import write_outputs
-from vdlm_hil.recover import rerun_cli
+from vdlm_hil.compare.records import record_from_samples
+from vdlm_hil.compare.scoring import compare
+from vdlm_hil.compare.model import CompareModel, SimStep, simulated_record
+from vdlm_hil.compare.report import write_outputs
+from vdlm_hil.recording.recover import rerun_cli
 
 SPEED_RPM, DELTA_P_PA, DURATION_S = 40.0, 5e6, 4.0
 
@@ -149,7 +150,7 @@ def test_cli_compares_a_run_folder(model, nominal, tmp_path, capsys):
     """A run's folder with its run.mcap (written by the run log's own sink): `vdlm-hil compare DIR`
     reads it back, takes Δp and speed from the campaign in its metadata and writes beside it."""
     from vdlm_hil.cli import main
-    from vdlm_hil.mcap_log import McapSink
+    from vdlm_hil.recording.mcap_log import McapSink
 
     samples, metadata = nominal
     run_dir = tmp_path / "run-1"
@@ -166,7 +167,7 @@ def test_a_given_tolerance_replaces_the_default(model, nominal, capsys):
     """`--tol force_n:abs=1` (here through `compare`) narrows the force band to 1 N: the force fails,
     the other bands stay; a malformed --tol is one line."""
     from vdlm_hil.cli import main
-    from vdlm_hil.compare import parse_tolerance
+    from vdlm_hil.compare.scoring import parse_tolerance
 
     name, fields = parse_tolerance("force_n:abs=1,time=0")
     r = compare(record_from_samples(*nominal, "narrow"), model, {name: fields})

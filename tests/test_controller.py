@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from plant.reference_motion import step_motion
-from vdlm_hil.controller import PiController, PiGains, eq7_reference, hold_reference, settling_time
+from vdlm_hil.run.controller import PiController, PiGains, eq7_reference, hold_reference, settling_time
 
 T = 1e-3
 

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from vdlm_hil.cli import main
-from vdlm_hil.compare import compare, record_from_samples
-from vdlm_hil.compare_model import CompareModel, SimStep, simulated_record
-from vdlm_hil.csv_input import read_csv_record
+from vdlm_hil.compare.records import record_from_samples
+from vdlm_hil.compare.scoring import compare
+from vdlm_hil.compare.model import CompareModel, SimStep, simulated_record
+from vdlm_hil.compare.csv_input import read_csv_record
 
 MAPPING = """
 [columns]

@@ -8,7 +8,7 @@ import pytest
 
 from drivers.sim import SimDaq
 from plant.rig import Rig
-from vdlm_hil.estimator import DisplacementMap, Estimator
+from vdlm_hil.run.estimator import DisplacementMap, Estimator
 
 
 @pytest.fixture(scope="module")

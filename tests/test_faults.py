@@ -13,9 +13,9 @@ import pytest
 
 from drivers.codec import FrameCodec
 from drivers.faults import FaultError, FaultyBus, parse_fault
-from vdlm_hil.campaign import CampaignError, load_campaign
-from vdlm_hil.faults_command import FAULT_DURATION_S, run_matrix
-from vdlm_hil.run import execute
+from vdlm_hil.run.campaign import CampaignError, load_campaign
+from vdlm_hil.analysis.fault_matrix import FAULT_DURATION_S, run_matrix
+from vdlm_hil.run.runner import execute
 
 PERIOD_S = 1e-3
 NODE_NICE = 10
@@ -158,7 +158,7 @@ def _block_p99s(lateness: np.ndarray, mask: np.ndarray) -> list[float]:
 
 def _flood_run(path, tmp_path, campaign):
     """One real-time run against the flooding rig node: (median block p99 flooded, quiet) [s]."""
-    from vdlm_hil.rig_command import start_rig_process
+    from vdlm_hil.run.rig_command import start_rig_process
 
     with start_rig_process("--fault", "flood@0+0.5,every_s=1.0", nice=NODE_NICE) as node:
         result = execute(campaign, backend="can", out=tmp_path / "logs", logs=False, bus_options=node.daq_options)

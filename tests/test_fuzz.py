@@ -16,7 +16,7 @@ from drivers.codec import FrameCodec, MeasurementDecoder, load_database
 from drivers.daq import ERROR_KINDS
 from drivers.faults import FaultError, parse_fault
 from plant.parameters import DEFAULT_PARAMETER_FILE, ParameterError, load_prototype
-from vdlm_hil.campaign import DEFAULT_CAMPAIGN, CampaignError, load_campaign
+from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, CampaignError, load_campaign
 
 FUZZ = settings(max_examples=300, deadline=2000, suppress_health_check=[HealthCheck.too_slow])
 

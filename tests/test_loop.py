@@ -11,11 +11,11 @@ import pytest
 from drivers.daq import DaqBackend, Measurement
 from drivers.sim import SimDaq
 from plant.rig import Rig
-from vdlm_hil.controller import PiController, PiGains, eq7_reference, hold_reference
-from vdlm_hil.estimator import DisplacementMap, Estimator
-from vdlm_hil.loop import ControlLoop, LoopConfig
-from vdlm_hil.safety import Safety, SafetyConfig
-from vdlm_hil.samples import EventLog, SampleRing
+from vdlm_hil.run.controller import PiController, PiGains, eq7_reference, hold_reference
+from vdlm_hil.run.estimator import DisplacementMap, Estimator
+from vdlm_hil.run.loop import ControlLoop, LoopConfig
+from vdlm_hil.run.safety import Safety, SafetyConfig
+from vdlm_hil.run.samples import EventLog, SampleRing
 
 T = 1e-3
 TIMING_FIELDS = ("period", "t_s", "lateness_s", "work_s")

@@ -12,10 +12,10 @@ from log_streams import synthetic_samples
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
-from vdlm_hil.log_channels import EVENTS_TOPIC, GROUPS
-from vdlm_hil.mcap_log import RESERVED_START_KEYS, McapSink, RunLogError, exit_status, read_run
-from vdlm_hil.recover import rerun_cli
-from vdlm_hil.samples import SAMPLE_DTYPE, Event
+from vdlm_hil.recording.channels import EVENTS_TOPIC, GROUPS
+from vdlm_hil.recording.mcap_log import RESERVED_START_KEYS, McapSink, RunLogError, exit_status, read_run
+from vdlm_hil.recording.recover import rerun_cli
+from vdlm_hil.run.samples import SAMPLE_DTYPE, Event
 
 RERUN = rerun_cli()
 METADATA = {"run_id": "test-run", "rig": {"speed_rpm": 40.0}, "calibration": {"actuator1_cap": {"scale": 315.6}},

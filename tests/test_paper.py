@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from plant.analysis import MotorModel
-from vdlm_hil import paper
-from vdlm_hil.sweep import Case, analyse_case, run_sweep
+from vdlm_hil.analysis import paper
+from vdlm_hil.analysis.sweep import Case, analyse_case, run_sweep
 
 
 @pytest.fixture(scope="module")

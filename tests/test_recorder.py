@@ -21,12 +21,12 @@ from mcap.reader import NonSeekingReader, make_reader
 
 from plant.rig import Rig
 from vdlm_hil.cli import main
-from vdlm_hil.log_channels import EVENTS_TOPIC, GROUPS
-from vdlm_hil.mcap_log import McapSink, read_run
-from vdlm_hil.recorder import Recorder
-from vdlm_hil.recover import rerun_cli
-from vdlm_hil.rerun_log import RerunSink
-from vdlm_hil.samples import SAMPLE_DTYPE, Event, EventLog, SampleRing
+from vdlm_hil.recording.channels import EVENTS_TOPIC, GROUPS
+from vdlm_hil.recording.mcap_log import McapSink, read_run
+from vdlm_hil.recording.recorder import Recorder
+from vdlm_hil.recording.recover import rerun_cli
+from vdlm_hil.recording.rerun_log import RerunSink
+from vdlm_hil.run.samples import SAMPLE_DTYPE, Event, EventLog, SampleRing
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = rerun_cli()
@@ -210,9 +210,9 @@ import sys, time
 from functools import partial
 sys.path.insert(0, {tests!r})
 from log_streams import synthetic_samples
-from vdlm_hil.mcap_log import McapSink
-from vdlm_hil.recorder import Recorder
-from vdlm_hil.samples import EventLog, SampleRing
+from vdlm_hil.recording.mcap_log import McapSink
+from vdlm_hil.recording.recorder import Recorder
+from vdlm_hil.run.samples import EventLog, SampleRing
 if __name__ == "__main__":
   ring, events = SampleRing(), EventLog()
   sink = partial(McapSink, {path!r}) if {process!r} else McapSink({path!r})

@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from log_streams import synthetic_samples
 
-from vdlm_hil.log_channels import GROUPS
-from vdlm_hil.recover import recover_rrd
-from vdlm_hil.recover import rerun_cli as rerun_executable
-from vdlm_hil.rerun_log import (FIG8_ROWS, LOOP_PANELS, MODEL, RerunSink, default_blueprint, entity, linkage_parts,
+from vdlm_hil.recording.channels import GROUPS
+from vdlm_hil.recording.recover import recover_rrd
+from vdlm_hil.recording.recover import rerun_cli as rerun_executable
+from vdlm_hil.recording.rerun_log import (FIG8_ROWS, LOOP_PANELS, MODEL, RerunSink, default_blueprint, entity, linkage_parts,
                                 linkage_strips, write_model_recording)
-from vdlm_hil.samples import Event
+from vdlm_hil.run.samples import Event
 
 RERUN = rerun_executable()
 
@@ -175,7 +175,7 @@ KILLED = """
 import os, signal, sys
 sys.path.insert(0, {tests!r})
 from log_streams import synthetic_samples
-from vdlm_hil.rerun_log import RerunSink
+from vdlm_hil.recording.rerun_log import RerunSink
 sink = RerunSink.from_parameters({path!r})
 sink.open({{}})
 for start in range(0, 3000, 50):

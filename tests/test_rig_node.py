@@ -20,7 +20,7 @@ from drivers.rig_node import RigNode
 from drivers.socketcand_server import SocketcandServerBus
 from plant.rig import Rig
 from plant.sensors import SensorSpecs
-from vdlm_hil.rig_command import start_rig_process
+from vdlm_hil.run.rig_command import start_rig_process
 
 
 @pytest.fixture(scope="module")

@@ -10,9 +10,9 @@ import time
 
 import pytest
 
-from vdlm_hil.campaign import DEFAULT_CAMPAIGN, load_campaign
-from vdlm_hil.mcap_log import read_run
-from vdlm_hil.run import execute
+from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
+from vdlm_hil.recording.mcap_log import read_run
+from vdlm_hil.run.runner import execute
 
 SHORT = """
 [campaign]
@@ -123,7 +123,7 @@ def machine_keeps_time(periods: int = 1000) -> tuple[bool, str]:
     overrun budget asks (10 in 6000 periods): at most one overrun in 1000 periods, counted as the
     loop counts them (a wake-up after the next deadline is one, and skips what it missed).
     On an overloaded shared machine no real-time loop can pass the campaign."""
-    from vdlm_hil.loop import bare_lateness_ns
+    from vdlm_hil.run.loop import bare_lateness_ns
 
     late, overruns = bare_lateness_ns(periods, 1_000_000, 200_000)
     late.sort()
@@ -138,7 +138,7 @@ def test_default_campaign_passes_on_can_with_the_rig_node_in_another_process(tmp
     It needs a machine that keeps 1 ms deadlines (the campaign's overrun budget is 10 in 6000
     periods): skipped with the figures when a bare loop cannot, and `slow` (run by `pytest -m slow`)
     because on a shared machine it fails whenever a neighbour's load arrives mid-run."""
-    from vdlm_hil.rig_command import start_rig_process
+    from vdlm_hil.run.rig_command import start_rig_process
 
     with start_rig_process() as node:
         keeps_time, why = machine_keeps_time()
@@ -192,7 +192,7 @@ def test_campaign_over_can_with_the_rig_node_in_another_process(tmp_path):
     criteria or on the staleness alarms that the stall itself raised. The strict, whole-campaign test
     is the slow one above."""
     from drivers.calibration import load_rig_config
-    from vdlm_hil.rig_command import start_rig_process
+    from vdlm_hil.run.rig_command import start_rig_process
 
     path = tmp_path / "can.toml"
     path.write_text(CAN_SHORT)

@@ -12,11 +12,11 @@ import pytest
 from drivers.daq import CHANNEL_INDEX, DaqBackend
 from drivers.sim import SimDaq
 from plant.rig import Rig
-from vdlm_hil.controller import PiController, PiGains, hold_reference
-from vdlm_hil.estimator import DisplacementMap, Estimator
-from vdlm_hil.loop import ControlLoop, LoopConfig
-from vdlm_hil.safety import AlarmSpec, Safety, SafetyConfig
-from vdlm_hil.samples import EventLog, SampleRing
+from vdlm_hil.run.controller import PiController, PiGains, hold_reference
+from vdlm_hil.run.estimator import DisplacementMap, Estimator
+from vdlm_hil.run.loop import ControlLoop, LoopConfig
+from vdlm_hil.run.safety import AlarmSpec, Safety, SafetyConfig
+from vdlm_hil.run.samples import EventLog, SampleRing
 
 T = 1e-3
 FAULT_AT = 10

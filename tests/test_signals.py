@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from vdlm_hil.campaign import load_campaign
-from vdlm_hil.faults_command import FAULTS_CAMPAIGN
-from vdlm_hil.mcap_log import read_run
-from vdlm_hil.recover import rerun_cli
+from vdlm_hil.run.campaign import load_campaign
+from vdlm_hil.analysis.fault_matrix import FAULTS_CAMPAIGN
+from vdlm_hil.recording.mcap_log import read_run
+from vdlm_hil.recording.recover import rerun_cli
 
 LOSS_BOUND_S = 1.0
 """The issue's "at most about one second" after a SIGKILL (the design's own bound is ~0.3 s)."""
@@ -116,7 +116,7 @@ def test_unwritable_log_folder_is_refused_before_the_run(tmp_path):
 def test_too_little_free_space_is_refused_before_the_run(tmp_path, monkeypatch):
     import shutil
 
-    from vdlm_hil import run
+    from vdlm_hil.run import runner as run
 
     monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10 << 30, 10 << 30, 50 << 20))
     with pytest.raises(run.LogFolderError, match=r"50 MiB free, the run needs 102 MiB") as info:
@@ -130,7 +130,9 @@ def test_a_sink_failing_mid_run_stops_the_run_safely(tmp_path, monkeypatch):
     valve safe and says why, and the other file is finished."""
     import errno
 
-    from vdlm_hil import mcap_log, run
+    from vdlm_hil.recording import mcap_log
+
+    from vdlm_hil.run import runner as run
 
     original = mcap_log.McapSink.write
     calls = [0]

@@ -4,7 +4,7 @@ import concurrent.futures as cf
 
 import pytest
 
-from vdlm_hil.sweep import Case, run_sweep
+from vdlm_hil.analysis.sweep import Case, run_sweep
 
 CASES = [Case(148.0, 22e6, 0.150), Case(148.0, 22e6, 0.121, 0.150, 0.05)]
 

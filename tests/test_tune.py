@@ -8,12 +8,12 @@ from scipy.signal import lfilter
 from drivers.sim import SimDaq
 from plant.rig import Rig
 from vdlm_hil.cli import main
-from vdlm_hil.controller import PiController, PiGains, eq7_reference, hold_reference, settling_time
-from vdlm_hil.estimator import DisplacementMap, Estimator
-from vdlm_hil.loop import ControlLoop, LoopConfig
-from vdlm_hil.safety import Safety, SafetyConfig
-from vdlm_hil.samples import EventLog, SampleRing
-from vdlm_hil.tune import design, linearise, pi_transfer, plant_model, predict, tune_at
+from vdlm_hil.run.controller import PiController, PiGains, eq7_reference, hold_reference, settling_time
+from vdlm_hil.run.estimator import DisplacementMap, Estimator
+from vdlm_hil.run.loop import ControlLoop, LoopConfig
+from vdlm_hil.run.safety import Safety, SafetyConfig
+from vdlm_hil.run.samples import EventLog, SampleRing
+from vdlm_hil.analysis.tune import design, linearise, pi_transfer, plant_model, predict, tune_at
 
 T = 1e-3
 

@@ -7,13 +7,15 @@ import sys
 from pathlib import Path
 
 from plant.parameters import DEFAULT_PARAMETER_FILE, ParameterError, load_prototype
-from vdlm_hil import recover as recover_command, rig_command
-from vdlm_hil import run as run_command, tune as tune_command
+from vdlm_hil.recording import recover as recover_command
+from vdlm_hil.run import rig_command
+from vdlm_hil.run import runner as run_command
+from vdlm_hil.analysis import tune as tune_command
 
 
 def _mechanism(args: argparse.Namespace) -> int:
     from plant.kinematics import MotorKinematics
-    from vdlm_hil.mechanism import displacement_table, draw_mechanism, format_table
+    from vdlm_hil.analysis.mechanism import displacement_table, draw_mechanism, format_table
 
     proto = load_prototype(args.params)
     if args.choose_geometry:
@@ -48,7 +50,7 @@ def _choose_geometry(proto) -> int:
 def _paper(args: argparse.Namespace) -> int:
     import concurrent.futures as cf
 
-    from vdlm_hil.paper import run_paper
+    from vdlm_hil.analysis.paper import run_paper
 
     if args.workers < 0:
         raise ValueError(f"--workers: must be >= 0 (0: one per core), got {args.workers}")
@@ -92,12 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--quiet", action="store_true", help="no progress bar")
     paper.set_defaults(func=_paper)
     rig_command.add_parser(sub)
-    from vdlm_hil.compare import add_parser as add_compare_parser  # imported here: it loads the model
+    from vdlm_hil.compare.command import add_parser as add_compare_parser  # imported here: it loads the model
     add_compare_parser(sub)
     run_command.add_parser(sub)
     tune_command.add_parser(sub)
     recover_command.add_parser(sub)
-    __import__("vdlm_hil.faults_command", fromlist=["add_parser"]).add_parser(sub)  # vdlm-hil faults
+    __import__("vdlm_hil.analysis.fault_matrix", fromlist=["add_parser"]).add_parser(sub)  # vdlm-hil faults
     return parser
 
 

@@ -80,7 +80,7 @@ def check_log_folder(out: Path, duration_s: float) -> None:
 
 def add_parser(sub) -> None:
     """Register `vdlm-hil run`."""
-    from vdlm_hil.campaign import DEFAULT_CAMPAIGN
+    from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN
 
     p = sub.add_parser("run", help="run a test campaign on the simulated rig or on a rig over CAN")
     p.add_argument("campaign", nargs="?", default=str(DEFAULT_CAMPAIGN), help="campaign file (default: campaigns/default.toml)")
@@ -128,7 +128,7 @@ def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
     steps judged on it, and the linear model's settling time for steps that move the setpoint (the
     rig linearised half-way through the move, in its direction; at the target instead the 50 -> 100 %
     prediction was 40 % off, against 2 % here)."""
-    from vdlm_hil.controller import eq7_reference, hold_reference, settling_time
+    from vdlm_hil.run.controller import eq7_reference, hold_reference, settling_time
 
     period = campaign.period_s
     refs, starts, targets, forces, predicted = [], [], [], [], []
@@ -156,7 +156,7 @@ def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
         forces.append(force)
         settle = None
         if step.moves:
-            from vdlm_hil.tune import evaluate, linearise, plant_model, predict
+            from vdlm_hil.analysis.tune import evaluate, linearise, plant_model, predict
 
             mid = 0.5 * (start + target)
             key = (step.speed_rpm, step.delta_p_pa, round(mid, 6))
@@ -198,7 +198,7 @@ def wait_for_rig(daq, safe_command: float, period_s: float, timeout_s: float = S
     heartbeat seen for `RIG_READY_S` in a row (the bus's backlog drained, its code paths warm);
     DaqError if that does not happen within timeout_s."""
     from drivers.daq import CHANNEL_INDEX, DaqError
-    from vdlm_hil.safety import CONTROL_CHANNELS
+    from vdlm_hil.run.safety import CONTROL_CHANNELS
 
     needed = [CHANNEL_INDEX[c] for c in CONTROL_CHANNELS]
     end = time.monotonic() + timeout_s
@@ -288,11 +288,11 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from plant.kinematics import MotorKinematics
     from plant.parameters import load_prototype
     from plant.rig import Rig
-    from vdlm_hil.controller import PiController
-    from vdlm_hil.estimator import DisplacementMap, Estimator
-    from vdlm_hil.loop import ControlLoop, LoopConfig
-    from vdlm_hil.safety import Safety
-    from vdlm_hil.samples import Event, EventLog, SampleRing
+    from vdlm_hil.run.controller import PiController
+    from vdlm_hil.run.estimator import DisplacementMap, Estimator
+    from vdlm_hil.run.loop import ControlLoop, LoopConfig
+    from vdlm_hil.run.safety import Safety
+    from vdlm_hil.run.samples import Event, EventLog, SampleRing
 
     pacing = pacing or ("realtime" if backend == "can" else "simulated")
     if backend == "can" and pacing == "simulated":
@@ -356,9 +356,9 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                            LoopConfig(campaign.period_s, realtime=pacing == "realtime"))
         recorder = None
         if logs:
-            from vdlm_hil.mcap_log import McapSink
-            from vdlm_hil.recorder import Recorder
-            from vdlm_hil.rerun_log import RerunSink
+            from vdlm_hil.recording.mcap_log import McapSink
+            from vdlm_hil.recording.recorder import Recorder
+            from vdlm_hil.recording.rerun_log import RerunSink
 
             sinks = [McapSink(run_dir / "run.mcap"), RerunSink(run_dir / "run.rrd", kin, spawn=viewer)]
             recorder = Recorder(ring, events, sinks)
@@ -443,7 +443,7 @@ def timing(records: np.ndarray, overruns: int) -> dict:
 
 def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
     """One step's row: each criterion measured against its limit, settling measured and predicted."""
-    from vdlm_hil.controller import settling_time
+    from vdlm_hil.run.controller import settling_time
 
     k = step.index
     t = records["t_s"] - (records["t_s"][0] if len(records) else 0.0)
@@ -553,7 +553,7 @@ def summary_markdown(summary: dict) -> str:
 def _command(args: argparse.Namespace) -> int:
     from drivers.daq import DaqError
     from drivers.faults import parse_fault
-    from vdlm_hil.campaign import load_campaign
+    from vdlm_hil.run.campaign import load_campaign
 
     campaign = load_campaign(args.campaign)  # a bad file: CampaignError, one line, exit 2 (cli.main)
     faults = [parse_fault(spec) for spec in args.fault]  # FaultError: one line, exit 2

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vdlm_hil.campaign import CAMPAIGNS_DIR
+from vdlm_hil.run.campaign import CAMPAIGNS_DIR
 
 FAULTS_CAMPAIGN = CAMPAIGNS_DIR / "faults.toml"
 FAULT_START_S = 0.6
@@ -91,7 +91,7 @@ def _hold_error(records, start_s: float, end_s: float) -> float:
 def judge_row(exp: Expected, result, campaign, start_s: float, end_s: float, reference_error: float) -> dict:
     """One row of the matrix from a run's records and events (see the module docstring)."""
     from drivers.daq import CHANNEL_INDEX
-    from vdlm_hil.safety import CONTROL_CHANNELS
+    from vdlm_hil.run.safety import CONTROL_CHANNELS
 
     period = campaign.period_s
     r = result.records
@@ -146,8 +146,8 @@ def judge_row(exp: Expected, result, campaign, start_s: float, end_s: float, ref
 def run_matrix(out: str | Path = "logs/faults", *, rows: list[str] | None = None, logs: bool = False) -> list[dict]:
     """Every row (or those whose spec starts with one of `rows`), one run each on the virtual backend."""
     from drivers.faults import parse_fault
-    from vdlm_hil.campaign import load_campaign
-    from vdlm_hil.run import execute
+    from vdlm_hil.run.campaign import load_campaign
+    from vdlm_hil.run.runner import execute
 
     campaign = load_campaign(FAULTS_CAMPAIGN)
     s = campaign.safety

@@ -1,7 +1,7 @@
 """The run's MCAP file (`logs/<run-id>/run.mcap`): one JSON channel per signal group, an events
 channel, the run's start document as a metadata record at the start and its stop document at the end.
 
-Layout (`vdlm_hil.log_channels`): one channel per `GROUPS` entry, each message a flat JSON object of
+Layout (`vdlm_hil.recording.channels`): one channel per `GROUPS` entry, each message a flat JSON object of
 that group's fields plus `period` and `t_s`; `/events` carries each `Event`. Schemas are JSON Schema
 with each field's unit and sensor in its description (and as `unit`/`sensor` keywords); the channel
 metadata repeats them as `units`/`sensors` JSON maps. Non-finite floats are written as `null`
@@ -37,8 +37,8 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from vdlm_hil import __version__
-from vdlm_hil.log_channels import EVENTS_TOPIC, GROUPS, JOIN, JOIN_FIELDS, RUN_LOG_FORMAT, Field, Group
-from vdlm_hil.samples import SAMPLE_DTYPE, Event
+from vdlm_hil.recording.channels import EVENTS_TOPIC, GROUPS, JOIN, JOIN_FIELDS, RUN_LOG_FORMAT, Field, Group
+from vdlm_hil.run.samples import SAMPLE_DTYPE, Event
 
 FLUSH_INTERVAL_S = 0.25
 """Wall time between chunk closes at most: bounds what a kill loses (with the recorder's 50 ms)."""

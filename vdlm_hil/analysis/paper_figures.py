@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from plant.analysis import Analysis, MotorModel  # noqa: E402
-from vdlm_hil.sweep import Case  # noqa: E402
+from vdlm_hil.analysis.sweep import Case  # noqa: E402
 
 
 def _time_ms(a: Analysis) -> np.ndarray:

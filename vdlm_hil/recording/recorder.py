@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vdlm_hil.samples import SAMPLE_DTYPE, Event, EventLog, SampleRing, SampleSink
+from vdlm_hil.run.samples import SAMPLE_DTYPE, Event, EventLog, SampleRing, SampleSink
 
 DRAIN_PERIOD_S = 0.05
 SLICE_SAMPLES = 50

@@ -32,7 +32,7 @@ from plant.dam_dynamics import DamLoadMaps
 from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
 from plant.parameters import AsBuilt, Prototype
-from vdlm_hil.estimator import DisplacementMap
+from vdlm_hil.run.estimator import DisplacementMap
 
 SMOOTHING_WINDOW_S = 0.021
 """Savitzky–Golay window for the Hall stroke and the encoder angle: ~20 samples at 1 kHz, a few
@@ -190,7 +190,7 @@ def simulated_record(model: CompareModel, steps: list[SimStep], seed: int = 0, a
     from drivers.daq import CHANNELS
     from drivers.sim import SimDaq
     from plant.rig import Rig
-    from vdlm_hil.samples import SAMPLE_DTYPE, Event
+    from vdlm_hil.run.samples import SAMPLE_DTYPE, Event
 
     proto = model.proto
     first = steps[0]

@@ -8,7 +8,7 @@ for one direction or for the mean of both. With the spool's
 second-order dynamics from the parameter file: P(s) = Kv/s · ωs²/(s² + 2ζωs·s + ωs²), discretised by
 zero-order hold at the loop period (the loop reads, then writes in the same period: no extra delay).
 
-Design: the discrete PI of `vdlm_hil.controller` (u = kp·e + Σ ki·T·e) with its integral corner a
+Design: the discrete PI of `vdlm_hil.run.controller` (u = kp·e + Σ ki·T·e) with its integral corner a
 fifth of the crossover (ki = kp·ωc/5, phase margin near 70° before the spool's lag); the crossover
 ωc = kp·Kv is scanned so that the discrete closed loop's 2 % settling time (or its −3 dB bandwidth)
 comes closest to the request. python-control gives the models, the margins and the responses.
@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from plant.parameters import DEFAULT_PARAMETER_FILE, Prototype, load_prototype
-from vdlm_hil.controller import PiGains, settling_time
+from vdlm_hil.run.controller import PiGains, settling_time
 
 if TYPE_CHECKING:  # python-control, scipy.signal and the rig load in seconds: imported where used,
     import control as ct  # so that the CLI starts fast
@@ -106,7 +106,7 @@ def plant_model(kv_m_s: float, proto: Prototype, period_s: float) -> ct.Transfer
 
 
 def pi_transfer(gains: PiGains, period_s: float) -> ct.TransferFunction:
-    """The controller of `vdlm_hil.controller.PiController`: kp + ki·T·z/(z − 1)."""
+    """The controller of `vdlm_hil.run.controller.PiController`: kp + ki·T·z/(z − 1)."""
     import control as ct
 
     return ct.tf([gains.kp_per_m + gains.ki_per_m_s * period_s, -gains.kp_per_m], [1.0, -1.0], period_s)
@@ -218,7 +218,7 @@ def tune_at(proto: Prototype, kin: MotorKinematics, speed_rpm: float, delta_p_pa
             period_s: float, settling_time_s: float | None = None, bandwidth_hz: float | None = None,
             direction: float = 0.0, seed: int = 0) -> TuneResult:
     """Linearise at the operating point for moves in `direction` (ValveGain.towards) and design."""
-    from vdlm_hil.estimator import DisplacementMap
+    from vdlm_hil.run.estimator import DisplacementMap
 
     l14 = DisplacementMap(kin).l14_at(displacement)
     kv = linearise(proto, kin, speed_rpm, delta_p_pa, l14, period_s, seed).towards(direction)

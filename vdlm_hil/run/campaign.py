@@ -2,9 +2,9 @@
 
     [campaign]      name, operator, rig, description; period_s (loop period), seed and
                     initial_displacement (sim backend: the sensor units' seed and where the rig starts)
-    [controller]    kp_per_m, ki_per_m_s, u_min, u_max        (vdlm_hil.controller.PiGains)
+    [controller]    kp_per_m, ki_per_m_s, u_min, u_max        (vdlm_hil.run.controller.PiGains)
     [safety]        safe_valve_command, stale_periods, max_actuator_pressure_pa, position_margin_m,
-                    overrun_budget, frozen_periods, foreign_frames_per_period (vdlm_hil.safety.SafetyConfig); [[safety.alarm]] extra alarms
+                    overrun_budget, frozen_periods, foreign_frames_per_period (vdlm_hil.run.safety.SafetyConfig); [[safety.alarm]] extra alarms
                     (name, signal, low, high, hysteresis, persistence_s, action)
     [[step]]        name, speed_rpm, delta_p_pa, displacement (fraction of full), duration_s,
                     settling_time_s (optional: the move from the previous setpoint follows the paper's
@@ -29,10 +29,10 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from drivers.faults import Fault, FaultError, fault_from_table
-from vdlm_hil.controller import PiGains
-from vdlm_hil.safety import AlarmSpec, SafetyConfig
+from vdlm_hil.run.controller import PiGains
+from vdlm_hil.run.safety import AlarmSpec, SafetyConfig
 
-CAMPAIGNS_DIR = Path(__file__).resolve().parent.parent / "campaigns"
+CAMPAIGNS_DIR = Path(__file__).resolve().parents[2] / "campaigns"
 DEFAULT_CAMPAIGN = CAMPAIGNS_DIR / "default.toml"
 MAX_CAMPAIGN_S = 600.0
 """Longest campaign: the loop's ring holds the whole run, judged after it (600 s at 1 kHz: 117 MB)."""

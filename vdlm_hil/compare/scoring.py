@@ -1,8 +1,8 @@
 """Measurements against the model: `vdlm-hil compare`.
 
 A `Record` is what was measured, on its own time base, SI units: a run's samples (SAMPLE_DTYPE) with
-the campaign that held Δp and speed, or an external CSV (`vdlm_hil.csv_input`). `compare` re-runs
-the model under the measured conditions (`vdlm_hil.compare_model`), aligns, resamples and scores:
+the campaign that held Δp and speed, or an external CSV (`vdlm_hil.compare.csv_input`). `compare` re-runs
+the model under the measured conditions (`vdlm_hil.compare.model`), aligns, resamples and scores:
 
 - Common base: a uniform grid at the record's median sample period; channels interpolated linearly.
 - Alignment: the model runs on the measured shaft angle where there is one (aligned by angle);
@@ -26,17 +26,15 @@ the model under the measured conditions (`vdlm_hil.compare_model`), aligns, resa
 
 from __future__ import annotations
 
-import argparse
 import math
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 from scipy.signal import correlate
 
-from plant.analysis import rpm_to_rad_s
-from vdlm_hil.compare_model import SMOOTHING_WINDOW_S, CompareModel, ModelInputs, Prediction, actuator_areas_m2
+from vdlm_hil.compare.model import SMOOTHING_WINDOW_S, CompareModel, ModelInputs, Prediction, actuator_areas_m2
+from vdlm_hil.compare.records import CompareError, Record
 
 SIGNALS = ("piston_travel_m", "cylinder_pa", "displacement", "force_n")
 """Compared signals, in the rows of the paper's Fig 8 (the cap/rod pressures' row has no model of its own)."""
@@ -55,30 +53,6 @@ LOBE_PERIODIC_SIGMAS = 4.0
 """A per-lobe difference counts as lobe-periodic when the lobes' means differ by more than this many
 standard errors of the revolution-to-revolution scatter, and by more than a tenth of the tolerance."""
 
-
-class CompareError(ValueError):
-    """Input that cannot be compared: one line naming the file, column or key and what is wrong."""
-
-
-@dataclass(frozen=True)
-class Record:
-    """Measured signals on their own (increasing) time base, SI units, pressures absolute.
-
-    `channels` holds any of drivers.daq.CHANNELS plus displacement, setpoint, force_n; `delta_p_pa`
-    and `speed_rad_s` are what the load drive held, per sample (NaN where unknown).
-    """
-
-    source: str
-    t_s: np.ndarray
-    channels: dict[str, np.ndarray]
-    delta_p_pa: np.ndarray
-    speed_rad_s: np.ndarray
-    step: np.ndarray | None = None
-    metadata: dict = field(default_factory=dict)
-
-    def has(self, name: str) -> bool:
-        x = self.channels.get(name)
-        return x is not None and bool(np.any(np.isfinite(x)))
 
 
 @dataclass(frozen=True)
@@ -153,63 +127,6 @@ class Comparison:
             "signals": {k: asdict(v) for k, v in self.signals.items()}, "skipped": self.skipped,
         }
 
-
-# ---------------------------------------------------------------------------------- records
-def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_p_pa: float | None = None,
-                        speed_rpm: float | None = None) -> Record:
-    """A run's samples as a record; Δp and speed per sample from the campaign's steps in the metadata
-    (`campaign_steps`: each with `delta_p_pa`, `speed_rpm`), or the given overrides."""
-    from drivers.daq import CHANNELS
-
-    if samples.size < 2:
-        raise CompareError(f"{source}: {samples.size} samples: nothing to compare")
-    channels = {name: samples[name].astype(float) for name in (*CHANNELS, "displacement", "setpoint", "force_n")}
-    step = samples["step"].astype(int)
-    clockwise = bool(metadata.get("clockwise", True))
-    dp = _per_step(metadata, step, "delta_p_pa", delta_p_pa)
-    rpm = _per_step(metadata, step, "speed_rpm", speed_rpm)
-    return Record(source, samples["t_s"].astype(float), channels, dp, rpm_to_rad_s(rpm, clockwise), step, metadata)
-
-
-def campaign_steps(metadata: dict) -> list[dict]:
-    """The campaign's steps from a run's metadata: `campaign.steps`, as the campaign loader filled
-    them in (`vdlm-hil run` stores every step with its speed_rpm and delta_p_pa)."""
-    return list((metadata.get("campaign") or {}).get("steps") or [])
-
-
-def _per_step(metadata: dict, step: np.ndarray, key: str, override: float | None) -> np.ndarray:
-    if override is not None:
-        return np.full(step.size, float(override))
-    steps = campaign_steps(metadata)
-    out = np.full(step.size, np.nan)
-    for i, st in enumerate(steps):
-        if key in st:
-            out[step == i] = float(st[key])
-    if len(steps) == 1:  # samples outside the one step (-1) held the same
-        out[np.isnan(out)] = float(steps[0].get(key, np.nan))
-    return out
-
-
-def load_record(path: Path, delta_p_pa: float | None = None, speed_rpm: float | None = None,
-                columns: Path | None = None) -> Record:
-    """A run folder (its run.mcap), a run.mcap, or a CSV with a column mapping."""
-    path = Path(path)
-    if path.suffix.lower() == ".csv":
-        from vdlm_hil.csv_input import read_csv_record
-
-        if columns is None:
-            raise CompareError(f"{path}: a CSV needs --columns MAPPING.toml (column, unit per signal)")
-        return read_csv_record(path, columns, delta_p_pa, speed_rpm)
-    mcap = path / "run.mcap" if path.is_dir() else path
-    if not mcap.is_file():
-        raise CompareError(f"{mcap}: no such run file")
-    from vdlm_hil.mcap_log import RunLogError, read_run
-
-    try:
-        samples, _events, metadata = read_run(mcap)
-    except RunLogError as exc:
-        raise CompareError(str(exc)) from None
-    return record_from_samples(samples, metadata or {}, str(mcap), delta_p_pa, speed_rpm)
 
 
 # ---------------------------------------------------------------------------------- comparison
@@ -515,37 +432,6 @@ def parse_tolerance(text: str) -> tuple[str, dict]:
         fields[key] = number
     return name, fields
 
-
-def add_parser(sub) -> None:
-    """Register `vdlm-hil compare` on the CLI's subparsers."""
-    p = sub.add_parser("compare", help="compare a run (or a CSV) with the model: compare.md/.json/.png, model.rrd")
-    p.add_argument("run", help="a run folder (logs/<run-id>/), its run.mcap, or a CSV file")
-    p.add_argument("--columns", type=Path, help="for a CSV: the column mapping (TOML, a column and unit per signal)")
-    p.add_argument("--out", type=Path, help="output folder (default: the run's folder, or the CSV's)")
-    p.add_argument("--params", help="parameter file (TOML; default: the run's, else the prototype's)")
-    p.add_argument("--delta-p-pa", type=float, help="Δp the load drive held [Pa] (default: from the campaign)")
-    p.add_argument("--speed-rpm", type=float, help="shaft speed [rpm] where the record has no angle or speed")
-    p.add_argument("--tol", action="append", default=[], metavar="SIGNAL:abs=X,rel=Y,time=Z",
-                   help="override a tolerance band (repeatable)")
-    p.set_defaults(func=_run_cli)
-
-
-def _run_cli(args: argparse.Namespace) -> int:
-    from plant.parameters import DEFAULT_PARAMETER_FILE, load_prototype
-    from vdlm_hil.compare_report import write_outputs
-
-    overrides = dict(parse_tolerance(t) for t in args.tol)
-    run = Path(args.run)
-    out = args.out or (run if run.is_dir() else run.parent)
-    out.mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before any work
-    record = load_record(run, args.delta_p_pa, args.speed_rpm, args.columns)
-    params = args.params or record.metadata.get("parameters") or record.metadata.get("params") or DEFAULT_PARAMETER_FILE
-    model = CompareModel(load_prototype(params))
-    result = compare(record, model, overrides)
-    paths = write_outputs(result, out, run if run.is_dir() else run.parent)
-    print(summary_line(result))
-    print("outputs: " + ", ".join(str(p) for p in paths))
-    return 0 if result.passed else 1
 
 
 def summary_line(result: Comparison) -> str:

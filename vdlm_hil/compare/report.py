@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vdlm_hil.compare import Comparison, SignalResult
+from vdlm_hil.compare.scoring import Comparison, SignalResult
 
 DISPLAY = {"piston_travel_m": ("piston travel", "mm", 1e3), "cylinder_pa": ("cylinder pressure", "MPa", 1e-6),
            "displacement": ("displacement", "%", 100.0), "force_n": ("actuator force", "N", 1.0)}
@@ -169,10 +169,10 @@ def figure(result: Comparison, path: Path) -> Path:
 
 
 def model_rrd(result: Comparison, path: Path, run_dir: Path) -> Path:
-    """The model's prediction as a recording that joins the run's (`vdlm_hil.rerun_log`, same
+    """The model's prediction as a recording that joins the run's (`vdlm_hil.recording.rerun_log`, same
     recording id: the run folder's name): /model/... twins of the measured series, at the measured
     samples' times (the lag removed), so `rerun run.rrd model.rrd` overlays them."""
-    from vdlm_hil.rerun_log import write_model_recording
+    from vdlm_hil.recording.rerun_log import write_model_recording
 
     t = result.t_s + (result.alignment.lag_s if result.alignment.aligned else 0.0)
     series = {name: (t, values) for name, values in result.model.items() if name in DISPLAY}

@@ -1,6 +1,6 @@
 """The run's rerun recording (`logs/<run-id>/run.rrd`, and live in a viewer with `--spawn`).
 
-Entity paths: every sample field `f` of group `g` (`vdlm_hil.log_channels`) is a scalar series at
+Entity paths: every sample field `f` of group `g` (`vdlm_hil.recording.channels`) is a scalar series at
 `/measured<g.topic>/<f>` (e.g. `/measured/motor/cylinder/cylinder_pa`); a model prediction of the
 same quantity goes to `/model<g.topic>/<f>`, so the default views show both wherever both exist.
 The linkage is drawn as 2D line strips at `/measured/linkage` (`/model/linkage` for the model) at
@@ -25,8 +25,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from plant.kinematics import MotorKinematics
-from vdlm_hil.log_channels import FIELDS, GROUPS, Field
-from vdlm_hil.samples import Event
+from vdlm_hil.recording.channels import FIELDS, GROUPS, Field
+from vdlm_hil.run.samples import Event
 
 APPLICATION_ID = "vdlm-hil"
 MEASURED, MODEL = "/measured", "/model"

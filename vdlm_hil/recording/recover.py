@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vdlm_hil.mcap_log import RESERVED_START_KEYS, McapSink, RunLogError, read_run
+from vdlm_hil.recording.mcap_log import RESERVED_START_KEYS, McapSink, RunLogError, read_run
 
 BATCH = 1000
 

@@ -34,7 +34,7 @@ import numpy as np
 from drivers.daq import CHANNELS
 from plant.analysis import rpm_to_rad_s
 from plant.parameters import check_table, read_toml
-from vdlm_hil.compare import CompareError, Record
+from vdlm_hil.compare.records import CompareError, Record
 
 ATMOSPHERE_PA = 101325.0
 """Gauge → absolute (the value of `[sensors] atmospheric_pressure_pa` in the prototype)."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from vdlm_hil.samples import SAMPLE_DTYPE
+from vdlm_hil.run.samples import SAMPLE_DTYPE
 
 RUN_LOG_FORMAT = "vdlm-hil run log 1"
 """Name and version of the layout below; written into every file's start document."""

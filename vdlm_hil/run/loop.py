@@ -23,10 +23,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.daq import CHANNELS, DaqBackend
-from vdlm_hil.controller import PiController
-from vdlm_hil.estimator import Estimator
-from vdlm_hil.safety import Safety
-from vdlm_hil.samples import Event, EventLog, SampleRing
+from vdlm_hil.run.controller import PiController
+from vdlm_hil.run.estimator import Estimator
+from vdlm_hil.run.safety import Safety
+from vdlm_hil.run.samples import Event, EventLog, SampleRing
 
 
 @dataclass(frozen=True)

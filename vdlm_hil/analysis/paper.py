@@ -19,7 +19,7 @@ from scipy.signal import find_peaks
 from plant.analysis import Analysis, MotorModel
 from plant.parameters import DEFAULT_PARAMETER_FILE
 from vdlm_hil import __version__
-from vdlm_hil.sweep import Case, Summary, analyse_case, run_sweep
+from vdlm_hil.analysis.sweep import Case, Summary, analyse_case, run_sweep
 
 SPEEDS_RPM = (40.0, 96.0, 148.0)
 PRESSURES_PA = (22e6, 33e6)
@@ -182,7 +182,7 @@ def write_report(rows: list[Row], out: Path, meta: dict) -> None:
 def run_paper(out: Path, executor: cf.Executor | None = None, parameter_file=DEFAULT_PARAMETER_FILE,
               progress: bool = True) -> list[Row]:
     """The whole `vdlm-hil paper`: sweep, rows, report and figures."""
-    from vdlm_hil.paper_figures import draw_figures
+    from vdlm_hil.analysis.paper_figures import draw_figures
 
     start = time.perf_counter()
     model = MotorModel.load(parameter_file)

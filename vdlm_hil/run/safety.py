@@ -21,8 +21,8 @@ import math
 from dataclasses import dataclass, field
 
 from drivers.daq import CHANNEL_INDEX, CHANNELS, Measurement
-from vdlm_hil.estimator import Estimator
-from vdlm_hil.samples import Event, EventLog
+from vdlm_hil.run.estimator import Estimator
+from vdlm_hil.run.samples import Event, EventLog
 
 ACTIONS = ("indicate", "safe_state", "abort")
 ESTIMATES = ("displacement", "l14_m", "force_n", "force1_n", "force2_n")

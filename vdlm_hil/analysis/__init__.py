@@ -1,0 +1,1 @@
+"""Model studies: the paper's results, sweeps, PI tuning, the mechanism report, the fault matrix."""

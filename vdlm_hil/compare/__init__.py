@@ -1,0 +1,1 @@
+"""Measurements against the model: records, the model run, scoring, the report, CSV input."""

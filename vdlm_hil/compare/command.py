@@ -1,0 +1,40 @@
+"""`vdlm-hil compare`: a run or a CSV against the model; compare.md/.json/.png and model.rrd."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+def add_parser(sub) -> None:
+    """Register `vdlm-hil compare` on the CLI's subparsers."""
+    p = sub.add_parser("compare", help="compare a run (or a CSV) with the model: compare.md/.json/.png, model.rrd")
+    p.add_argument("run", help="a run folder (logs/<run-id>/), its run.mcap, or a CSV file")
+    p.add_argument("--columns", type=Path, help="for a CSV: the column mapping (TOML, a column and unit per signal)")
+    p.add_argument("--out", type=Path, help="output folder (default: the run's folder, or the CSV's)")
+    p.add_argument("--params", help="parameter file (TOML; default: the run's, else the prototype's)")
+    p.add_argument("--delta-p-pa", type=float, help="Δp the load drive held [Pa] (default: from the campaign)")
+    p.add_argument("--speed-rpm", type=float, help="shaft speed [rpm] where the record has no angle or speed")
+    p.add_argument("--tol", action="append", default=[], metavar="SIGNAL:abs=X,rel=Y,time=Z",
+                   help="override a tolerance band (repeatable)")
+    p.set_defaults(func=_run_cli)
+
+
+def _run_cli(args: argparse.Namespace) -> int:
+    from plant.parameters import DEFAULT_PARAMETER_FILE, load_prototype
+    from vdlm_hil.compare.inputs import load_record
+    from vdlm_hil.compare.model import CompareModel
+    from vdlm_hil.compare.report import write_outputs
+    from vdlm_hil.compare.scoring import compare, parse_tolerance, summary_line
+
+    overrides = dict(parse_tolerance(t) for t in args.tol)
+    run = Path(args.run)
+    out = args.out or (run if run.is_dir() else run.parent)
+    out.mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before any work
+    record = load_record(run, args.delta_p_pa, args.speed_rpm, args.columns)
+    params = args.params or record.metadata.get("parameters") or record.metadata.get("params") or DEFAULT_PARAMETER_FILE
+    model = CompareModel(load_prototype(params))
+    result = compare(record, model, overrides)
+    paths = write_outputs(result, out, run if run.is_dir() else run.parent)
+    print(summary_line(result))
+    print("outputs: " + ", ".join(str(p) for p in paths))
+    return 0 if result.passed else 1

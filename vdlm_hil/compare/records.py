@@ -1,0 +1,71 @@
+"""Measured records: what was measured, on its own time base, SI units (a run's samples with the
+campaign that held Δp and speed, or an external CSV through `vdlm_hil.compare.csv_input`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from plant.analysis import rpm_to_rad_s
+
+
+class CompareError(ValueError):
+    """Input that cannot be compared: one line naming the file, column or key and what is wrong."""
+
+
+@dataclass(frozen=True)
+class Record:
+    """Measured signals on their own (increasing) time base, SI units, pressures absolute.
+
+    `channels` holds any of drivers.daq.CHANNELS plus displacement, setpoint, force_n; `delta_p_pa`
+    and `speed_rad_s` are what the load drive held, per sample (NaN where unknown).
+    """
+
+    source: str
+    t_s: np.ndarray
+    channels: dict[str, np.ndarray]
+    delta_p_pa: np.ndarray
+    speed_rad_s: np.ndarray
+    step: np.ndarray | None = None
+    metadata: dict = field(default_factory=dict)
+
+    def has(self, name: str) -> bool:
+        x = self.channels.get(name)
+        return x is not None and bool(np.any(np.isfinite(x)))
+
+
+
+def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_p_pa: float | None = None,
+                        speed_rpm: float | None = None) -> Record:
+    """A run's samples as a record; Δp and speed per sample from the campaign's steps in the metadata
+    (`campaign_steps`: each with `delta_p_pa`, `speed_rpm`), or the given overrides."""
+    from drivers.daq import CHANNELS
+
+    if samples.size < 2:
+        raise CompareError(f"{source}: {samples.size} samples: nothing to compare")
+    channels = {name: samples[name].astype(float) for name in (*CHANNELS, "displacement", "setpoint", "force_n")}
+    step = samples["step"].astype(int)
+    clockwise = bool(metadata.get("clockwise", True))
+    dp = _per_step(metadata, step, "delta_p_pa", delta_p_pa)
+    rpm = _per_step(metadata, step, "speed_rpm", speed_rpm)
+    return Record(source, samples["t_s"].astype(float), channels, dp, rpm_to_rad_s(rpm, clockwise), step, metadata)
+
+
+def campaign_steps(metadata: dict) -> list[dict]:
+    """The campaign's steps from a run's metadata: `campaign.steps`, as the campaign loader filled
+    them in (`vdlm-hil run` stores every step with its speed_rpm and delta_p_pa)."""
+    return list((metadata.get("campaign") or {}).get("steps") or [])
+
+
+def _per_step(metadata: dict, step: np.ndarray, key: str, override: float | None) -> np.ndarray:
+    if override is not None:
+        return np.full(step.size, float(override))
+    steps = campaign_steps(metadata)
+    out = np.full(step.size, np.nan)
+    for i, st in enumerate(steps):
+        if key in st:
+            out[step == i] = float(st[key])
+    if len(steps) == 1:  # samples outside the one step (-1) held the same
+        out[np.isnan(out)] = float(steps[0].get(key, np.nan))
+    return out
