@@ -21,6 +21,8 @@ config raises `plant.parameters.ParameterError` (one line).
 
 from __future__ import annotations
 
+from plant.errors import OptionError
+
 BACKENDS = ("sim", "can", "virtual", "replay")
 
 
@@ -62,13 +64,13 @@ def open_daq(backend: str, **options):
         from drivers.replay import ReplayDaq
 
         if "path" not in options:
-            raise ValueError("open_daq('replay'): needs path= (a recorded CAN trace)")
+            raise OptionError("open_daq('replay'): needs path= (a recorded CAN trace)")
         path = options.pop("path")
         _no_more(backend, options)
         return ReplayDaq(path, period_s=period_s, calibration=config.calibration)
-    raise ValueError(f"unknown DAQ backend {backend!r} (expected one of {', '.join(BACKENDS)})")
+    raise OptionError(f"unknown DAQ backend {backend!r} (expected one of {', '.join(BACKENDS)})")
 
 
 def _no_more(backend: str, options: dict) -> None:
     if options:
-        raise ValueError(f"open_daq({backend!r}): unknown option {sorted(options)[0]!r}")
+        raise OptionError(f"open_daq({backend!r}): unknown option {sorted(options)[0]!r}")

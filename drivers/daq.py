@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from plant.errors import UserError
+
 CHANNELS = (
     "actuator1_cap_pa",
     "actuator1_rod_pa",
@@ -38,7 +40,7 @@ ERROR_KINDS = ("unknown_id", "wrong_dlc", "bad_checksum", "counter_stale", "coun
 failed a receive or a send (a lost connection, a full transmit queue)."""
 
 
-class DaqError(Exception):
+class DaqError(UserError):
     """A backend cannot be opened or used: one line naming the interface, channel and cause."""
 
 

@@ -38,6 +38,7 @@ import can
 
 from drivers.codec import HEARTBEAT_TIMEOUT_S, SENSOR_SIGNALS, checksum, load_database
 from drivers.daq import CHANNEL_INDEX, CHANNELS, DaqBackend, Measurement
+from plant.errors import UserError
 
 KINDS = ("drop", "delay", "bad_checksum", "wrong_dlc", "freeze", "out_of_range", "nan", "flood", "stop_rig")
 FRAME_KINDS = frozenset(("drop", "delay", "bad_checksum", "wrong_dlc", "freeze", "out_of_range", "flood"))
@@ -48,7 +49,7 @@ FOREIGN_IDS = tuple(range(0x300, 0x340))
 """Ids the flood uses: none of them is in drivers/vdlm_rig.dbc."""
 
 
-class FaultError(ValueError):
+class FaultError(UserError, ValueError):
     """A fault spec that cannot be used: one line naming it and what is wrong."""
 
 

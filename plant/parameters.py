@@ -12,10 +12,12 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from plant.errors import UserError
+
 DEFAULT_PARAMETER_FILE = Path(__file__).with_name("prototype.toml")
 
 
-class ParameterError(ValueError):
+class ParameterError(UserError, ValueError):
     """A parameter file that cannot be used; the message is one line: file, key, problem."""
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plant.errors import OptionError, output_folder
 from vdlm_hil.run.campaign import CAMPAIGNS_DIR
 
 FAULTS_CAMPAIGN = CAMPAIGNS_DIR / "faults.toml"
@@ -154,7 +155,7 @@ def run_matrix(out: str | Path = "logs/faults", *, rows: list[str] | None = None
     specs = [exp.spec for exp in expected_rows(s.stale_periods, s.frozen_periods, campaign.period_s)]
     for r in rows or ():
         if not any(spec.startswith(r) for spec in specs):
-            raise ValueError(f"--only {r}: no row of the matrix starts with it (rows: {', '.join(specs)})")
+            raise OptionError(f"--only {r}: no row of the matrix starts with it (rows: {', '.join(specs)})")
     reference = execute(campaign, backend="virtual", out=Path(out) / "runs", logs=False, progress=False)
     ref_error = _hold_error(reference.records, FAULT_START_S, FAULT_START_S + FAULT_DURATION_S)
     ref_alarms = [e.cause for e in reference.events if e.kind == "alarm" and e.t_s > 0.01]  # the first period: no speed yet
@@ -203,9 +204,8 @@ def add_parser(sub) -> None:
 
 
 def _command(args: argparse.Namespace) -> int:
-    out = Path(args.out)
+    out = output_folder(args.out)  # an unwritable folder stops here, before the runs
     table = run_matrix(out, rows=args.only, logs=args.logs)
-    out.mkdir(parents=True, exist_ok=True)
     (out / "faults.json").write_text(json.dumps(table, indent=2, default=str) + "\n", encoding="utf-8")
     text = matrix_markdown(table)
     (out / "faults.md").write_text(text, encoding="utf-8")

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from plant.errors import OptionError, output_folder
 from plant.parameters import DEFAULT_PARAMETER_FILE, Prototype, load_prototype
 from vdlm_hil.run.controller import PiGains, settling_time
 
@@ -164,10 +165,10 @@ def design(plant_d: ct.TransferFunction, kv_m_s: float, period_s: float, settlin
             break
         previous = (value, r)
     if best is None:
-        raise ValueError("no stable PI reaches the request")
+        raise OptionError("no stable PI reaches the request")
     r = evaluate(plant_d, kv_m_s, best.gains, period_s)
     if not r.phase_margin_deg >= 30.0:
-        raise ValueError(f"the closest design has a phase margin of only {r.phase_margin_deg:.0f}°: ask for less")
+        raise OptionError(f"the closest design has a phase margin of only {r.phase_margin_deg:.0f}°: ask for less")
     return r
 
 
@@ -231,10 +232,13 @@ def _command(args: argparse.Namespace) -> int:
     for option, value in (("--settling-time-s", args.settling_time_s), ("--bandwidth-hz", args.bandwidth_hz),
                           ("--period-s", args.period_s), ("--speed-rpm", args.speed_rpm)):
         if value is not None and not value > 0:
-            raise ValueError(f"{option}: must be > 0, got {value:g}")
+            raise OptionError(f"{option}: must be > 0, got {value:g}")
+    if not args.delta_p_pa >= 0:
+        raise OptionError(f"--delta-p-pa: must be >= 0, got {args.delta_p_pa:g}")
+    if not 0.5 <= args.displacement <= 1.0:
+        raise OptionError(f"--displacement: must lie in [0.5, 1.0], got {args.displacement:g}")
     proto = load_prototype(args.params)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before any work
+    out = output_folder(args.out)  # an unwritable folder stops here, before any work
     if args.settling_time_s is None and args.bandwidth_hz is None:
         args.settling_time_s = 0.1
     direction = {"both": 0.0, "extend": 1.0, "retract": -1.0}[args.direction]

@@ -20,6 +20,7 @@ def add_parser(sub) -> None:
 
 
 def _run_cli(args: argparse.Namespace) -> int:
+    from plant.errors import output_folder
     from plant.parameters import DEFAULT_PARAMETER_FILE, load_prototype
     from vdlm_hil.compare.inputs import load_record
     from vdlm_hil.compare.model import CompareModel
@@ -29,7 +30,7 @@ def _run_cli(args: argparse.Namespace) -> int:
     overrides = dict(parse_tolerance(t) for t in args.tol)
     run = Path(args.run)
     out = args.out or (run if run.is_dir() else run.parent)
-    out.mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before any work
+    output_folder(out)  # an unwritable folder stops here, before any work
     record = load_record(run, args.delta_p_pa, args.speed_rpm, args.columns)
     params = args.params or record.metadata.get("parameters") or record.metadata.get("params") or DEFAULT_PARAMETER_FILE
     model = CompareModel(load_prototype(params))

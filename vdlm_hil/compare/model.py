@@ -32,6 +32,7 @@ from plant.dam_dynamics import DamLoadMaps
 from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
 from plant.parameters import AsBuilt, Prototype
+from vdlm_hil.compare.records import CompareError
 from vdlm_hil.run.estimator import DisplacementMap
 
 SMOOTHING_WINDOW_S = 0.021
@@ -83,7 +84,7 @@ def smooth(x: np.ndarray, dt_s: float, window_s: float = SMOOTHING_WINDOW_S) -> 
     """Value, first and second derivative of a sampled signal by a centred Savitzky–Golay fit (cubic)."""
     n = max(5, int(round(window_s / dt_s)) | 1)
     if x.size < n:
-        raise ValueError(f"need at least {n} samples ({window_s:g} s) to compare, got {x.size}")
+        raise CompareError(f"need at least {n} samples ({window_s:g} s) to compare, got {x.size}")
     return tuple(savgol_filter(x, n, 3, deriv=d, delta=dt_s, mode="interp") for d in (0, 1, 2))
 
 
@@ -143,7 +144,7 @@ class CompareModel:
                 out[:, a:end] = out[:, a - 1:a] if p_start is None else p_start[:, None]
                 continue
             if not delta_p[a] > 0:
-                raise ValueError(f"Δp must be > 0 at t = {t[a]:.3f} s, got {delta_p[a]!r} Pa")
+                raise CompareError(f"Δp must be > 0 at t = {t[a]:.3f} s, got {delta_p[a]!r} Pa")
             speed = max(float(np.max(np.abs(omega[a:end]))), 1e-6)
             res = integrate_pressures(self.proto, t[a:end], s[:, a:end], s_dot[:, a:end], angle[a:end], int(rotation[a]),
                                       p_low + float(delta_p[a]), p_low, p_start_pa=p_start,

@@ -8,9 +8,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from plant.analysis import rpm_to_rad_s
+from plant.errors import UserError
 
 
-class CompareError(ValueError):
+class CompareError(UserError, ValueError):
     """Input that cannot be compared: one line naming the file, column or key and what is wrong."""
 
 

@@ -36,6 +36,8 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from plant.errors import UserError
+
 from vdlm_hil import __version__
 from vdlm_hil.recording.channels import EVENTS_TOPIC, GROUPS, JOIN, JOIN_FIELDS, RUN_LOG_FORMAT, Field, Group
 from vdlm_hil.run.samples import SAMPLE_DTYPE, Event
@@ -252,7 +254,7 @@ class McapSink:
         self._writer = None
 
 
-class RunLogError(Exception):
+class RunLogError(UserError):
     """A run's MCAP file cannot be read as a run log: one line naming the file and the cause."""
 
 

@@ -29,6 +29,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from drivers.faults import Fault, FaultError, fault_from_table
+from plant.errors import UserError
 from vdlm_hil.run.controller import PiGains
 from vdlm_hil.run.safety import AlarmSpec, SafetyConfig
 
@@ -38,7 +39,7 @@ MAX_CAMPAIGN_S = 600.0
 """Longest campaign: the loop's ring holds the whole run, judged after it (600 s at 1 kHz: 117 MB)."""
 
 
-class CampaignError(ValueError):
+class CampaignError(UserError, ValueError):
     """A campaign file is unreadable or wrong: one line naming file, step and key."""
 
 

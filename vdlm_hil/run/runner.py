@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plant.errors import OptionError, UserError
 from plant.parameters import DEFAULT_PARAMETER_FILE
 
 SAFE_START_TIMEOUT_S = 5.0
@@ -56,7 +57,7 @@ LOG_BYTES_PER_S = 2 << 20
 the default campaign), the bus trace on can about as much again; 2 MiB/s leaves a margin."""
 
 
-class LogFolderError(OSError):
+class LogFolderError(UserError, OSError):
     """The log folder cannot take the run: one line naming it and why."""
 
 
@@ -139,7 +140,9 @@ def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
             start = displacement_map.l14_at(step.previous_displacement)
             target = displacement_map.l14_at(step.displacement)
         except ValueError as exc:
-            raise ValueError(f"{campaign.path}: [[step]] {step.index + 1} ({step.name!r}) displacement: {exc}") from None
+            from vdlm_hil.run.campaign import CampaignError
+
+            raise CampaignError(f"{campaign.path}: [[step]] {step.index + 1} ({step.name!r}) displacement: {exc}") from None
         if step.settling_time_s is not None:
             ref = eq7_reference(start, target, step.settling_time_s, n, period, proto.cam.tolerance_fraction)
         else:
@@ -296,7 +299,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
 
     pacing = pacing or ("realtime" if backend == "can" else "simulated")
     if backend == "can" and pacing == "simulated":
-        raise ValueError("--pacing simulated needs the sim or virtual backend (a rig on a bus runs on its own clock)")
+        raise OptionError("--pacing simulated needs the sim or virtual backend (a rig on a bus runs on its own clock)")
     proto = load_prototype(params)
     rig_config = load_rig_config(rig_config_path or SIM_RIG)
     kin = MotorKinematics(proto)
@@ -305,7 +308,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     faults = [*faults, *campaign_faults(campaign)]
     frame_only = sorted({f.label for f in faults if backend == "sim" and f.kind not in VALUE_KINDS})
     if frame_only:
-        raise ValueError(f"fault {frame_only[0]}: works on frames; the sim backend has none (use --backend virtual)")
+        raise OptionError(f"fault {frame_only[0]}: works on frames; the sim backend has none (use --backend virtual)")
     check_log_folder(Path(out), campaign.duration_s)  # the summary files need it too, with or without logs
     run_dir = new_run_dir(Path(out), campaign.name)
     events = EventLog()
