@@ -1,30 +1,55 @@
-"""The `vdlm-hil` command line: one subcommand per job."""
+"""The `vdlm-hil` command line: one subcommand per job.
+
+Commands are registered lazily: `vdlm-hil --help` lists them from `COMMANDS` without importing
+them (numpy, numba, the model and the loggers load only for the command that runs), so it
+answers in ~0.1 s (`python bench/bench_cli.py`).
+
+Exit codes: 0 success, 1 a step or a check failed, 2 the user's input (`plant.errors.UserError`: a
+file, an option, an output folder, a rig that cannot be reached; one line on stderr, nothing run),
+3 a run aborted (`vdlm-hil run`), 4 a bug in the software: one line saying so and where the
+traceback went (a crash file `crash-<UTC time>-<pid>.txt` in the command's output folder, else the
+current folder, else the temporary folder), 130 interrupted by Ctrl-C outside a run.
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 
-from plant.parameters import DEFAULT_PARAMETER_FILE, ParameterError, load_prototype
-from vdlm_hil.recording import recover as recover_command
-from vdlm_hil.run import rig_command
-from vdlm_hil.run import runner as run_command
-from vdlm_hil.analysis import tune as tune_command
+from plant.errors import OptionError, UserError, output_folder
+
+EXIT_BAD_INPUT = 2
+EXIT_BUG = 4
+EXIT_INTERRUPTED = 130
+
+COMMANDS = {
+    "run": ("vdlm_hil.run.runner", "run a test campaign on the simulated rig or on a rig over CAN"),
+    "tune": ("vdlm_hil.analysis.tune", "design the PI displacement controller on the linearised simulated rig"),
+    "rig": ("vdlm_hil.run.rig_command", "run the simulated rig behind a CAN bus (the rig emulator node)"),
+    "compare": ("vdlm_hil.compare.command", "compare a run (or a CSV) with the model: compare.md/.json/.png, model.rrd"),
+    "recover": ("vdlm_hil.recording.recover", "finish the log files of a run that did not close (killed, power lost)"),
+    "faults": ("vdlm_hil.analysis.fault_matrix", "run the fault matrix on the simulated rig and write its table"),
+    "mechanism": (__name__, "print the displacement table and draw the linkage at 100 %% and 50 %%"),
+    "paper": (__name__, "reproduce the paper's results and Figs 9-12 with the model"),
+}
+"""Subcommand → (module whose `add_parser(sub)` registers it, one-line help for `vdlm-hil --help`)."""
 
 
 def _mechanism(args: argparse.Namespace) -> int:
     from plant.kinematics import MotorKinematics
+    from plant.parameters import load_prototype
     from vdlm_hil.analysis.mechanism import displacement_table, draw_mechanism, format_table
 
     proto = load_prototype(args.params)
     if args.choose_geometry:
         return _choose_geometry(proto)
-    Path(args.out).mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before any output
+    out = output_folder(args.out)  # an unwritable folder stops here, before any output
     kin = MotorKinematics(proto)
     print(f"parameters: {proto.source}")
     print(format_table(displacement_table(kin)))
-    png = draw_mechanism(kin, Path(args.out) / "mechanism.png")
+    png = draw_mechanism(kin, out / "mechanism.png")
     print(f"drawing: {png}")
     return 0
 
@@ -50,23 +75,25 @@ def _choose_geometry(proto) -> int:
 def _paper(args: argparse.Namespace) -> int:
     import concurrent.futures as cf
 
+    from plant.parameters import load_prototype
     from vdlm_hil.analysis.paper import run_paper
 
     if args.workers < 0:
-        raise ValueError(f"--workers: must be >= 0 (0: one per core), got {args.workers}")
+        raise OptionError(f"--workers: must be >= 0 (0: one per core), got {args.workers}")
     load_prototype(args.params)  # a bad file stops here with one line, before any worker starts
+    out = output_folder(args.out)  # an unwritable folder stops here, before the sweep
     executor = None
     if args.scheduler:
         try:
             from distributed import Client
         except ImportError:
-            print("vdlm-hil: --scheduler needs dask.distributed: pip install -e '.[dask]'", file=sys.stderr)
-            return 2
-        executor = Client(args.scheduler).get_executor()
+            raise OptionError("--scheduler needs dask.distributed: pip install -e '.[dask]'") from None
+        try:
+            executor = Client(args.scheduler, timeout=10).get_executor()
+        except OSError as exc:
+            raise OptionError(f"--scheduler {args.scheduler}: cannot reach it: {exc}".splitlines()[0]) from None
     elif args.workers:
         executor = cf.ProcessPoolExecutor(max_workers=args.workers)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before the sweep
     rows = run_paper(out, executor, args.params, progress=not args.quiet)
     width = max(len(r.result) for r in rows)
     for r in rows:
@@ -77,45 +104,118 @@ def _paper(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vdlm-hil", description="Test-stand software for the variable displacement linkage motor.")
-    sub = parser.add_subparsers(dest="command", required=True)
-    mech = sub.add_parser("mechanism", help="print the displacement table and draw the linkage at 100 %% and 50 %%")
+def add_parser(sub) -> None:
+    """Register `vdlm-hil mechanism` and `vdlm-hil paper` (the two commands defined here)."""
+    from plant.parameters import DEFAULT_PARAMETER_FILE
+
+    mech = sub.add_parser("mechanism", help=COMMANDS["mechanism"][1])
     mech.add_argument("--params", default=str(DEFAULT_PARAMETER_FILE), help="parameter file (TOML)")
     mech.add_argument("--out", default="logs", help="folder for mechanism.png (default: logs)")
     mech.add_argument("--choose-geometry", action="store_true",
                       help="search the angles the paper leaves open and print them for the parameter file")
     mech.set_defaults(func=_mechanism)
-    paper = sub.add_parser("paper", help="reproduce the paper's results and Figs 9-12 with the model")
+    paper = sub.add_parser("paper", help=COMMANDS["paper"][1])
     paper.add_argument("--params", default=str(DEFAULT_PARAMETER_FILE), help="parameter file (TOML)")
     paper.add_argument("--out", default="logs/paper", help="output folder (default: logs/paper)")
     paper.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
     paper.add_argument("--scheduler", default="", help="dask.distributed scheduler address, e.g. tcp://127.0.0.1:8786")
     paper.add_argument("--quiet", action="store_true", help="no progress bar")
     paper.set_defaults(func=_paper)
-    rig_command.add_parser(sub)
-    from vdlm_hil.compare.command import add_parser as add_compare_parser  # imported here: it loads the model
-    add_compare_parser(sub)
-    run_command.add_parser(sub)
-    tune_command.add_parser(sub)
-    recover_command.add_parser(sub)
-    __import__("vdlm_hil.analysis.fault_matrix", fromlist=["add_parser"]).add_parser(sub)  # vdlm-hil faults
+
+
+class _OnlyOne:
+    """Subparsers that let one command's module register only that command (this module holds two)."""
+
+    def __init__(self, sub, name: str):
+        self._sub, self._name = sub, name
+
+    def add_parser(self, name: str, **kwargs):
+        if name == self._name:
+            return self._sub.add_parser(name, **kwargs)
+        return argparse.ArgumentParser(add_help=False)  # the other command of the module: not offered
+
+
+def version_line() -> str:
+    """`vdlm-hil 0.1.0 (commit 1a2b3c4d5e6f, dirty)`; without a git checkout `(no git checkout)`."""
+    from vdlm_hil import build_info
+
+    info = build_info()
+    if info["commit"] is None:
+        return f"vdlm-hil {info['version']} (no git checkout)"
+    return f"vdlm-hil {info['version']} (commit {info['commit'][:12]}{', dirty' if info['dirty'] else ''})"
+
+
+class _VersionAction(argparse.Action):
+    """`--version`: the version line, computed only when asked for (it may call git)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_line())
+        parser.exit()
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; only the command named in `argv` (if any) is imported and given its options."""
+    parser = argparse.ArgumentParser(prog="vdlm-hil", description="Test-stand software for the variable displacement linkage motor.")
+    parser.add_argument("--version", action=_VersionAction, help="print the version (and the git commit of a checkout)")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    chosen = next((a for a in argv or () if not a.startswith("-")), None)
+    for name, (module, text) in COMMANDS.items():
+        if name == chosen:
+            importlib.import_module(module).add_parser(_OnlyOne(sub, name))
+        else:
+            sub.add_parser(name, help=text, add_help=False)
     return parser
 
 
+def write_crash_file(exc: BaseException, argv: list[str], folder: str | Path | None) -> Path | None:
+    """The traceback with the command line and the software's build, in `folder` (else the current
+    folder, else the temporary folder); its path, or None when none of them can be written."""
+    import os
+    import platform
+    import tempfile
+    import traceback
+    from datetime import datetime, timezone
+
+    text = (f"vdlm-hil {' '.join(argv)}\n{version_line()}\npython {platform.python_version()} on {platform.platform()}\n"
+            f"{datetime.now(timezone.utc).isoformat(timespec='seconds')}\n\n"
+            + "".join(traceback.format_exception(exc)))
+    name = f"crash-{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-{os.getpid()}.txt"
+    for candidate in (folder, ".", tempfile.gettempdir()):
+        if candidate is None:
+            continue
+        try:
+            path = Path(candidate)
+            path.mkdir(parents=True, exist_ok=True)
+            (path / name).write_text(text, encoding="utf-8")
+            return path / name
+        except OSError:
+            continue
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run one command; a `UserError` is one line and exit 2, anything else a bug report and exit 4."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = None
     try:
+        args = build_parser(argv).parse_args(argv)
         return args.func(args)
-    except ParameterError as exc:
+    except UserError as exc:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:
-        print(f"vdlm-hil: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"vdlm-hil: cannot write {exc.filename or 'the output'}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("vdlm-hil: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:
+        path = write_crash_file(exc, argv, getattr(args, "out", None))
+        where = f"traceback in {path}" if path else "no folder could take the traceback"
+        first = str(exc).strip().splitlines()[:1]
+        print(f"vdlm-hil: internal error (a bug in vdlm-hil, not in your input): {type(exc).__name__}"
+              f"{': ' + first[0] if first else ''}; {where}; please report it", file=sys.stderr)
+        return EXIT_BUG
 
 
 if __name__ == "__main__":
