@@ -23,18 +23,17 @@ def test_unwritable_output_folder_is_one_line(tmp_path, capsys):
     blocker.write_text("not a folder")
     assert main(["mechanism", "--out", str(blocker / "sub")]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("vdlm-hil: cannot write") and err.count("\n") == 1
+    assert err.startswith(f"vdlm-hil: output folder {blocker / 'sub'}: not writable") and err.count("\n") == 1
 
 
 def test_every_subcommand_has_help(capsys):
     """`--help` of the command and of each subcommand prints and exits 0 (argparse formats '%')."""
     from vdlm_hil.cli import build_parser
 
-    parser = build_parser()
-    commands = parser._subparsers._group_actions[0].choices
+    commands = build_parser()._subparsers._group_actions[0].choices
     for argv in [[]] + [[name] for name in commands]:
         with pytest.raises(SystemExit) as done:
-            parser.parse_args(argv + ["--help"])
+            build_parser(argv).parse_args(argv + ["--help"])
         assert done.value.code == 0
     assert "mechanism" in capsys.readouterr().out
 

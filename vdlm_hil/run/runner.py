@@ -227,14 +227,15 @@ def metadata(campaign, proto, alarms, rig_config, backend: str, bus: dict | None
     """The run's start document: who, what, with which configuration and software; `alarms` the
     `AlarmSpec`s the run checks (`Safety.specs`, in the order of their bits)."""
     from drivers.daq import CHANNELS
-    from vdlm_hil import __version__
+    from vdlm_hil import build_info
 
     cal = rig_config.calibration
+    build = build_info()
     return {
         "run_id": run_id,
         "start_time": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
         "host": socket.gethostname(),
-        "software_version": __version__,
+        "software_version": build["version"], "software_commit": build["commit"], "software_dirty": build["dirty"],
         "backend": backend,
         "bus": bus,
         "pacing": pacing,
