@@ -7,14 +7,14 @@
   (speed, Δp, seed);
 - `open_daq("can", interface=None, channel=None, config=..., trace_path=None, period_s=1e-3, **bus_options)`
   — the rig's DAQ on a python-can bus (`CanDaq`); without `interface`, interface, channel and bus
-  options are the rig config's [bus] (rigs/sim.toml: the rig node's socketcand server on
+  options are the rig config's [bus] (drivers/rigs/sim.toml: the rig node's socketcand server on
   127.0.0.1:29536); with it, only the options given here go to python-can;
 - `open_daq("virtual", rig=None, config=..., params=..., period_s=1e-3, faults=(), on_event=None)` — the
   rig node and the `can` backend on an in-process python-can `virtual` bus in simulated time
   (`VirtualRigDaq`), with the node's frame faults (`drivers.faults`);
 - `open_daq("replay", path=..., config=..., period_s=1e-3)` — a recorded trace (`ReplayDaq`).
 
-`config` is a rig config file (default rigs/sim.toml) or a loaded `RigConfig`; its calibration is
+`config` is a rig config file (default drivers/rigs/sim.toml) or a loaded `RigConfig`; its calibration is
 applied in every backend. A bus or file that cannot be opened raises `DaqError` (one line); a bad
 config raises `plant.parameters.ParameterError` (one line).
 """

@@ -1,4 +1,4 @@
-"""The rig config (`rigs/*.toml`): the bus to open, the rig emulator node's settings, and each
+"""The rig config (`drivers/rigs/*.toml`, shipped with the package): the bus to open, the rig emulator node's settings, and each
 channel's calibration from its sensor's certificate.
 
 The calibration is applied on top of the DBC's conversion: the DBC turns counts into SI by the
@@ -14,14 +14,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from importlib.resources import files
 from pathlib import Path
 
 import numpy as np
 
 from drivers.daq import CHANNELS
-from plant.parameters import AsBuilt, ParameterError, check_table, read_toml
+from plant.parameters import AsBuilt, ParameterError, check_table, read_toml, shipped_names, shipped_or_path
 
-RIGS_DIR = Path(__file__).resolve().parent.parent / "rigs"
+RIGS_DIR = Path(files("drivers") / "rigs")
+"""The rig configs shipped as package data; `load_rig_config("NAME")` finds them by name."""
 SIM_RIG = RIGS_DIR / "sim.toml"
 
 
@@ -97,8 +99,11 @@ _NODE_CHECKS = {
 
 
 def load_rig_config(path: str | Path = SIM_RIG) -> RigConfig:
-    """Read a rig config; raise `ParameterError` (one line) on anything wrong with it."""
-    path = Path(path)
+    """Read a rig config, or a shipped one by name (`plant.parameters.shipped_or_path`); raise
+    `ParameterError` (one line) on anything wrong with it."""
+    path = shipped_or_path(path, RIGS_DIR, "rigs")
+    if not path.exists():
+        raise ParameterError(f"{path}: no such file (shipped rig configs: {', '.join(shipped_names(RIGS_DIR))})")
     data = read_toml(path)
     unknown = sorted(set(data) - {"bus", "node", "calibration", "as_built"})
     if unknown:

@@ -369,6 +369,23 @@ def read_toml(path: Path) -> dict:
         raise ParameterError(f"{path}: not valid TOML: {exc}") from None
 
 
+def shipped_or_path(arg: str | Path, shipped_dir: Path, legacy_dir: str) -> Path:
+    """A file the user named: `arg` itself if it exists; else a file shipped in `shipped_dir` named by
+    its stem (`default`, `default.toml`, or the source tree's old `<legacy_dir>/default.toml`, so
+    commands written for a checkout keep working after a plain install); else `arg` unchanged, for
+    the loader to report as missing."""
+    path = Path(arg)
+    if path.exists() or path.suffix not in ("", ".toml") or path.parent not in (Path("."), Path(legacy_dir)):
+        return path
+    shipped = shipped_dir / f"{path.stem}.toml"
+    return shipped if shipped.is_file() else path
+
+
+def shipped_names(shipped_dir: Path) -> list[str]:
+    """The stems of the TOML files shipped in `shipped_dir`, sorted (for messages)."""
+    return sorted(p.stem for p in shipped_dir.glob("*.toml"))
+
+
 def check_table(table: object, names, section: str, path) -> None:
     """`table` is a TOML table whose keys are among `names`, else one-line `ParameterError`."""
     if not isinstance(table, dict):

@@ -26,14 +26,17 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, fields
+from importlib.resources import files
 from pathlib import Path
 
 from drivers.faults import Fault, FaultError, fault_from_table
 from plant.errors import UserError
+from plant.parameters import shipped_names, shipped_or_path
 from vdlm_hil.run.controller import PiGains
 from vdlm_hil.run.safety import AlarmSpec, SafetyConfig
 
-CAMPAIGNS_DIR = Path(__file__).resolve().parents[2] / "campaigns"
+CAMPAIGNS_DIR = Path(files("vdlm_hil") / "campaigns")
+"""The campaigns shipped as package data; `load_campaign("NAME")` finds them by name."""
 DEFAULT_CAMPAIGN = CAMPAIGNS_DIR / "default.toml"
 MAX_CAMPAIGN_S = 600.0
 """Longest campaign: the loop's ring holds the whole run, judged after it (600 s at 1 kHz: 117 MB)."""
@@ -153,12 +156,14 @@ def _displacement(where, table, key, default=_REQUIRED):
 
 
 def load_campaign(path: str | Path) -> Campaign:
-    """Read and check a campaign file; `CampaignError` (one line) on the first problem."""
-    path = Path(path)
+    """Read and check a campaign file, or a shipped campaign by name (`plant.parameters.shipped_or_path`);
+    `CampaignError` (one line) on the first problem."""
+    path = shipped_or_path(path, CAMPAIGNS_DIR, "campaigns")
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise CampaignError(f"{path}: cannot read: {exc.strerror or exc}") from None
+        shipped = f" (shipped campaigns: {', '.join(shipped_names(CAMPAIGNS_DIR))})" if isinstance(exc, FileNotFoundError) else ""
+        raise CampaignError(f"{path}: cannot read: {exc.strerror or exc}{shipped}") from None
     except UnicodeDecodeError as exc:
         raise CampaignError(f"{path}: not UTF-8 text: {exc}") from None
     try:

@@ -2,7 +2,7 @@
 test.
 
     vdlm-hil rig --interface socketcan --channel vcan0
-    vdlm-hil rig                      # rigs/sim.toml: socketcand served on 127.0.0.1:29536, bus can0
+    vdlm-hil rig                      # the shipped sim rig config: socketcand served on 127.0.0.1:29536, bus can0
 
 `--interface socketcand` makes the node the socketcand server itself (drivers/socketcand_server.py)
 on --host/--port (127.0.0.1 unless another address is asked for): the bus across processes on a
@@ -34,7 +34,7 @@ def add_parser(sub) -> None:
     from plant.parameters import DEFAULT_PARAMETER_FILE
 
     p = sub.add_parser("rig", help="run the simulated rig behind a CAN bus (the rig emulator node)")
-    p.add_argument("--config", default=str(SIM_RIG), help="rig config (default: rigs/sim.toml)")
+    p.add_argument("--config", default=str(SIM_RIG), help="rig config, a file or a shipped one: sim, prototype (default: sim)")
     p.add_argument("--params", default=str(DEFAULT_PARAMETER_FILE), help="parameter file of the motor (TOML)")
     p.add_argument("--interface", help="python-can interface; socketcand = serve it here (default: the config's)")
     p.add_argument("--channel", help="python-can channel, or the bus name served (default: the config's)")

@@ -84,14 +84,14 @@ def add_parser(sub) -> None:
     from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN
 
     p = sub.add_parser("run", help="run a test campaign on the simulated rig or on a rig over CAN")
-    p.add_argument("campaign", nargs="?", default=str(DEFAULT_CAMPAIGN), help="campaign file (default: campaigns/default.toml)")
+    p.add_argument("campaign", nargs="?", default=str(DEFAULT_CAMPAIGN), help="campaign file, or the name of a shipped one: default, paper_experiment, faults (default: default)")
     p.add_argument("--backend", choices=("sim", "virtual", "can"), default="sim",
                    help="sim: the rig in-process (default); virtual: the rig node on an in-process CAN bus; can: over a CAN bus")
     p.add_argument("--interface", help="python-can interface (default: the rig config's)")
     p.add_argument("--channel", help="python-can channel (default: the rig config's)")
     p.add_argument("--host", help="socketcand host (default: the rig config's)")
     p.add_argument("--port", type=int, help="socketcand port (default: the rig config's)")
-    p.add_argument("--rig-config", help="rig config: bus and calibration (default: rigs/sim.toml)")
+    p.add_argument("--rig-config", help="rig config: bus and calibration; a file or a shipped one: sim, prototype (default: sim)")
     p.add_argument("--params", default=str(DEFAULT_PARAMETER_FILE), help="parameter file of the motor (TOML)")
     p.add_argument("--pacing", choices=("simulated", "realtime"), help="default: simulated on sim, realtime on can")
     p.add_argument("--out", default="logs", help="folder of the run folders (default: logs)")
