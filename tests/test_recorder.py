@@ -90,17 +90,18 @@ def test_every_record_once_in_order_while_the_loop_runs():
 
 def test_records_lost_when_the_ring_laps_are_counted_and_reported():
     """A recorder that falls a ring's capacity behind loses the oldest records, counts them, and
-    says so on the events channel; what it does hand on has no duplicates."""
+    says so on the events channel; what it does hand on has no duplicates. The ring hands out
+    capacity - 1 records: the last slot is the one the producer fills next."""
     ring, events = SampleRing(capacity=64), EventLog()
     sink = ListSink()
     rec = Recorder(ring, events, [sink], period_s=10.0)  # drains only at the stop
     rec.start({})
     produce(ring, events, 1000)
     report = rec.stop("completed")
-    assert report.lost == 1000 - 64 == rec.lost
-    assert np.array_equal(sink.samples["period"], np.arange(1000 - 64, 1000))
+    assert report.lost == 1000 - 63 == rec.lost
+    assert np.array_equal(sink.samples["period"], np.arange(1000 - 63, 1000))
     lost = [e for e in events.all() if e.kind == "log_lost"]
-    assert len(lost) == 1 and "936 records lost" in lost[0].cause and lost[0].t_s == pytest.approx(0.936)
+    assert len(lost) == 1 and "937 records lost" in lost[0].cause and lost[0].t_s == pytest.approx(0.937)
 
 
 def test_a_failing_sink_is_dropped_and_reported_the_others_go_on():

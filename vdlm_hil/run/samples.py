@@ -4,8 +4,10 @@ The producer (the loop) fills the next record in place (`ring.slot()`, or as the
 views of `ring.buffer` at `count % capacity`) and calls `ring.commit()`; consumers
 (loggers, the live display) each hold a `Cursor` and `drain` what is new from their own thread.
 A record is published only by `commit()` advancing the write count, so a consumer never sees a
-half-written record; a consumer that falls more than the ring's capacity behind loses the oldest
-records and is told how many (`Cursor.lost`). Events (alarms, phase changes, faults, the stop) are
+half-written record: the slot being filled is also the slot of the record `capacity` periods
+older, so a ring holds `capacity - 1` committed records that can be handed out, and a drain drops
+whatever the producer reached while it was copying. A consumer that falls further behind loses the
+oldest records and is told how many (`Cursor.lost`). Events (alarms, phase changes, faults, the stop) are
 rare and go through a thread-safe list with the same cursor idea.
 """
 
@@ -83,27 +85,32 @@ class SampleRing:
     def commit(self) -> None:
         self.count += 1
 
+    @property
+    def held(self) -> int:
+        """Committed records a drain can hand out: all but the slot the producer may be filling."""
+        return self.capacity - 1
+
     def cursor(self) -> Cursor:
         """A cursor at the oldest record still held."""
-        return Cursor(max(0, self.count - self.capacity))
+        return Cursor(max(0, self.count - self.held))
 
     def drain(self, cursor: Cursor, limit: int | None = None) -> np.ndarray:
         """Copy of the records committed since the cursor (oldest first, at most `limit`); advances it."""
         end = self.count
         start = cursor.position
-        if end - start > self.capacity:
-            cursor.lost += end - self.capacity - start
-            start = end - self.capacity
+        if end - start > self.held:
+            cursor.lost += end - self.held - start
+            start = end - self.held
         if limit is not None:
             end = min(end, start + limit)
         if end <= start:
             return self.buffer[:0].copy()
         idx = np.arange(start, end) % self.capacity
         out = self.buffer[idx]  # fancy indexing copies
-        if self.count - start > self.capacity:  # the producer lapped the copy while it was taken
-            keep = self.count - self.capacity - start
-            cursor.lost += keep
-            out = out[keep:]
+        overwritten = self.count - self.held - start  # records whose slots the producer reached during the copy
+        if overwritten > 0:
+            cursor.lost += overwritten
+            out = out[overwritten:]
         cursor.position = end
         return out
 

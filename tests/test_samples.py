@@ -1,0 +1,57 @@
+"""The SampleRing under a producer racing its drain: no torn record is ever handed out."""
+
+import sys
+import threading
+import time
+
+import numpy as np
+
+from vdlm_hil.run.samples import SampleRing
+
+FIELDS = ("t_s", "daq_t_s", "lateness_s", "work_s", "displacement", "setpoint", "force_n", "valve_command")
+
+
+def test_drain_racing_the_producer_hands_out_no_torn_record():
+    """The producer fills each record field by field, yielding between fields (as the loop does,
+    period by period, through column views) so that a drain lands mid-record; the consumer drains
+    slowly, so it is lapped over and over and its oldest record is always next to the slot being
+    filled. Every record handed out must be whole (each field a function of its period), periods
+    strictly increasing, and every gap counted as lost."""
+    ring = SampleRing(capacity=8)
+    columns = {name: ring.buffer[name] for name in ("period", *FIELDS)}
+    periods = 5_000
+    done = threading.Event()
+
+    def produce():
+        for i in range(periods):
+            k = ring.count % ring.capacity
+            columns["period"][k] = i
+            for j, name in enumerate(FIELDS):
+                columns[name][k] = i * 10.0 + j
+                if j % 3 == 0:
+                    time.sleep(0)  # hand the GIL over mid-record
+            ring.commit()
+        done.set()
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        producer = threading.Thread(target=produce)
+        producer.start()
+        cursor = ring.cursor()
+        seen, torn, last = 0, 0, -1
+        while not (done.is_set() and cursor.position == ring.count):
+            batch = ring.drain(cursor)
+            for j, name in enumerate(FIELDS):
+                torn += int(np.count_nonzero(batch[name] != batch["period"] * 10.0 + j))
+            assert torn == 0, f"torn record among periods {batch['period']}"
+            if len(batch):  # a slot refilled under the copy also shows as a period out of order
+                assert np.all(np.diff(batch["period"]) == 1) and batch["period"][0] > last
+                last = int(batch["period"][-1])
+            seen += len(batch)
+            time.sleep(20e-6)
+        producer.join()
+    finally:
+        sys.setswitchinterval(old)
+    assert seen + cursor.lost == periods and last == periods - 1
+    assert cursor.lost > 0  # the race was on: the consumer was lapped
