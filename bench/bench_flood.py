@@ -4,7 +4,7 @@
 
 The rig node runs in its own process (`vdlm-hil rig`, socketcand on 127.0.0.1) with
 `--fault flood@0+0.5,every_s=1.0`: 10 kHz of foreign ids half of every second. One real-time run of
-campaigns/faults.toml (held for --seconds) goes against it, --blocks times; per run the periods the
+the shipped faults campaign (held for --seconds) goes against it, --blocks times; per run the periods the
 `foreign_frames` alarm saw (±20 ms) are the flooded ones, the rest the quiet ones of the same run.
 Printed: per run and as the median over runs, lateness p50/p99, work p50/p99 and periods skipped,
 flooded beside quiet, and their ratio.
@@ -27,7 +27,8 @@ from vdlm_hil.run.rig_command import start_rig_process  # noqa: E402
 from vdlm_hil.run.runner import execute  # noqa: E402
 
 NODE_NICE = 10
-"""The rig node at nice +10: the emulator stands in for separate hardware (see tests/test_faults.py)."""
+"""The rig node at nice +10: the emulator stands in for separate hardware, whose CPU the loop would
+not share (on 2 cores it otherwise delays the loop's wake-ups, flood or not)."""
 
 
 def one_run(folder: Path, seconds: float) -> dict:

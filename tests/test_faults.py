@@ -1,5 +1,7 @@
-"""Fault injection: the fault matrix row by row, faults from a campaign step and from the command
-line, and a 10 kHz foreign-id flood against the loop's timing across processes."""
+"""Fault injection: the fault matrix row by row (expectations from the README's table), faults from a
+campaign step and from the command line, and a 10 kHz foreign-id flood in simulated time: what it
+changes in a run and what each foreign frame costs read(). The flood against the real-time loop
+across processes is measured by bench/bench_flood.py."""
 
 from __future__ import annotations
 
@@ -13,14 +15,12 @@ import pytest
 
 from drivers.codec import FrameCodec
 from drivers.faults import FaultError, FaultyBus, parse_fault
-from vdlm_hil.run.campaign import CampaignError, load_campaign
+from vdlm_hil.run.campaign import CAMPAIGNS_DIR, CampaignError, load_campaign
 from vdlm_hil.analysis.fault_matrix import FAULT_DURATION_S, run_matrix
 from vdlm_hil.run.runner import execute
 
 PERIOD_S = 1e-3
-NODE_NICE = 10
-"""The flood test's rig node runs at nice +10: the emulator stands in for separate hardware, whose
-CPU the loop would not share (on these 2 cores it otherwise delays the loop's wake-ups, flood or not)."""
+FAULTS = CAMPAIGNS_DIR / "faults.toml"
 
 
 @pytest.fixture(scope="module")
@@ -33,22 +33,47 @@ def test_reference_run_raises_no_alarm(matrix):
     assert ref["ok"] and ref["alarms"] == []
 
 
-@pytest.mark.parametrize("fault", [
-    "drop:actuator_stroke_m", "delay:actuator_stroke_m,delay_s=0.05", "bad_checksum:actuator_stroke_m",
-    "wrong_dlc:actuator1_cap_pa", "freeze:actuator_stroke_m", "freeze:actuator1_cap_pa",
-    "out_of_range:actuator1_cap_pa", "out_of_range:actuator_stroke_m", "nan:actuator1_rod_pa", "nan:actuator_stroke_m",
-    "flood", "stop_rig"])
+HALL_FRAME = ("actuator1_cap_pa", "actuator1_rod_pa", "actuator_stroke_m")
+"""The channels of the Hall sensor's frame, RigActuator1 (README, drivers/vdlm_rig.dbc)."""
+
+# The README's fault matrix, written out here (not taken from vdlm_hil.analysis.fault_matrix): fault
+# -> (the alarm that detects it first, the channels it may name or None, stated latency [ms], action).
+README_MATRIX = {
+    "drop:actuator_stroke_m": ("stale", HALL_FRAME, 22, "safe state"),
+    "delay:actuator_stroke_m,delay_s=0.05": ("stale", HALL_FRAME, 22, "safe state"),
+    "bad_checksum:actuator_stroke_m": ("bad_frames", None, 2, "safe state"),
+    "wrong_dlc:actuator1_cap_pa": ("bad_frames", None, 2, "safe state"),
+    "freeze:actuator_stroke_m": ("frozen", ("actuator_stroke_m",), 51, "safe state"),
+    "freeze:actuator1_cap_pa": ("frozen", ("actuator1_cap_pa",), 51, "safe state"),
+    "out_of_range:actuator1_cap_pa": ("over_pressure", ("actuator1_cap_pa",), 2, "safe state"),
+    "nan:actuator1_rod_pa": ("over_pressure", ("actuator1_rod_pa",), 2, "safe state"),
+    "out_of_range:actuator_stroke_m": ("displacement_range", None, 2, "abort"),
+    "nan:actuator_stroke_m": ("displacement_range", None, 2, "abort"),
+    "flood": ("foreign_frames", None, 2, "carry on"),
+    "stop_rig": ("stale", None, 22, "safe state"),
+}
+
+
+def test_the_matrix_has_the_readme_rows(matrix):
+    assert set(matrix) == {"none", *README_MATRIX}
+
+
+@pytest.mark.parametrize("fault", sorted(README_MATRIX))
 def test_fault_matrix_row(matrix, fault):
-    """Detected by the stated alarm within the stated latency (simulated time: exact, no machine
-    noise), the action stated, the safe command in the very period of detection, the fault logged."""
+    """Detected by the README's alarm within its stated latency (simulated time: exact, no machine
+    noise), the README's action, the safe command in the very period of detection, the fault logged;
+    and the matrix's own verdict agrees."""
+    detector, channels, latency_ms, action = README_MATRIX[fault]
     row = matrix[fault]
     assert row["detected_by"] is not None, f"{fault}: not detected"
-    assert row["detected_by"].split(":")[0] == row["expected_detector"].split(":")[0], row["detected_by"]
-    assert 0 <= row["detection_latency_s"] <= row["stated_latency_s"] + 1e-9
-    assert row["action"].startswith({"indicate": "carry on", "safe_state": "safe state", "abort": "abort"}[
-        row["expected_action"]])
+    name, _, rest = row["detected_by"].partition(":")
+    assert name == detector, row["detected_by"]
+    if channels is not None:
+        assert rest.split()[0].rstrip(":") in channels, row["detected_by"]
+    assert 0 <= row["detection_latency_s"] <= latency_ms * 1e-3 + 1e-9, row["detection_latency_s"]
+    assert row["action"].startswith(action), row["action"]
     assert row["safe_band"] == "yes"
-    if row["expected_action"] != "indicate":
+    if action != "carry on":
         assert row["safe_within_one_period"] is True
     assert row["fault_events"] >= 1  # injected (and cleared, unless the run aborted first)
     assert row["ok"]
@@ -76,7 +101,7 @@ def test_parse_fault_gives_a_fault_or_one_line():
 
 def test_step_fault_from_a_campaign_is_injected_at_the_step_time_and_logged(tmp_path):
     """A [step.fault] in the second step counts from that step's start; sim backend (value layer)."""
-    text = (load_campaign("campaigns/faults.toml").text.replace('duration_s = 1.0', 'duration_s = 0.3')
+    text = (load_campaign(FAULTS).text.replace('duration_s = 1.0', 'duration_s = 0.3')
             + '\n[[step]]\nname = "second"\nspeed_rpm = 40.0\ndelta_p_pa = 5.0e6\ndisplacement = 0.75\nduration_s = 0.3\n'
               '[step.fault]\nkind = "nan"\nchannel = "actuator1_rod_pa"\nstart_s = 0.1\nduration_s = 0.05\n')
     path = tmp_path / "c.toml"
@@ -98,7 +123,7 @@ def test_step_fault_from_a_campaign_is_injected_at_the_step_time_and_logged(tmp_
     ('kind = "melt"', "kind"), ('kind = "drop"\nchannel = "actuator_stroke_m"\nstart_s = 5.0', "start_s"),
     ('kind = "drop"\nchannel = 3', "channel: must be a string"), ('kind = "drop"\nwhen = 1', "when: unknown key")])
 def test_bad_step_fault_is_one_line_naming_the_step(tmp_path, table, words):
-    text = load_campaign("campaigns/faults.toml").text + "[step.fault]\n" + table + "\n"
+    text = load_campaign(FAULTS).text + "[step.fault]\n" + table + "\n"
     path = tmp_path / "c.toml"
     path.write_text(text)
     with pytest.raises(CampaignError, match=words) as info:
@@ -107,7 +132,7 @@ def test_bad_step_fault_is_one_line_naming_the_step(tmp_path, table, words):
 
 
 def test_bad_fault_on_the_command_line_exits_2_with_one_line(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "run", "campaigns/faults.toml", "--out", str(tmp_path),
+    proc = subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "run", "faults", "--out", str(tmp_path),
                            "--fault", "drop:nowhere"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "channel 'nowhere'" in proc.stderr
     assert not any(tmp_path.iterdir())
@@ -150,70 +175,80 @@ def test_faulty_bus_on_the_receiving_side_of_a_bus():
     assert app.errors["wrong_dlc"] == 0
 
 
-def _block_p99s(lateness: np.ndarray, mask: np.ndarray) -> list[float]:
-    """p99 lateness of each contiguous run of periods where mask holds (runs of 100 periods or more)."""
-    edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))
-    return [float(np.percentile(lateness[a:b], 99)) for a, b in zip(edges[::2], edges[1::2]) if b - a >= 100]
+FLOOD_FRAMES_PER_PERIOD = 10
+"""The flood's 10 kHz against the 1 kHz loop: ten foreign frames to read per period."""
+READ_COST_PER_FOREIGN_FRAME_S = 20e-6
+"""Bound on what one foreign frame adds to read(): ten per period then take at most 20 % of the 1 ms
+period (measured ~3 µs, bench/bench_flood.py; the bound leaves room for a loaded machine)."""
 
 
-def _flood_run(path, tmp_path, campaign):
-    """One real-time run against the flooding rig node: (median block p99 flooded, quiet) [s]."""
-    from vdlm_hil.run.rig_command import start_rig_process
+def test_flood_on_the_virtual_backend_changes_nothing_but_the_alarm(tmp_path):
+    """Simulated time, so exact: 500 ms of 10 kHz foreign ids in a 1 s hold leave every rig reading,
+    every freshness bit and every valve command as in the same run without the flood; the
+    foreign_frames alarm indicates (it does not act) and no other alarm trips."""
+    campaign = load_campaign(FAULTS)
+    quiet = execute(campaign, backend="virtual", out=tmp_path / "logs", logs=False, progress=False)
+    flood = execute(campaign, backend="virtual", out=tmp_path / "logs", logs=False, progress=False,
+                    faults=[parse_fault("flood@0.3+0.5")])
+    a, b = quiet.records, flood.records
+    assert len(a) == len(b) == 1000 and flood.summary["stop_reason"] == "completed"
+    for field in ("valve_command", "actuator_stroke_m", "actuator1_cap_pa", "displacement", "fresh_mask", "safe_state"):
+        assert np.array_equal(a[field], b[field], equal_nan=True), field
+    def alarms(result):  # after the first period, which has no shaft speed yet in either run
+        return [e for e in result.events if e.kind == "alarm" and e.t_s > 0.01]
 
-    with start_rig_process("--fault", "flood@0+0.5,every_s=1.0", nice=NODE_NICE) as node:
-        result = execute(campaign, backend="can", out=tmp_path / "logs", logs=False, bus_options=node.daq_options)
-        summary = node.stop()
-    assert result.summary["stop_reason"] == "completed", result.summary["stop_reason"]
-    r = result.records
-    names = [a.name for a in campaign.safety.alarms((0.12, 0.15))]  # the order (the bits) does not depend on the range
-    flooded = (r["alarm_bits"] & (1 << names.index("foreign_frames"))) != 0
-    # Smear the alarm over 20 ms either side: frames over TCP come in bursts, so the alarm flickers.
-    smeared = np.convolve(flooded.astype(float), np.ones(41), mode="same") > 0
-    assert 0.25 < smeared.mean() < 0.75, f"flooded share {smeared.mean():.2f}; node: {summary}"
-    flood_blocks, quiet_blocks = _block_p99s(r["lateness_s"], smeared), _block_p99s(r["lateness_s"], ~smeared)
-    assert len(flood_blocks) >= 3 and len(quiet_blocks) >= 3, (len(flood_blocks), len(quiet_blocks))
-    p99_flood, p99_quiet = float(np.median(flood_blocks)), float(np.median(quiet_blocks))
-    # Periods skipped are reported, not bounded: on 2 shared cores the node's process and the bus
-    # trace's writer thread take their share of the CPU while the flood lasts (bench/bench_flood.py).
-    jumps = np.diff(r["period"]) - 1
-    print(f"median block p99 lateness flooded {p99_flood * 1e6:.0f} µs, quiet {p99_quiet * 1e6:.0f} µs; periods "
-          f"skipped flooded {int(jumps[smeared[1:]].sum())} of {int(smeared.sum())}, quiet "
-          f"{int(jumps[~smeared[1:]].sum())} of {int((~smeared).sum())}")
-    return p99_flood, p99_quiet
+    assert alarms(quiet) == [] and [e.cause.split(":")[0] for e in alarms(flood)] == ["foreign_frames"]
+    (alarm,) = alarms(flood)
+    assert alarm.action == "indicate" and 0.3 - 1e-9 <= alarm.t_s <= 0.302 + 1e-9
 
 
-def test_foreign_id_flood_keeps_the_loop_at_rate(tmp_path):
-    """10 kHz of foreign ids (ten times the 1 kHz sensor rate) from the rig node's process, half of
-    every second, against a real-time run over socketcand: the flooded periods' p99 lateness within
-    2× that of the quiet periods of the same run. Each half-second block gets its own p99 and the
-    median over blocks is compared (a stall of the shared machine spoils one block, not the
-    figure); floored at 50 µs (a sleep-and-spin loop's p99 here is a few µs, and twice a few µs is
-    noise, not the flood's cost). The flooded periods are those the foreign_frames alarm saw. Other
-    jobs on the shared machine can load it for the length of a run: a run that misses is repeated,
-    up to three runs, and one within the bound passes (a flood that really slows the loop misses in
-    every run). Skipped only when the quiet blocks themselves miss by more than a period (the
-    machine cannot keep time)."""
-    # The overrun budget out of the way: this machine's own stalls overrun a few periods a second,
-    # flood or not; what is measured here is the lateness.
-    text = (load_campaign("campaigns/faults.toml").text.replace("duration_s = 1.0", "duration_s = 5.0")
-            .replace("overrun_budget = 10", "overrun_budget = 100000"))
-    path = tmp_path / "flood.toml"
-    path.write_text(text)
-    campaign = load_campaign(path)
-    runs = []
-    for attempt in range(3):
-        p99_flood, p99_quiet = _flood_run(path, tmp_path / f"run{attempt}", campaign)
-        runs.append((p99_flood, p99_quiet))
-        if p99_quiet <= PERIOD_S and p99_flood <= 2 * max(p99_quiet, 50e-6):
-            return
-    if all(quiet > PERIOD_S for _, quiet in runs):
-        pytest.skip(f"the quiet periods' median block p99 lateness was {min(q for _, q in runs) * 1e3:.1f} ms or more, "
-                    "more than a period: the machine cannot keep 1 kHz now, flood or not")
-    pytest.fail(f"flooded vs quiet median block p99 lateness [s] in three runs: {runs}")
+def test_read_cost_per_foreign_frame(tmp_path):
+    """What a foreign frame costs the can backend's read(): periods with the rig's four sensor frames
+    alone and with ten foreign frames besides, interleaved (so that the shared machine's load falls
+    on both alike), on a python-can virtual bus in simulated time. Every foreign frame is counted as
+    an unknown id, none spoils a rig reading, and the median difference per foreign frame stays
+    under READ_COST_PER_FOREIGN_FRAME_S."""
+    import time
+
+    from drivers.can_daq import CanDaq
+
+    clock = [0.0]
+    channel = f"flood-cost-{id(tmp_path)}"
+    tx = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    daq = CanDaq("virtual", channel, period_s=PERIOD_S, clock=lambda: clock[0], preserve_timestamps=True)
+    node = FrameCodec(receives=())
+    sensors = [("RigActuator1", {"Actuator1CapPressure": 1e6, "Actuator1RodPressure": 1e6, "ActuatorStroke": 0.05}),
+               ("RigActuator2", {"Actuator2CapPressure": 1e6, "Actuator2RodPressure": 1e6})]
+    foreign = [can.Message(arbitration_id=0x300 + k, data=bytes(8), is_extended_id=False)
+               for k in range(FLOOD_FRAMES_PER_PERIOD)]
+    cost = {True: [], False: []}
+    try:
+        for k in range(2000):
+            clock[0] = k * PERIOD_S
+            flooded = k % 2 == 1
+            for name, values in sensors:
+                tx.send(node.encode(name, values, timestamp=clock[0]))
+            if flooded:
+                for msg in foreign:
+                    msg.timestamp = clock[0]
+                    tx.send(msg)
+            t0 = time.perf_counter_ns()
+            m = daq.read()
+            cost[flooded].append(time.perf_counter_ns() - t0)
+            assert m.values[0] == pytest.approx(1e6, rel=1e-3)
+    finally:
+        daq.close()
+        tx.shutdown()
+    assert daq.codec.errors["unknown_id"] == 1000 * FLOOD_FRAMES_PER_PERIOD
+    assert daq.codec.errors["bad_checksum"] == daq.codec.errors["counter_stale"] == daq.codec.errors["counter_jump"] == 0
+    per_frame_s = (np.median(cost[True]) - np.median(cost[False])) * 1e-9 / FLOOD_FRAMES_PER_PERIOD
+    print(f"read(): {np.median(cost[False]) / 1e3:.1f} µs quiet, {np.median(cost[True]) / 1e3:.1f} µs with "
+          f"{FLOOD_FRAMES_PER_PERIOD} foreign frames: {per_frame_s * 1e6:.2f} µs per foreign frame")
+    assert per_frame_s < READ_COST_PER_FOREIGN_FRAME_S
 
 
 def test_a_frame_fault_on_the_sim_backend_is_refused(tmp_path):
     with pytest.raises(ValueError, match="bad_checksum:actuator_stroke_m: works on frames") as info:
-        execute(load_campaign("campaigns/faults.toml"), backend="sim", out=tmp_path / "logs", logs=False,
+        execute(load_campaign(FAULTS), backend="sim", out=tmp_path / "logs", logs=False,
                 faults=[parse_fault("bad_checksum:actuator_stroke_m@0.1")])
     assert "\n" not in str(info.value) and not (tmp_path / "logs").exists()
