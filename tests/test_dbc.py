@@ -66,6 +66,29 @@ def test_crc_check_value_and_the_id_is_covered():
     assert checksum(0x101, bytes(8)) != checksum(0x102, bytes(8))
 
 
+def test_crc_agrees_with_an_independent_implementation(db):
+    """The codec's table-driven CRC-8 SAE J1850 against crccheck's (installed with cantools): on
+    random data of every length, on id + payload as `checksum` defines it, and on the checksum byte
+    of every encoded frame (computed with that byte zero)."""
+    import random
+
+    from crccheck.crc import Crc8SaeJ1850
+
+    rng = random.Random(17)
+    for n in range(0, 65):
+        data = bytes(rng.randrange(256) for _ in range(n))
+        assert crc8_sae_j1850(data) == Crc8SaeJ1850.calc(data), data.hex()
+        frame_id = rng.randrange(0x800)
+        assert checksum(frame_id, data) == Crc8SaeJ1850.calc(frame_id.to_bytes(2, "little") + data), (hex(frame_id), data.hex())
+    codec = FrameCodec(receives=())
+    for message in db.messages:
+        msg = codec.encode(message.name, _mid_values(message))
+        k = message.get_signal_by_name("Checksum").start // 8
+        zeroed = bytearray(msg.data)
+        zeroed[k] = 0
+        assert msg.data[k] == Crc8SaeJ1850.calc(message.frame_id.to_bytes(2, "little") + bytes(zeroed)), message.name
+
+
 def _mid_values(message):
     """A physical value of every signal, mid-range and off the raw grid's ends."""
     values = {}

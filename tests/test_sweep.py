@@ -1,6 +1,7 @@
 """Sweeps run through any concurrent.futures.Executor and keep the order of their cases."""
 
 import concurrent.futures as cf
+import os
 
 import pytest
 
@@ -21,10 +22,15 @@ def test_any_executor_gives_the_same_ordered_results(make):
 
 
 def test_a_dask_cluster_runs_the_same_sweep():
-    """The optional dask.distributed path (`vdlm-hil paper --scheduler ...`): a local cluster's
-    executor gives the same summaries as a thread pool."""
-    distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+    """The optional dask.distributed path (`vdlm-hil paper --scheduler ...`): a LocalCluster with a
+    worker process, reached over TCP as a remote scheduler would be, gives the same summaries as a
+    thread pool. Skipped without the dask extra, except in CI (CI set), which installs it."""
+    if os.environ.get("CI"):
+        import distributed
+    else:
+        distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, protocol="tcp",
+                                  host="127.0.0.1", dashboard_address=None) as cluster:
         with distributed.Client(cluster) as client:
             results = run_sweep(CASES, client.get_executor(), progress=False)
     with cf.ThreadPoolExecutor(1) as executor:
