@@ -25,9 +25,10 @@ class OutputFolderError(UserError, OSError):
     """An output folder that cannot be made or written: one line naming it and what the OS said."""
 
 
-def output_folder(path: str | Path) -> Path:
-    """`path` made (with its parents), checked writable and returned, or `OutputFolderError` naming it:
-    an output folder that cannot take the files stops a command before any work."""
+def output_folder(path: str | Path, what: str = "output folder", error: type[UserError] = OutputFolderError) -> Path:
+    """`path` made (with its parents), checked writable and returned, or `error` naming it ("<what>
+    <path>: not writable: <the OS's reason>"): a folder that cannot take the files stops a command
+    before any work."""
     import tempfile
 
     out = Path(path)
@@ -36,5 +37,5 @@ def output_folder(path: str | Path) -> Path:
         with tempfile.NamedTemporaryFile(dir=out, prefix=".write-check-"):
             pass
     except OSError as exc:
-        raise OutputFolderError(f"output folder {out}: not writable: {exc.strerror or exc}") from None
+        raise error(f"{what} {out}: not writable: {exc.strerror or exc}") from None
     return out

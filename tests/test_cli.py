@@ -14,19 +14,8 @@ from vdlm_hil.recording.mcap_log import read_run
 
 ROOT = Path(__file__).resolve().parent.parent
 
-SHORT = """
-[campaign]
-name = "short"
-[controller]
-kp_per_m = 49.29
-ki_per_m_s = 1446.0
-[[step]]
-name = "hold"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 1.0
-duration_s = 0.2
-"""
+SHORT = "faults"
+"""The shipped 1 s hold, named as a user would (the shortest shipped campaign)."""
 
 
 def git_head() -> str | None:
@@ -63,9 +52,7 @@ def test_version_names_the_commit(capsys):
 
 
 def test_run_metadata_records_version_commit_and_dirty(tmp_path):
-    campaign = tmp_path / "short.toml"
-    campaign.write_text(SHORT)
-    assert main(["run", str(campaign), "--out", str(tmp_path / "logs"), "--quiet"]) == 0
+    assert main(["run", SHORT, "--out", str(tmp_path / "logs"), "--quiet"]) == 0
     (run_dir,) = (tmp_path / "logs").iterdir()
     _, _, meta = read_run(run_dir / "run.mcap")
     assert meta["software_version"] == __version__
@@ -90,16 +77,14 @@ def test_bug_in_a_backend_is_reported_as_a_bug_with_exit_4(tmp_path, capsys, mon
         raise RuntimeError("deliberate fault in the backend")
 
     monkeypatch.setattr(drivers.sim.SimDaq, "read", broken_read)
-    campaign = tmp_path / "short.toml"
-    campaign.write_text(SHORT)
     logs = tmp_path / "logs"
-    assert main(["run", str(campaign), "--out", str(logs), "--quiet", "--no-logs"]) == 4
+    assert main(["run", SHORT, "--out", str(logs), "--quiet", "--no-logs"]) == 4
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "bug" in err and "RuntimeError: deliberate fault in the backend" in err
     (crash,) = logs.glob("crash-*.txt")
     assert str(crash) in err
     text = crash.read_text()
-    assert "Traceback" in text and "broken_read" in text and f"run {campaign}" in text
+    assert "Traceback" in text and "broken_read" in text and f"run {SHORT}" in text
 
 
 def test_a_plain_value_error_is_a_bug_and_the_crash_file_falls_back_to_the_current_folder(tmp_path, capsys, monkeypatch):

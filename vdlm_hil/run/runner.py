@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plant.errors import OptionError, UserError
+from plant.errors import OptionError, UserError, output_folder
 from plant.parameters import DEFAULT_PARAMETER_FILE
 
 SAFE_START_TIMEOUT_S = 5.0
@@ -64,14 +64,8 @@ class LogFolderError(UserError, OSError):
 def check_log_folder(out: Path, duration_s: float) -> None:
     """The run's folder can be written and its file system has room for the run (see the module docstring)."""
     import shutil
-    import tempfile
 
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-check-"):
-            pass
-    except OSError as exc:
-        raise LogFolderError(f"log folder {out}: not writable: {exc.strerror or exc}") from None
+    output_folder(out, "log folder", LogFolderError)
     need = MIN_FREE_BYTES + int(LOG_BYTES_PER_S * duration_s)
     free = shutil.disk_usage(out).free
     if free < need:
