@@ -1,5 +1,5 @@
-"""The rig config (`drivers/rigs/*.toml`, shipped with the package): the bus to open, the rig emulator node's settings, and each
-channel's calibration from its sensor's certificate.
+"""The rig config (`drivers/rigs/*.toml`, shipped with the package): the bus to open, the rig
+emulator node's settings, and each channel's calibration from its sensor's certificate.
 
 The calibration is applied on top of the DBC's conversion: the DBC turns counts into SI by the
 sensor type's nominal scale and offset; the certificate corrects one unit,

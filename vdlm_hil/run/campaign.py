@@ -162,7 +162,9 @@ def load_campaign(path: str | Path) -> Campaign:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        shipped = f" (shipped campaigns: {', '.join(shipped_names(CAMPAIGNS_DIR))})" if isinstance(exc, FileNotFoundError) else ""
+        shipped = ""
+        if isinstance(exc, FileNotFoundError):
+            shipped = f" (shipped campaigns: {', '.join(shipped_names(CAMPAIGNS_DIR))})"
         raise CampaignError(f"{path}: cannot read: {exc.strerror or exc}{shipped}") from None
     except UnicodeDecodeError as exc:
         raise CampaignError(f"{path}: not UTF-8 text: {exc}") from None

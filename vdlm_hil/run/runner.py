@@ -78,7 +78,8 @@ def add_parser(sub) -> None:
     from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN
 
     p = sub.add_parser("run", help="run a test campaign on the simulated rig or on a rig over CAN")
-    p.add_argument("campaign", nargs="?", default=str(DEFAULT_CAMPAIGN), help="campaign file, or the name of a shipped one: default, paper_experiment, faults (default: default)")
+    p.add_argument("campaign", nargs="?", default=str(DEFAULT_CAMPAIGN),
+                   help="campaign file, or a shipped one by name: default, paper_experiment, faults (default: default)")
     p.add_argument("--backend", choices=("sim", "virtual", "can"), default="sim",
                    help="sim: the rig in-process (default); virtual: the rig node on an in-process CAN bus; can: over a CAN bus")
     p.add_argument("--interface", help="python-can interface (default: the rig config's)")
