@@ -4,7 +4,7 @@ The compiled kernels (numba, `cache=True`) keep their machine code next to the s
 `plant/__pycache__`. Where the package folder is not writable (a system-wide install, a read-only
 image) and `NUMBA_CACHE_DIR` is not set, the cache goes to the user's cache folder
 (`$XDG_CACHE_HOME` or `~/.cache`, then `vdlm-hil/numba`), else to a private folder in the temporary
-folder; where none can be written, the kernels compile on every start (about 20 s) after one
+folder; where none can be written, the kernels compile on every start (~11 s of CPU) after one
 warning, instead of numba's "no locator available".
 """
 
