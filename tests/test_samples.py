@@ -16,10 +16,12 @@ def test_drain_racing_the_producer_hands_out_no_torn_record():
     period by period, through column views) so that a drain lands mid-record; the consumer drains
     slowly, so it is lapped over and over and its oldest record is always next to the slot being
     filled. Every record handed out must be whole (each field a function of its period), periods
-    strictly increasing, and every gap counted as lost."""
+    strictly increasing, and every gap counted as lost. The consumer waits until the producer is a
+    whole ring ahead before each drain, so that it is lapped every time however the threads are
+    scheduled."""
     ring = SampleRing(capacity=8)
     columns = {name: ring.buffer[name] for name in ("period", *FIELDS)}
-    periods = 5_000
+    periods = 3_000
     done = threading.Event()
 
     def produce():
@@ -40,8 +42,12 @@ def test_drain_racing_the_producer_hands_out_no_torn_record():
         producer.start()
         cursor = ring.cursor()
         seen, torn, last = 0, 0, -1
+        drains = 0
         while not (done.is_set() and cursor.position == ring.count):
+            while ring.count - cursor.position < ring.capacity and not done.is_set():
+                time.sleep(0)
             batch = ring.drain(cursor)
+            drains += 1
             for j, name in enumerate(FIELDS):
                 torn += int(np.count_nonzero(batch[name] != batch["period"] * 10.0 + j))
             assert torn == 0, f"torn record among periods {batch['period']}"
@@ -49,9 +55,8 @@ def test_drain_racing_the_producer_hands_out_no_torn_record():
                 assert np.all(np.diff(batch["period"]) == 1) and batch["period"][0] > last
                 last = int(batch["period"][-1])
             seen += len(batch)
-            time.sleep(20e-6)
         producer.join()
     finally:
         sys.setswitchinterval(old)
     assert seen + cursor.lost == periods and last == periods - 1
-    assert cursor.lost > 0  # the race was on: the consumer was lapped
+    assert drains > 100 and cursor.lost >= drains - 2  # the race was on: lapped at (nearly) every drain
