@@ -3,7 +3,7 @@ environment, then `vdlm-hil run` from an empty folder passes with the shipped ca
 config; and `plant` imports and compiles with the package folder and HOME read-only (numba's cache
 goes to a private temporary folder instead of failing with "no locator available").
 
-Slow (about 1.5 minutes: the install, then a first run that compiles the kernels): `.ci/run` and the
+Slow (about 1.5 minutes idle, 3.5 at load 8: the install, then a first run that compiles the kernels): `.ci/run` and the
 vcan workflow run it with `-m slow`."""
 
 import json
