@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import math
 import signal
 import socket
@@ -41,6 +40,8 @@ from pathlib import Path
 import numpy as np
 
 from plant.parameters import DEFAULT_PARAMETER_FILE
+from vdlm_hil.run.summary import EXIT_ABORTED, EXIT_BAD_INPUT, EXIT_FAILED, EXIT_PASSED  # noqa: F401 (exit codes of `run`)
+from vdlm_hil.run.summary import build_summary as _summary, fmt as _fmt, timing, write_summary
 
 SAFE_START_TIMEOUT_S = 5.0
 """How long a bus backend may take to deliver every control channel and the rig's heartbeat."""
@@ -48,7 +49,6 @@ RIG_READY_S = 0.5
 """How long the data must have been steady before the first step starts."""
 REALTIME_SWITCH_INTERVAL_S = 1e-4
 """The interpreter's thread switch interval during a real-time run (Python's default is 5 ms)."""
-EXIT_PASSED, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 3
 MIN_FREE_BYTES = 100 << 20
 """Free space the log folder's file system must keep beyond the run's own files (100 MiB)."""
 LOG_BYTES_PER_S = 2 << 20
@@ -408,8 +408,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     results = [_judge(campaign, step, ring.buffer[a:b], events, plan, proto, outcome) for step, a, b, outcome in ran]
     summary = _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
                        recorder_report)
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
-    (run_dir / "summary.md").write_text(summary_markdown(summary), encoding="utf-8")
+    write_summary(run_dir, summary)
     return RunResult(run_dir, summary["status"], summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
 
 
@@ -420,25 +419,6 @@ def campaign_faults(campaign) -> list:
         out += [f.shifted(start) for f in step.faults]
         start += round(step.duration_s / campaign.period_s) * campaign.period_s
     return out
-
-
-def _json_default(value):
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    return str(value)
-
-
-def _stats_us(values: np.ndarray) -> dict:
-    if len(values) == 0:
-        return {"p50": None, "p99": None, "p99.9": None, "max": None}
-    q = np.percentile(values, [50, 99, 99.9]) * 1e6
-    return {"p50": float(q[0]), "p99": float(q[1]), "p99.9": float(q[2]), "max": float(np.max(values) * 1e6)}
-
-
-def timing(records: np.ndarray, overruns: int) -> dict:
-    """Lateness and work time statistics [µs] of a set of periods, and their overrun count."""
-    return {"periods": int(len(records)), "lateness_us": _stats_us(records["lateness_s"]),
-            "work_us": _stats_us(records["work_s"]), "overruns": overruns}
 
 
 def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
@@ -482,72 +462,6 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
         "alarms": [e.cause for e in step_events if e.kind == "alarm"],
         "timing": timing(records, sum(1 for e in step_events if e.kind == "overrun")),
     }
-
-
-def _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
-             recorder_report) -> dict:
-    records = ring.buffer[:ring.count]
-    aborted = stop_reason != "completed"  # an abort alarm, a signal, or the rig's data lost
-    failed = any(r["status"] != "pass" for r in results)
-    status = "aborted" if aborted else "failed" if failed else "passed"
-    not_run = [{"index": s.index + 1, "name": s.name, "status": "not run"} for s in campaign.steps[len(results):]]
-    loop_s = loop.k * campaign.period_s
-    return {
-        "run_id": run_dir.name, "campaign": campaign.name, "campaign_file": str(campaign.path),
-        "status": status, "stop_reason": stop_reason,
-        "exit_code": EXIT_ABORTED if aborted else EXIT_FAILED if failed else EXIT_PASSED,
-        "backend": backend, "bus": bus, "pacing": pacing, "period_s": campaign.period_s,
-        "loop_time_s": loop_s, "wall_time_s": wall_s, "realtime_factor": loop_s / wall_s if wall_s > 0 else None,
-        "timing": timing(records, loop.overruns) | {"skipped_periods": loop.skipped},
-        "steps": results + not_run,
-        "events": [e.to_dict() for e in events.all() if e.kind in ("alarm", "alarm_cleared", "overrun", "fault", "stop")][:200],
-        "recorder": asdict(recorder_report) if recorder_report else None,
-    }
-
-
-def _fmt(value, unit: str = "") -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "—"
-    if unit == "s":
-        return f"{1e3 * value:.1f} ms"
-    if unit == "fraction":
-        return f"{100 * value:.3f} %"
-    if unit == "fraction of model":
-        return f"{100 * value:.1f} %"
-    return f"{value:.4g}"
-
-
-def summary_markdown(summary: dict) -> str:
-    """summary.md: the run in a few lines and a table of steps."""
-    t = summary["timing"]
-    lines = [f"# Run {summary['run_id']}: {summary['campaign']} — {summary['status'].upper()}", "",
-             f"- campaign file: `{summary['campaign_file']}`; backend {summary['backend']}, {summary['pacing']} pacing, "
-             f"period {1e3 * summary['period_s']:g} ms",
-             f"- stop reason: {summary['stop_reason']}; exit code {summary['exit_code']}",
-             f"- loop time {summary['loop_time_s']:.3f} s in {summary['wall_time_s']:.2f} s wall "
-             f"(real-time factor {summary['realtime_factor']:.2f})" if summary["realtime_factor"] else "",
-             "- lateness p50/p99/p99.9/max: " + " / ".join(_fmt(v) for v in t["lateness_us"].values()) + " µs; "
-             "work: " + " / ".join(_fmt(v) for v in t["work_us"].values()) + f" µs; overruns {t['overruns']}, "
-             f"skipped periods {t['skipped_periods']}", "",
-             "| # | step | result | criterion | measured | limit | settling measured / predicted | work p99 | overruns |",
-             "|---|------|--------|-----------|----------|-------|-------------------------------|----------|----------|"]
-    for s in summary["steps"]:
-        if s["status"] == "not run":
-            lines.append(f"| {s['index']} | {s['name']} | not run | | | | | | |")
-            continue
-        settle = s.get("settling")
-        settle_text = f"{_fmt(settle['measured_s'], 's')} / {_fmt(settle['predicted_s'], 's')}" if settle else ""
-        rows = s["criteria"] or [None]
-        for j, r in enumerate(rows):
-            head = (f"| {s['index']} | {s['name']} | {s['status']} |" if j == 0 else "| | | |")
-            crit = (f" {r['criterion']} | {_fmt(r['measured'], r['unit'])} | {_fmt(r['limit'], r['unit'])} |"
-                    if r else " | | |")
-            tail = (f" {settle_text} | {_fmt(s['timing']['work_us']['p99'])} µs | {s['timing']['overruns']} |"
-                    if j == 0 else " | | |")
-            lines.append(head + crit + tail)
-        for cause in s["alarms"][:5]:
-            lines.append(f"| | | | alarm: {cause} | | | | | |")
-    return "\n".join(line for line in lines) + "\n"
 
 
 def _command(args: argparse.Namespace) -> int:
