@@ -46,7 +46,7 @@ def test_nominal_run_compares_within_the_sensor_accuracy_bands(nominal_result):
     the model's friction band and valve timing: see `default_tolerances`), aligned by the shaft angle
     with no residual lag (within a sample), and no lobe-periodic difference."""
     r = nominal_result
-    assert set(r.signals) == {"piston_travel_m", "cylinder_pa", "displacement", "force_n"}
+    assert set(r.signals) == {"piston_travel_m", "cylinder_pa", "force_n"}  # measurements against their model only
     assert r.alignment.method == "shaft angle" and r.alignment.aligned
     assert abs(r.alignment.lag_s) < 1e-3 and r.alignment.confidence > 0.99
     for s in r.signals.values():
@@ -62,12 +62,12 @@ def test_outputs_are_written_and_readable(nominal_result, tmp_path):
     import json
 
     paths = write_outputs(nominal_result, tmp_path)
-    assert [p.name for p in paths] == ["compare.md", "compare.json", "compare.png", "model.rrd"]
+    assert [p.name for p in paths] == ["compare.md", "compare.json", "compare.png", "compare_run.png", "model.rrd"]
     doc = json.loads(paths[1].read_text())
     assert doc["passed"] is True and len(doc["signals"]["force_n"]["per_lobe"]) == 7
     assert "| force_n |" in paths[0].read_text()
     assert paths[2].stat().st_size > 20_000
-    subprocess.run([rerun_cli(), "rrd", "verify", str(paths[3])], check=True, capture_output=True)
+    subprocess.run([rerun_cli(), "rrd", "verify", str(paths[4])], check=True, capture_output=True)
 
 
 def test_actuator_force_ten_percent_high_is_found(model):

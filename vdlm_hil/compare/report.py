@@ -1,42 +1,33 @@
 """What `vdlm-hil compare` leaves: compare.md, compare.json, compare.png (the paper's Fig 8 rows,
-measured against model) and model.rrd (the model's prediction under /model/..., joining the run's
-recording in the viewer)."""
+measured against model over one named revolution), compare_run.png (every compared signal over the
+whole run with its band, the failing samples marked) and model.rrd (the model's prediction under
+/model/..., joining the run's recording in the viewer)."""
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
-from vdlm_hil.compare.scoring import Comparison, SignalResult
+from vdlm_hil.compare.scoring import Comparison, SignalResult, failure_text, summary_line
+from vdlm_hil.strict_json import dumps
 
 DISPLAY = {"piston_travel_m": ("piston travel", "mm", 1e3), "cylinder_pa": ("cylinder pressure", "MPa", 1e-6),
            "displacement": ("displacement", "%", 100.0), "force_n": ("actuator force", "N", 1.0)}
 
 
 def write_outputs(result: Comparison, out: Path, run_dir: Path | None = None) -> list[Path]:
-    """Write the four outputs into `out`; the .rrd joins the recording of the run in `run_dir` (default `out`)."""
+    """Write the five outputs into `out`; the .rrd joins the recording of the run in `run_dir` (default `out`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = [out / "compare.md", out / "compare.json", out / "compare.png", out / "model.rrd"]
-    paths[0].write_text(markdown(result))
-    paths[1].write_text(json.dumps(_finite(result.to_dict()), indent=1, ensure_ascii=False) + "\n")
+    paths = [out / "compare.md", out / "compare.json", out / "compare.png", out / "compare_run.png", out / "model.rrd"]
+    paths[0].write_text(markdown(result), encoding="utf-8")
+    paths[1].write_text(dumps(result.to_dict(), indent=1) + "\n", encoding="utf-8")
     figure(result, paths[2])
-    model_rrd(result, paths[3], Path(run_dir or out))
+    run_figure(result, paths[3])
+    model_rrd(result, paths[4], Path(run_dir or out))
     return paths
-
-
-def _finite(x):
-    """NaN/inf → null, so the JSON is standard."""
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def _fmt(value: float, name: str, digits: int = 4) -> str:
@@ -50,32 +41,39 @@ def _pct(value: float) -> str:
 
 
 def markdown(result: Comparison) -> str:
+    """compare.md: the headline, a row per signal, the bands' reasons, per lobe and per revolution."""
     a = result.alignment
     lines = [
         f"# Measured against the model: {'PASS' if result.passed else 'FAIL'}", "",
+        summary_line(result), "",
         f"- source: `{result.source}`, {result.duration_s:.3f} s at {1 / result.dt_s:.4g} Hz",
         f"- alignment: by {a.method}; reference {a.reference or '—'}; lag {a.lag_s * 1e3:.2f} ms"
         + (f" (modulo the lobe period, {a.modulo_s * 1e3:.1f} ms)" if a.modulo_s else "")
         + f"; confidence {a.confidence:.3f} — {'aligned' if a.aligned else '**not aligned**'}: {a.note}",
         f"- largest mean difference: **{result.largest}** {result.signals[result.largest].mean_diff_pct:+.1f} % of the model",
         "",
-        "Differences are measured − model; % of the model's RMS value (peak: of its peak by magnitude). NRMSE is RMSE over",
-        "the model's range. Band: Simulink Data Inspector tolerance max(abs, rel·|model|), widened by ±time;",
-        "pass when every compared sample lies inside.", "",
-        "| signal | unit | mean meas. | mean model | mean diff | mean diff % | peak diff % | RMSE | NRMSE | max error | r | band abs / rel / time | outside | result |",
+        "Differences are measured − model; % of the model's RMS value. Peak difference: the largest |measured − model|",
+        "at one time (no time widening). NRMSE is RMSE over the model's range. Band: Simulink Data Inspector tolerance",
+        "max(abs, rel·|model|), widened by ±time. Spikes: steps from one sample to the next faster than the model's",
+        "fastest change within ±time plus twice the tolerance. Pass: every compared sample inside the band, no spike.",
+        "The displacement against its setpoint is the controller's tracking, judged by `vdlm-hil run`, not compared here.", "",
+        "| signal | unit | mean meas. | mean model | mean diff | mean diff % | peak difference | RMSE | NRMSE | r | band abs / rel / time | outside the band | spikes | result |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in result.signals.items():
         unit = DISPLAY[name][1]
         t = r.tolerance
+        spikes = "0" if r.spike_passed else f"{r.n_spikes}, worst {_fmt(r.worst_spike, name, 3)} at {r.worst_spike_t_s:.3f} s"
         lines.append(
             f"| {name} | {unit} | {_fmt(r.mean_measured, name)} | {_fmt(r.mean_model, name)} | {_fmt(r.mean_diff, name, 3)} "
-            f"| {_pct(r.mean_diff_pct)} | {_pct(r.peak_diff_pct)} | {_fmt(r.rmse, name, 3)} | "
-            f"{'—' if not math.isfinite(r.nrmse) else f'{r.nrmse:.3f}'} | {_fmt(r.max_error, name, 3)} at {r.max_error_t_s:.3f} s | "
+            f"| {_pct(r.mean_diff_pct)} | {_fmt(r.max_error, name, 3)} at {r.max_error_t_s:.3f} s | {_fmt(r.rmse, name, 3)} | "
+            f"{'—' if not math.isfinite(r.nrmse) else f'{r.nrmse:.3f}'} | "
             f"{'—' if not math.isfinite(r.correlation) else f'{r.correlation:.4f}'} | {_fmt(t.abs, name, 3)} / {t.rel:g} / "
-            f"{t.time_s * 1e3:.2f} ms | {100 * r.outside_fraction:.2f} % | {'pass' if r.passed else '**FAIL**'} |")
+            f"{t.time_s * 1e3:.2f} ms | {r.n_outside} of {r.n} | {spikes} | {'pass' if r.passed else '**FAIL**'} |")
     for name, why in result.skipped.items():
         lines.append(f"| {name} | | not compared: {why} | | | | | | | | | | | |")
+    for name in result.failed_signals:
+        lines.append(f"\n**{name} fails**: {failure_text(result.signals[name])}.")
     lines += ["", "## Tolerance bands", ""]
     lines += [f"- {name}: {r.tolerance.why}" for name, r in result.signals.items()]
     lines += ["", "## Per cam lobe", "",
@@ -107,9 +105,9 @@ def _lobe_table(name: str, r: SignalResult) -> list[str]:
     return rows + [""]
 
 
-def _one_revolution(result: Comparison) -> tuple[np.ndarray, np.ndarray, str]:
-    """Mask and x values of the last complete revolution among the compared samples (the paper's
-    Fig 8 spans one), or of all compared samples against time if there is none."""
+def _one_revolution(result: Comparison) -> tuple[np.ndarray, np.ndarray, str, str]:
+    """Mask, x values, x label and name of the last complete revolution among the compared samples
+    (the paper's Fig 8 spans one), or of all compared samples against time if there is none."""
     k = np.flatnonzero(result.compared)
     angle = result.shaft_angle_rad[k]
     turn = np.abs(angle - angle[-1])
@@ -119,9 +117,13 @@ def _one_revolution(result: Comparison) -> tuple[np.ndarray, np.ndarray, str]:
         first = k[start[-1]]
         mask[first:k[-1] + 1] = True
         x = np.degrees(np.abs(result.shaft_angle_rad - result.shaft_angle_rad[first]))
-        return mask, x, "shaft angle over one revolution [deg]"
+        total = int(np.abs(angle[-1] - angle[0]) // (2 * math.pi))
+        step = "" if result.step is None else f", campaign step {int(result.step[first]) + 1}"
+        name = (f"revolution {total} of {total} compared (the last whole one), t = {result.t_s[first]:.3f} … "
+                f"{result.t_s[k[-1]]:.3f} s{step}")
+        return mask, x, "shaft angle from the revolution's start [deg]", name
     mask[k] = True
-    return mask, result.t_s, "time [s]"
+    return mask, result.t_s, "time [s]", "every compared sample (no whole revolution)"
 
 
 def figure(result: Comparison, path: Path) -> Path:
@@ -132,22 +134,30 @@ def figure(result: Comparison, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    mask, x, xlabel = _one_revolution(result)
-    fig, axes = plt.subplots(5, 1, figsize=(9, 12), sharex=True)
+    mask, x, xlabel, revolution = _one_revolution(result)
+    fig, axes = plt.subplots(5, 1, figsize=(11, 12), sharex=True)
     rows = [("piston_travel_m", axes[0]), ("cylinder_pa", axes[1]), ("displacement", axes[3]), ("force_n", axes[4])]
     for name, ax in rows:
         label, unit, scale = DISPLAY[name]
         if name in result.measured:
             ax.plot(x[mask], result.measured[name][mask] * scale, lw=1.0, label="measured")
-        if name in result.model:
-            ax.plot(x[mask], result.model[name][mask] * scale, "--", lw=1.0,
-                    label="setpoint" if name == "displacement" else "model")
+        if name == "displacement" and "setpoint" in result.measured:
+            ax.plot(x[mask], result.measured["setpoint"][mask] * scale, "--", lw=1.0, label="setpoint")
+        elif name in result.model:
+            ax.plot(x[mask], result.model[name][mask] * scale, "--", lw=1.0, label="model")
+        if name in result.band_low:
+            ax.fill_between(x[mask], result.band_low[name][mask] * scale, result.band_high[name][mask] * scale,
+                            color="0.5", alpha=0.2, lw=0, label="band")
         r = result.signals.get(name)
-        title = f"{label}: mean diff {r.mean_diff_pct:+.1f} %, NRMSE {r.nrmse:.3f}, {'pass' if r.passed else 'FAIL'}" if r else label
+        title = (f"{label}: mean diff {r.mean_diff_pct:+.1f} %, peak difference {_fmt(r.max_error, name, 3)} {unit}, "
+                 f"{r.n_outside} of {r.n} outside, {r.n_spikes} spikes: {'pass' if r.passed else 'FAIL'}" if r else
+                 "displacement: the controller's tracking (judged by `vdlm-hil run`, not compared)" if name == "displacement"
+                 else label)
         ax.set_title(title, fontsize=9, loc="left")
         ax.set_ylabel(f"{label} [{unit}]", fontsize=8)
         ax.ticklabel_format(axis="y", useOffset=False)
-        ax.legend(fontsize=7, loc="upper right")
+        if ax.lines:
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)  # beside, not on the traces
     ax = axes[2]
     for name in ("actuator1_cap_pa", "actuator1_rod_pa", "actuator2_cap_pa", "actuator2_rod_pa"):
         if name in result.measured:
@@ -157,15 +167,60 @@ def figure(result: Comparison, path: Path) -> Path:
     ax.set_title("actuator cap/rod pressures (model: the cap pressure its force needs)", fontsize=9, loc="left")
     ax.set_ylabel("pressure [MPa]", fontsize=8)
     if ax.lines:
-        ax.legend(fontsize=7, loc="upper right", ncol=3)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     axes[-1].set_xlabel(xlabel)
     a = result.alignment
     fig.suptitle(f"{Path(result.source).name}: measured vs model — {'PASS' if result.passed else 'FAIL'}; "
-                 f"aligned by {a.method}, lag {a.lag_s * 1e3:.1f} ms, confidence {a.confidence:.2f}", fontsize=10)
+                 f"aligned by {a.method}, lag {a.lag_s * 1e3:.1f} ms, confidence {a.confidence:.2f}\n{revolution}",
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def run_figure(result: Comparison, path: Path) -> Path:
+    """Every compared signal over the whole record: measured, the model's band, and in red the
+    samples that fail (outside the band, or either end of a spike); grey where not compared."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(result.signals)
+    fig, axes = plt.subplots(len(names), 1, figsize=(11, 2.6 * len(names) + 0.8), sharex=True, squeeze=False)
+    t = result.t_s
+    for ax, name in zip(axes[:, 0], names):
+        label, unit, scale = DISPLAY[name]
+        r = result.signals[name]
+        ax.fill_between(t, result.band_low[name] * scale, result.band_high[name] * scale, color="tab:orange",
+                        alpha=0.3, lw=0, label="model's band")
+        ax.plot(t, result.measured[name] * scale, lw=0.6, color="tab:blue", label="measured")
+        bad = result.failing[name]
+        ax.plot(t[bad], result.measured[name][bad] * scale, "o", ms=3, color="red",
+                label=f"failing ({np.count_nonzero(bad)} samples)")
+        for a, b in _spans(~result.compared):
+            ax.axvspan(t[a], t[b], color="0.85", lw=0)
+        ax.set_title(f"{label}: {'pass' if r.passed else 'FAIL — ' + failure_text(r)}", fontsize=9, loc="left")
+        ax.set_ylabel(f"[{unit}]", fontsize=8)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    if result.step is not None:
+        for k in np.flatnonzero(np.diff(result.step)) + 1:
+            for ax in axes[:, 0]:
+                ax.axvline(t[k], color="0.4", lw=0.6, ls=":")
+    axes[-1, 0].set_xlabel("time [s] (dotted: a campaign step starts; grey: not compared)")
+    fig.suptitle(f"{Path(result.source).name}: the whole record against the model — "
+                 f"{'PASS' if result.passed else 'FAIL'}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _spans(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(first, last) index of each run of True in a mask."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1))
 
 
 def model_rrd(result: Comparison, path: Path, run_dir: Path) -> Path:

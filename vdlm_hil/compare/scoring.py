@@ -18,8 +18,19 @@ the model under the measured conditions (`vdlm_hil.compare.model`), aligns, resa
   model's range), max error, correlation; per revolution and per cam lobe (the lobe facing the
   instrumented cylinder, module 0); a tolerance band in the Simulink Data Inspector's sense:
   tolerance = max(abs, rel·|model|), widened in time by ±time (the band's upper edge is the
-  largest model + tolerance within ±time of a sample, the lower the smallest): a signal passes
-  when every compared sample lies inside.
+  largest model + tolerance within ±time of a sample, the lower the smallest); and a spike check:
+  the measurement's change from one sample to the next must not exceed `SPIKE_STEEPNESS` times the
+  model's largest such change within ±time plus twice the tolerance (the error of two samples). The widening lets a
+  steep edge come a little early or late; on a steep model peak it would also swallow a spike in
+  the measurement, which the spike check catches (a rig's signal cannot jump faster than the
+  model's fastest change nearby). A signal passes when every compared sample lies inside the band
+  and no step is a spike. Beside the verdict stands the peak difference (largest |measured −
+  model| at one time, without the widening) and exact counts of the samples outside.
+- Only measurements against the model's prediction of them are compared: the displacement
+  against its setpoint is the controller's tracking (`vdlm-hil run` judges it per step), not a
+  model comparison. The displacement is checked by an independent measurement: the instrumented
+  cylinder's piston travel (LVDT) against the model's travel at the Hall's actuator length, whose
+  per-lobe range is the stroke, hence the displacement.
 - The first two lobe periods are left out: the model's cylinder pressures start from a guess and
   forget it within one stroke (`plant.analysis` does the same); so is the last smoothing window.
 """
@@ -36,19 +47,20 @@ from scipy.signal import correlate
 from vdlm_hil.compare.model import SMOOTHING_WINDOW_S, CompareModel, ModelInputs, Prediction, actuator_areas_m2
 from vdlm_hil.compare.records import CompareError, Record
 
-SIGNALS = ("piston_travel_m", "cylinder_pa", "displacement", "force_n")
-"""Compared signals, in the rows of the paper's Fig 8 (the cap/rod pressures' row has no model of its own)."""
-UNITS = {"piston_travel_m": "m", "cylinder_pa": "Pa", "displacement": "1", "force_n": "N"}
+SIGNALS = ("piston_travel_m", "cylinder_pa", "force_n")
+"""Compared signals, in the rows of the paper's Fig 8 (the cap/rod pressures' row has no model of its
+own; the displacement's row shows the controller's tracking, judged by `vdlm-hil run`, not here)."""
+UNITS = {"piston_travel_m": "m", "cylinder_pa": "Pa", "force_n": "N"}
 REFERENCE_SIGNALS = ("piston_travel_m", "cylinder_pa", "force_n")
 MIN_CONFIDENCE = 0.7
 """Peak normalised correlation below which an alignment is not trusted (a lobe-periodic signal
 against its model correlates > 0.95; noise against it a few hundredths)."""
-DISPLACEMENT_HOLD = 0.005
-"""Displacement against its setpoint: ±0.5 %. The paper's rig held ±0.2 %; the simulated rig's limit
-cycle under a proportional controller reaches ±0.33 % at 75 % (measured by this comparison)."""
-DISPLACEMENT_SETTLE_S = 0.5
-"""Time tolerance of the displacement: a setpoint step may take this long to be reached."""
 SETTLE_LOBES = 2
+SPIKE_STEEPNESS = 1.25
+"""A measured edge may be this much steeper than the model's steepest within ±time (the valve's
+opening rate is assumed, and where the samples fall on an edge varies): a measured cylinder pressure
+edge was measured 1.13 × the model's at 40 rpm; a 20 MPa one-sample spike on the default run's
+largest model peak steps 1.56 × the model's steepest change there."""
 LOBE_PERIODIC_SIGMAS = 4.0
 """A per-lobe difference counts as lobe-periodic when the lobes' means differ by more than this many
 standard errors of the revolution-to-revolution scatter, and by more than a tenth of the tolerance."""
@@ -96,7 +108,13 @@ class SignalResult:
     correlation: float
     tolerance: Tolerance
     outside_fraction: float
+    n_outside: int  # compared samples outside the band
     worst_excess: float  # largest distance outside the band [unit], 0 when inside
+    n_spikes: int  # sample-to-sample steps faster than the model allows (see the module docstring)
+    worst_spike: float  # largest excess of a step over what the model allows [unit], 0 when none
+    worst_spike_t_s: float | None
+    band_passed: bool
+    spike_passed: bool
     passed: bool
     per_revolution: list[dict]
     per_lobe: list[dict]
@@ -115,14 +133,23 @@ class Comparison:
     passed: bool
     largest: str  # the signal with the largest |mean difference| in % of the model
     t_s: np.ndarray = field(repr=False)
+    step: np.ndarray | None = field(repr=False)  # the campaign step of each sample (a run's), or None
+    band_low: dict[str, np.ndarray] = field(repr=False)  # each compared signal's band on t_s
+    band_high: dict[str, np.ndarray] = field(repr=False)
+    failing: dict[str, np.ndarray] = field(repr=False)  # per signal: samples outside the band or spiking
     measured: dict[str, np.ndarray] = field(repr=False)  # aligned, on t_s
     model: dict[str, np.ndarray] = field(repr=False)
     shaft_angle_rad: np.ndarray = field(repr=False)
     compared: np.ndarray = field(repr=False)  # mask of the samples scored
 
+    @property
+    def failed_signals(self) -> list[str]:
+        return [name for name, r in self.signals.items() if not r.passed]
+
     def to_dict(self) -> dict:
         return {
             "source": self.source, "duration_s": self.duration_s, "dt_s": self.dt_s, "passed": self.passed,
+            "headline": summary_line(self), "failed_signals": self.failed_signals,
             "largest_difference": self.largest, "alignment": asdict(self.alignment),
             "signals": {k: asdict(v) for k, v in self.signals.items()}, "skipped": self.skipped,
         }
@@ -165,8 +192,6 @@ def default_tolerances(model: CompareModel, pred: Prediction) -> dict[str, Toler
                              f"4 transducers ±{act_pa / 1e3:.4g} kPa on the areas: ±{force_sensor:.4g} N, + the model's "
                              f"friction band, whole width 2×{band:.4g} N (the model gives its middle; a DAM in a limit "
                              f"cycle sticks on either side); time: the chambers' response"),
-        "displacement": Tolerance(DISPLACEMENT_HOLD, 0.0, DISPLACEMENT_SETTLE_S,
-                                  "measured against the setpoint: the controller's hold; time: settling after a step"),
     }
 
 
@@ -192,7 +217,6 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
         angle = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * dt)])
     if "actuator_stroke_m" in ch:
         l14 = model.retracted_l14_m() + ch["actuator_stroke_m"]
-        ch.setdefault("displacement", model.fraction(l14))  # as the loop estimates it
     elif "displacement" in ch:
         l14 = model.l14_at(ch["displacement"])
     else:
@@ -203,8 +227,6 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
                            f"model's range [{lo:.4f}, {hi:.4f}] m: check the stroke column's unit and zero")
     pred = model.predict(ModelInputs(t, angle, np.clip(l14, lo, hi), dp))
     model_sig = {"piston_travel_m": pred.piston_travel_m, "cylinder_pa": pred.cylinder_pa, "force_n": pred.force_n}
-    if "setpoint" in ch:
-        model_sig["displacement"] = ch["setpoint"]
     if "force_n" not in ch:
         force = _force_from_pressures(ch, model)
         if force is not None:
@@ -222,23 +244,23 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
     for name, given in (tolerances or {}).items():
         tol[name] = given if isinstance(given, Tolerance) else replace(tol[name], **given, why="given")
 
-    results, skipped = {}, {}
+    results, skipped, lows, highs, failing = {}, {}, {}, {}, {}
     for name in SIGNALS:
-        if name not in model_sig:
-            skipped[name] = "no setpoint in the record: the model's displacement is the setpoint"
-        elif name not in measured:
+        if name not in measured:
             skipped[name] = "not in the record"
         elif np.count_nonzero(inside) < 10:
             skipped[name] = f"record shorter than the model's start-up ({SETTLE_LOBES} lobe periods, {SETTLE_LOBES * lobe_s:.3g} s)"
         else:
-            results[name] = _score(name, measured[name], model_sig[name], t, pred.shaft_angle_rad, inside, tol[name], model)
+            results[name], lows[name], highs[name], failing[name] = _score(
+                name, measured[name], model_sig[name], t, pred.shaft_angle_rad, inside, tol[name], model)
     if not results:
         raise CompareError(f"{record.source}: no signal to compare ({'; '.join(f'{k}: {v}' for k, v in skipped.items())})")
     largest = max(results.values(), key=lambda r: abs(r.mean_diff_pct) if math.isfinite(r.mean_diff_pct) else -1).name
     passed = all(r.passed for r in results.values()) and alignment.aligned
     model_sig["actuator_cap_pa"] = _required_cap_pressure(pred.force_n, measured, model)
-    return Comparison(record.source, float(t[-1] - t[0]), dt, alignment, results, skipped, passed, largest, t, measured,
-                      model_sig, pred.shaft_angle_rad, inside)
+    step = _hold(record.t_s, record.step, t).astype(int) if record.step is not None else None
+    return Comparison(record.source, float(t[-1] - t[0]), dt, alignment, results, skipped, passed, largest, t, step,
+                      lows, highs, failing, measured, model_sig, pred.shaft_angle_rad, inside)
 
 
 def _common_base(record: Record) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -330,13 +352,33 @@ def band(model_sig: np.ndarray, tol: Tolerance, dt_s: float) -> tuple[np.ndarray
             maximum_filter1d(model_sig + width, size, mode="nearest"))
 
 
-def _score(name, meas, mod, t, angle, inside, tol: Tolerance, model: CompareModel) -> SignalResult:
+def spike_excess(meas: np.ndarray, model_sig: np.ndarray, tol: Tolerance, dt_s: float) -> np.ndarray:
+    """Per sample-to-sample step of the measurement: by how much its change exceeds `SPIKE_STEEPNESS`
+    times the model's largest change within ±time plus twice the tolerance (> 0: a spike; see the
+    module docstring)."""
+    width = np.maximum(tol.abs, tol.rel * np.abs(model_sig))
+    size = 2 * int(round(tol.time_s / dt_s)) + 1
+    steepest = maximum_filter1d(np.abs(np.diff(model_sig)), size, mode="nearest")
+    allowed = SPIKE_STEEPNESS * steepest + width[1:] + width[:-1]
+    return np.abs(np.diff(meas)) - allowed
+
+
+def _score(name, meas, mod, t, angle, inside, tol: Tolerance, model: CompareModel):
+    """A signal's result, its band's edges and the mask of its failing samples (outside or spiking)."""
     dt = float(t[1] - t[0])
     low, high = band(mod, tol, dt)
     m, p, tt = meas[inside], mod[inside], t[inside]
     e = m - p
     excess = np.maximum(m - high[inside], low[inside] - m)
     outside = excess > 0
+    jump = spike_excess(meas, mod, tol, dt)
+    jump[~(inside[1:] & inside[:-1])] = -np.inf  # steps between two compared samples only
+    spikes = jump > 0
+    failing = np.zeros(t.size, dtype=bool)
+    failing[np.flatnonzero(inside)[outside]] = True
+    failing[1:] |= spikes
+    failing[:-1] |= spikes
+    j = int(np.argmax(jump))
     scale = _pct_base(p)
     i_m, i_p = int(np.argmax(np.abs(m))), int(np.argmax(np.abs(p)))
     rng = float(np.ptp(p))
@@ -351,10 +393,13 @@ def _score(name, meas, mod, t, angle, inside, tol: Tolerance, model: CompareMode
         rmse=float(np.sqrt(np.mean(e**2))), nrmse=float(np.sqrt(np.mean(e**2)) / rng) if rng > 0 else math.nan,
         max_error=float(abs(e[k])), max_error_t_s=float(tt[k]),
         correlation=float(np.corrcoef(m, p)[0, 1]) if np.std(m) > 0 and np.std(p) > 0 else math.nan,
-        tolerance=tol, outside_fraction=float(np.mean(outside)), worst_excess=float(max(0.0, excess.max())),
-        passed=not bool(outside.any()), per_revolution=per_rev, per_lobe=per_lobe, lobe_periodic=periodic,
-        lobe_spread=spread,
-    )
+        tolerance=tol, outside_fraction=float(np.mean(outside)), n_outside=int(np.count_nonzero(outside)),
+        worst_excess=float(max(0.0, excess.max())), n_spikes=int(np.count_nonzero(spikes)),
+        worst_spike=float(max(0.0, jump[j])), worst_spike_t_s=float(t[j + 1]) if spikes.any() else None,
+        band_passed=not bool(outside.any()), spike_passed=not bool(spikes.any()),
+        passed=not bool(outside.any() or spikes.any()), per_revolution=per_rev, per_lobe=per_lobe,
+        lobe_periodic=periodic, lobe_spread=spread,
+    ), low, high, failing
 
 
 def _pct_base(p):
@@ -434,10 +479,25 @@ def parse_tolerance(text: str) -> tuple[str, dict]:
 
 
 
+def failure_text(r: SignalResult) -> str:
+    """What failed in a signal, with exact counts: samples outside its band, spikes."""
+    parts = []
+    if not r.band_passed:
+        parts.append(f"{r.n_outside} of {r.n} samples outside its band (worst {r.worst_excess:.4g} {r.unit} beyond)")
+    if not r.spike_passed:
+        parts.append(f"{r.n_spikes} spike{'s' if r.n_spikes != 1 else ''} (worst {r.worst_spike:.4g} {r.unit} faster "
+                     f"than the model allows, at t = {r.worst_spike_t_s:.3f} s)")
+    return " and ".join(parts)
+
+
 def summary_line(result: Comparison) -> str:
-    verdict = "PASS" if result.passed else "FAIL"
-    r = result.signals[result.largest]
+    """The headline: the verdict, the signals that failed and how, the alignment."""
     a = result.alignment
-    return (f"{verdict}: {len(result.signals)} signals over {result.duration_s:.3g} s; largest mean difference "
-            f"{r.name} {r.mean_diff_pct:+.1f} %; alignment by {a.method}, lag {a.lag_s * 1e3:.1f} ms, "
-            f"confidence {a.confidence:.2f}{'' if a.aligned else ' (NOT ALIGNED)'}")
+    align = (f"alignment by {a.method}, lag {a.lag_s * 1e3:.1f} ms, confidence {a.confidence:.2f}"
+             f"{'' if a.aligned else ' (NOT ALIGNED)'}")
+    failed = result.failed_signals
+    if result.passed:
+        return (f"PASS: {', '.join(result.signals)} within their bands over {result.duration_s:.3g} s, no spike; "
+                f"{align}")
+    what = "; ".join(f"{name}: {failure_text(result.signals[name])}" for name in failed)
+    return f"FAIL: {what or 'every signal within its band, but the record is not aligned with the model'}; {align}"

@@ -1,0 +1,81 @@
+"""`vdlm-hil run` → `vdlm-hil compare` end to end on the default campaign (no stand-in loop): the run
+compares PASS against the model; the recorded force scaled by 1.10 fails and is named in the
+headline; a 20 MPa spike where the band's time widening would have hidden it fails."""
+
+import numpy as np
+import pytest
+
+from plant.parameters import load_prototype
+from vdlm_hil.compare.model import CompareModel
+from vdlm_hil.compare.records import record_from_samples
+from vdlm_hil.compare.scoring import compare, summary_line
+from vdlm_hil.recording.mcap_log import read_run
+from vdlm_hil.strict_json import loads
+
+
+@pytest.fixture(scope="module")
+def recorded(default_run):
+    samples, _events, metadata = read_run(default_run / "run.mcap")
+    return samples, metadata
+
+
+@pytest.fixture(scope="module")
+def model(recorded, kin):
+    return CompareModel(load_prototype(recorded[1]["parameters"]), kin)
+
+
+@pytest.fixture(scope="module")
+def nominal(recorded, model):
+    return compare(record_from_samples(*recorded, "default run"), model)
+
+
+def test_the_default_run_compares_pass_through_the_command(default_run, capsys):
+    """`vdlm-hil compare RUN` on a real run folder: exit 0, the headline says PASS, and compare.json
+    (strict JSON) says the same, with exact counts: no sample outside, no spike."""
+    from vdlm_hil.cli import main
+
+    assert main(["compare", str(default_run)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("PASS: piston_travel_m, cylinder_pa, force_n within their bands")
+    doc = loads((default_run / "compare.json").read_text())
+    assert doc["passed"] is True and doc["failed_signals"] == []
+    assert set(doc["signals"]) == {"piston_travel_m", "cylinder_pa", "force_n"}  # no setpoint tracking
+    for s in doc["signals"].values():
+        assert s["n_outside"] == 0 and s["n_spikes"] == 0
+    assert (default_run / "compare_run.png").stat().st_size > 20_000
+
+
+def test_force_ten_percent_high_fails_and_is_named(recorded, model, nominal):
+    """The recorded force × 1.10 (an indirect force measurement reading 10 % high): the force fails
+    its band, the headline names it with the count of samples outside, the other signals unchanged."""
+    samples, metadata = recorded
+    high = samples.copy()
+    high["force_n"] *= 1.10
+    r = compare(record_from_samples(high, metadata, "force × 1.10"), model)
+    assert not r.passed and r.failed_signals == ["force_n"]
+    f = r.signals["force_n"]
+    line = summary_line(r)
+    assert line.startswith(f"FAIL: force_n: {f.n_outside} of {f.n} samples outside its band")
+    assert f.n_outside == int(np.count_nonzero(r.failing["force_n"] & r.compared)) > 0
+    for name in ("piston_travel_m", "cylinder_pa"):
+        assert r.signals[name].mean_diff == pytest.approx(nominal.signals[name].mean_diff)
+
+
+def test_a_spike_the_time_widening_hides_fails(recorded, model, nominal):
+    """A 20 MPa one-sample spike on the cylinder pressure, put where the model's own peak lies within
+    the band's ±time of it (the widened band admits it: the old verdict passed), fails the spike
+    check, and the headline names the cylinder pressure."""
+    samples, metadata = recorded
+    t = nominal.t_s
+    room = np.where(nominal.compared, nominal.band_high["cylinder_pa"] - nominal.measured["cylinder_pa"], -np.inf)
+    k = int(np.argmax(room))
+    assert room[k] > 20e6  # the widened band leaves more than 20 MPa above the measurement here
+    i = int(np.argmin(np.abs(samples["t_s"] - t[k])))
+    spiked = samples.copy()
+    spiked["cylinder_pa"][i] += 20e6
+    r = compare(record_from_samples(spiked, metadata, "spike"), model)
+    c = r.signals["cylinder_pa"]
+    assert c.band_passed  # inside the widened band ...
+    assert not c.spike_passed and not r.passed  # ... but a spike
+    assert summary_line(r).startswith("FAIL: cylinder_pa: ") and "spike" in summary_line(r)
+    assert r.failed_signals == ["cylinder_pa"]
