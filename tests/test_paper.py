@@ -85,7 +85,7 @@ def test_adjustments_start_and_end_at_the_constant_forces(model):
 @pytest.mark.slow
 def test_whole_paper_command_writes_its_report(tmp_path):
     rows = paper.run_paper(tmp_path, progress=False)
-    data = json.loads((tmp_path / "paper.json").read_text())
+    data = json.loads((tmp_path / "paper.json").read_text(), parse_constant=lambda c: pytest.fail(f"not strict JSON: {c}"))
     assert len(data["rows"]) == len(rows)
     for name in ("fig9.png", "fig10.png", "fig11.png", "fig12.png", "paper.md"):
         assert (tmp_path / name).stat().st_size > 1000

@@ -20,13 +20,13 @@ stated latency, action and safe band, 1 otherwise.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from vdlm_hil import strict_json
 from vdlm_hil.run.campaign import CAMPAIGNS_DIR
 
 FAULTS_CAMPAIGN = CAMPAIGNS_DIR / "faults.toml"
@@ -206,7 +206,7 @@ def _command(args: argparse.Namespace) -> int:
     out = Path(args.out)
     table = run_matrix(out, rows=args.only, logs=args.logs)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "faults.json").write_text(json.dumps(table, indent=2, default=str) + "\n", encoding="utf-8")
+    (out / "faults.json").write_text(strict_json.dumps(table) + "\n", encoding="utf-8")
     text = matrix_markdown(table)
     (out / "faults.md").write_text(text, encoding="utf-8")
     print(text, end="")

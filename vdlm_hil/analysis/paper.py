@@ -7,7 +7,6 @@ where they come from. Writes `paper.md`, `paper.json` and `fig9.png` … `fig12.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -18,7 +17,7 @@ from scipy.signal import find_peaks
 
 from plant.analysis import Analysis, MotorModel
 from plant.parameters import DEFAULT_PARAMETER_FILE
-from vdlm_hil import __version__
+from vdlm_hil import __version__, strict_json
 from vdlm_hil.analysis.sweep import Case, Summary, analyse_case, run_sweep
 
 SPEEDS_RPM = (40.0, 96.0, 148.0)
@@ -162,7 +161,7 @@ def write_report(rows: list[Row], out: Path, meta: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
     data = {"meta": meta, "rows": [dict(asdict(r), model=r.model if math.isfinite(r.model) else None,
                                         difference=r.difference, verdict=r.verdict) for r in rows]}
-    (out / "paper.json").write_text(json.dumps(data, indent=2, allow_nan=False), encoding="utf-8")
+    (out / "paper.json").write_text(strict_json.dumps(data), encoding="utf-8")
     lines = [
         "# The paper's results beside the model's",
         "",

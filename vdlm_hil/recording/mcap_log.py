@@ -36,7 +36,7 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from vdlm_hil import __version__
+from vdlm_hil import __version__, strict_json
 from vdlm_hil.recording.channels import EVENTS_TOPIC, GROUPS, JOIN, JOIN_FIELDS, RUN_LOG_FORMAT, Field, Group
 from vdlm_hil.run.samples import SAMPLE_DTYPE, Event
 
@@ -191,7 +191,7 @@ class McapSink:
             if key in RESERVED_START_KEYS:
                 raise ValueError(f"run metadata key {key!r} is reserved by the run log's start document")
             start[key] = value
-        w.add_metadata("run_start", {k: json.dumps(v, default=str) for k, v in start.items()})
+        w.add_metadata("run_start", {k: strict_json.dumps(v, indent=None) for k, v in start.items()})  # null for NaN/inf
         self._file.flush()
         self._last_flush = time.monotonic()
         self._chunk_t0 = math.nan
@@ -231,7 +231,8 @@ class McapSink:
         if not math.isfinite(d["value"]):
             d["value"] = None
         stamp = self._stamp(event.t_s)
-        self._writer.add_message(self._events_channel, stamp, json.dumps(d).encode(), stamp, self.counts[EVENTS_TOPIC])
+        self._writer.add_message(self._events_channel, stamp, strict_json.dumps(d, indent=None).encode(), stamp,
+                                   self.counts[EVENTS_TOPIC])
         self.counts[EVENTS_TOPIC] += 1
 
     def flush(self) -> None:
@@ -246,7 +247,7 @@ class McapSink:
         stop = {"uid": str(uuid.uuid4()), "run_start": self.uid, "time": time.time(), "exit_status": exit_status(stop_reason),
                 "reason": stop_reason, "num_events": self.counts}
         self._writer.flush()
-        self._writer.add_metadata("run_stop", {k: json.dumps(v) for k, v in stop.items()})
+        self._writer.add_metadata("run_stop", {k: strict_json.dumps(v, indent=None) for k, v in stop.items()})
         self._writer.finish()
         self._file.close()
         self._writer = None

@@ -16,7 +16,6 @@ run in the viewer (`rerun run.rrd model.rrd`) or on disk (`rerun rrd merge`).
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from plant.kinematics import MotorKinematics
+from vdlm_hil import strict_json
 from vdlm_hil.recording.channels import FIELDS, GROUPS, Field
 from vdlm_hil.run.samples import Event
 
@@ -292,7 +292,7 @@ def _event_text(e: Event) -> str:
 
 
 def _document(title: str, doc: dict) -> str:
-    return f"# {title}\n\n```json\n{json.dumps(doc, indent=2, default=str)}\n```\n"
+    return f"# {title}\n\n```json\n{strict_json.dumps(doc)}\n```\n"
 
 
 # ---------------------------------------------------------------------- model series for the comparison

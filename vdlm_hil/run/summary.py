@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+
+from vdlm_hil import strict_json
 
 EXIT_PASSED, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 3
 """Exit codes of `vdlm-hil run`: every step passed, a step failed, bad input (nothing run), aborted."""
@@ -15,14 +16,8 @@ EXIT_PASSED, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 3
 
 def write_summary(run_dir: Path, summary: dict) -> None:
     """summary.json and summary.md in the run folder."""
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
+    (run_dir / "summary.json").write_text(strict_json.dumps(summary) + "\n", encoding="utf-8")
     (run_dir / "summary.md").write_text(summary_markdown(summary), encoding="utf-8")
-
-
-def _json_default(value):
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    return str(value)
 
 
 def _stats_us(values: np.ndarray) -> dict:
