@@ -59,7 +59,9 @@ def test_default_campaign_passes_on_sim_in_simulated_time(tmp_path):
     assert s["pacing"] == "simulated" and s["timing"]["overruns"] == 0 and s["realtime_factor"] > 1.0
     assert s["loop_time_s"] == pytest.approx(6.0)
     md = (result.run_dir / "summary.md").read_text()
-    assert "PASSED" in md and md.count("| pass |") == 5
+    step_rows = [line.split("|") for line in md.splitlines() if line.startswith("| ") and line.split("|")[1].strip().isdigit()]
+    assert "PASSED" in md and [row[3].strip() for row in step_rows] == ["pass"] * 5
+    assert md.count("| pass |") == 5 + 8  # and each of the 8 criteria passed
     samples, events, meta = read_run(result.run_dir / "run.mcap")
     assert len(samples) == 6000 and meta["complete"] and meta["stop"]["reason"] == "completed"
     assert meta["campaign"]["text"] == DEFAULT_CAMPAIGN.read_text() and meta["backend"] == "sim"

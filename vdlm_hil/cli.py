@@ -99,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     run_command.add_parser(sub)
     tune_command.add_parser(sub)
     recover_command.add_parser(sub)
+    __import__("vdlm_hil.catalog.command", fromlist=["add_parser"]).add_parser(sub)  # vdlm-hil runs
     __import__("vdlm_hil.analysis.fault_matrix", fromlist=["add_parser"]).add_parser(sub)  # vdlm-hil faults
     return parser
 

@@ -257,6 +257,22 @@ class RunLogError(Exception):
     """A run's MCAP file cannot be read as a run log: one line naming the file and the cause."""
 
 
+def read_start(path: str | Path) -> dict:
+    """The run_start metadata of a run's MCAP file (written before any message: only the file's
+    head is read); RunLogError if the file has none."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Metadata) and record.name == "run_start":
+                    return {k: json.loads(v) for k, v in record.metadata.items()}
+                if isinstance(record, Message):
+                    break
+        except (McapError, EOFError, ValueError, struct.error) as exc:
+            raise RunLogError(f"{path}: not a readable run log: {type(exc).__name__} {exc}".rstrip()) from None
+    raise RunLogError(f"{path}: no run_start metadata record: not a vdlm-hil run log")
+
+
 def read_run(path: str | Path) -> tuple[np.ndarray, list[Event], dict]:
     """Samples (`SAMPLE_DTYPE`, sorted by period), events and metadata of a run's MCAP file.
 

@@ -408,7 +408,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     results = [_judge(campaign, step, ring.buffer[a:b], events, plan, proto, outcome) for step, a, b, outcome in ran]
     summary = _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
                        recorder_report)
-    write_summary(run_dir, summary)
+    write_summary(run_dir, summary, ring.buffer[:ring.count])
     return RunResult(run_dir, summary["status"], summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
 
 

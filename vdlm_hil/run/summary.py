@@ -1,23 +1,106 @@
-"""summary.json and summary.md of a run: the run's verdict, its steps' criteria and timing."""
+"""summary.json, summary.md and report.html of a run: the verdict, who ran what on which rig with
+which software, each step's criteria and timing; the catalog of runs learns of it.
+
+The header fields (operator, rig, local start time, software version and commit, calibration
+certificates) come from the run's start document in run.mcap where there is one (a run with logs,
+or a recovered one), else from the campaign and this installation. The commit is that of the
+source tree the software runs from (`git rev-parse HEAD`, dirty when `git status` lists changes
+to tracked files), or null where it is not a git checkout (an installed wheel).
+"""
 
 from __future__ import annotations
 
 import math
+import subprocess
 from dataclasses import asdict
+from datetime import datetime, timezone
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from vdlm_hil import strict_json
+from vdlm_hil import __version__, strict_json
 
 EXIT_PASSED, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 3
 """Exit codes of `vdlm-hil run`: every step passed, a step failed, bad input (nothing run), aborted."""
 
 
-def write_summary(run_dir: Path, summary: dict) -> None:
-    """summary.json and summary.md in the run folder."""
+def write_summary(run_dir: Path, summary: dict, records: np.ndarray | None = None) -> None:
+    """summary.json, summary.md and report.html (plots from `records`, the run's samples) in the run
+    folder; then the run's row in the catalog of runs (a catalog that cannot be written is a
+    warning: the folder is the record)."""
+    import sys
+
+    from vdlm_hil.report.html import write_report
+
     (run_dir / "summary.json").write_text(strict_json.dumps(summary) + "\n", encoding="utf-8")
     (run_dir / "summary.md").write_text(summary_markdown(summary), encoding="utf-8")
+    write_report(run_dir / "report.html", summary, records)
+    try:
+        from vdlm_hil.catalog.store import Catalog
+
+        with Catalog.open() as catalog:
+            catalog.add_run(run_dir)
+    except (OSError, ValueError) as exc:  # CatalogError is a ValueError
+        print(f"vdlm-hil: warning: the catalog of runs was not updated: {exc}", file=sys.stderr)
+
+
+@lru_cache(maxsize=1)
+def software() -> dict:
+    """Version of the installed software, and the commit of its source tree with a dirty flag
+    (null where it is not a git checkout)."""
+    root = Path(__file__).resolve().parents[2]
+
+    def git(*args) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    dirty = None if commit is None else bool(git("status", "--porcelain", "--untracked-files=no"))
+    return {"version": __version__, "commit": commit, "dirty": dirty}
+
+
+def run_info(start: dict | None, campaign=None, run_id: str = "") -> dict:
+    """The summary's header fields from the run's start document (see the module docstring)."""
+    start = start or {}
+    camp = start.get("campaign") or {}
+    when = start.get("start_time")
+    if when is None and run_id[:16].endswith("Z"):  # logs/<UTC time>-<campaign>: the folder's name
+        try:
+            when = datetime.strptime(run_id[:16], "%Y%m%dT%H%M%SZ").replace(tzinfo=timezone.utc).isoformat()
+        except ValueError:
+            when = None
+    local = datetime.fromisoformat(when).astimezone() if when else None
+    soft = start.get("software_commit") or {}
+    mine = software()
+    cal = start.get("calibration")
+    return {
+        "operator": camp.get("operator", getattr(campaign, "operator", None)),
+        "rig": camp.get("rig", getattr(campaign, "rig", None)),
+        "description": camp.get("description", getattr(campaign, "description", None)),
+        "start_time_utc": when,
+        "start_time_local": local.strftime("%Y-%m-%d %H:%M:%S %Z (UTC%z)") if local else None,
+        "host": start.get("host"),
+        "software": {"version": start.get("software_version", mine["version"]),
+                     "commit": soft.get("commit", mine["commit"]), "dirty": soft.get("dirty", mine["dirty"]),
+                     "commit_from": "run metadata" if soft else "source tree at the summary"},
+        "parameters": start.get("parameters"),
+        "rig_config": (start.get("rig_config") or {}).get("path"),
+        "calibration": ({channel: entry.get("certificate") for channel, entry in cal.items()} if cal else None),
+    }
+
+
+def start_document(run_dir: Path) -> dict | None:
+    """The run_start metadata of the run folder's run.mcap, or None without a readable one."""
+    from vdlm_hil.recording.mcap_log import RunLogError, read_start
+
+    try:
+        return read_start(run_dir / "run.mcap") if (run_dir / "run.mcap").is_file() else None
+    except RunLogError:
+        return None
 
 
 def _stats_us(values: np.ndarray) -> dict:
@@ -44,6 +127,7 @@ def build_summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, 
     loop_s = loop.k * campaign.period_s
     return {
         "run_id": run_dir.name, "campaign": campaign.name, "campaign_file": str(campaign.path),
+        **run_info(start_document(run_dir), campaign, run_dir.name),
         "status": status, "stop_reason": stop_reason,
         "exit_code": EXIT_ABORTED if aborted else EXIT_FAILED if failed else EXIT_PASSED,
         "backend": backend, "bus": bus, "pacing": pacing, "period_s": campaign.period_s,
@@ -71,7 +155,13 @@ def fmt(value, unit: str = "") -> str:
 def summary_markdown(summary: dict) -> str:
     """summary.md: the run in a few lines and a table of steps."""
     t = summary["timing"]
+    soft = summary.get("software") or {}
+    commit = soft.get("commit")
     lines = [f"# Run {summary['run_id']}: {summary['campaign']} — {summary['status'].upper()}", "",
+             f"- operator: {summary.get('operator') or '—'}; rig: {summary.get('rig') or '—'}",
+             f"- started: {summary.get('start_time_local') or '—'}",
+             f"- software: vdlm-hil {soft.get('version', '—')}, commit "
+             + (f"{commit[:12]}{' (dirty: uncommitted changes)' if soft.get('dirty') else ''}" if commit else "— (not a git checkout)"),
              f"- campaign file: `{summary['campaign_file']}`; backend {summary['backend']}, {summary['pacing']} pacing, "
              f"period {1e3 * summary['period_s']:g} ms",
              f"- stop reason: {summary['stop_reason']}; exit code {summary['exit_code']}",
@@ -80,22 +170,22 @@ def summary_markdown(summary: dict) -> str:
              "- lateness p50/p99/p99.9/max: " + " / ".join(fmt(v) for v in t["lateness_us"].values()) + " µs; "
              "work: " + " / ".join(fmt(v) for v in t["work_us"].values()) + f" µs; overruns {t['overruns']}, "
              f"skipped periods {t['skipped_periods']}", "",
-             "| # | step | result | criterion | measured | limit | settling measured / predicted | work p99 | overruns |",
-             "|---|------|--------|-----------|----------|-------|-------------------------------|----------|----------|"]
+             "| # | step | result | criterion | measured | limit | criterion result | settling measured / predicted | work p99 | overruns |",
+             "|---|------|--------|-----------|----------|-------|------------------|-------------------------------|----------|----------|"]
     for s in summary["steps"]:
-        if s["status"] == "not run":
-            lines.append(f"| {s['index']} | {s['name']} | not run | | | | | | |")
+        if "timing" not in s:  # not run, or recovered without its records
+            lines.append(f"| {s['index']} | {s['name']} | {s['status']} | | | | | | | |")
             continue
         settle = s.get("settling")
         settle_text = f"{fmt(settle['measured_s'], 's')} / {fmt(settle['predicted_s'], 's')}" if settle else ""
         rows = s["criteria"] or [None]
         for j, r in enumerate(rows):
             head = (f"| {s['index']} | {s['name']} | {s['status']} |" if j == 0 else "| | | |")
-            crit = (f" {r['criterion']} | {fmt(r['measured'], r['unit'])} | {fmt(r['limit'], r['unit'])} |"
-                    if r else " | | |")
+            crit = (f" {r['criterion']} | {fmt(r['measured'], r['unit'])} | {fmt(r['limit'], r['unit'])} | "
+                    f"{'pass' if r['passed'] else '**fail**'} |" if r else " | | | |")
             tail = (f" {settle_text} | {fmt(s['timing']['work_us']['p99'])} µs | {s['timing']['overruns']} |"
                     if j == 0 else " | | |")
             lines.append(head + crit + tail)
         for cause in s["alarms"][:5]:
-            lines.append(f"| | | | alarm: {cause} | | | | | |")
+            lines.append(f"| | | | alarm: {cause} | | | | | | |")
     return "\n".join(line for line in lines) + "\n"

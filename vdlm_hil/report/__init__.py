@@ -1,0 +1,1 @@
+"""What a run leaves for people: report.html (`vdlm_hil.report.html`), its inline plots (`svg`)."""
