@@ -35,6 +35,7 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
+from zstandard import ZstdError
 
 from vdlm_hil import __version__, strict_json
 from vdlm_hil.recording.channels import EVENTS_TOPIC, GROUPS, JOIN, JOIN_FIELDS, RUN_LOG_FORMAT, Field, Group
@@ -306,7 +307,7 @@ def read_run(path: str | Path) -> tuple[np.ndarray, list[Event], dict]:
                         stop = doc
                 elif isinstance(record, Channel):
                     topics[record.id] = record.topic
-        except (McapError, EOFError, ValueError, KeyError, struct.error) as exc:
+        except (McapError, EOFError, ValueError, KeyError, struct.error, ZstdError) as exc:
             if start is None:
                 raise RunLogError(f"{path}: not a readable run log: {type(exc).__name__} {exc}".rstrip()) from None
             complete = False  # a truncated tail: keep what was read

@@ -67,9 +67,13 @@ def explain(summary: dict) -> list[str]:
             continue
         if s.get("outcome") not in (None, "completed"):
             lines.append(f"{name} did not run to its end: {s['outcome']}.")
+        ended_early = s.get("outcome") not in (None, "completed")
         for r in s.get("criteria", []):
             if not r["passed"]:
-                if r["measured"] is None:
+                if ended_early and r["measured"] is not None:
+                    lines.append(f"{name}: {r['criterion']} {fmt(r['limit'], r['unit'])} not met as the step ended "
+                                 f"early ({fmt(r['measured'], r['unit'])} measured over what it ran).")
+                elif r["measured"] is None:
                     lines.append(f"{name}: {r['criterion']} {fmt(r['limit'], r['unit'])} could not be measured "
                                  f"(the step ended before it could be).")
                 else:
@@ -103,7 +107,7 @@ def _software(summary: dict) -> str:
     soft = summary.get("software") or {}
     commit = soft.get("commit")
     if not commit:
-        return f"vdlm-hil {_text(soft.get('version'))}; commit — (not a git checkout)"
+        return f"vdlm-hil {_text(soft.get('version'))}; commit — ({_text(soft.get('commit_from'))})"
     dirty = ' <b class="fail">dirty: uncommitted changes</b>' if soft.get("dirty") else " (clean)"
     return (f"vdlm-hil {_text(soft.get('version'))}; commit <code>{escape(commit)}</code>{dirty} "
             f'<span class="small">({_text(soft.get("commit_from"))})</span>')
@@ -177,7 +181,7 @@ def render(summary: dict, records: np.ndarray | None = None) -> str:
     verdict_class = "recovered" if recovered else status
     verdict = STATUS_WORDS.get(status, status.upper())
     if recovered:
-        verdict = f"RECOVERED ({status}): what the files held of a run that did not close"
+        verdict = f"RECOVERED, {status.upper()}: what the files held of a run that did not close"
     t = summary["timing"]
     header = [
         ("campaign", f"{_text(summary['campaign'])} — {_text(summary.get('description'))}"),

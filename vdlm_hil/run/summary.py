@@ -63,8 +63,10 @@ def software() -> dict:
     return {"version": __version__, "commit": commit, "dirty": dirty}
 
 
-def run_info(start: dict | None, campaign=None, run_id: str = "") -> dict:
-    """The summary's header fields from the run's start document (see the module docstring)."""
+def run_info(start: dict | None, campaign=None, run_id: str = "", at_run_end: bool = True) -> dict:
+    """The summary's header fields from the run's start document (see the module docstring); the
+    commit of this source tree stands in for one the metadata lacks only at the run's end (not
+    when a run is recovered later: the tree may have changed since)."""
     start = start or {}
     camp = start.get("campaign") or {}
     when = start.get("start_time")
@@ -75,7 +77,7 @@ def run_info(start: dict | None, campaign=None, run_id: str = "") -> dict:
             when = None
     local = datetime.fromisoformat(when).astimezone() if when else None
     soft = start.get("software_commit") or {}
-    mine = software()
+    mine = software() if at_run_end else {"version": None, "commit": None, "dirty": None}
     cal = start.get("calibration")
     return {
         "operator": camp.get("operator", getattr(campaign, "operator", None)),
@@ -86,7 +88,8 @@ def run_info(start: dict | None, campaign=None, run_id: str = "") -> dict:
         "host": start.get("host"),
         "software": {"version": start.get("software_version", mine["version"]),
                      "commit": soft.get("commit", mine["commit"]), "dirty": soft.get("dirty", mine["dirty"]),
-                     "commit_from": "run metadata" if soft else "source tree at the summary"},
+                     "commit_from": "run metadata" if soft else "not in the run's metadata" if not at_run_end
+                     else "source tree at the run's end" if mine["commit"] else "not a git checkout"},
         "parameters": start.get("parameters"),
         "rig_config": (start.get("rig_config") or {}).get("path"),
         "calibration": ({channel: entry.get("certificate") for channel, entry in cal.items()} if cal else None),
@@ -161,10 +164,12 @@ def summary_markdown(summary: dict) -> str:
              f"- operator: {summary.get('operator') or '—'}; rig: {summary.get('rig') or '—'}",
              f"- started: {summary.get('start_time_local') or '—'}",
              f"- software: vdlm-hil {soft.get('version', '—')}, commit "
-             + (f"{commit[:12]}{' (dirty: uncommitted changes)' if soft.get('dirty') else ''}" if commit else "— (not a git checkout)"),
-             f"- campaign file: `{summary['campaign_file']}`; backend {summary['backend']}, {summary['pacing']} pacing, "
-             f"period {1e3 * summary['period_s']:g} ms",
+             + (f"{commit[:12]}{' (dirty: uncommitted changes)' if soft.get('dirty') else ''}" if commit
+                else f"— ({soft.get('commit_from') or 'not a git checkout'})"),
+             f"- campaign file: `{summary['campaign_file']}`; backend {summary['backend']}, {summary['pacing']} pacing"
+             + (f", period {1e3 * summary['period_s']:g} ms" if summary.get("period_s") else ""),
              f"- stop reason: {summary['stop_reason']}; exit code {summary['exit_code']}",
+             f"- recovered by `vdlm-hil recover`: {summary['recovered'].get('note', '')}" if summary.get("recovered") else "",
              f"- loop time {summary['loop_time_s']:.3f} s in {summary['wall_time_s']:.2f} s wall "
              f"(real-time factor {summary['realtime_factor']:.2f})" if summary["realtime_factor"] else "",
              "- lateness p50/p99/p99.9/max: " + " / ".join(fmt(v) for v in t["lateness_us"].values()) + " µs; "

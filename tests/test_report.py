@@ -1,0 +1,190 @@
+"""report.html and the summary of every kind of run: passed (the default campaign), failed (a hold
+limit no rig meets), aborted (an abort alarm), and recovered (`vdlm-hil recover` on a copy of the
+default run cut to 45 % of its files, as a kill leaves them). Each report is one self-contained
+file (no script, style, image or link from elsewhere), and the numbers it shows are summary.json's."""
+
+import os
+import shutil
+from html.parser import HTMLParser
+
+import pytest
+
+from vdlm_hil.run.campaign import load_campaign
+from vdlm_hil.run.runner import execute
+from vdlm_hil.run.summary import fmt
+from vdlm_hil.strict_json import loads
+
+SHORT = """
+[campaign]
+name = "short"
+operator = "a. tester"
+rig = "simulated prototype"
+[controller]
+kp_per_m = 49.29
+ki_per_m_s = 1446.0
+{safety}
+[[step]]
+name = "hold"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 1.0
+duration_s = 0.3
+[step.criteria]
+hold_within = {hold}
+[[step]]
+name = "later"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 1.0
+duration_s = 0.2
+"""
+ABORT = '[[safety.alarm]]\nname = "always"\nsignal = "shaft_angle_rad"\nhigh = -1e9\naction = "abort"\n'
+
+
+class Page(HTMLParser):
+    """Every tag with its attributes, the cells that carry a summary value, the embedded summary."""
+
+    def __init__(self, text):
+        super().__init__()
+        self.tags, self.cells, self.embedded, self._json = [], {}, None, False
+        self._cell = None
+        self.feed(text)
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        self.tags.append((tag, a))
+        if "data-key" in a:
+            self._cell = a["data-key"]
+            self.cells[self._cell] = {"value": a.get("data-value"), "text": ""}
+        self._json = tag == "script" and a.get("type") == "application/json"
+
+    def handle_endtag(self, tag):
+        if tag == "td":
+            self._cell = None
+
+    def handle_data(self, data):
+        if self._json:
+            self.embedded = data
+            self._json = False
+        elif self._cell:
+            self.cells[self._cell]["text"] += data
+
+
+def campaign(tmp_path, hold=0.002, safety=""):
+    path = tmp_path / "short.toml"
+    path.write_text(SHORT.format(hold=hold, safety=safety))
+    return load_campaign(path)
+
+
+def check_report(run_dir) -> tuple[dict, Page, str]:
+    """The report is self-contained and shows summary.json's numbers; (summary, page, text)."""
+    summary = loads((run_dir / "summary.json").read_text())
+    text = (run_dir / "report.html").read_text(encoding="utf-8")
+    page = Page(text)
+    for tag, attrs in page.tags:  # nothing fetched from elsewhere: no src, no stylesheet link, no external href
+        assert tag not in ("link", "img", "iframe", "object", "embed"), tag
+        assert "src" not in attrs, (tag, attrs)
+        assert attrs.get("href", "#").startswith("#"), (tag, attrs)
+    assert "url(" not in text and "@import" not in text
+    assert loads(page.embedded.replace("<\\/", "</")) == summary
+    for k, step in enumerate(summary["steps"]):
+        for j, row in enumerate(step.get("criteria", [])):
+            for field in ("measured", "limit"):
+                cell = page.cells[f"steps.{k}.criteria.{j}.{field}"]
+                assert loads(cell["value"]) == row[field]
+                assert cell["text"] == fmt(row[field], row["unit"])
+            assert page.cells[f"steps.{k}.criteria.{j}.passed"]["text"] == ("pass" if row["passed"] else "fail")
+    assert summary["status"].upper() in text
+    return summary, page, text
+
+
+def test_passing_run_report(default_run):
+    summary, page, text = check_report(default_run)
+    assert summary["status"] == "passed" and summary["operator"] == "ci"
+    assert summary["start_time_local"] and summary["software"]["version"]
+    assert summary["calibration"]["cylinder_pa"] in text  # the certificates, from the run's metadata
+    assert text.count("<svg") == 3 * 5 + 1  # three plots per step and the timeline
+    md = (default_run / "summary.md").read_text()
+    assert "operator: ci" in md and summary["start_time_local"] in md and "commit" in md
+
+
+def test_failing_run_report_says_what_failed(tmp_path):
+    result = execute(campaign(tmp_path, hold=1e-6), out=tmp_path)
+    summary, _page, text = check_report(result.run_dir)
+    row = summary["steps"][0]["criteria"][0]
+    assert summary["status"] == "failed" and not row["passed"]
+    assert (f"Step 1 (hold): hold within ± {fmt(1e-6, 'fraction')} was missed: measured "
+            f"{fmt(row['measured'], 'fraction')}.") in text
+    assert "operator</th><td>a. tester" in text
+
+
+def test_aborted_run_report_says_why_and_what_was_not_run(tmp_path):
+    result = execute(campaign(tmp_path, safety=ABORT), out=tmp_path)
+    summary, _page, text = check_report(result.run_dir)
+    assert summary["status"] == "aborted"
+    assert f"The run stopped early: {summary['stop_reason']}." in text.replace("&#x27;", "'")
+    assert "Not run: step 2 (later)." in text
+
+
+def test_aborted_run_without_logs_still_gets_its_report(tmp_path):
+    result = execute(campaign(tmp_path, safety=ABORT), out=tmp_path, logs=False)
+    summary, _page, text = check_report(result.run_dir)
+    assert summary["calibration"] is None and "Not recorded" in text
+
+
+@pytest.fixture(scope="module")
+def recovered(default_run, tmp_path_factory):
+    """A copy of the default run's files cut to 45 % (a killed run), then `vdlm-hil recover`."""
+    from vdlm_hil.cli import main
+
+    cut = tmp_path_factory.mktemp("cut") / default_run.name
+    cut.mkdir()
+    for name in ("run.mcap", "run.rrd"):
+        shutil.copy(default_run / name, cut / name)
+        os.truncate(cut / name, int(0.45 * (cut / name).stat().st_size))
+    assert main(["recover", str(cut)]) == 0
+    return cut
+
+
+def test_recover_writes_the_summary_and_report_of_what_was_completed(recovered, capsys):
+    """The steps the cut file holds whole are judged (both pass, as in the run), the step the cut fell
+    in fails as stopped, the rest are not run; the files are counted against the planned 6000 periods."""
+    summary, _page, text = check_report(recovered)
+    assert summary["status"] == "aborted" and summary["recovered"]["periods"] < 6000
+    assert summary["recovered"]["planned_periods"] == 6000
+    assert [s["status"] for s in summary["steps"]] == ["pass", "pass", "fail", "not run", "not run"]
+    assert summary["software"]["commit"] is None  # not in the run's metadata: the tree now is not the run's
+    assert "RECOVERED" in text
+
+
+def test_recover_counts_against_the_plan_and_says_incomplete(recovered, tmp_path, capsys):
+    """Recovering again: run.mcap is whole now (it holds what was kept, 45 % of the plan: "closed but
+    incomplete"), run.rrd verifies as a file but is incomplete, each with its count of the 6000."""
+    from vdlm_hil.recording.recover import recover_run
+
+    lines = recover_run(recovered).lines
+    assert "closed but incomplete: holds" in lines[0] and "of 6000 planned periods" in lines[0]
+    assert "verifies as a file, but incomplete: holds" in lines[1] and "of 6000 planned periods" in lines[1]
+    assert not any("verifies, complete" in line for line in lines)
+
+
+def test_recover_of_a_corrupt_mcap_is_one_line(default_run, tmp_path, capsys):
+    """Bytes inverted inside a compressed chunk of a closed file (damage, not a cut): one line, exit
+    0, the file left as it is; a start that cannot be read is one line too."""
+    from vdlm_hil.cli import main
+
+    data = bytearray((default_run / "run.mcap").read_bytes())
+    middle = len(data) // 2
+    data[middle:middle + 64] = bytes(b ^ 0xFF for b in data[middle:middle + 64])
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "run.mcap").write_bytes(bytes(data))
+    assert main(["recover", str(damaged)]) == 0
+    out = capsys.readouterr()
+    assert out.out.count("\n") == 1 and "damaged, not cut" in out.out and "Traceback" not in out.err
+    assert (damaged / "run.mcap").read_bytes() == bytes(data)
+    data[16:4000] = bytes(b ^ 0xFF for b in data[16:4000])
+    (damaged / "run.mcap").write_bytes(bytes(data))
+    assert main(["recover", str(damaged)]) == 0
+    out = capsys.readouterr()
+    assert out.out.count("\n") == 1 and "cannot read" in out.out and "Traceback" not in out.err
