@@ -1,0 +1,144 @@
+"""The catalog of runs (`vdlm-hil runs`): runs made from two working folders reach one catalog;
+reindex after deleting the database gives the same rows; a criterion's trend over three runs gives
+three values. The catalog is a file in tmp_path (VDLM_HIL_CATALOG), never the user's."""
+
+import json
+
+import pytest
+
+from vdlm_hil.cli import main
+from vdlm_hil.strict_json import loads
+
+CAMPAIGN = """
+[campaign]
+name = "{name}"
+operator = "{operator}"
+[controller]
+kp_per_m = 49.29
+ki_per_m_s = 1446.0
+[[step]]
+name = "hold"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 1.0
+duration_s = 0.3
+[step.criteria]
+hold_within = {hold}
+"""
+
+
+def strict(text: str):
+    return json.loads(text, parse_constant=lambda c: pytest.fail(f"not strict JSON: {c}"))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Three runs with `vdlm-hil run` (default --out: ./logs): two from working folder a (one by
+    "ann", one failing by "bob"), one from working folder b; one catalog for all."""
+    import os
+
+    base = tmp_path_factory.mktemp("catalog-runs")
+    catalog = base / "catalog" / "runs.sqlite"
+    old_env, old_cwd = os.environ.get("VDLM_HIL_CATALOG"), os.getcwd()
+    os.environ["VDLM_HIL_CATALOG"] = str(catalog)
+    codes = []
+    try:
+        for folder, name, operator, hold in (("a", "hold-check", "ann", 0.002), ("a", "hold-check", "bob", 1e-6),
+                                             ("b", "hold-check", "ann", 0.002)):
+            work = base / folder
+            work.mkdir(exist_ok=True)
+            os.chdir(work)
+            (work / "c.toml").write_text(CAMPAIGN.format(name=name, operator=operator, hold=hold))
+            codes.append(main(["run", "c.toml", "--quiet", "--no-logs"]))
+    finally:
+        os.chdir(old_cwd)
+        os.environ["VDLM_HIL_CATALOG"] = old_env
+    assert codes == [0, 1, 0]
+    return base, catalog
+
+
+def cli(catalog, monkeypatch, capsys, *args):
+    monkeypatch.setenv("VDLM_HIL_CATALOG", str(catalog))
+    capsys.readouterr()
+    code = main(["runs", *args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_runs_from_two_working_folders_are_listed(runs, monkeypatch, capsys):
+    base, catalog = runs
+    code, out, _ = cli(catalog, monkeypatch, capsys, "--json")
+    rows = strict(out)
+    assert code == 0 and len(rows) == 3
+    parents = sorted({str(p) for p in (base / "a" / "logs", base / "b" / "logs")})
+    assert sorted({r["folder"].rsplit("/", 1)[0] for r in rows}) == parents
+    assert [r["status"] for r in rows] == ["passed", "failed", "passed"]
+    for r in rows:  # each row is its folder's summary
+        s = loads((base / r["folder"] / "summary.json").read_text())
+        assert (r["run_id"], r["status"], r["operator"]) == (s["run_id"], s["status"], s["operator"])
+    code, out, _ = cli(catalog, monkeypatch, capsys)
+    assert code == 0 and len(out.splitlines()) == 2 + 3 and str(base / "b" / "logs") in out  # header, rule, 3 runs
+
+
+def test_filters(runs, monkeypatch, capsys):
+    _, catalog = runs
+    def ids(*args):
+        code, out, _ = cli(catalog, monkeypatch, capsys, *args, "--json")
+        assert code == 0
+        return [r["operator"] + ":" + r["status"] for r in strict(out)]
+    assert ids("--result", "failed") == ["bob:failed"]
+    assert ids("--operator", "ann") == ["ann:passed", "ann:passed"]
+    assert ids("--campaign", "hold-check", "--result", "passed", "--operator", "bob") == []
+    from datetime import date, timedelta
+    today = date.today()
+    assert len(ids("--since", str(today - timedelta(days=1)))) == 3
+    assert ids("--until", str(today - timedelta(days=2))) == []
+    code, _, err = cli(catalog, monkeypatch, capsys, "--since", "yesterday")
+    assert code == 2 and err.count("\n") == 1 and "--since 'yesterday'" in err
+
+
+def test_show_a_run(runs, monkeypatch, capsys):
+    _, catalog = runs
+    _, out, _ = cli(catalog, monkeypatch, capsys, "--result", "failed", "--json")
+    failed = strict(out)[0]
+    code, out, _ = cli(catalog, monkeypatch, capsys, "show", failed["folder"], "--json")
+    shown = strict(out)
+    assert code == 0 and shown["run_id"] == failed["run_id"] and shown["criteria"][0]["passed"] == 0
+    code, out, _ = cli(catalog, monkeypatch, capsys, "show", failed["folder"])
+    assert code == 0 and "FAIL" in out and "report.html" in out
+    code, _, err = cli(catalog, monkeypatch, capsys, "show", "no-such-run")
+    assert code == 2 and err.count("\n") == 1 and "not in the catalog" in err
+
+
+def test_reindex_after_deleting_the_database_gives_the_same_rows(runs, monkeypatch, capsys, tmp_path):
+    import shutil
+
+    _, catalog = runs
+    copy = tmp_path / "runs.sqlite"  # on a copy, so the other tests keep theirs
+    shutil.copy(catalog, copy)
+    shutil.copy(catalog.with_name("runs.sqlite.roots"), tmp_path / "runs.sqlite.roots")
+    _, before, _ = cli(copy, monkeypatch, capsys, "--json")
+    _, crit_before, _ = cli(copy, monkeypatch, capsys, "trend", "1", "hold", "--json")
+    copy.unlink()
+    code, out, _ = cli(copy, monkeypatch, capsys, "reindex")
+    assert code == 0 and out.startswith("3 runs indexed from 2 folders")
+    _, after, _ = cli(copy, monkeypatch, capsys, "--json")
+    _, crit_after, _ = cli(copy, monkeypatch, capsys, "trend", "1", "hold", "--json")
+    assert strict(after) == strict(before) and len(strict(after)) == 3
+    assert strict(crit_after) == strict(crit_before)
+
+
+def test_trend_over_three_runs_gives_three_values(runs, monkeypatch, capsys, tmp_path):
+    base, catalog = runs
+    plot = tmp_path / "trend.png"
+    code, out, _ = cli(catalog, monkeypatch, capsys, "trend", "1", "hold", "--json")
+    rows = strict(out)
+    assert code == 0 and len(rows) == 3
+    for r in rows:  # the values are the summaries' own
+        s = loads((base / r["folder"] / "summary.json").read_text())
+        assert r["measured"] == s["steps"][0]["criteria"][0]["measured"] and r["criterion"] == "hold within ±"
+    assert [r["passed"] for r in rows] == [1, 0, 1]
+    code, out, _ = cli(catalog, monkeypatch, capsys, "trend", "hold", "hold within ±", "--plot", str(plot))
+    assert code == 0 and out.count(" %") >= 6 and plot.stat().st_size > 10_000
+    code, _, err = cli(catalog, monkeypatch, capsys, "trend", "1", "settle")
+    assert code == 2 and "no run has step '1' with a criterion 'settle'" in err
