@@ -69,7 +69,7 @@ def test_a_spike_the_time_widening_hides_fails(recorded, model, nominal):
     t = nominal.t_s
     room = np.where(nominal.compared, nominal.band_high["cylinder_pa"] - nominal.measured["cylinder_pa"], -np.inf)
     k = int(np.argmax(room))
-    assert room[k] > 20e6  # the widened band leaves more than 20 MPa above the measurement here
+    assert room[k] > 20e6  # the widened band leaves more than 20 MPa above the measurement here (29.5 MPa measured)
     i = int(np.argmin(np.abs(samples["t_s"] - t[k])))
     spiked = samples.copy()
     spiked["cylinder_pa"][i] += 20e6

@@ -19,11 +19,13 @@ the model under the measured conditions (`vdlm_hil.compare.model`), aligns, resa
   instrumented cylinder, module 0); a tolerance band in the Simulink Data Inspector's sense:
   tolerance = max(abs, rel·|model|), widened in time by ±time (the band's upper edge is the
   largest model + tolerance within ±time of a sample, the lower the smallest); and a spike check:
-  the measurement's change from one sample to the next must not exceed `SPIKE_STEEPNESS` times the
-  model's largest such change within ±time plus twice the tolerance (the error of two samples). The widening lets a
-  steep edge come a little early or late; on a steep model peak it would also swallow a spike in
-  the measurement, which the spike check catches (a rig's signal cannot jump faster than the
-  model's fastest change nearby). A signal passes when every compared sample lies inside the band
+  a measured sample is a spike when it steps away from the previous sample and back at the next
+  (the two steps of opposite sign), each step larger than `SPIKE_FACTOR` times the model's largest
+  step from one sample to the next within ±time, plus twice the tolerance (the error of two
+  samples). A steep measured edge steps once, a spike twice. The widening lets a steep edge come a little
+  early or late; on a steep model peak it would also swallow a spike in the measurement, which the
+  spike check catches. It looks at one-sample glitches (a DAQ's bad sample); an excursion two or
+  more samples wide is judged by the band alone. A signal passes when every compared sample lies inside the band
   and no step is a spike. Beside the verdict stands the peak difference (largest |measured −
   model| at one time, without the widening) and exact counts of the samples outside.
 - Only measurements against the model's prediction of them are compared: the displacement
@@ -56,11 +58,11 @@ MIN_CONFIDENCE = 0.7
 """Peak normalised correlation below which an alignment is not trusted (a lobe-periodic signal
 against its model correlates > 0.95; noise against it a few hundredths)."""
 SETTLE_LOBES = 2
-SPIKE_STEEPNESS = 1.25
-"""A measured edge may be this much steeper than the model's steepest within ±time (the valve's
-opening rate is assumed, and where the samples fall on an edge varies): a measured cylinder pressure
-edge was measured 1.13 × the model's at 40 rpm; a 20 MPa one-sample spike on the default run's
-largest model peak steps 1.56 × the model's steepest change there."""
+SPIKE_FACTOR = 1.0
+"""A spike's two steps must each exceed this times the model's largest step within ±time (plus twice
+the tolerance). Measured on the default run: no pair of opposite measured steps of the cylinder
+pressure comes within 0.31 MPa of that allowance (nor in runs at 100, 75 and 50 % of
+`simulated_record`); a 20 MPa one-sample spike on the model's largest peak exceeds it by 3.2 MPa."""
 LOBE_PERIODIC_SIGMAS = 4.0
 """A per-lobe difference counts as lobe-periodic when the lobes' means differ by more than this many
 standard errors of the revolution-to-revolution scatter, and by more than a tenth of the tolerance."""
@@ -110,7 +112,7 @@ class SignalResult:
     outside_fraction: float
     n_outside: int  # compared samples outside the band
     worst_excess: float  # largest distance outside the band [unit], 0 when inside
-    n_spikes: int  # sample-to-sample steps faster than the model allows (see the module docstring)
+    n_spikes: int  # samples standing out from their neighbours more than the model allows (module docstring)
     worst_spike: float  # largest excess of a step over what the model allows [unit], 0 when none
     worst_spike_t_s: float | None
     band_passed: bool
@@ -353,14 +355,20 @@ def band(model_sig: np.ndarray, tol: Tolerance, dt_s: float) -> tuple[np.ndarray
 
 
 def spike_excess(meas: np.ndarray, model_sig: np.ndarray, tol: Tolerance, dt_s: float) -> np.ndarray:
-    """Per sample-to-sample step of the measurement: by how much its change exceeds `SPIKE_STEEPNESS`
-    times the model's largest change within ±time plus twice the tolerance (> 0: a spike; see the
-    module docstring)."""
+    """Per sample: by how much the smaller of its two steps (from the previous sample, to the next)
+    exceeds the allowance, where the steps are of opposite sign; -inf elsewhere (> 0: a spike; see
+    the module docstring)."""
+    out = np.full(meas.size, -np.inf)
+    if meas.size < 3:
+        return out
     width = np.maximum(tol.abs, tol.rel * np.abs(model_sig))
     size = 2 * int(round(tol.time_s / dt_s)) + 1
     steepest = maximum_filter1d(np.abs(np.diff(model_sig)), size, mode="nearest")
-    allowed = SPIKE_STEEPNESS * steepest + width[1:] + width[:-1]
-    return np.abs(np.diff(meas)) - allowed
+    allowed = SPIKE_FACTOR * np.maximum(steepest[:-1], steepest[1:]) + 2 * width[1:-1]
+    step_in, step_out = np.diff(meas)[:-1], np.diff(meas)[1:]
+    both = np.minimum(np.abs(step_in), np.abs(step_out)) - allowed
+    out[1:-1] = np.where(step_in * step_out < 0, np.nan_to_num(both, nan=-np.inf), -np.inf)
+    return out
 
 
 def _score(name, meas, mod, t, angle, inside, tol: Tolerance, model: CompareModel):
@@ -372,12 +380,11 @@ def _score(name, meas, mod, t, angle, inside, tol: Tolerance, model: CompareMode
     excess = np.maximum(m - high[inside], low[inside] - m)
     outside = excess > 0
     jump = spike_excess(meas, mod, tol, dt)
-    jump[~(inside[1:] & inside[:-1])] = -np.inf  # steps between two compared samples only
+    jump[~inside] = -np.inf  # compared samples only
     spikes = jump > 0
     failing = np.zeros(t.size, dtype=bool)
     failing[np.flatnonzero(inside)[outside]] = True
-    failing[1:] |= spikes
-    failing[:-1] |= spikes
+    failing |= spikes
     j = int(np.argmax(jump))
     scale = _pct_base(p)
     i_m, i_p = int(np.argmax(np.abs(m))), int(np.argmax(np.abs(p)))
@@ -395,7 +402,7 @@ def _score(name, meas, mod, t, angle, inside, tol: Tolerance, model: CompareMode
         correlation=float(np.corrcoef(m, p)[0, 1]) if np.std(m) > 0 and np.std(p) > 0 else math.nan,
         tolerance=tol, outside_fraction=float(np.mean(outside)), n_outside=int(np.count_nonzero(outside)),
         worst_excess=float(max(0.0, excess.max())), n_spikes=int(np.count_nonzero(spikes)),
-        worst_spike=float(max(0.0, jump[j])), worst_spike_t_s=float(t[j + 1]) if spikes.any() else None,
+        worst_spike=float(max(0.0, jump[j])), worst_spike_t_s=float(t[j]) if spikes.any() else None,
         band_passed=not bool(outside.any()), spike_passed=not bool(spikes.any()),
         passed=not bool(outside.any() or spikes.any()), per_revolution=per_rev, per_lobe=per_lobe,
         lobe_periodic=periodic, lobe_spread=spread,
@@ -485,8 +492,8 @@ def failure_text(r: SignalResult) -> str:
     if not r.band_passed:
         parts.append(f"{r.n_outside} of {r.n} samples outside its band (worst {r.worst_excess:.4g} {r.unit} beyond)")
     if not r.spike_passed:
-        parts.append(f"{r.n_spikes} spike{'s' if r.n_spikes != 1 else ''} (worst {r.worst_spike:.4g} {r.unit} faster "
-                     f"than the model allows, at t = {r.worst_spike_t_s:.3f} s)")
+        parts.append(f"{r.n_spikes} spike{'s' if r.n_spikes != 1 else ''} (worst {r.worst_spike:.4g} {r.unit} beyond what the "
+                     f"model allows, at t = {r.worst_spike_t_s:.3f} s)")
     return " and ".join(parts)
 
 
