@@ -147,12 +147,17 @@ def recovered(default_run, tmp_path_factory):
 
 
 def test_recover_writes_the_summary_and_report_of_what_was_completed(recovered, capsys):
-    """The steps the cut file holds whole are judged (both pass, as in the run), the step the cut fell
-    in fails as stopped, the rest are not run; the files are counted against the planned 6000 periods."""
+    """The steps the cut file holds whole are judged (they pass, as in the run), the step the cut fell
+    in fails as stopped, the rest are not run; the files are counted against the planned 6000 periods.
+    Where the cut falls varies with the machine's load (the chunks close on wall time)."""
     summary, _page, text = check_report(recovered)
-    assert summary["status"] == "aborted" and summary["recovered"]["periods"] < 6000
+    kept = summary["recovered"]["periods"]
+    assert summary["status"] == "aborted" and 1500 < kept < 6000
     assert summary["recovered"]["planned_periods"] == 6000
-    assert [s["status"] for s in summary["steps"]] == ["pass", "pass", "fail", "not run", "not run"]
+    ends = [1500, 2500, 3500, 4500, 6000]  # the default campaign's steps end at these periods
+    expected = ["pass" if end <= kept else "fail" if end - n < kept else "not run"
+                for end, n in zip(ends, [1500, 1000, 1000, 1000, 1500])]
+    assert [s["status"] for s in summary["steps"]] == expected
     assert summary["software"]["commit"] is None  # not in the run's metadata: the tree now is not the run's
     assert "RECOVERED" in text
 

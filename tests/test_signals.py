@@ -98,7 +98,8 @@ def test_sigkill_mid_campaign_is_recovered_losing_at_most_a_second(tmp_path):
     last_t = float(samples["t_s"][-1])
     assert ran_s - last_t <= LOSS_BOUND_S, f"ran ≤ {ran_s:.2f} s, recovered up to {last_t:.2f} s"
     assert meta["recovered"]["periods"] == len(samples)
-    assert 0 <= meta["recovered"]["lost_s"] <= LOSS_BOUND_S  # what recover says it lost
+    planned = meta["recovered"]["planned_periods"]  # counted against the campaign, not the files' times
+    assert planned > len(samples) and meta["recovered"]["missing_periods"] == planned - len(samples)
     rerun_checks(run_dir)
     again = subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "recover", str(run_dir)], capture_output=True,
                            text=True, timeout=120)

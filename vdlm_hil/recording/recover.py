@@ -109,9 +109,9 @@ def recover_mcap(path: Path):
     path.rename(partial)
     gaps = int(np.sum(np.diff(samples["period"]) != 1)) if len(samples) > 1 else 0
     run_meta = {k: v for k, v in meta.items() if k not in RESERVED_START_KEYS and k not in ("stop", "complete")}
-    lost = None if planned is None else max(0, planned - len(samples))
+    missing = None if planned is None else max(0, planned - len(samples))  # not run, or lost: the file cannot tell
     run_meta["recovered"] = {"from": partial.name, "periods": len(samples), "planned_periods": planned,
-                             "last_t_s": last_t, "events": len(events), "lost_periods": lost}
+                             "missing_periods": missing, "last_t_s": last_t, "events": len(events)}
     sink = McapSink(path, time_origin_ns=int(meta["time_origin_ns"]))
     sink.open(run_meta)
     e = 0
@@ -129,8 +129,10 @@ def recover_mcap(path: Path):
               f"{len(samples)} periods up to t = {last_t:.3f} s, what followed is lost")
     sink.close(reason)
     meta = dict(meta, recovered=run_meta["recovered"], stop={"reason": reason}, complete=True)
-    return (f"{path}: recovered: {holds(len(samples), planned)}, up to t = {last_t:.3f} s, and {len(events)} events"
-            f"{f' ({gaps} gaps in the periods)' if gaps else ''}; the cut file is {partial.name}"), True, (samples, events, meta)
+    line = (f"{path}: recovered: {holds(len(samples), planned)}, up to t = {last_t:.3f} s, and {len(events)} events"
+            f"{f' ({gaps} gaps in the periods)' if gaps else ''}; lost: what the run recorded after t = {last_t:.3f} s "
+            f"(at most the last open chunk, ~0.3 s, if it was killed while running); the cut file is {partial.name}")
+    return line, True, (samples, events, meta)
 
 
 def rrd_periods(path: Path) -> int | None:
@@ -143,7 +145,7 @@ def rrd_periods(path: Path) -> int | None:
     return sum(int(n) for n in rows) if rows or done.returncode == 0 else None
 
 
-def recover_rrd(path: Path, planned: int | None) -> tuple[str, bool]:
+def recover_rrd(path: Path, planned: int | None = None) -> tuple[str, bool]:
     rerun = rerun_cli()
     check = subprocess.run([rerun, "rrd", "verify", str(path)], capture_output=True, text=True)
     changed = False

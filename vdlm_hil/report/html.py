@@ -197,8 +197,9 @@ def render(summary: dict, records: np.ndarray | None = None) -> str:
         ("motor parameters", f"<code>{_text(summary.get('parameters'))}</code>"),
         ("rig config", f"<code>{_text(summary.get('rig_config'))}</code>"),
         ("stop reason, exit code", f"{_text(summary['stop_reason'])}; exit code {_text(summary.get('exit_code'))}"),
-        ("loop time", f"{summary['loop_time_s']:.3f} s in {fmt(summary.get('wall_time_s'))} s of wall time; lateness p99 "
-                      f"{fmt(t['lateness_us']['p99'])} µs; overruns {t['overruns']}"
+        ("loop time", f"{summary['loop_time_s']:.3f} s"
+                      + (f" in {summary['wall_time_s']:.2f} s of wall time" if summary.get("wall_time_s") is not None else "")
+                      + f"; lateness p99 {fmt(t['lateness_us']['p99'])} µs; overruns {t['overruns']}"
                       if summary.get("loop_time_s") is not None else "—"),
     ]
     cal = summary.get("calibration")

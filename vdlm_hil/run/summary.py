@@ -29,6 +29,7 @@ def write_summary(run_dir: Path, summary: dict, records: np.ndarray | None = Non
     """summary.json, summary.md and report.html (plots from `records`, the run's samples) in the run
     folder; then the run's row in the catalog of runs (a catalog that cannot be written is a
     warning: the folder is the record)."""
+    import sqlite3
     import sys
 
     from vdlm_hil.report.html import write_report
@@ -41,7 +42,7 @@ def write_summary(run_dir: Path, summary: dict, records: np.ndarray | None = Non
 
         with Catalog.open() as catalog:
             catalog.add_run(run_dir)
-    except (OSError, ValueError) as exc:  # CatalogError is a ValueError
+    except (OSError, ValueError, sqlite3.Error) as exc:  # CatalogError is a ValueError; a locked database
         print(f"vdlm-hil: warning: the catalog of runs was not updated: {exc}", file=sys.stderr)
 
 
