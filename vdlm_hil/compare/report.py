@@ -6,6 +6,7 @@ whole run with its band, the failing samples marked) and model.rrd (the model's 
 from __future__ import annotations
 
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -201,7 +202,8 @@ def run_figure(result: Comparison, path: Path) -> Path:
                 label=f"failing ({np.count_nonzero(bad)} samples)")
         for a, b in _spans(~result.compared):
             ax.axvspan(t[a], t[b], color="0.85", lw=0)
-        ax.set_title(f"{label}: {'pass' if r.passed else 'FAIL — ' + failure_text(r)}", fontsize=9, loc="left")
+        ax.set_title(textwrap.fill(f"{label}: {'pass' if r.passed else 'FAIL — ' + failure_text(r)}", 120), fontsize=9,
+                     loc="left")
         ax.set_ylabel(f"[{unit}]", fontsize=8)
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     if result.step is not None:

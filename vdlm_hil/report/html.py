@@ -158,11 +158,11 @@ def _timeline(summary: dict, records: np.ndarray | None) -> str:
             mine = records["t_s"][records["step"] == s["index"] - 1]
             if mine.size:
                 spans.append((float(mine[0]), float(mine[-1]), colors.get(s["status"], "#e2e3f3"),
-                              f"step {s['index']}: {s['name']} — {s['status']}"))
+                              f"{s['index']}: {s['status']}", f"step {s['index']}: {s['name']} — {s['status']}"))
     for e in summary.get("events", []):
         markers.append(Marker(float(e["t_s"]), f"{e['t_s']:.3f} s {e['kind']}: {e['cause']}", EVENT_COLORS.get(e["kind"], "#555")))
     x = records["t_s"] if records is not None and len(records) else np.array([m.x for m in markers] or [0.0, 1.0])
-    plot = line_plot(x, [], markers=markers, spans=spans,
+    plot = line_plot(x, [], markers=markers, spans=spans, y_axis=False,
                      title="steps (green passed, red failed) and events (hover for the cause)", xlabel="run time [s]",
                      ylabel="", height=110) if x.size else ""
     rows = "".join(f"<tr><td>{e['t_s']:.3f}</td><td>{escape(e['kind'])}</td><td>{escape(e['cause'])}</td>"

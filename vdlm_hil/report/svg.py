@@ -72,10 +72,12 @@ def _fmt_tick(v: float) -> str:
 
 
 def line_plot(x: np.ndarray, traces: list[Trace], *, title: str = "", xlabel: str = "", ylabel: str = "",
-              bands: list[Band] = (), markers: list[Marker] = (), spans: list[tuple[float, float, str, str]] = (),
+              bands: list[Band] = (), markers: list[Marker] = (),
+              spans: list[tuple[float, float, str, str, str]] = (), y_axis: bool = True,
               width: int = 760, height: int = 190) -> str:
     """An inline <svg> plot of traces over x, with shaded bands, vertical markers and background
-    spans (x0, x1, colour, hover text); NaN breaks a line."""
+    spans (x0, x1, colour, label written in it, hover text); NaN breaks a line; `y_axis` False for
+    a timeline (no y ticks)."""
     left, right, top, bottom = 64, 150, 22, 34
     pw, ph = width - left - right, height - top - bottom
     x = np.asarray(x, dtype=float)
@@ -103,10 +105,11 @@ def line_plot(x: np.ndarray, traces: list[Trace], *, title: str = "", xlabel: st
     out = [f'<svg class="plot" width="{width}" height="{height}" viewBox="0 0 {width} {height}" role="img">']
     if title:
         out.append(f'<text x="{left}" y="14" class="t">{escape(title)}</text>')
-    for a, b, color, text in spans:
+    for a, b, color, label, text in spans:
         out.append(f'<rect x="{px(a):.1f}" y="{top}" width="{max(px(b) - px(a), 0.5):.1f}" height="{ph}" fill="{color}">'
-                   f'<title>{escape(text)}</title></rect>')
-    for v in nice_ticks(y0, y1):
+                   f'<title>{escape(text)}</title></rect>'
+                   f'<text x="{px(a) + 3:.1f}" y="{top + 12}" class="lg">{escape(label)}</text>')
+    for v in nice_ticks(y0, y1) if y_axis else ():
         yy = py(v)
         out.append(f'<line x1="{left}" x2="{left + pw}" y1="{yy:.1f}" y2="{yy:.1f}" class="g"/>'
                    f'<text x="{left - 4}" y="{yy + 3:.1f}" class="yt">{_fmt_tick(v)}</text>')
