@@ -11,7 +11,6 @@ strict JSON (null for a missing number) for scripts.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from datetime import date, datetime, time, timedelta, timezone
 from pathlib import Path
