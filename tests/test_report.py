@@ -178,8 +178,13 @@ def test_recover_of_a_corrupt_mcap_is_one_line(default_run, tmp_path, capsys):
     0, the file left as it is; a start that cannot be read is one line too."""
     from vdlm_hil.cli import main
 
+    from mcap.reader import make_reader
+
+    with open(default_run / "run.mcap", "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    chunk = chunks[len(chunks) // 2]  # the middle chunk: invert 64 bytes in the middle of its compressed data
+    middle = chunk.chunk_start_offset + chunk.chunk_length - chunk.compressed_size // 2
     data = bytearray((default_run / "run.mcap").read_bytes())
-    middle = len(data) // 2
     data[middle:middle + 64] = bytes(b ^ 0xFF for b in data[middle:middle + 64])
     damaged = tmp_path / "damaged"
     damaged.mkdir()
