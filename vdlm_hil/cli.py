@@ -31,6 +31,7 @@ COMMANDS = {
     "compare": ("vdlm_hil.compare.command", "compare a run (or a CSV) with the model: compare.md/.json/.png, model.rrd"),
     "recover": ("vdlm_hil.recording.recover", "finish the log files of a run that did not close (killed, power lost)"),
     "faults": ("vdlm_hil.analysis.fault_matrix", "run the fault matrix on the simulated rig and write its table"),
+    "runs": ("vdlm_hil.catalog.command", "the catalog of runs: list, show, reindex, trend"),
     "mechanism": (__name__, "print the displacement table and draw the linkage at 100 %% and 50 %%"),
     "paper": (__name__, "reproduce the paper's results and Figs 9-12 with the model"),
 }

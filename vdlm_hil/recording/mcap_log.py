@@ -35,10 +35,10 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
+from zstandard import ZstdError
 
 from plant.errors import UserError
-
-from vdlm_hil import __version__
+from vdlm_hil import __version__, strict_json
 from vdlm_hil.recording.channels import EVENTS_TOPIC, GROUPS, JOIN, JOIN_FIELDS, RUN_LOG_FORMAT, Field, Group
 from vdlm_hil.run.samples import SAMPLE_DTYPE, Event
 
@@ -193,7 +193,7 @@ class McapSink:
             if key in RESERVED_START_KEYS:
                 raise ValueError(f"run metadata key {key!r} is reserved by the run log's start document")
             start[key] = value
-        w.add_metadata("run_start", {k: json.dumps(v, default=str) for k, v in start.items()})
+        w.add_metadata("run_start", {k: strict_json.dumps(v, indent=None) for k, v in start.items()})  # null for NaN/inf
         self._file.flush()
         self._last_flush = time.monotonic()
         self._chunk_t0 = math.nan
@@ -233,7 +233,8 @@ class McapSink:
         if not math.isfinite(d["value"]):
             d["value"] = None
         stamp = self._stamp(event.t_s)
-        self._writer.add_message(self._events_channel, stamp, json.dumps(d).encode(), stamp, self.counts[EVENTS_TOPIC])
+        self._writer.add_message(self._events_channel, stamp, strict_json.dumps(d, indent=None).encode(), stamp,
+                                   self.counts[EVENTS_TOPIC])
         self.counts[EVENTS_TOPIC] += 1
 
     def flush(self) -> None:
@@ -248,7 +249,7 @@ class McapSink:
         stop = {"uid": str(uuid.uuid4()), "run_start": self.uid, "time": time.time(), "exit_status": exit_status(stop_reason),
                 "reason": stop_reason, "num_events": self.counts}
         self._writer.flush()
-        self._writer.add_metadata("run_stop", {k: json.dumps(v) for k, v in stop.items()})
+        self._writer.add_metadata("run_stop", {k: strict_json.dumps(v, indent=None) for k, v in stop.items()})
         self._writer.finish()
         self._file.close()
         self._writer = None
@@ -256,6 +257,22 @@ class McapSink:
 
 class RunLogError(UserError):
     """A run's MCAP file cannot be read as a run log: one line naming the file and the cause."""
+
+
+def read_start(path: str | Path) -> dict:
+    """The run_start metadata of a run's MCAP file (written before any message: only the file's
+    head is read); RunLogError if the file has none."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Metadata) and record.name == "run_start":
+                    return {k: json.loads(v) for k, v in record.metadata.items()}
+                if isinstance(record, Message):
+                    break
+        except (McapError, EOFError, ValueError, struct.error) as exc:
+            raise RunLogError(f"{path}: not a readable run log: {type(exc).__name__} {exc}".rstrip()) from None
+    raise RunLogError(f"{path}: no run_start metadata record: not a vdlm-hil run log")
 
 
 def read_run(path: str | Path) -> tuple[np.ndarray, list[Event], dict]:
@@ -291,7 +308,7 @@ def read_run(path: str | Path) -> tuple[np.ndarray, list[Event], dict]:
                         stop = doc
                 elif isinstance(record, Channel):
                     topics[record.id] = record.topic
-        except (McapError, EOFError, ValueError, KeyError, struct.error) as exc:
+        except (McapError, EOFError, ValueError, KeyError, struct.error, ZstdError) as exc:
             if start is None:
                 raise RunLogError(f"{path}: not a readable run log: {type(exc).__name__} {exc}".rstrip()) from None
             complete = False  # a truncated tail: keep what was read
