@@ -3,6 +3,7 @@ limit no rig meets), aborted (an abort alarm), and recovered (`vdlm-hil recover`
 default run cut to 45 % of its files, as a kill leaves them). Each report is one self-contained
 file (no script, style, image or link from elsewhere), and the numbers it shows are summary.json's."""
 
+import json
 import os
 import shutil
 from html.parser import HTMLParser
@@ -132,6 +133,17 @@ def test_aborted_run_without_logs_still_gets_its_report(tmp_path):
     assert summary["calibration"] is None and "Not recorded" in text
 
 
+def _start_metadata(mcap_path):
+    """The run_start metadata record, read with the mcap library itself."""
+    from mcap.reader import make_reader
+
+    with open(mcap_path, "rb") as f:
+        for record in make_reader(f).iter_metadata():
+            if record.name == "run_start":
+                return {k: json.loads(v) for k, v in record.metadata.items()}
+    raise AssertionError("no run_start metadata")
+
+
 @pytest.fixture(scope="module")
 def recovered(default_run, tmp_path_factory):
     """A copy of the default run's files cut to 45 % (a killed run), then `vdlm-hil recover`."""
@@ -158,7 +170,10 @@ def test_recover_writes_the_summary_and_report_of_what_was_completed(recovered, 
     expected = ["pass" if end <= kept else "fail" if end - n < kept else "not run"
                 for end, n in zip(ends, [1500, 1000, 1000, 1000, 1500])]
     assert [s["status"] for s in summary["steps"]] == expected
-    assert summary["software"]["commit"] is None  # not in the run's metadata: the tree now is not the run's
+    # the commit the run recorded in its start document, not the tree's at recovery
+    recorded = _start_metadata(recovered / "run.mcap")
+    assert summary["software"]["commit"] == recorded["software_commit"]
+    assert summary["software"]["dirty"] == recorded["software_dirty"]
     assert "RECOVERED" in text
 
 

@@ -11,15 +11,13 @@ to tracked files), or null where it is not a git checkout (an installed wheel).
 from __future__ import annotations
 
 import math
-import subprocess
 from dataclasses import asdict
 from datetime import datetime, timezone
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from vdlm_hil import __version__, strict_json
+from vdlm_hil import build_info, strict_json
 
 EXIT_PASSED, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 3
 """Exit codes of `vdlm-hil run`: every step passed, a step failed, bad input (nothing run), aborted."""
@@ -46,24 +44,6 @@ def write_summary(run_dir: Path, summary: dict, records: np.ndarray | None = Non
         print(f"vdlm-hil: warning: the catalog of runs was not updated: {exc}", file=sys.stderr)
 
 
-@lru_cache(maxsize=1)
-def software() -> dict:
-    """Version of the installed software, and the commit of its source tree with a dirty flag
-    (null where it is not a git checkout)."""
-    root = Path(__file__).resolve().parents[2]
-
-    def git(*args) -> str | None:
-        try:
-            done = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
-        except (OSError, subprocess.TimeoutExpired):
-            return None
-        return done.stdout.strip() if done.returncode == 0 else None
-
-    commit = git("rev-parse", "HEAD")
-    dirty = None if commit is None else bool(git("status", "--porcelain", "--untracked-files=no"))
-    return {"version": __version__, "commit": commit, "dirty": dirty}
-
-
 def run_info(start: dict | None, campaign=None, run_id: str = "", at_run_end: bool = True) -> dict:
     """The summary's header fields from the run's start document (see the module docstring); the
     commit of this source tree stands in for one the metadata lacks only at the run's end (not
@@ -77,8 +57,8 @@ def run_info(start: dict | None, campaign=None, run_id: str = "", at_run_end: bo
         except ValueError:
             when = None
     local = datetime.fromisoformat(when).astimezone() if when else None
-    soft = start.get("software_commit") or {}
-    mine = software() if at_run_end else {"version": None, "commit": None, "dirty": None}
+    recorded = "software_commit" in start
+    mine = build_info() if at_run_end and not recorded else {"version": None, "commit": None, "dirty": None}
     cal = start.get("calibration")
     return {
         "operator": camp.get("operator", getattr(campaign, "operator", None)),
@@ -88,9 +68,12 @@ def run_info(start: dict | None, campaign=None, run_id: str = "", at_run_end: bo
         "start_time_local": local.strftime("%Y-%m-%d %H:%M:%S %Z (UTC%z)") if local else None,
         "host": start.get("host"),
         "software": {"version": start.get("software_version", mine["version"]),
-                     "commit": soft.get("commit", mine["commit"]), "dirty": soft.get("dirty", mine["dirty"]),
-                     "commit_from": "run metadata" if soft else "not in the run's metadata" if not at_run_end
-                     else "source tree at the run's end" if mine["commit"] else "not a git checkout"},
+                     "commit": start["software_commit"] if recorded else mine["commit"],
+                     "dirty": start.get("software_dirty") if recorded else mine["dirty"],
+                     "commit_from": ("run metadata" if recorded and start["software_commit"] else
+                                     "not a git checkout" if recorded else
+                                     "not in the run's metadata" if not at_run_end else
+                                     "source tree at the run's end" if mine["commit"] else "not a git checkout")},
         "parameters": start.get("parameters"),
         "rig_config": (start.get("rig_config") or {}).get("path"),
         "calibration": ({channel: entry.get("certificate") for channel, entry in cal.items()} if cal else None),
