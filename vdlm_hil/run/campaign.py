@@ -4,7 +4,7 @@
                     initial_displacement (sim backend: the sensor units' seed and where the rig starts)
     [controller]    kp_per_m, ki_per_m_s, u_min, u_max        (vdlm_hil.run.controller.PiGains)
     [safety]        safe_valve_command, stale_periods, max_actuator_pressure_pa, position_margin_m,
-                    overrun_budget, frozen_periods, foreign_frames_per_period (vdlm_hil.run.safety.SafetyConfig); [[safety.alarm]] extra alarms
+                    overrun_budget, overrun_window_s, frozen_periods, foreign_frames_per_period (vdlm_hil.run.safety.SafetyConfig); [[safety.alarm]] extra alarms
                     (name, signal, low, high, hysteresis, persistence_s, action)
     [[step]]        name, speed_rpm, delta_p_pa, displacement (fraction of full), duration_s,
                     settling_time_s (optional: the move from the previous setpoint follows the paper's
@@ -142,7 +142,7 @@ _CAMPAIGN_KEYS = ("name", "operator", "rig", "description", "period_s", "seed", 
 _CONTROLLER_KEYS = tuple(f.name for f in fields(PiGains))
 _SAFETY_FIELDS = tuple(f for f in fields(SafetyConfig) if f.name != "extra")  # [[safety.alarm]] gives `extra`
 _SAFETY_KEYS = (*(f.name for f in _SAFETY_FIELDS), "alarm")
-_ALARM_KEYS = tuple(f.name for f in fields(AlarmSpec))
+_ALARM_KEYS = tuple(f.name for f in fields(AlarmSpec) if f.name != "setting")  # `setting`: for the standard alarms only
 _STEP_KEYS = ("name", "speed_rpm", "delta_p_pa", "displacement", "duration_s", "settling_time_s", "criteria", "fault")
 _CRITERIA_KEYS = tuple(f.name for f in fields(Criteria))
 

@@ -2,7 +2,7 @@
 
 An alarm watches one signal (a measured channel, an estimate, a channel's age in periods, how many
 periods in a row a channel has read exactly the same value, the bad and the foreign frames received
-in the period, the loop's overrun count, the rig's heartbeat) against a low and a high limit. It trips when the signal has been
+in the period, the loop's overruns within the last `overrun_window_s`, the rig's heartbeat) against a low and a high limit. It trips when the signal has been
 outside [low, high] for `persistence_s` (at least the period it is first seen in; NaN counts as outside)
 and clears when the signal is back inside by the hysteresis. Actions:
 
@@ -12,12 +12,22 @@ and clears when the signal is back inside by the hysteresis. Actions:
   next step with no such alarm active;
 - `abort`: safe state, and the run stops after this period.
 
-Every trip and clear goes into the `EventLog` with time, channel, value, cause and action.
+Every trip and clear goes into the `EventLog` with time, channel, value, cause and action; an alarm
+built from a setting names it in its cause (e.g. "… above 10.5 ([safety] overrun_budget = 10 …)").
+
+Overrun budget: an overrun is a period whose work ended after the next period's deadline (one per
+such period, however many deadlines it skipped: `vdlm_hil.run.loop`). The `loop_overruns` alarm
+watches how many fell within the last `overrun_window_s` of loop time and aborts when that exceeds
+`overrun_budget`. A window, not a count over the whole run: a short stall of the OS (here, under
+SCHED_FIFO beside 2 × cores busy processes, ~8.5 ms stalls about once a second, at most 3 in any
+second over 20 s: bench/bench_loop.py) must not end a campaign after its first ten, however long the
+campaign; a loop that cannot keep up overruns every period or two and passes 10 within ~20 ms.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 from drivers.daq import CHANNEL_INDEX, CHANNELS, Measurement
@@ -51,6 +61,7 @@ class AlarmSpec:
     hysteresis: float = 0.0
     persistence_s: float = 0.0
     action: str = "indicate"
+    setting: str = ""  # the configuration that set the limits, named in the cause (e.g. "[safety] stale_periods = 20")
 
     def __post_init__(self):
         if self.signal not in signal_names():
@@ -71,7 +82,8 @@ class SafetyConfig:
     stale_periods: int = 5  # a channel not updated for more than this many periods is stale
     max_actuator_pressure_pa: float = 16.0e6  # absolute; the supply is 10.44 MPa, braking raises the cap side above it
     position_margin_m: float = 1.5e-3  # the Hall reading beyond an end stop by more than this is wrong
-    overrun_budget: int = 10  # abort once more periods than this overran
+    overrun_budget: int = 10  # abort once more periods than this overran within overrun_window_s (module docstring)
+    overrun_window_s: float = 1.0
     # A control channel reading exactly the same value this many periods in a row is frozen: the
     # simulated transducers' noise (2 kPa, 0.8 Hall steps rms) changes the reading nearly every period,
     # so 50 identical ones (0.4^50 for the Hall sensor at rest) are a stuck sensor, not a still rig.
@@ -84,6 +96,8 @@ class SafetyConfig:
             raise ValueError(f"safe_valve_command must lie in [-1, 1], got {self.safe_valve_command!r}")
         if self.stale_periods < 1 or self.overrun_budget < 0 or self.frozen_periods < 2:
             raise ValueError("stale_periods must be >= 1, overrun_budget >= 0 and frozen_periods >= 2")
+        if not (self.overrun_window_s > 0 and math.isfinite(self.overrun_window_s)):
+            raise ValueError(f"overrun_window_s must be > 0, got {self.overrun_window_s!r}")
         if not self.foreign_frames_per_period >= 0:
             raise ValueError("foreign_frames_per_period must be >= 0")
         if not (self.max_actuator_pressure_pa > 0 and self.position_margin_m >= 0):
@@ -105,7 +119,9 @@ class SafetyConfig:
         out.append(AlarmSpec("bad_frames", "bad_frames", high=0.5, action="indicate"))
         out.append(AlarmSpec("foreign_frames", "foreign_frames", high=self.foreign_frames_per_period, action="indicate"))
         out.append(AlarmSpec("rig_heartbeat", "rig_alive", low=0.5, action="safe_state"))
-        out.append(AlarmSpec("loop_overruns", "overruns", high=self.overrun_budget + 0.5, action="abort"))
+        out.append(AlarmSpec("loop_overruns", "overruns", high=self.overrun_budget + 0.5, action="abort",
+                             setting=f"[safety] overrun_budget = {self.overrun_budget} overruns within "
+                                     f"overrun_window_s = {self.overrun_window_s:g} s"))
         return out + list(self.extra)
 
 
@@ -128,7 +144,10 @@ class Safety:
         self.config = config
         self.events = events
         self.period_s = period_s
-        self.overruns = 0
+        self.overruns = 0  # the loop's count over the run; the alarm watches those within the window
+        self._overrun_times: deque[float] = deque()
+        self._overruns_seen = 0
+        self._window_s = config.overrun_window_s
         self._est = estimator
         self._m: Measurement | None = None
         self._alarms = [_Alarm(s, k, self._reader(s.signal), max(1, math.ceil(s.persistence_s / period_s - 1e-9)))
@@ -162,7 +181,7 @@ class Safety:
         if signal == "foreign_frames":
             return lambda: float(self.foreign_frames)
         if signal == "overruns":
-            return lambda: float(self.overruns)
+            return lambda: float(len(self._overrun_times))
         return lambda: 1.0 if self._m.rig_alive else 0.0
 
     @property
@@ -180,6 +199,12 @@ class Safety:
         """Evaluate every alarm on this period's measurement and estimate; the safe valve command if
         the safe state holds, else None."""
         self._m = m
+        times = self._overrun_times
+        if self.overruns != self._overruns_seen:  # counted by the loop after its last check
+            times.extend([t_s] * (self.overruns - self._overruns_seen))
+            self._overruns_seen = self.overruns
+        while times and times[0] <= t_s - self._window_s:
+            times.popleft()
         values, fresh = m.values, m.fresh
         for k in self._frozen:
             if fresh[k]:
@@ -219,6 +244,8 @@ class Safety:
                 cause = f"{s.name}: {value:.6g} above {s.high:.6g}"
             else:
                 cause = f"{s.name}: not a number"
+            if s.setting:
+                cause += f" ({s.setting})"
             self.events.append(Event(t_s, "alarm", cause, s.signal, value, s.action, step))
             if s.action != "indicate":
                 self.safe_state = True
