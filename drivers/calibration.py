@@ -70,6 +70,14 @@ class NodeSettings:
 
 
 @dataclass(frozen=True)
+class RealtimeSettings:
+    """[realtime]: the SCHED_FIFO priority of the application's loop and of the rig emulator node
+    (`vdlm_hil.run.realtime`; `--rt-priority` overrides it)."""
+
+    priority: int = 80
+
+
+@dataclass(frozen=True)
 class RigConfig:
     """One rig config file: `bus` holds interface, channel and python-can options."""
 
@@ -78,6 +86,7 @@ class RigConfig:
     node: NodeSettings = field(default_factory=NodeSettings)
     calibration: Calibration = field(default_factory=Calibration)
     as_built: AsBuilt = field(default_factory=AsBuilt)  # the simulated rig's deviations from the model
+    realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
 
     @property
     def bus_options(self) -> dict:
@@ -100,11 +109,20 @@ def load_rig_config(path: str | Path = SIM_RIG) -> RigConfig:
     """Read a rig config; raise `ParameterError` (one line) on anything wrong with it."""
     path = Path(path)
     data = read_toml(path)
-    unknown = sorted(set(data) - {"bus", "node", "calibration", "as_built"})
+    unknown = sorted(set(data) - {"bus", "node", "calibration", "as_built", "realtime"})
     if unknown:
-        raise ParameterError(f"{path}: [{unknown[0]}]: unknown section (expected bus, node, calibration, as_built)")
+        raise ParameterError(f"{path}: [{unknown[0]}]: unknown section (expected bus, node, calibration, as_built, realtime)")
     return RigConfig(str(path), _bus(data.get("bus"), path), _node(data.get("node", {}), path),
-                     _calibration(data.get("calibration"), path), AsBuilt.from_table(data.get("as_built", {}), str(path)))
+                     _calibration(data.get("calibration"), path), AsBuilt.from_table(data.get("as_built", {}), str(path)),
+                     _realtime(data.get("realtime", {}), path))
+
+
+def _realtime(table, path) -> RealtimeSettings:
+    check_table(table, ("priority",), "realtime", path)
+    priority = table.get("priority", RealtimeSettings.priority)
+    if isinstance(priority, bool) or not isinstance(priority, int) or not 1 <= priority <= 99:
+        raise ParameterError(f"{path}: [realtime] priority: must be an integer in 1 ... 99 (SCHED_FIFO), got {priority!r}")
+    return RealtimeSettings(priority)
 
 
 def _bus(table, path) -> dict:

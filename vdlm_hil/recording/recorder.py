@@ -6,18 +6,23 @@ The sinks' work (JSON, compression, Arrow) then runs either
 - in that thread (`Recorder(ring, events, sinks)`), or
 - in a child process (`Recorder(ring, events, factories, process=True)`): the thread only pickles
   the raw records down a pipe, ~30 µs per batch, and a child with its own interpreter builds the
-  sinks from the factories and runs them. This is what a real-time run uses: the sinks are mostly
-  Python, and Python work in a thread holds the interpreter lock the loop needs when it wakes (for
-  up to the switch interval: 5 ms by default, 0.1 ms in a real-time `vdlm-hil run`). The child
-  runs at a lower priority (nice +19), so on a busy machine the loop gets the CPU first; see
-  bench/bench_logging.py.
+  sinks from the factories and runs them. This is what a real-time `vdlm-hil run` uses: the sinks
+  are mostly Python, and Python work in a thread holds the interpreter lock the loop needs when it
+  wakes (for up to the switch interval: 5 ms by default, 0.1 ms in a real-time `vdlm-hil run`). The
+  child runs at `nice` (+19 by default, so on a busy machine a loop at normal priority gets the CPU
+  first; a loop under SCHED_FIFO does not need it) on `cpus` if given (`vdlm_hil.run.realtime`'s
+  plan: not the loop's CPU); see bench/bench_logging.py.
 
 In-thread, writes go in slices of at most `slice_samples` records with a `yield_s` sleep between.
 The loop never waits for the recorder: if it falls more than the ring's capacity behind, the oldest
 records are lost, counted (`lost`) and reported as a `log_lost` event. A sink that raises is dropped
 from the run (the others go on, and get a `fault` event naming it); `stop` returns what failed, so
-the caller decides whether a run without that log is worth keeping. If the loop's process dies, the
-child sees its pipe close and finishes the files with the stop reason "fail: …".
+the caller decides whether a run without that log is worth keeping. A failure also sets `failed`
+(a `StopFlag`, with the reason "log write failed: <sink>: <error>") as soon as the recorder's thread
+learns of it: at once in-thread, within a drain period (50 ms) from the child, which reports each
+sink failure down the pipe; a logger process that ended or stopped taking batches sets it too. The
+loop checks the flag every period (`ControlLoop.stop_flag`) and stops with the valve safe. If the
+loop's process dies, the child sees its pipe close and finishes the files with the stop reason "fail: …".
 
 Sinks are called from one thread: `open` when the recorder starts (start() waits for it and
 re-raises its error), `write` per batch, `close` with the stop reason after the final drain.
@@ -65,6 +70,17 @@ class RecorderError(Exception):
     """The logger process could not be started or did not answer: one line with the cause."""
 
 
+class StopFlag(threading.Event):
+    """An event with the reason it was set (the first one): what the loop checks each period."""
+
+    reason = ""
+
+    def trip(self, reason: str) -> None:
+        if not self.is_set():
+            self.reason = reason
+            self.set()
+
+
 def sink_names(sinks: list[SampleSink]) -> list[str]:
     """Report names: the class name, numbered where two sinks share it."""
     names = [type(s).__name__ for s in sinks]
@@ -74,8 +90,10 @@ def sink_names(sinks: list[SampleSink]) -> list[str]:
 class SinkGroup:
     """The sinks of one run, called together; a sink that raises is dropped and the others are told."""
 
-    def __init__(self, sinks: list[SampleSink], report: RecorderReport):
+    def __init__(self, sinks: list[SampleSink], report: RecorderReport,
+                 on_error: Callable[[str, str], None] | None = None):
         self.sinks = list(sinks)
+        self.on_error = on_error  # called with (sink name, error) on each sink's failure
         self.names = sink_names(self.sinks)
         self.report = report
         report.write_s.update(dict.fromkeys(self.names, 0.0))
@@ -129,6 +147,8 @@ class SinkGroup:
             method(*args)
         except Exception as exc:
             self.report.errors[name] = f"{type(exc).__name__}: {exc}"
+            if self.on_error is not None:
+                self.on_error(name, self.report.errors[name])
             self._faults.append(Event(self._last_t, "fault", f"{name} stopped logging: {type(exc).__name__}: {exc}",
                                       action="indicate"))
 
@@ -142,13 +162,16 @@ class Recorder:
     """
 
     def __init__(self, ring: SampleRing, events: EventLog, sinks: list, *, process: bool = False,
-                 period_s: float = DRAIN_PERIOD_S, slice_samples: int = SLICE_SAMPLES, yield_s: float = YIELD_S):
+                 period_s: float = DRAIN_PERIOD_S, slice_samples: int = SLICE_SAMPLES, yield_s: float = YIELD_S,
+                 cpus: tuple[int, ...] | None = None, nice: int = LOGGER_NICE):
         if not period_s > 0 or slice_samples < 1:
             raise ValueError(f"period_s must be > 0 and slice_samples >= 1, got {period_s!r}, {slice_samples!r}")
         self.ring, self.events = ring, events
         self.process = process
         self.period_s, self.slice_samples, self.yield_s = period_s, slice_samples, yield_s
         self.report = RecorderReport()
+        self.failed = StopFlag()
+        self.cpus, self.nice = cpus, nice  # the logger process's
         self._sinks = list(sinks)
         self._target: SinkGroup | _ChildLink | None = None
         self._cursor = ring.cursor()
@@ -168,9 +191,9 @@ class Recorder:
         if self._thread is not None:
             raise RuntimeError("recorder already started")
         if self.process:
-            self._target = _ChildLink(self._sinks, metadata)  # raises if the child cannot open its sinks
+            self._target = _ChildLink(self._sinks, metadata, self.cpus, self.nice)  # raises if the child cannot open its sinks
         else:
-            self._target = SinkGroup(self._sinks, self.report)
+            self._target = SinkGroup(self._sinks, self.report, self._sink_failed)
         opened = threading.Event()
         failure: list[BaseException] = []
         self._thread = threading.Thread(target=self._run, args=(metadata, opened, failure), name="vdlm-hil recorder",
@@ -193,6 +216,9 @@ class Recorder:
             self.report.write_s, self.report.max_write_s, self.report.errors = child.write_s, child.max_write_s, child.errors
         return self.report
 
+    def _sink_failed(self, name: str, error: str) -> None:
+        self.failed.trip(f"log write failed: {name}: {error}")
+
     # ------------------------------------------------------------------ the thread
     def _run(self, metadata: dict, opened: threading.Event, failure: list) -> None:
         target = self._target
@@ -212,6 +238,8 @@ class Recorder:
 
     def _drain(self) -> bool:
         """Hand everything new to the sinks; whether there was anything."""
+        if isinstance(self._target, _ChildLink):  # a failure reported while there was nothing to send
+            self._target.poll_failures(self._sink_failed)
         lost_before = self._cursor.lost
         new_events = self.events.drain(self._event_cursor)
         samples = self.ring.drain(self._cursor)
@@ -230,6 +258,7 @@ class Recorder:
         if isinstance(self._target, _ChildLink):
             self._target.write(samples, new_events)
             self.report.samples += len(samples)
+            self._target.poll_failures(self._sink_failed)
             return True
         for k in range(0, max(len(samples), 1), self.slice_samples):
             self._target.write(samples[k:k + self.slice_samples], new_events if k == 0 else [])
@@ -242,11 +271,12 @@ class Recorder:
 class _ChildLink:
     """The parent's end of the logger process: starts it, forwards batches, collects its report."""
 
-    def __init__(self, factories: list[Callable[[], SampleSink]], metadata: dict):
+    def __init__(self, factories: list[Callable[[], SampleSink]], metadata: dict, cpus: tuple[int, ...] | None = None,
+                 nice: int = LOGGER_NICE):
         ctx = multiprocessing.get_context("spawn")  # no fork of a threaded, numba-laden process
         self._conn, child_conn = ctx.Pipe()
-        self._proc = ctx.Process(target=_child_main, args=(child_conn, factories, metadata), name="vdlm-hil logger",
-                                 daemon=True)
+        self._proc = ctx.Process(target=_child_main, args=(child_conn, factories, metadata, cpus, nice),
+                                 name="vdlm-hil logger", daemon=True)
         self._proc.start()
         child_conn.close()
         self.report = RecorderReport()
@@ -264,18 +294,38 @@ class _ChildLink:
         except EOFError:
             raise RecorderError(f"the logger process ended (exit code {self._proc.exitcode})") from None
 
+    def poll_failures(self, on_failure: Callable[[str, str], None]) -> None:
+        """Hand on each sink failure the child reported, and the child's own end (it exited)."""
+        try:
+            while self._conn.poll():
+                message = self._conn.recv()
+                if message[0] == "failed":
+                    on_failure(*message[1:])
+        except (EOFError, OSError):
+            pass
+        if not self._proc.is_alive():
+            self._note_end()
+        if "logger process" in self.report.errors:
+            on_failure("logger process", self.report.errors["logger process"])
+
     def write(self, samples: np.ndarray, events: list[Event]) -> None:
         try:
             self._conn.send(("write", samples.tobytes(), events))
         except (BrokenPipeError, ConnectionError, OSError):
-            if "logger process" not in self.report.errors:
-                self.report.errors["logger process"] = f"ended (exit code {self._proc.exitcode}); records since lost"
+            self._note_end()
+
+    def _note_end(self) -> None:
+        if "logger process" not in self.report.errors:
+            self.report.errors["logger process"] = f"ended (exit code {self._proc.exitcode}); records since lost"
 
     def close(self, stop_reason: str) -> None:
         try:
             self._conn.send(("stop", stop_reason))
-            _, report = self._receive(CHILD_START_TIMEOUT_S)
-            self.report = report
+            while True:  # sink failures it reported meanwhile come first
+                message = self._receive(CHILD_START_TIMEOUT_S)
+                if message[0] == "report":
+                    self.report = message[1]
+                    break
         except (BrokenPipeError, ConnectionError, OSError, RecorderError) as exc:
             self.report.errors["logger process"] = f"no report: {exc}"
         self._proc.join(timeout=30)
@@ -286,18 +336,31 @@ def _exit_on_sigterm(signum, frame):
     raise SystemExit("SIGTERM")
 
 
-def _child_main(conn, factories, metadata) -> None:
-    """The logger process: build and open the sinks, write what arrives, close on "stop" or when the
-    parent's end of the pipe closes (the loop's process died)."""
+def _child_main(conn, factories, metadata, cpus=None, nice=LOGGER_NICE) -> None:
+    """The logger process: build and open the sinks, write what arrives, report each sink failure at
+    once, close on "stop" or when the parent's end of the pipe closes (the loop's process died)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle; it then stops us
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    if cpus:  # off the loop's CPU; the threads the sinks start inherit it
+        try:
+            os.sched_setaffinity(0, set(cpus))
+        except OSError:
+            pass
     try:  # the logger yields the CPU to the loop when they compete (its threads inherit this)
-        os.nice(LOGGER_NICE)
+        if nice:
+            os.nice(nice)
     except OSError:
         pass
     report = RecorderReport()
+
+    def failed(name: str, error: str) -> None:
+        try:
+            conn.send(("failed", name, error))
+        except (BrokenPipeError, OSError):
+            pass
+
     try:
-        group = SinkGroup([make() for make in factories], report)
+        group = SinkGroup([make() for make in factories], report, failed)
         group.open(metadata)
     except BaseException as exc:
         try:

@@ -86,6 +86,7 @@ class ControlLoop:
         self.overruns = 0
         self.skipped = 0
         self.stop_requested = ""  # set from a signal handler: the loop stops after the current period
+        self.stop_flag = None  # an Event with a `reason` (the recorder's `failed`): checked every period, stops likewise
         self._started = False
         self._reset_pending = True
         buf = ring.buffer
@@ -123,6 +124,7 @@ class ControlLoop:
         channels = self._channels
         n_channels = len(CHANNELS)
         capacity = ring.capacity
+        stop_flag = self.stop_flag
         k0, n = self.k, len(reference_m)
         while self.k - k0 < n:
             k = self.k
@@ -188,4 +190,6 @@ class ControlLoop:
                 return f"aborted: {safety.abort_cause}"
             if self.stop_requested:
                 return f"stopped: {self.stop_requested}"
+            if stop_flag is not None and stop_flag.is_set():
+                return f"stopped: {stop_flag.reason}"
         return "completed"

@@ -15,10 +15,12 @@ What a `RealtimeSession` asks the OS for, on `enter()` (from the thread that wil
 - `gc.freeze()` and `gc.disable()`: the objects made by the imports and the preparation move to the
   permanent generation (a collection never walks them again), and no collection starts inside a
   step; `between_steps()` runs a young-generation collection between steps (tens of µs), the
-  loop itself allocates nothing per period (tests/test_loop.py).
+  loop itself allocates nothing per period (tests/test_loop.py). The rig node, which has no steps,
+  keeps its collector on: after the freeze a collection only walks what was made since.
 
 `adopt_threads()`, called once the run's other threads exist (recorder, progress bar, bus trace,
-socketcand server), moves them onto the loop's CPUs at `priority - 1`: a helper that holds the
+socketcand server, rerun's runtime), collects and freezes again what the set-up made, and moves
+those threads onto the loop's CPUs at `priority - 1`: a helper that holds the
 interpreter lock when the loop wakes then runs at once and hands the lock over within the switch
 interval, instead of waiting behind the machine's other work for the CPU (the priority inversion
 that stalls a FIFO loop whose helper threads run at normal priority).
@@ -43,9 +45,10 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 
-DEFAULT_PRIORITY = 80
-"""SCHED_FIFO priority of the loop and the rig node: above the kernel's threaded interrupts (50), below
-its migration and watchdog threads (99)."""
+from drivers.calibration import SIM_RIG, RealtimeSettings, load_rig_config
+
+DEFAULT_PRIORITY = RealtimeSettings.priority
+"""SCHED_FIFO priority of the loop and the rig node unless the rig config's [realtime] says otherwise."""
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 
 
@@ -229,7 +232,8 @@ class RealtimeSession:
             g.memory_locked = True
         gc.collect()
         gc.freeze()
-        gc.disable()
+        if self.role == "loop":  # the rig node runs without steps: its collector stays on, over young objects only
+            gc.disable()
         g.gc_frozen_objects = gc.get_freeze_count()
         return g
 
@@ -253,6 +257,10 @@ class RealtimeSession:
                 continue
             self._helpers[tid] = saved
         self.grant.helper_threads = len(self._helpers)
+        if self.grant.gc_frozen_objects is not None:  # what the set-up made since `enter` (the recorder's start) too
+            gc.collect()
+            gc.freeze()
+            self.grant.gc_frozen_objects = gc.get_freeze_count()
         return self.grant.helper_threads
 
     def between_steps(self) -> None:
@@ -295,11 +303,18 @@ class RealtimeSession:
         self.leave()
 
 
-def pin_process(cpus: tuple[int, ...] | None) -> None:
-    """Pin the calling thread (and the threads it starts later) to `cpus`, if given; a refusal is ignored
-    (used by the logger process, whose placement is a convenience)."""
-    if cpus:
-        try:
-            os.sched_setaffinity(0, set(cpus))
-        except OSError:
-            pass
+
+def add_arguments(parser) -> None:
+    """--rt-priority, --no-rt, --require-rt (`vdlm-hil run` and `vdlm-hil rig`)."""
+    parser.add_argument("--rt-priority", type=int,
+                        help="SCHED_FIFO priority 1-99 (default: the rig config's [realtime] priority, 80)")
+    parser.add_argument("--no-rt", action="store_true", help="no real-time scheduling, CPU pinning or locked memory")
+    parser.add_argument("--require-rt", action="store_true", help="refuse to run unless SCHED_FIFO is granted")
+
+
+def request_from_args(args, rig_config_path=None) -> RealtimeRequest:
+    """The request of the command line; the priority from the rig config unless --rt-priority gives it."""
+    priority = args.rt_priority
+    if priority is None:
+        priority = load_rig_config(rig_config_path or SIM_RIG).realtime.priority
+    return RealtimeRequest(enabled=not args.no_rt, priority=priority, required=args.require_rt)

@@ -47,6 +47,9 @@ def add_parser(sub) -> None:
     p.add_argument("--truth-log", help="on stop, write the rig's true values per period to this .npz")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="a frame fault on what the node sends, KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value] (repeatable)")
+    from vdlm_hil.run.realtime import add_arguments as add_realtime_arguments
+
+    add_realtime_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -72,6 +75,14 @@ def run(args: argparse.Namespace) -> int:
         return 2
     config = load_rig_config(args.config)
     proto = load_prototype(args.params)
+    from vdlm_hil.run.realtime import RealtimeRefused, RealtimeSession, request_from_args
+
+    try:  # SCHED_FIFO and the rig's own CPU, as the loop's (checked before the bus is served)
+        rt = RealtimeSession(request_from_args(args, args.config), role="rig",
+                             say=lambda line: print(f"vdlm-hil rig: real time: {line}", file=sys.stderr, flush=True))
+    except RealtimeRefused as exc:
+        print(f"vdlm-hil rig: {exc}", file=sys.stderr)
+        return 2
     node = config.node
     node = replace(node, **{k: v for k, v in (("seed", args.seed), ("speed_rpm", args.speed_rpm),
                                               ("delta_p_pa", args.delta_p_pa)) if v is not None})
@@ -102,9 +113,12 @@ def run(args: argparse.Namespace) -> int:
         node_bus = FaultyBus(bus, faults, lambda: time.time() - start, side="send") if faults else bus
         rig = Rig(proto, node.speed_rpm, node.delta_p_pa, seed=node.seed, as_built=config.as_built)
         emulator = RigNode(node_bus, rig, node, keep_truth=args.truth_log is not None)
-        print(f"vdlm-hil rig: {where}, period {node.period_s * 1e3:g} ms, seed {node.seed}", flush=True)
+        grant = rt.enter()
+        rt.adopt_threads()  # the socketcand server's thread beside the node's, just below it
+        print(f"vdlm-hil rig: {where}, period {node.period_s * 1e3:g} ms, seed {node.seed}; {grant.describe()}", flush=True)
         emulator.run(stop, args.duration_s)
     finally:
+        rt.leave()
         bus.shutdown()
     if args.truth_log:
         emulator.save_truth(args.truth_log)

@@ -16,9 +16,17 @@ Faults (`drivers.faults`): a step's `[step.fault]` tables (times from the step's
 faults in the virtual rig node (or in front of the application on can), value faults on the
 measurement (every backend); each start and end is an event of kind `fault`.
 
+Real time (`vdlm_hil.run.realtime`): a run paced in real time asks for SCHED_FIFO at the rig
+config's [realtime] priority (or `--rt-priority`), pins the loop, the logger process and the rig
+node to different CPUs, locks memory and keeps the garbage collector out of the steps; `--no-rt`
+asks for none of it, `--require-rt` refuses to run without SCHED_FIFO (exit 2, before anything
+runs). What was granted is in the metadata's and the summary's `realtime`.
+
 Log folder: before anything is run the folder must be writable and hold `MIN_FREE_BYTES` plus
-`LOG_BYTES_PER_S` per second of campaign; a sink that fails during the run (disk full) stops the
-run within `_Progress`'s 0.2 s, the valve safe, with the stop reason "log write failed: …".
+`LOG_BYTES_PER_S` per second of campaign. In real time the sinks run in the logger process
+(`Recorder(process=True)`), in simulated time in the recorder's thread. A sink that fails during
+the run (disk full, an exception) sets the recorder's `failed` flag, which the loop checks every
+period: the run stops within about 0.1 s, the valve safe, with the stop reason "log write failed: …".
 Exit codes: 0 every step passed; 1 a step failed; 3 the run aborted (alarm) or was stopped by a
 signal; 2 bad input or a rig that cannot be reached (nothing run).
 """
@@ -99,6 +107,9 @@ def add_parser(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault, KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value] (repeatable; see drivers/faults.py)")
+    from vdlm_hil.run.realtime import add_arguments as add_realtime_arguments
+
+    add_realtime_arguments(p)
     p.set_defaults(func=_command)
 
 
@@ -251,10 +262,10 @@ def metadata(campaign, proto, alarms, rig_config, backend: str, bus: dict | None
 class _Progress:
     """A tqdm bar over the campaign's periods, updated from its own thread (no terminal I/O in the loop)."""
 
-    def __init__(self, ring, total: int, disable: bool, watch=None):
+    def __init__(self, ring, total: int, disable: bool):
         from tqdm import tqdm
 
-        self.ring, self.step_name, self.watch = ring, "", watch
+        self.ring, self.step_name = ring, ""
         self.bar = tqdm(total=total, unit="period", unit_scale=True, disable=disable, file=sys.stderr, leave=False)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="vdlm-hil progress", daemon=True)
@@ -263,8 +274,6 @@ class _Progress:
     def _run(self):
         shown = 0
         while not self._stop.wait(0.2):
-            if self.watch is not None:
-                self.watch()
             count = self.ring.count
             self.bar.set_description(self.step_name, refresh=False)
             self.bar.update(count - shown)
@@ -278,9 +287,11 @@ class _Progress:
 
 def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params: str | Path = DEFAULT_PARAMETER_FILE,
             rig_config_path: str | Path | None = None, bus_options: dict | None = None, pacing: str | None = None,
-            logs: bool = True, viewer: bool = False, progress: bool = False, faults=()) -> RunResult:
+            logs: bool = True, viewer: bool = False, progress: bool = False, faults=(), realtime=None) -> RunResult:
     """Run a loaded campaign (see the module docstring); the run folder and its summary. `faults`:
-    `drivers.faults.Fault`s on the run's clock, beside the campaign steps' own."""
+    `drivers.faults.Fault`s on the run's clock, beside the campaign steps' own. `realtime`: a
+    `RealtimeRequest` for a run paced in real time (default: SCHED_FIFO at the rig config's priority);
+    `RealtimeRefused` if it is required and refused."""
     from drivers import open_daq
     from drivers.calibration import SIM_RIG, load_rig_config
     from drivers.daq import DaqError
@@ -306,6 +317,11 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     frame_only = sorted({f.label for f in faults if backend == "sim" and f.kind not in VALUE_KINDS})
     if frame_only:
         raise ValueError(f"fault {frame_only[0]}: works on frames; the sim backend has none (use --backend virtual)")
+    rt = None  # real-time scheduling: checked here, before anything runs (--require-rt refuses now)
+    if pacing == "realtime":
+        from vdlm_hil.run.realtime import RealtimeRequest, RealtimeSession
+
+        rt = RealtimeSession(realtime or RealtimeRequest(priority=rig_config.realtime.priority))
     check_log_folder(Path(out), campaign.duration_s)  # the summary files need it too, with or without logs
     run_dir = new_run_dir(Path(out), campaign.name)
     events = EventLog()
@@ -355,32 +371,47 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         loop = ControlLoop(daq, est, safety, PiController(campaign.gains, campaign.period_s), ring, events,
                            LoopConfig(campaign.period_s, realtime=pacing == "realtime"))
         recorder = None
-        if logs:
-            from vdlm_hil.recording.mcap_log import McapSink
-            from vdlm_hil.recording.recorder import Recorder
-            from vdlm_hil.recording.rerun_log import RerunSink
+        grant = rt.enter() if rt else None  # the loop's thread (this one) in real time, before its helpers start
+        try:
+            if logs:
+                from functools import partial
 
-            sinks = [McapSink(run_dir / "run.mcap"), RerunSink(run_dir / "run.rrd", kin, spawn=viewer)]
-            recorder = Recorder(ring, events, sinks)
-            recorder.start(metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name))
+                from vdlm_hil.recording.mcap_log import McapSink
+                from vdlm_hil.recording.recorder import LOGGER_NICE, Recorder
+                from vdlm_hil.recording.rerun_log import RerunSink
+
+                if pacing == "realtime":  # the sinks in the logger process, off the loop's interpreter lock
+                    recorder = Recorder(ring, events, [partial(McapSink, run_dir / "run.mcap"),
+                                                       partial(RerunSink.from_parameters, run_dir / "run.rrd", proto.source,
+                                                               spawn=viewer)],
+                                        process=True, cpus=rt.logger_cpus, nice=0 if grant.fifo else LOGGER_NICE)
+                else:
+                    recorder = Recorder(ring, events, [McapSink(run_dir / "run.mcap"),
+                                                       RerunSink(run_dir / "run.rrd", kin, spawn=viewer)])
+                meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name)
+                recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
+                loop.stop_flag = recorder.failed  # a sink that failed (disk full, folder gone) stops the run, the valve safe
+        except BaseException:  # the recorder could not start: the process back to normal before the error goes up
+            if rt:
+                rt.leave()
+            raise
         previous = {s: signal.signal(s, lambda sig, _f: setattr(loop, "stop_requested", signal.Signals(sig).name))
                     for s in (signal.SIGINT, signal.SIGTERM)}
-        def watch_logs():  # a sink that failed (disk full, folder gone) stops the run, the valve safe
-            if recorder is not None and recorder.report.errors and not loop.stop_requested:
-                name, error = next(iter(recorder.report.errors.items()))
-                loop.stop_requested = f"log write failed: {name}: {error}"
-
-        bar = _Progress(ring, sum(len(r) for r in plan.references_m), disable=not progress, watch=watch_logs)
+        bar = _Progress(ring, sum(len(r) for r in plan.references_m), disable=not progress)
         ran = []
         switch = sys.getswitchinterval()
         if pacing == "realtime":  # a logger thread holding the GIL then hands it over within 0.1 ms, not 5 ms
             sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
         wall0 = time.perf_counter()
         try:
+            if rt:  # the recorder's, the progress bar's and the bus's threads onto the loop's CPU, just below it
+                rt.adopt_threads()
             if backend == "can":  # again just before the loop: drain what queued during the set-up, warm the paths
                 wait_for_rig(daq, campaign.safety.safe_valve_command, campaign.period_s)
                 wall0 = time.perf_counter()
             for step, ref in zip(campaign.steps, plan.references_m):
+                if rt:  # the collector runs here, between steps, never inside one
+                    rt.between_steps()
                 bar.step_name = step.name
                 current_step[0] = step.index
                 daq.set_operating_point(step.speed_rpm, step.delta_p_pa)
@@ -400,6 +431,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             wall_s = time.perf_counter() - wall0
             sys.setswitchinterval(switch)
             daq.write(campaign.safety.safe_valve_command)
+            if rt:
+                rt.leave()
             for s, handler in previous.items():
                 signal.signal(s, handler)
             bar.close()
@@ -408,6 +441,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     results = [_judge(campaign, step, ring.buffer[a:b], events, plan, proto, outcome) for step, a, b, outcome in ran]
     summary = _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
                        recorder_report)
+    summary["realtime"] = rt.grant.to_dict() if rt else None
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
     (run_dir / "summary.md").write_text(summary_markdown(summary), encoding="utf-8")
     return RunResult(run_dir, summary["status"], summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
@@ -517,6 +551,12 @@ def _fmt(value, unit: str = "") -> str:
     return f"{value:.4g}"
 
 
+def _realtime_line(grant: dict | None) -> str:
+    from vdlm_hil.run.realtime import RealtimeGrant
+
+    return RealtimeGrant(**grant).describe() if grant else "real time: simulated pacing"
+
+
 def summary_markdown(summary: dict) -> str:
     """summary.md: the run in a few lines and a table of steps."""
     t = summary["timing"]
@@ -528,7 +568,8 @@ def summary_markdown(summary: dict) -> str:
              f"(real-time factor {summary['realtime_factor']:.2f})" if summary["realtime_factor"] else "",
              "- lateness p50/p99/p99.9/max: " + " / ".join(_fmt(v) for v in t["lateness_us"].values()) + " µs; "
              "work: " + " / ".join(_fmt(v) for v in t["work_us"].values()) + f" µs; overruns {t['overruns']}, "
-             f"skipped periods {t['skipped_periods']}", "",
+             f"skipped periods {t['skipped_periods']}",
+             f"- {_realtime_line(summary.get('realtime'))}", "",
              "| # | step | result | criterion | measured | limit | settling measured / predicted | work p99 | overruns |",
              "|---|------|--------|-----------|----------|-------|-------------------------------|----------|----------|"]
     for s in summary["steps"]:
@@ -562,11 +603,14 @@ def _command(args: argparse.Namespace) -> int:
     if args.backend != "can" and bus_options:
         print("vdlm-hil: --interface/--channel/--host/--port need --backend can", file=sys.stderr)
         return EXIT_BAD_INPUT
+    from vdlm_hil.run.realtime import RealtimeRefused, request_from_args
+
     try:
         result = execute(campaign, backend=args.backend, out=args.out, params=args.params,
                          rig_config_path=args.rig_config, bus_options=bus_options, pacing=args.pacing,
-                         logs=not args.no_logs, viewer=args.viewer, progress=not args.quiet, faults=faults)
-    except (DaqError, LogFolderError) as exc:
+                         logs=not args.no_logs, viewer=args.viewer, progress=not args.quiet, faults=faults,
+                         realtime=request_from_args(args, args.rig_config))
+    except (DaqError, LogFolderError, RealtimeRefused) as exc:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     s = result.summary
@@ -581,5 +625,7 @@ def _command(args: argparse.Namespace) -> int:
     print(f"{s['status']}: {s['stop_reason'].removeprefix('aborted: ')}; {s['loop_time_s']:.2f} s of loop time in "
           f"{s['wall_time_s']:.2f} s; "
           f"lateness p99 {_fmt(t['lateness_us']['p99'])} µs, overruns {t['overruns']}")
+    if s.get("realtime"):
+        print(_realtime_line(s["realtime"]))
     print(f"run folder: {result.run_dir}")
     return result.exit_code
