@@ -14,3 +14,22 @@ def proto():
 @pytest.fixture(scope="session")
 def kin(proto):
     return MotorKinematics(proto)
+
+
+@pytest.fixture
+def fifo_granted():
+    """Skips, with the OS's reason, where SCHED_FIFO at the shipped priority is refused."""
+    from vdlm_hil.run.realtime import DEFAULT_PRIORITY, probe_fifo
+
+    reason = probe_fifo(DEFAULT_PRIORITY)
+    if reason:
+        pytest.skip(f"real-time scheduling refused here: {reason}")
+
+
+@pytest.fixture
+def realtime_thread(fifo_granted):
+    """The test's thread under SCHED_FIFO, pinned, memory locked, as a real-time run's loop thread."""
+    from vdlm_hil.run.realtime import RealtimeRequest, RealtimeSession
+
+    with RealtimeSession(RealtimeRequest(), say=lambda line: None) as grant:
+        yield grant

@@ -1,0 +1,192 @@
+"""Real-time scheduling (vdlm_hil.run.realtime) and the loop under load: where SCHED_FIFO is granted,
+a real-time campaign on the sim backend and one across processes on the socketcand bus complete
+beside the load generator (2 × cores busy processes) with the shipped overrun budget and the
+campaigns' staleness limits, their step criteria passing; where it is refused, they skip with the
+OS's reason. A sink that fails in the logger process stops the run with the valve safe, exit 3.
+
+The campaign is campaigns/default.toml's header, controller and [safety] as shipped, with its first
+two steps (the hold at 100 % judged on ±0.2 % and the model's force, the Eq 7 move to 50 % judged on
+its settling time): 2.5 s of loop, so that the suite stays fast."""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import gc
+import os
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from vdlm_hil.recording.mcap_log import McapSink
+from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
+from vdlm_hil.run.loadgen import Load
+from vdlm_hil.run.realtime import CpuPlan, RealtimeRefused, RealtimeRequest, RealtimeSession, cpu_plan
+from vdlm_hil.run.runner import EXIT_ABORTED, execute
+
+
+def shipped_short(tmp_path):
+    """default.toml as shipped, cut after its second step."""
+    text = DEFAULT_CAMPAIGN.read_text()
+    blocks = text.split("\n[[step]]\n")
+    path = tmp_path / "short.toml"
+    path.write_text("\n[[step]]\n".join(blocks[:3]))
+    campaign = load_campaign(path)
+    shipped = load_campaign(DEFAULT_CAMPAIGN)
+    assert campaign.safety == shipped.safety and len(campaign.steps) == 2  # the shipped limits, unchanged
+    return campaign
+
+
+@contextlib.contextmanager
+def load_from_the_recorders_start(out: Path):
+    """The load generator from the moment the run's run.mcap appears (the logger process has opened its
+    sinks: the preparation is over, the loop starts within a second) until the block ends: the loop runs
+    under load from its first period, the model's preparation does not (it would only take 3× longer)."""
+    box, stop = [], threading.Event()
+
+    def watch():
+        while not stop.is_set() and not list(out.glob("*/run.mcap")):
+            time.sleep(0.01)
+        if not stop.is_set():
+            box.append(Load().start())
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        yield box
+    finally:
+        stop.set()
+        watcher.join()
+        assert box and box[0].running == box[0].processes, "the load did not last the whole run"
+        box[0].stop()
+
+
+def assert_passed(result):
+    s = result.summary
+    detail = [(st["name"], st.get("criteria"), st.get("alarms", [])[:3]) for st in s["steps"]]
+    assert s["stop_reason"] == "completed" and result.exit_code == 0, (s["stop_reason"], detail, s["timing"])
+    assert all(st["status"] == "pass" for st in s["steps"]), detail
+    rt = s["realtime"]
+    assert rt["scheduler"] == "SCHED_FIFO" and rt["memory_locked"] and rt["refused"] == []
+    assert rt["cpus"] == list(cpu_plan().loop)
+    print(f"{s['backend']}: timing {s['timing']}")
+
+
+def test_cpu_plan_keeps_the_loop_alone_where_there_are_several_cpus():
+    assert cpu_plan({0}) == CpuPlan((0,), (0,), (0,))
+    two = cpu_plan({0, 1})
+    assert not set(two.loop) & (set(two.rig) | set(two.logger))
+    four = cpu_plan({0, 1, 2, 3})
+    assert len({*four.loop} | {*four.rig} | {*four.logger}) == 4 and not set(four.loop) & set(four.rig)
+    assert not (set(four.loop) | set(four.rig)) & set(four.logger)
+
+
+def test_a_session_grants_fifo_and_leaves_the_thread_as_it_found_it(fifo_granted):
+    before = (os.sched_getscheduler(0), os.sched_getparam(0), os.sched_getaffinity(0), gc.isenabled())
+    session = RealtimeSession(RealtimeRequest(priority=70), say=lambda line: None)
+    with session as grant:
+        assert os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
+        assert os.sched_getparam(0).sched_priority == 70 and grant.priority == 70
+        assert os.sched_getaffinity(0) == set(cpu_plan().loop) and not gc.isenabled()
+        assert grant.gc_frozen_objects > 0 and gc.get_freeze_count() > 0  # (frozen objects still die by reference count)
+    assert (os.sched_getscheduler(0), os.sched_getparam(0), os.sched_getaffinity(0), gc.isenabled()) == before
+    assert gc.get_freeze_count() == 0
+
+
+def refuse_fifo(monkeypatch):
+    """The OS's answer to an unprivileged caller, EPERM, for every SCHED_FIFO request."""
+    real = os.sched_setscheduler
+
+    def setscheduler(pid, policy, param):
+        if policy & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO:
+            raise PermissionError(errno.EPERM, os.strerror(errno.EPERM))
+        return real(pid, policy, param)
+
+    monkeypatch.setattr(os, "sched_setscheduler", setscheduler)
+
+
+def test_required_real_time_refused_stops_before_anything_runs(tmp_path, monkeypatch):
+    refuse_fifo(monkeypatch)
+    out = tmp_path / "logs"
+    with pytest.raises(RealtimeRefused) as info:
+        execute(shipped_short(tmp_path), out=out, pacing="realtime", logs=False,
+                realtime=RealtimeRequest(required=True))
+    message = str(info.value)
+    assert "\n" not in message and "SCHED_FIFO priority 80" in message and "Operation not permitted" in message
+    assert not out.exists()
+
+
+def test_refused_real_time_is_one_line_and_the_run_goes_on(tmp_path, monkeypatch, capsys):
+    refuse_fifo(monkeypatch)
+    result = execute(load_campaign(tmp_path_campaign(tmp_path)), out=tmp_path, pacing="realtime", logs=False)
+    lines = [line for line in capsys.readouterr().err.splitlines() if "real time" in line]
+    assert len(lines) == 1 and "SCHED_FIFO priority 80: Operation not permitted" in lines[0] and "goes on" in lines[0]
+    rt = result.summary["realtime"]
+    assert rt["scheduler"] == "SCHED_OTHER" and rt["refused"] and result.summary["stop_reason"] == "completed"
+    assert "refused: SCHED_FIFO" in (result.run_dir / "summary.md").read_text()
+
+
+def tmp_path_campaign(tmp_path):
+    """A 0.2 s hold without criteria: only that the run goes on is checked."""
+    path = tmp_path / "hold.toml"
+    path.write_text('[campaign]\nname = "hold"\n[controller]\nkp_per_m = 49.29\nki_per_m_s = 1446.0\n'
+                    '[[step]]\nname = "hold"\nspeed_rpm = 40.0\ndelta_p_pa = 5e6\ndisplacement = 1.0\nduration_s = 0.2\n')
+    return path
+
+
+def test_real_time_campaign_on_sim_passes_under_load(tmp_path, fifo_granted):
+    campaign = shipped_short(tmp_path)
+    with load_from_the_recorders_start(tmp_path / "logs"):
+        result = execute(campaign, out=tmp_path / "logs", pacing="realtime")
+    assert_passed(result)
+    assert result.summary["recorder"]["errors"] == {} and result.summary["recorder"]["lost"] == 0
+
+
+def test_real_time_campaign_across_processes_on_socketcand_passes_under_load(tmp_path, fifo_granted):
+    from vdlm_hil.run.rig_command import start_rig_process
+
+    campaign = shipped_short(tmp_path)
+    with start_rig_process() as node, load_from_the_recorders_start(tmp_path / "logs"):
+        result = execute(campaign, backend="can", out=tmp_path / "logs", bus_options=node.daq_options)
+    assert_passed(result)
+    assert result.summary["bus"]["interface"] == "socketcand"
+
+
+class FullDiskMcap(McapSink):
+    """run.mcap on a disk that fills up after a few batches (ENOSPC from its write)."""
+
+    writes = 0
+
+    def write(self, samples, events):
+        FullDiskMcap.writes += 1
+        if FullDiskMcap.writes > 4:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        super().write(samples, events)
+
+
+def test_a_sink_failing_in_the_logger_process_stops_the_run_with_the_valve_safe(tmp_path, monkeypatch):
+    """In real time the sinks run in the logger process: its MCAP sink's disk fills up; the failure
+    comes back down the pipe, the loop sees the flag within its period and stops: the valve's safe
+    command written last, exit 3, the stop reason naming the sink, the rerun file finished."""
+    import subprocess
+
+    from drivers.sim import SimDaq
+    from vdlm_hil.recording import mcap_log
+    from vdlm_hil.recording.recover import rerun_cli
+
+    written = []
+    real_write = SimDaq.write
+    monkeypatch.setattr(SimDaq, "write", lambda self, u: (written.append(u), real_write(self, u))[1])
+    monkeypatch.setattr(mcap_log, "McapSink", FullDiskMcap)  # the factory the child unpickles names this class
+    campaign = load_campaign(tmp_path_campaign(tmp_path).parent / "hold.toml")
+    long = tmp_path / "long.toml"
+    long.write_text(campaign.text.replace("duration_s = 0.2", "duration_s = 30.0"))
+    result = execute(load_campaign(long), out=tmp_path / "logs", pacing="realtime")
+    s = result.summary
+    assert s["stop_reason"].startswith("log write failed: FullDiskMcap: OSError: [Errno 28]"), s["stop_reason"]
+    assert result.exit_code == EXIT_ABORTED and s["loop_time_s"] < 2.0  # 4 batches of 50 ms, then at most ~0.1 s
+    assert written[-1] == campaign.safety.safe_valve_command
+    done = subprocess.run([rerun_cli(), "rrd", "verify", str(result.run_dir / "run.rrd")], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-300:]
