@@ -57,7 +57,7 @@ def make(parts, kin, realtime=False, **daq_options):
     daq = RecordingDaq(SimDaq(copy.deepcopy(rig)), **daq_options)
     est = Estimator(kin, dmap)
     events, ring = EventLog(), SampleRing(4096)
-    safety = Safety(SafetyConfig(overrun_budget=10**6), est, events, T)  # the shared machine overruns now and then
+    safety = Safety(SafetyConfig(), est, events, T)  # the shipped limits; the real-time tests run under SCHED_FIFO
     loop = ControlLoop(daq, est, safety, PiController(PiGains(49.3, 1446.0), T), ring, events,
                        LoopConfig(T, realtime=realtime))
     daq.loop = loop
@@ -81,7 +81,7 @@ def test_simulated_time_records_every_period(parts, kin):
     assert events.all() == []
 
 
-def test_real_time_runs_the_same_periods_on_the_wall_clock(parts, kin):
+def test_real_time_runs_the_same_periods_on_the_wall_clock(parts, kin, realtime_thread):
     """Simulated and real-time pacing run the same period function: from the same rig the records are
     identical but for the timing fields (the sim backend steps the rig once per write, so even a
     skipped deadline leaves the sequence alone); in real time the deadlines are 1 ms apart on the wall clock."""
@@ -101,7 +101,7 @@ def test_real_time_runs_the_same_periods_on_the_wall_clock(parts, kin):
     assert np.all(b["lateness_s"] >= 0) and np.allclose(b["t_s"], b["period"] * T)
 
 
-def test_overrun_skips_the_missed_deadlines(parts, kin):
+def test_overrun_skips_the_missed_deadlines(parts, kin, realtime_thread):
     """A period whose work ends 2.5 ms late: counted, an `overrun` event, and the deadlines it overran
     are skipped (the next record is period k + 3 or later), not run back to back."""
     loop, daq, ring, events = make(parts, kin, realtime=True, slow_from=20, delay_s=2.5e-3)

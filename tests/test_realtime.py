@@ -190,3 +190,35 @@ def test_a_sink_failing_in_the_logger_process_stops_the_run_with_the_valve_safe(
     assert written[-1] == campaign.safety.safe_valve_command
     done = subprocess.run([rerun_cli(), "rrd", "verify", str(result.run_dir / "run.rrd")], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-300:]
+
+
+def test_the_overrun_budget_counts_within_its_window(kin):
+    """A stall every 0.55 s (eleven in 6 s, never three within a second) does not end a run with a
+    budget of 2 per 1 s window, though a count over the whole run would have; three within 0.3 s do,
+    and the cause names the setting."""
+    from drivers.daq import Measurement
+    from vdlm_hil.run.estimator import DisplacementMap, Estimator
+    from vdlm_hil.run.safety import Safety, SafetyConfig
+    from vdlm_hil.run.samples import EventLog
+
+    m = Measurement(t_s=0.0, rig_alive=True)
+    m.values[:] = [5e6, 5e6, 5e6, 5e6, 2e6, 0.006, 0.001, 0.0, -4.2]
+    m.age_s[:] = 0.0
+    m.fresh[:] = True
+    est = Estimator(kin, DisplacementMap(kin))
+    est.update(m)
+    period = 1e-3
+    safety = Safety(SafetyConfig(overrun_budget=2, overrun_window_s=1.0, frozen_periods=10**9), est, EventLog(), period)
+    for k in range(6500):
+        if k and k % 550 == 0:
+            safety.overruns += 1
+        safety.check(k * period, 0, m)
+    assert safety.overruns == 11 and not safety.abort
+    for k in range(6500, 7500):
+        if k in (7100, 7200, 7300):  # the last of the eleven was at 6.05 s
+            safety.overruns += 1
+        safety.check(k * period, 0, m)
+        if safety.abort:
+            break
+    assert safety.abort and k == 7300
+    assert "[safety] overrun_budget = 2 overruns within overrun_window_s = 1 s" in safety.abort_cause

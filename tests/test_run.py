@@ -93,11 +93,11 @@ def test_abort_stops_the_run_and_exits_3(tmp_path):
     assert any(e.kind == "alarm" and e.action == "abort" for e in events)
 
 
-def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path):
-    """The command in real time, SIGTERM once it runs: exit 3, the summary and a closed MCAP file."""
+def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path, fifo_granted):
+    """The command in real time (SCHED_FIFO), the default safety limits, SIGTERM once it runs: exit 3,
+    the summary and a closed MCAP file."""
     path = tmp_path / "long.toml"
-    tolerant = "[safety]\noverrun_budget = 1000000\nstale_periods = 1000\n"  # the shared machine's hiccups are not the point here
-    path.write_text(SHORT.format(hold=0.002, safety=tolerant).replace("duration_s = 0.3", "duration_s = 30.0"))
+    path.write_text(SHORT.format(hold=0.002, safety="").replace("duration_s = 0.3", "duration_s = 30.0"))
     out = tmp_path / "logs"
     proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "run", str(path), "--pacing", "realtime",
                              "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -118,32 +118,15 @@ def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path):
     assert meta["complete"] and meta["stop"]["reason"] == "SIGTERM"
 
 
-def machine_keeps_time(periods: int = 1000) -> tuple[bool, str]:
-    """Whether a bare sleep-and-spin loop keeps 1 ms deadlines here as well as the default campaign's
-    overrun budget asks (10 in 6000 periods): at most one overrun in 1000 periods, counted as the
-    loop counts them (a wake-up after the next deadline is one, and skips what it missed).
-    On an overloaded shared machine no real-time loop can pass the campaign."""
-    from vdlm_hil.run.loop import bare_lateness_ns
-
-    late, overruns = bare_lateness_ns(periods, 1_000_000, 200_000)
-    late.sort()
-    return overruns <= 1, (f"a bare 1 kHz loop overran {overruns} times in {periods} periods (p99 lateness "
-                           f"{late[int(0.99 * len(late))] / 1e6:.1f} ms): the machine is too loaded to run in real time")
-
-
 @pytest.mark.slow
-def test_default_campaign_passes_on_can_with_the_rig_node_in_another_process(tmp_path):
-    """The same campaign over the cross-process bus: the rig emulator node serves socketcand on
-    127.0.0.1 in a child process, the application runs in real time with the `can` backend.
-    It needs a machine that keeps 1 ms deadlines (the campaign's overrun budget is 10 in 6000
-    periods): skipped with the figures when a bare loop cannot, and `slow` (run by `pytest -m slow`)
-    because on a shared machine it fails whenever a neighbour's load arrives mid-run."""
+def test_default_campaign_passes_on_can_with_the_rig_node_in_another_process(tmp_path, fifo_granted):
+    """The whole default campaign over the cross-process bus: the rig emulator node serves socketcand
+    on 127.0.0.1 in a child process, the application runs in real time (SCHED_FIFO, both) with the
+    `can` backend and the campaign's own limits. `slow` for its length (6 s of loop, ~30 s in all);
+    its short form under load is in tests/test_realtime.py."""
     from vdlm_hil.run.rig_command import start_rig_process
 
     with start_rig_process() as node:
-        keeps_time, why = machine_keeps_time()
-        if not keeps_time:
-            pytest.skip(why)
         result = execute(load_campaign(DEFAULT_CAMPAIGN), backend="can", out=tmp_path, bus_options=node.daq_options,
                          logs=False)
     s = result.summary
@@ -159,8 +142,8 @@ name = "can-short"
 kp_per_m = 49.29
 ki_per_m_s = 1446.0
 [safety]
-stale_periods = 250         # a shared machine stalls processes for up to ~120 ms: not what this test is about
-overrun_budget = 1000000
+stale_periods = 20          # as campaigns/default.toml: the rig node's command timeout
+overrun_budget = 10         # as campaigns/default.toml
 [[step]]
 name = "hold 100 %"
 speed_rpm = 40.0
@@ -182,16 +165,11 @@ settle_within_s = 0.3
 """
 
 
-def test_campaign_over_can_with_the_rig_node_in_another_process(tmp_path):
-    """The cross-process path on any machine: the loop over the `can` backend against the rig node's
-    process settles the Eq 7 move to 50 % within 300 ms (measured 170-205 ms, also on a loaded
-    machine) and holds 100 % within ±0.2 % (measured 0.09-0.15 %), staleness and overrun limits opened
-    up. A step is held to its criteria only if none of its periods stalled for the rig node's command
-    timeout (20 ms): a stalled loop leaves its last valve command applied that long (1.3 % seen here),
-    which is the machine, not the controller; such a step must still complete, failing at most on its
-    criteria or on the staleness alarms that the stall itself raised. The strict, whole-campaign test
-    is the slow one above."""
-    from drivers.calibration import load_rig_config
+def test_campaign_over_can_with_the_rig_node_in_another_process(tmp_path, fifo_granted):
+    """The cross-process path: the loop over the `can` backend against the rig node's process, both
+    under SCHED_FIFO, with the shipped campaigns' staleness and overrun limits, settles the Eq 7 move
+    to 50 % within 300 ms (measured 170-205 ms) and holds 100 % within ±0.2 % (measured 0.09-0.15 %);
+    every step passes. The bus trace is python-can's own."""
     from vdlm_hil.run.rig_command import start_rig_process
 
     path = tmp_path / "can.toml"
@@ -201,15 +179,7 @@ def test_campaign_over_can_with_the_rig_node_in_another_process(tmp_path):
     s = result.summary
     assert s["backend"] == "can" and s["pacing"] == "realtime" and s["bus"]["interface"] == "socketcand"
     assert s["stop_reason"] == "completed" and [st["outcome"] for st in s["steps"]] == ["completed"] * 2
-    timeout_us = 1e6 * load_rig_config().node.command_timeout_s
-    for step in s["steps"]:
-        stall_us = max(step["timing"]["lateness_us"]["max"], step["timing"]["work_us"]["max"])
-        if stall_us < timeout_us:
-            assert step["status"] == "pass", (step["name"], step["criteria"])
-        else:
-            causes = step.get("alarms", [])
-            assert all(c.startswith("stale:") for c in causes), (step["name"], stall_us, causes)
-    move = s["steps"][1]
-    if max(move["timing"]["lateness_us"]["max"], move["timing"]["work_us"]["max"]) < timeout_us:
-        assert move["settling"]["measured_s"] <= 0.3
+    assert all(st["status"] == "pass" for st in s["steps"]), [(st["name"], st["criteria"], st["alarms"][:3])
+                                                              for st in s["steps"]]
+    assert s["steps"][1]["settling"]["measured_s"] <= 0.3 and s["realtime"]["scheduler"] == "SCHED_FIFO"
     assert (result.run_dir / "bus.blf").stat().st_size > 0  # python-can's own trace of the bus

@@ -23,9 +23,9 @@ LOSS_BOUND_S = 1.0
 
 
 def long_campaign(tmp_path: Path) -> Path:
-    """campaigns/faults.toml held for 30 s, tolerant of this machine's stalls (not the point here)."""
-    text = (FAULTS_CAMPAIGN.read_text().replace("duration_s = 1.0", "duration_s = 30.0")
-            .replace("overrun_budget = 10", "overrun_budget = 1000000").replace("stale_periods = 20", "stale_periods = 1000"))
+    """campaigns/faults.toml held for 30 s, its shipped limits unchanged: the real-time runs below ask
+    for SCHED_FIFO (the `fifo_granted` fixture skips them where it is refused)."""
+    text = FAULTS_CAMPAIGN.read_text().replace("duration_s = 1.0", "duration_s = 30.0")
     path = tmp_path / "long.toml"
     path.write_text(text)
     return path
@@ -37,7 +37,7 @@ def start_run(tmp_path: Path) -> tuple[subprocess.Popen, Path, float]:
     out = tmp_path / "logs"
     proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "run", str(long_campaign(tmp_path)), "--pacing",
                              "realtime", "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, start_new_session=True)  # its own group: the logger process can be killed with it
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
         found = list(out.glob("*/run.mcap"))
@@ -55,7 +55,7 @@ def rerun_checks(run_dir: Path) -> None:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signal_stops_the_run_with_finished_files(tmp_path, sig):
+def test_signal_stops_the_run_with_finished_files(tmp_path, sig, fifo_granted):
     proc, run_dir, _ = start_run(tmp_path)
     try:
         time.sleep(1.0)
@@ -77,11 +77,15 @@ def test_signal_stops_the_run_with_finished_files(tmp_path, sig):
     rerun_checks(run_dir)
 
 
-def test_sigkill_mid_campaign_is_recovered_losing_at_most_a_second(tmp_path):
+def test_sigkill_mid_campaign_is_recovered_losing_at_most_a_second(tmp_path, fifo_granted):
+    """SIGKILL to the run and its logger process at once (as a power loss: a killed loop alone leaves
+    the logger to finish the files, tests/test_recorder.py): `vdlm-hil recover` salvages them."""
+    import os
+
     proc, run_dir, appeared = start_run(tmp_path)
     try:
         time.sleep(2.5)
-        proc.send_signal(signal.SIGKILL)
+        os.killpg(proc.pid, signal.SIGKILL)
         killed = time.monotonic()
         proc.communicate(timeout=30)
     finally:
@@ -126,8 +130,9 @@ def test_too_little_free_space_is_refused_before_the_run(tmp_path, monkeypatch):
 
 
 def test_a_sink_failing_mid_run_stops_the_run_safely(tmp_path, monkeypatch):
-    """The disk filling up during a run: the MCAP sink's write raises ENOSPC; the run stops with the
-    valve safe and says why, and the other file is finished."""
+    """The disk filling up during a run with the sinks in the recorder's thread (simulated pacing; the
+    logger process's case is in tests/test_realtime.py): the MCAP sink's write raises ENOSPC; the run
+    stops with the valve safe and says why, and the other file is finished."""
     import errno
 
     from vdlm_hil.recording import mcap_log
@@ -145,7 +150,7 @@ def test_a_sink_failing_mid_run_stops_the_run_safely(tmp_path, monkeypatch):
 
     monkeypatch.setattr(mcap_log.McapSink, "write", failing)
     campaign = load_campaign(long_campaign(tmp_path))
-    result = run.execute(campaign, out=tmp_path / "logs", pacing="realtime")
+    result = run.execute(campaign, out=tmp_path / "logs", pacing="simulated")
     assert result.summary["stop_reason"].startswith("log write failed: McapSink: OSError")
     assert result.exit_code == 3 and result.summary["loop_time_s"] < 5
     done = subprocess.run([rerun_cli(), "rrd", "verify", str(result.run_dir / "run.rrd")], capture_output=True, text=True)

@@ -10,8 +10,8 @@ The sinks' work (JSON, compression, Arrow) then runs either
   are mostly Python, and Python work in a thread holds the interpreter lock the loop needs when it
   wakes (for up to the switch interval: 5 ms by default, 0.1 ms in a real-time `vdlm-hil run`). The
   child runs at `nice` (+19 by default, so on a busy machine a loop at normal priority gets the CPU
-  first; a loop under SCHED_FIFO does not need it) on `cpus` if given (`vdlm_hil.run.realtime`'s
-  plan: not the loop's CPU); see bench/bench_logging.py.
+  first; beside a loop under SCHED_FIFO, `LOGGER_NICE_BESIDE_FIFO`) on `cpus` if given
+  (`vdlm_hil.run.realtime`'s plan: not the loop's CPU); see bench/bench_logging.py.
 
 In-thread, writes go in slices of at most `slice_samples` records with a `yield_s` sleep between.
 The loop never waits for the recorder: if it falls more than the ring's capacity behind, the oldest
@@ -48,6 +48,11 @@ YIELD_S = 2e-4
 LOGGER_NICE = 19
 """Niceness the logger process adds to itself: on a busy machine the loop's process gets the CPU first
 (the logger has ~50 ms of slack per batch and a ring of ~65 s behind it)."""
+LOGGER_NICE_BESIDE_FIFO = -10
+"""The logger's niceness when the loop runs under SCHED_FIFO (on its own CPU, out of the logger's
+way): ahead of the machine's other work (2 busy processes at nice 0 leave it ~80 % of its CPU),
+so that its files keep up with the loop under load and a power loss costs at most ~0.3 s, but
+never ahead of a real-time task (the rig node). Refused (no CAP_SYS_NICE): it stays at 0."""
 CHILD_START_TIMEOUT_S = 120.0
 """The child imports numpy, mcap, rerun and builds the kinematics (a few seconds; more on a busy machine)."""
 

@@ -377,14 +377,15 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                 from functools import partial
 
                 from vdlm_hil.recording.mcap_log import McapSink
-                from vdlm_hil.recording.recorder import LOGGER_NICE, Recorder
+                from vdlm_hil.recording.recorder import LOGGER_NICE, LOGGER_NICE_BESIDE_FIFO, Recorder
                 from vdlm_hil.recording.rerun_log import RerunSink
 
                 if pacing == "realtime":  # the sinks in the logger process, off the loop's interpreter lock
                     recorder = Recorder(ring, events, [partial(McapSink, run_dir / "run.mcap"),
                                                        partial(RerunSink.from_parameters, run_dir / "run.rrd", proto.source,
                                                                spawn=viewer)],
-                                        process=True, cpus=rt.logger_cpus, nice=0 if grant.fifo else LOGGER_NICE)
+                                        process=True, cpus=rt.logger_cpus,
+                                        nice=LOGGER_NICE_BESIDE_FIFO if grant.fifo else LOGGER_NICE)
                 else:
                     recorder = Recorder(ring, events, [McapSink(run_dir / "run.mcap"),
                                                        RerunSink(run_dir / "run.rrd", kin, spawn=viewer)])
