@@ -1,16 +1,23 @@
 """The control loop at 1 kHz in real time on the sim backend and on the cross-process CAN bus, each
-next to a bare sleep-and-spin loop measured just before it in the same run; and the default
-campaign's real-time factor in simulated time.
+next to a bare sleep-and-spin loop measured just before it in the same run, with and without
+real-time scheduling side by side; and the default campaign's real-time factor in simulated time.
 
-Run: python bench/bench_loop.py [--seconds 60] [--no-can] [--no-logs]
-Each real-time line is a whole `vdlm-hil run` (recorder with run.mcap and run.rrd unless --no-logs)
-of a campaign holding 100 % at 40 rpm: one warm-up second, then the measured steady state.
-Goal (issue 6): lateness p99 within 2x of the bare loop's; no overruns of a whole period in steady state.
+Run: python bench/bench_loop.py [--load] [--seconds 60] [--no-can] [--no-logs] [--only rt|normal]
+Each real-time line is a whole `vdlm-hil run` (the logger process writing run.mcap and run.rrd unless
+--no-logs) of a campaign holding 100 % at 40 rpm: one warm-up second, then the measured steady state.
+`rt` lines: the loop (and the bare loop, and the rig node) under SCHED_FIFO, pinned, memory locked
+(vdlm_hil.run.realtime); `normal`: --no-rt. `--load`: the load generator (vdlm_hil.run.loadgen,
+2 × cores busy processes at normal priority) runs through every line.
+Goal (issue 14): with --load, p99 lateness within 2× of the bare real-time loop's and no overruns
+in steady state. The bench campaign opens the overrun budget and the staleness limit (it counts,
+it does not stop); "max/1 s" is the most overruns within any 1 s window, what the shipped
+`[safety] overrun_budget` (10 per `overrun_window_s` = 1 s) is measured against.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import tempfile
 import time
 from pathlib import Path
@@ -18,7 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
+from vdlm_hil.run.loadgen import Load
 from vdlm_hil.run.loop import bare_lateness_ns
+from vdlm_hil.run.realtime import RealtimeRequest, RealtimeSession
 from vdlm_hil.run.runner import execute
 
 HOLD = """
@@ -43,60 +52,88 @@ delta_p_pa = 5e6
 displacement = 1.0
 duration_s = {seconds}
 """
+PERIOD_NS = 1_000_000
 
 
-def bare_loop(seconds: float, period_ns: int = 1_000_000, spin_ns: int = 200_000) -> dict:
-    """Lateness statistics [µs] and overruns of `bare_lateness_ns` over `seconds`."""
-    late, overruns = bare_lateness_ns(int(seconds * 1e9 / period_ns), period_ns, spin_ns)
+def max_per_window(times_s: np.ndarray, window_s: float = 1.0) -> int:
+    """The most of `times_s` (sorted) within any window of `window_s`."""
+    if len(times_s) == 0:
+        return 0
+    return int(np.max(np.searchsorted(times_s, times_s + window_s, side="left") - np.arange(len(times_s))))
+
+
+def bare_loop(seconds: float, realtime: bool, spin_ns: int = 200_000) -> dict:
+    """Lateness statistics [µs] and overruns of `bare_lateness_ns` over `seconds`, under SCHED_FIFO
+    (the loop's session) if `realtime`."""
+    session = RealtimeSession(RealtimeRequest(enabled=realtime), say=lambda line: print(f"  ({line})"))
+    with session:
+        late, overruns = bare_lateness_ns(int(seconds * 1e9 / PERIOD_NS), PERIOD_NS, spin_ns)
+    skips = np.where(late > PERIOD_NS, late // PERIOD_NS, 0)  # as bare_lateness_ns skips: the schedule's period k
+    k = np.arange(len(late)) + np.concatenate(([0], np.cumsum(skips)[:-1]))
     q = np.percentile(late, [50, 99, 99.9]) / 1e3
     return {"periods": len(late), "p50": q[0], "p99": q[1], "p99.9": q[2], "max": late.max() / 1e3,
-            "overruns": overruns}
+            "overruns": overruns, "max_per_s": max_per_window(k[late > PERIOD_NS] * PERIOD_NS * 1e-9)}
 
 
 def row(name: str, s: dict, bare: dict | None = None) -> str:
     ratio = f"{s['p99'] / bare['p99']:8.2f}x" if bare and bare["p99"] > 0 else ""
-    return (f"{name:<34} {s['periods']:>8} {s['p50']:>9.1f} {s['p99']:>9.1f} {s['p99.9']:>9.1f} {s['max']:>9.1f} "
-            f"{s['overruns']:>9} {ratio}")
+    return (f"{name:<40} {s['periods']:>8} {s['p50']:>9.1f} {s['p99']:>9.1f} {s['p99.9']:>9.1f} {s['max']:>9.1f} "
+            f"{s['overruns']:>9} {s['max_per_s']:>8} {ratio}")
 
 
-def loop_stats(step: dict) -> dict:
+def loop_stats(result) -> dict:
+    """The steady step's timing and its overruns per 1 s window."""
+    step = result.summary["steps"][1]
     t = step["timing"]
+    times = np.array(sorted(e.t_s for e in result.events if e.kind == "overrun" and e.step == 1))
     return {"periods": t["periods"], **{k: t["lateness_us"][k] for k in ("p50", "p99", "p99.9", "max")},
-            "overruns": t["overruns"], "work_p50": t["work_us"]["p50"], "work_p99": t["work_us"]["p99"]}
+            "overruns": t["overruns"], "max_per_s": max_per_window(times), "work_p50": t["work_us"]["p50"],
+            "work_p99": t["work_us"]["p99"], "status": result.summary["stop_reason"]}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="steady-state seconds per real-time line")
-    parser.add_argument("--no-can", action="store_true", help="skip the cross-process CAN line")
+    parser.add_argument("--load", action="store_true", help="run the load generator (2 × cores busy processes) throughout")
+    parser.add_argument("--no-can", action="store_true", help="skip the cross-process CAN lines")
     parser.add_argument("--no-logs", action="store_true", help="run without the recorder (no run.mcap / run.rrd)")
+    parser.add_argument("--only", choices=("rt", "normal"), help="only the real-time or only the normal-priority lines")
     args = parser.parse_args()
     out = Path(tempfile.mkdtemp(prefix="bench-loop-"))
     campaign_file = out / "hold.toml"
     campaign_file.write_text(HOLD.format(seconds=args.seconds))
     hold = load_campaign(campaign_file)
     logs = not args.no_logs
+    load = Load() if args.load else None
     print(f"1 kHz, {args.seconds:g} s steady state per line (after 1 s warm-up); lateness in µs; "
-          f"recorder {'on' if logs else 'off'}; runs in {out}")
-    print(f"{'loop':<34} {'periods':>8} {'p50':>9} {'p99':>9} {'p99.9':>9} {'max':>9} {'overruns':>9} p99/bare")
+          f"recorder {'on (logger process)' if logs else 'off'}; "
+          f"{f'load generator: {load.processes} busy processes' if load else 'no load generator'}; runs in {out}")
+    print(f"{'loop':<40} {'periods':>8} {'p50':>9} {'p99':>9} {'p99.9':>9} {'max':>9} {'overruns':>9} {'max/1 s':>8} "
+          "p99/bare")
+    modes = [m for m in ("rt", "normal") if args.only in (None, m)]
     works = []
-    bare = bare_loop(args.seconds)
-    print(row("bare sleep+spin", bare))
-    sim = loop_stats(execute(hold, out=out, pacing="realtime", logs=logs).summary["steps"][1])
-    print(row("sim backend, real time", sim, bare))
-    works.append(("sim", sim))
-    if not args.no_can:
-        from vdlm_hil.run.rig_command import start_rig_process
+    with load if load else contextlib.nullcontext():
+        for mode in modes:
+            realtime = mode == "rt"
+            request = RealtimeRequest(enabled=realtime)
+            label = "SCHED_FIFO" if realtime else "normal priority"
+            bare = bare_loop(args.seconds, realtime)
+            print(row(f"bare sleep+spin, {label}", bare))
+            sim = loop_stats(execute(hold, out=out, pacing="realtime", logs=logs, realtime=request))
+            print(row(f"sim backend, {label}", sim, bare))
+            works.append((f"sim, {label}", sim))
+            if not args.no_can:
+                from vdlm_hil.run.rig_command import start_rig_process
 
-        with start_rig_process() as node:
-            bare = bare_loop(args.seconds)
-            print(row("bare sleep+spin (rig node running)", bare))
-            result = execute(hold, backend="can", out=out, bus_options=node.daq_options, logs=logs)
-            can = loop_stats(result.summary["steps"][1])
-        print(row("can, rig node in another process", can, bare))
-        works.append(("can", can))
+                with start_rig_process(*(() if realtime else ("--no-rt",))) as node:
+                    bare = bare_loop(args.seconds, realtime)
+                    print(row(f"bare sleep+spin (rig node), {label}", bare))
+                    can = loop_stats(execute(hold, backend="can", out=out, bus_options=node.daq_options, logs=logs,
+                                             realtime=request))
+                print(row(f"can, rig node in a process, {label}", can, bare))
+                works.append((f"can, {label}", can))
     for name, s in works:
-        print(f"work (read -> write) {name}: p50 {s['work_p50']:.0f} µs, p99 {s['work_p99']:.0f} µs")
+        print(f"work (read -> write) {name}: p50 {s['work_p50']:.0f} µs, p99 {s['work_p99']:.0f} µs; {s['status']}")
     t0 = time.perf_counter()
     s = execute(load_campaign(DEFAULT_CAMPAIGN), out=out, logs=logs).summary
     total = time.perf_counter() - t0

@@ -9,7 +9,7 @@ The sinks' work (JSON, compression, Arrow) then runs either
   sinks from the factories and runs them. This is what a real-time `vdlm-hil run` uses: the sinks
   are mostly Python, and Python work in a thread holds the interpreter lock the loop needs when it
   wakes (for up to the switch interval: 5 ms by default, 0.1 ms in a real-time `vdlm-hil run`). The
-  child runs at `nice` (+19 by default, so on a busy machine a loop at normal priority gets the CPU
+  child, once its sinks are open, runs at `nice` (+19 by default, so on a busy machine a loop at normal priority gets the CPU
   first; beside a loop under SCHED_FIFO, `LOGGER_NICE_BESIDE_FIFO`) on `cpus` if given
   (`vdlm_hil.run.realtime`'s plan: not the loop's CPU); see bench/bench_logging.py.
 
@@ -351,11 +351,6 @@ def _child_main(conn, factories, metadata, cpus=None, nice=LOGGER_NICE) -> None:
             os.sched_setaffinity(0, set(cpus))
         except OSError:
             pass
-    try:  # the logger yields the CPU to the loop when they compete (its threads inherit this)
-        if nice:
-            os.nice(nice)
-    except OSError:
-        pass
     report = RecorderReport()
 
     def failed(name: str, error: str) -> None:
@@ -373,6 +368,12 @@ def _child_main(conn, factories, metadata, cpus=None, nice=LOGGER_NICE) -> None:
         except Exception:  # an exception that does not pickle
             conn.send(("error", RecorderError(f"{type(exc).__name__}: {exc}")))
         return
+    try:  # once its sinks are open (start-up at the caller's priority, or a busy machine starves it for minutes),
+        if nice:  # the logger yields the CPU to the loop when they compete; its threads follow (Linux: per thread)
+            for tid in os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else ("0",):
+                os.setpriority(os.PRIO_PROCESS, int(tid), os.getpriority(os.PRIO_PROCESS, int(tid)) + nice)
+    except OSError:
+        pass
     conn.send(("opened", None))
     reason = "fail: the loop's process ended without stopping the recorder"
     try:
