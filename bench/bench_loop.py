@@ -84,6 +84,8 @@ def row(name: str, s: dict, bare: dict | None = None) -> str:
 def loop_stats(result) -> dict:
     """The steady step's timing and its overruns per 1 s window."""
     step = result.summary["steps"][1]
+    if "timing" not in step:  # the run stopped before its steady state
+        raise SystemExit(f"the bench run stopped before its steady state: {result.summary['stop_reason']}")
     t = step["timing"]
     times = np.array(sorted(e.t_s for e in result.events if e.kind == "overrun" and e.step == 1))
     return {"periods": t["periods"], **{k: t["lateness_us"][k] for k in ("p50", "p99", "p99.9", "max")},

@@ -152,6 +152,8 @@ def test_real_time_campaign_across_processes_on_socketcand_passes_under_load(tmp
         result = execute(campaign, backend="can", out=tmp_path / "logs", bus_options=node.daq_options)
     assert_passed(result)
     assert result.summary["bus"]["interface"] == "socketcand"
+    rig_cpu = ",".join(map(str, cpu_plan().rig))
+    assert f"real time: SCHED_FIFO priority 80, CPU {rig_cpu}, memory locked" in node.banner, node.banner
 
 
 class FullDiskMcap(McapSink):

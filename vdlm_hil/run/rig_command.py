@@ -138,6 +138,7 @@ class RigProcess:
     port: int
     channel: str
     truth_log: Path | None
+    banner: str = ""  # the node's first line: where it is and the real-time scheduling it was granted
 
     @property
     def daq_options(self) -> dict:
@@ -193,4 +194,4 @@ def start_rig_process(*extra_args: str, truth_log: str | Path | None = None, cha
         last = (line + errors.read()).strip().splitlines()[-1:]
         raise RuntimeError(f"the rig node did not start: {last[0] if last else 'no output'}")
     return RigProcess(process, found.group(1), int(found.group(2)), channel,
-                      Path(truth_log) if truth_log is not None else None)
+                      Path(truth_log) if truth_log is not None else None, line.strip())

@@ -231,6 +231,33 @@ def wait_for_rig(daq, safe_command: float, period_s: float, timeout_s: float = S
         time.sleep(period_s)
 
 
+class _KeepRigLink:
+    """While the main thread waits for something slow before the loop (the logger process's start: a
+    few seconds, far more on a loaded machine), a thread reads the bus and sends the safe command once
+    a period, so that the rig node neither drops the application for not reading (its backlog limit)
+    nor sees the commands stop. `daq=None`: nothing to keep."""
+
+    def __init__(self, daq, safe_command: float, period_s: float):
+        self.daq, self.safe, self.period_s = daq, safe_command, period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="vdlm-hil rig link", daemon=True)
+
+    def _run(self):
+        while not self._stop.wait(self.period_s):
+            self.daq.read()
+            self.daq.write(self.safe)
+
+    def __enter__(self):
+        if self.daq is not None:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+
+
 def metadata(campaign, proto, alarms, rig_config, backend: str, bus: dict | None, pacing: str, run_id: str) -> dict:
     """The run's start document: who, what, with which configuration and software; `alarms` the
     `AlarmSpec`s the run checks (`Safety.specs`, in the order of their bits)."""
@@ -390,7 +417,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                     recorder = Recorder(ring, events, [McapSink(run_dir / "run.mcap"),
                                                        RerunSink(run_dir / "run.rrd", kin, spawn=viewer)])
                 meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name)
-                recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
+                with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command, campaign.period_s):
+                    recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
                 loop.stop_flag = recorder.failed  # a sink that failed (disk full, folder gone) stops the run, the valve safe
         except BaseException:  # the recorder could not start: the process back to normal before the error goes up
             if rt:
