@@ -224,3 +224,43 @@ def test_the_overrun_budget_counts_within_its_window(kin):
             break
     assert safety.abort and k == 7300
     assert "[safety] overrun_budget = 2 overruns within overrun_window_s = 1 s" in safety.abort_cause
+
+
+def test_a_loop_that_cannot_keep_up_stops_safely_at_the_shipped_budget(proto, kin, realtime_thread):
+    """Under SCHED_FIFO, a write that takes 2.5 ms from period 100 on (the loop cannot keep its 1 ms):
+    every such period overruns, and the shipped budget (within its 1 s window) aborts the run at the
+    first overrun past it, ~3 ms per overrun after the slowdown, with the safe valve command in that
+    same period and a cause naming the setting."""
+    from drivers.sim import SimDaq
+    from plant.rig import Rig
+    from vdlm_hil.run.controller import PiController, PiGains, hold_reference
+    from vdlm_hil.run.estimator import DisplacementMap, Estimator
+    from vdlm_hil.run.loop import ControlLoop, LoopConfig
+    from vdlm_hil.run.safety import Safety, SafetyConfig
+    from vdlm_hil.run.samples import EventLog, SampleRing
+
+    class SlowDaq(SimDaq):
+        def write(self, valve_command):
+            super().write(valve_command)
+            self.k = getattr(self, "k", 0) + 1
+            if self.k > 100:
+                end = time.perf_counter() + 2.5e-3
+                while time.perf_counter() < end:
+                    pass
+
+    period = 1e-3
+    config = SafetyConfig(safe_valve_command=-0.05)  # not the controller's output at rest: the override shows
+    budget = config.overrun_budget
+    shipped = load_campaign(DEFAULT_CAMPAIGN).safety  # the default and the shipped campaign's agree
+    assert (budget, config.overrun_window_s) == (shipped.overrun_budget, shipped.overrun_window_s)
+    daq = SlowDaq(Rig(proto, 40.0, 5e6, proto.motor.l14_full_m, seed=1, kin=kin), period)
+    est, events, ring = Estimator(kin, DisplacementMap(kin)), EventLog(), SampleRing(4096)
+    loop = ControlLoop(daq, est, Safety(config, est, events, period), PiController(PiGains(49.29, 1446.0), period),
+                       ring, events, LoopConfig(period, realtime=True))
+    outcome = loop.run_step(hold_reference(proto.motor.l14_full_m, 3000), 0)
+    assert outcome.startswith(f"aborted: loop_overruns: {budget + 1} above {budget + 0.5:g} "
+                              f"([safety] overrun_budget = {budget} "), outcome
+    rec = ring.buffer[:ring.count]
+    assert rec["safe_state"][-1] and rec["valve_command"][-1] == -0.05
+    # stopped after the budget's worth of 3 ms periods (a stall of the machine's own may add a few)
+    assert budget + 1 <= loop.overruns <= budget + 5 and rec["t_s"][-1] < 0.1 + 3e-3 * (budget + 1) + 0.2

@@ -34,6 +34,7 @@ signal; 2 bad input or a rig that cannot be reached (nothing run).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import math
@@ -384,7 +385,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     if faults:
         daq = FaultyDaq(daq, faults, loop_time, on_fault, kinds=value_kinds)
     stop_reason = "completed"
-    with daq:
+    # real time from here (the rig handshake on a loaded machine needs it too) to the end, also on errors
+    with daq, (rt if rt else contextlib.nullcontext()) as grant:
         if backend == "can":
             wait_for_rig(daq, campaign.safety.safe_valve_command, campaign.period_s)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -398,32 +400,26 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         loop = ControlLoop(daq, est, safety, PiController(campaign.gains, campaign.period_s), ring, events,
                            LoopConfig(campaign.period_s, realtime=pacing == "realtime"))
         recorder = None
-        grant = rt.enter() if rt else None  # the loop's thread (this one) in real time, before its helpers start
-        try:
-            if logs:
-                from functools import partial
+        if logs:
+            from functools import partial
 
-                from vdlm_hil.recording.mcap_log import McapSink
-                from vdlm_hil.recording.recorder import LOGGER_NICE, LOGGER_NICE_BESIDE_FIFO, Recorder
-                from vdlm_hil.recording.rerun_log import RerunSink
+            from vdlm_hil.recording.mcap_log import McapSink
+            from vdlm_hil.recording.recorder import LOGGER_NICE, LOGGER_NICE_BESIDE_FIFO, Recorder
+            from vdlm_hil.recording.rerun_log import RerunSink
 
-                if pacing == "realtime":  # the sinks in the logger process, off the loop's interpreter lock
-                    recorder = Recorder(ring, events, [partial(McapSink, run_dir / "run.mcap"),
-                                                       partial(RerunSink.from_parameters, run_dir / "run.rrd", proto.source,
-                                                               spawn=viewer)],
-                                        process=True, cpus=rt.logger_cpus,
-                                        nice=LOGGER_NICE_BESIDE_FIFO if grant.fifo else LOGGER_NICE)
-                else:
-                    recorder = Recorder(ring, events, [McapSink(run_dir / "run.mcap"),
-                                                       RerunSink(run_dir / "run.rrd", kin, spawn=viewer)])
-                meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name)
-                with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command, campaign.period_s):
-                    recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
-                loop.stop_flag = recorder.failed  # a sink that failed (disk full, folder gone) stops the run, the valve safe
-        except BaseException:  # the recorder could not start: the process back to normal before the error goes up
-            if rt:
-                rt.leave()
-            raise
+            if pacing == "realtime":  # the sinks in the logger process, off the loop's interpreter lock
+                recorder = Recorder(ring, events, [partial(McapSink, run_dir / "run.mcap"),
+                                                   partial(RerunSink.from_parameters, run_dir / "run.rrd", proto.source,
+                                                           spawn=viewer)],
+                                    process=True, cpus=rt.logger_cpus,
+                                    nice=LOGGER_NICE_BESIDE_FIFO if grant.fifo else LOGGER_NICE)
+            else:
+                recorder = Recorder(ring, events, [McapSink(run_dir / "run.mcap"),
+                                                   RerunSink(run_dir / "run.rrd", kin, spawn=viewer)])
+            meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name)
+            with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command, campaign.period_s):
+                recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
+            loop.stop_flag = recorder.failed  # a sink that failed (disk full, folder gone) stops the run, the valve safe
         previous = {s: signal.signal(s, lambda sig, _f: setattr(loop, "stop_requested", signal.Signals(sig).name))
                     for s in (signal.SIGINT, signal.SIGTERM)}
         bar = _Progress(ring, sum(len(r) for r in plan.references_m), disable=not progress)
