@@ -127,11 +127,17 @@ def main() -> None:
             if not args.no_can:
                 from vdlm_hil.run.rig_command import start_rig_process
 
+                from drivers.daq import DaqError
+
                 with start_rig_process(*(() if realtime else ("--no-rt",))) as node:
                     bare = bare_loop(args.seconds, realtime)
                     print(row(f"bare sleep+spin (rig node), {label}", bare))
-                    can = loop_stats(execute(hold, backend="can", out=out, bus_options=node.daq_options, logs=logs,
-                                             realtime=request))
+                    try:
+                        can = loop_stats(execute(hold, backend="can", out=out, bus_options=node.daq_options,
+                                                 logs=logs, realtime=request))
+                    except DaqError as exc:  # the handshake itself cannot keep time at normal priority under load
+                        print(f"{f'can, rig node in a process, {label}':<40} did not start: {exc}")
+                        continue
                 print(row(f"can, rig node in a process, {label}", can, bare))
                 works.append((f"can, {label}", can))
     for name, s in works:
