@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from vdlm_hil.recording.mcap_log import McapSink
+from vdlm_hil.recording.mcap_log import McapSink, read_run
 from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
 from vdlm_hil.run.loadgen import Load
 from vdlm_hil.run.realtime import CpuPlan, RealtimeRefused, RealtimeRequest, RealtimeSession, cpu_plan
@@ -142,6 +142,8 @@ def test_real_time_campaign_on_sim_passes_under_load(tmp_path, fifo_granted):
         result = execute(campaign, out=tmp_path / "logs", pacing="realtime")
     assert_passed(result)
     assert result.summary["recorder"]["errors"] == {} and result.summary["recorder"]["lost"] == 0
+    _, _, meta = read_run(result.run_dir / "run.mcap")  # the start document says what was granted
+    assert meta["complete"] and meta["realtime"]["scheduler"] == "SCHED_FIFO" and meta["realtime"]["memory_locked"]
 
 
 def test_real_time_campaign_across_processes_on_socketcand_passes_under_load(tmp_path, fifo_granted):
