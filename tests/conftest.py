@@ -40,3 +40,22 @@ def default_run(tmp_path_factory):
     result = execute(load_campaign(DEFAULT_CAMPAIGN), out=tmp_path_factory.mktemp("logs"))
     assert result.exit_code == 0, result.summary["stop_reason"]
     return result.run_dir
+
+
+@pytest.fixture
+def fifo_granted():
+    """Skips, with the OS's reason, where SCHED_FIFO at the shipped priority is refused."""
+    from vdlm_hil.run.realtime import DEFAULT_PRIORITY, probe_fifo
+
+    reason = probe_fifo(DEFAULT_PRIORITY)
+    if reason:
+        pytest.skip(f"real-time scheduling refused here: {reason}")
+
+
+@pytest.fixture
+def realtime_thread(fifo_granted):
+    """The test's thread under SCHED_FIFO, pinned, memory locked, as a real-time run's loop thread."""
+    from vdlm_hil.run.realtime import RealtimeRequest, RealtimeSession
+
+    with RealtimeSession(RealtimeRequest(), say=lambda line: None) as grant:
+        yield grant

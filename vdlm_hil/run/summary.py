@@ -139,6 +139,13 @@ def fmt(value, unit: str = "") -> str:
     return f"{value:.4g}"
 
 
+def realtime_line(grant: dict | None) -> str:
+    """What real-time scheduling the run was granted, in words (`RealtimeGrant.describe`)."""
+    from vdlm_hil.run.realtime import RealtimeGrant
+
+    return RealtimeGrant(**grant).describe() if grant else "real time: simulated pacing"
+
+
 def summary_markdown(summary: dict) -> str:
     """summary.md: the run in a few lines and a table of steps."""
     t = summary["timing"]
@@ -158,7 +165,8 @@ def summary_markdown(summary: dict) -> str:
              f"(real-time factor {summary['realtime_factor']:.2f})" if summary["realtime_factor"] else "",
              "- lateness p50/p99/p99.9/max: " + " / ".join(fmt(v) for v in t["lateness_us"].values()) + " µs; "
              "work: " + " / ".join(fmt(v) for v in t["work_us"].values()) + f" µs; overruns {t['overruns']}, "
-             f"skipped periods {t['skipped_periods']}", "",
+             f"skipped periods {t['skipped_periods']}",
+             f"- {realtime_line(summary.get('realtime'))}", "",
              "| # | step | result | criterion | measured | limit | criterion result | settling measured / predicted | work p99 | overruns |",
              "|---|------|--------|-----------|----------|-------|------------------|-------------------------------|----------|----------|"]
     for s in summary["steps"]:
