@@ -159,9 +159,9 @@ def read_cost_against_the_node(periods: int = 3000):
         deadline = time.perf_counter()
         for _ in range(periods):
             c0, w0 = time.thread_time(), time.perf_counter()
-            m = daq.read()
+            m = daq.read(0.0, 1e-3)
             w1, c1 = time.perf_counter(), time.thread_time()
-            daq.write(0.0)
+            daq.write(0.0, 1e-3, 0.0)
             cpu.append(c1 - c0)
             wall.append(w1 - w0)
             n = int(m.fresh.sum())

@@ -43,7 +43,7 @@ class StandInLoop:
 
     def period(self, lateness_s: float, t_s: float) -> None:
         t0 = time.perf_counter()
-        m = self.daq.read()
+        m = self.daq.read(t_s, self.daq.period_s)
         slot = self.ring.slot()
         slot["period"], slot["t_s"], slot["daq_t_s"], slot["lateness_s"] = self.k, t_s, m.t_s, lateness_s
         values = m.values.tolist()
@@ -52,7 +52,7 @@ class StandInLoop:
         error = self.setpoint - values[self._stroke]
         command = max(-1.0, min(1.0, 150.0 * error))
         slot["valve_command"], slot["pi_p"], slot["setpoint"], slot["step"] = command, command, 0.5, 0
-        self.daq.write(command)
+        self.daq.write(t_s, self.daq.period_s, command)
         slot["work_s"] = time.perf_counter() - t0
         self.ring.commit()
         self.k += 1

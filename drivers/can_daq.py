@@ -8,8 +8,17 @@ creep up by `CLOCK_DRIFT` so that a drifting interface clock is followed; so any
 timebase works. `write()` sends the valve command; it also sends the application's heartbeat and
 repeats the last operating point at their DBC cycle times (no thread of its own).
 
-With `trace_path` every frame received and sent is recorded by python-can's own writer for the
-suffix (`.blf`, `.asc`, `.log`, …), on a background thread so that file I/O stays off the loop.
+With `trace_path` (or `start_trace(folder)`: `folder/bus.blf`) every frame received and sent is
+recorded by python-can's own writer for the suffix (`.blf`, `.asc`, `.log`, …), on a background
+thread so that file I/O stays off the loop.
+
+Lifecycle (`drivers.daq`): `configure` opens the bus (a bus that cannot be opened: FAILURE, one line
+naming interface, channel and what the OS said); `activate` is the readiness handshake on the wall
+clock: the safe command once a period until the channels asked for have been fresh and the rig's
+heartbeat seen for `Readiness.steady_s` in a row (the bus's backlog drained, the code paths warm);
+`deactivate` sends the safe command; `close` tells the rig the application stops ("Stopping"
+heartbeat), finishes the trace and releases the bus. Frame faults (`drivers.faults.FRAME_KINDS`) are
+applied to the frames as received (`FaultyBus`, side "recv"), on the time passed to `read`.
 """
 
 from __future__ import annotations
@@ -25,7 +34,8 @@ from pathlib import Path
 import can
 
 from drivers.codec import HEARTBEAT_TIMEOUT_S, HIL_STATES, MeasurementDecoder
-from drivers.daq import DaqBackend, DaqError, Measurement
+from drivers.daq import BEFORE_RUN_S, DaqBackend, DaqError, Measurement, Pacing, Readiness, RunSetup
+from drivers.faults import FRAME_KINDS, FaultyBus
 from drivers.socketcand_server import DEFAULT_PORT
 
 CLOCK_DRIFT = 1e-4
@@ -87,12 +97,30 @@ class TraceRecorder:
         self._writer.stop()
 
 
+def bus_settings(config, options: dict) -> tuple[str, str, dict]:
+    """Interface, channel and python-can options from a rig config's [bus] and the caller's options:
+    without an `interface` in `options` the config's bus with its options, updated by `options`; with
+    one, only what `options` give."""
+    options = dict(options)
+    bus = dict(config.bus_options) if options.get("interface") is None else {}
+    interface = options.pop("interface", None) or config.bus["interface"]
+    channel = options.pop("channel", None) or config.bus["channel"]
+    bus.update(options)
+    return interface, channel, bus
+
+
 class CanDaq(DaqBackend):
     """The rig's DAQ on a python-can bus; see the module docstring.
 
     `bus_options` go to `can.Bus` (bitrate, host, port, …); `calibration` is the rig config's
-    (`drivers.calibration.Calibration`), applied on top of the DBC's conversion.
+    (`drivers.calibration.Calibration`), applied on top of the DBC's conversion; `clock` is the local
+    clock the frames' ages are on (the wall clock, or the virtual bus's simulated one).
     """
+
+    name = "can"
+    pacings = frozenset((Pacing.REALTIME,))
+    default_pacing = Pacing.REALTIME
+    fault_kinds = FRAME_KINDS
 
     def __init__(self, interface: str, channel: str, *, period_s: float = 1e-3, calibration=None,
                  trace_path: str | Path | None = None, heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S, clock=time.time,
@@ -101,21 +129,30 @@ class CanDaq(DaqBackend):
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
         self.period_s = period_s
         self.interface, self.channel = interface, channel
-        self.clock = clock  # the local clock [s]: the wall clock, or a simulated one (drivers.virtual_rig)
+        self.bus_options = bus_options
+        self.clock = clock
         self.decoder = MeasurementDecoder(calibration, heartbeat_timeout_s)
         self.codec = self.decoder.codec
-        self.bus = open_bus(interface, channel, **bus_options)
-        try:
-            self.recorder = TraceRecorder(trace_path) if trace_path is not None else None
-        except DaqError:
-            self.bus.shutdown()
-            raise
+        self.trace_path = None if trace_path is None else Path(trace_path)
+        self.bus: can.BusABC | None = None
+        self.recorder: TraceRecorder | None = None
+        self._faults, self._on_fault = (), None
+        self._t_s = BEFORE_RUN_S  # the time of the current read, that the frame faults' windows are on
         self._offset_s = math.inf  # local clock minus the frames' clock
         self._local_s = clock()
         self._heartbeat_due_s = -math.inf
         self._operating_point: dict | None = None
         self._operating_point_due_s = math.inf
-        self._closed = False
+
+    @classmethod
+    def from_options(cls, config, period_s: float, *, trace_path=None, **options) -> CanDaq:
+        interface, channel, bus = bus_settings(config, options)
+        return cls(interface, channel, period_s=period_s, calibration=config.calibration, trace_path=trace_path, **bus)
+
+    @classmethod
+    def for_run(cls, setup: RunSetup) -> CanDaq:
+        interface, channel, options = bus_settings(setup.config, setup.bus_options)
+        return cls(interface, channel, period_s=setup.period_s, calibration=setup.config.calibration, **options)
 
     @property
     def measurement(self) -> Measurement:
@@ -126,7 +163,61 @@ class CanDaq(DaqBackend):
         """The state the rig's last heartbeat gave (Running, SafeValve, …), None before one."""
         return self.decoder.rig_state
 
-    def read(self) -> Measurement:
+    @property
+    def bus_info(self) -> dict:
+        return {**self.bus_options, "interface": self.interface, "channel": self.channel}
+
+    def apply_faults(self, faults, on_event) -> None:
+        self._faults, self._on_fault = tuple(faults), on_event
+
+    def start_trace(self, folder: Path) -> Path:
+        self.recorder = TraceRecorder(Path(folder) / "bus.blf")
+        return self.recorder.path
+
+    # ------------------------------------------------------------------ the lifecycle
+    def _on_configure(self) -> None:
+        bus = open_bus(self.interface, self.channel, **self.bus_options)
+        self.bus = FaultyBus(bus, self._faults, lambda: self._t_s, side="recv", on_event=self._on_fault) \
+            if self._faults else bus
+        if self.trace_path is not None:
+            try:
+                self.recorder = TraceRecorder(self.trace_path)
+            except DaqError:
+                self.bus.shutdown()
+                raise
+
+    def _on_activate(self, readiness: Readiness) -> None:
+        """The handshake on the wall clock (module docstring); DaqError naming what is missing."""
+        period = self.period_s
+        end = time.monotonic() + readiness.timeout_s
+        ready_since = None
+        while True:
+            why = readiness.unready(self._read(BEFORE_RUN_S, period), period)
+            now = time.monotonic()
+            if not why:
+                ready_since = ready_since or now
+                if now - ready_since >= readiness.steady_s:
+                    return
+            else:
+                ready_since = None
+            if now > end:
+                raise DaqError(f"no steady data from the rig within {readiness.timeout_s:g} s ({why or 'unsteady'})")
+            self._write(BEFORE_RUN_S, period, readiness.safe_command)
+            time.sleep(period)
+
+    def _on_deactivate(self) -> None:
+        self._write(self._t_s, self.period_s, self.readiness.safe_command)
+
+    def _on_close(self) -> None:
+        """Tell the rig the application stops, finish the trace, release the bus."""
+        self._send("HilHeartbeat", {"HilState": HIL_STATES["Stopping"]}, self.clock())
+        if self.recorder is not None:
+            self.recorder.close()
+        self.bus.shutdown()
+
+    # ------------------------------------------------------------------ the period
+    def _read(self, t_s: float, period_s: float) -> Measurement:
+        self._t_s = t_s
         d = self.decoder
         d.begin_read()
         newest = -math.inf
@@ -149,7 +240,7 @@ class CanDaq(DaqBackend):
         self._offset_s, self._local_s = offset, local
         return d.end_read(local - offset if math.isfinite(offset) else local)
 
-    def write(self, valve_command: float) -> None:
+    def _write(self, t_s: float, period_s: float, valve_command: float) -> None:
         command = float(valve_command)
         command = 0.0 if math.isnan(command) else min(max(command, -1.0), 1.0)  # NaN: the valve's null
         now = self.clock()
@@ -183,13 +274,3 @@ class CanDaq(DaqBackend):
             return
         if self.recorder is not None:
             self.recorder.put(msg)
-
-    def close(self) -> None:
-        """Tell the rig the application stops, finish the trace, release the bus."""
-        if self._closed:
-            return
-        self._closed = True
-        self._send("HilHeartbeat", {"HilState": HIL_STATES["Stopping"]}, self.clock())
-        if self.recorder is not None:
-            self.recorder.close()
-        self.bus.shutdown()

@@ -14,13 +14,17 @@ A `Fault` is one kind of trouble on one channel over a time window (optionally r
                   sensor rate (already more than a 1 Mbit/s bus carries beside the rig's own frames)
     stop_rig      the rig node stops: no frames at all, no heartbeat
 
-Two layers apply them. `FaultyBus` wraps a python-can bus and works on frames (drop, delay,
-bad_checksum, wrong_dlc, freeze, out_of_range, flood): on what the rig node sends (`side="send"`, the
-node's own faults) or on what the application receives (`side="recv"`, in front of `CanDaq` on a real
-bus). `FaultyDaq` wraps any `DaqBackend` and works on the `Measurement` (freeze, out_of_range, nan,
-drop, stop_rig), so the in-process `sim` backend has them too. A layer ignores kinds it cannot apply
-(`FRAME_KINDS`, `VALUE_KINDS`). Each fault's start and end are reported through `on_event(t_s, fault,
-started)`, for the run's event log. Times are on the clock the layer is given.
+Two layers apply them. `FaultyBus`, a python-can bus (a `can.BusABC`) around another, works on
+frames (drop, delay, bad_checksum, wrong_dlc, freeze, out_of_range, flood): on what the rig node sends
+(`side="send"`, the node's own faults) or on what the application receives (`side="recv"`, in front
+of `CanDaq` on a real bus). `FaultyDaq`, a `DaqBackend` around another, works on the `Measurement`
+(freeze, out_of_range, nan, drop, stop_rig), so the in-process `sim` backend has them too.
+`with_faults(backend, faults, on_event)` gives each fault to the layer that applies it: the kinds the
+backend declares (`DaqBackend.fault_kinds`: frame faults on a bus backend, `stop_rig` in the virtual
+rig node) to the backend itself, the rest to a `FaultyDaq` around it; a kind neither can apply is
+refused with one line. Each fault's start and end are reported through `on_event(t_s, fault,
+started)`, for the run's event log; times are those passed to `read` (the loop's), or on the clock a
+`FaultyBus` is given.
 
 A fault is written on the command line as `KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value...]`
 (keys: delay_s, value, rate_hz, every_s), e.g. `drop:actuator_stroke_m@0.5+0.2`, `flood@0+0.5,every_s=1`.
@@ -33,16 +37,36 @@ import math
 import random
 from collections import deque
 from dataclasses import dataclass, fields, replace
+from enum import StrEnum
+from pathlib import Path
 
 import can
 
 from drivers.codec import HEARTBEAT_TIMEOUT_S, SENSOR_SIGNALS, checksum, load_database
-from drivers.daq import CHANNEL_INDEX, CHANNELS, DaqBackend, Measurement
+from drivers.daq import CHANNEL_INDEX, CHANNELS, DaqBackend, Measurement, Readiness
 
-KINDS = ("drop", "delay", "bad_checksum", "wrong_dlc", "freeze", "out_of_range", "nan", "flood", "stop_rig")
-FRAME_KINDS = frozenset(("drop", "delay", "bad_checksum", "wrong_dlc", "freeze", "out_of_range", "flood"))
-VALUE_KINDS = frozenset(("freeze", "out_of_range", "nan", "drop", "stop_rig"))
-NO_CHANNEL_KINDS = frozenset(("flood", "stop_rig"))
+
+class FaultKind(StrEnum):
+    """The kinds of fault (module docstring); the values are the names in fault specs and campaign files."""
+
+    DROP = "drop"
+    DELAY = "delay"
+    BAD_CHECKSUM = "bad_checksum"
+    WRONG_DLC = "wrong_dlc"
+    FREEZE = "freeze"
+    OUT_OF_RANGE = "out_of_range"
+    NAN = "nan"
+    FLOOD = "flood"
+    STOP_RIG = "stop_rig"
+
+
+K = FaultKind
+KINDS = tuple(FaultKind)
+FRAME_KINDS = frozenset((K.DROP, K.DELAY, K.BAD_CHECKSUM, K.WRONG_DLC, K.FREEZE, K.OUT_OF_RANGE, K.FLOOD))
+"""Kinds `FaultyBus` applies to frames."""
+VALUE_KINDS = frozenset((K.FREEZE, K.OUT_OF_RANGE, K.NAN, K.DROP, K.STOP_RIG))
+"""Kinds `FaultyDaq` applies to any backend's measurement."""
+NO_CHANNEL_KINDS = frozenset((K.FLOOD, K.STOP_RIG))
 FLOOD_RATE_HZ = 10_000.0
 FOREIGN_IDS = tuple(range(0x300, 0x340))
 """Ids the flood uses: none of them is in drivers/vdlm_rig.dbc."""
@@ -56,7 +80,7 @@ class FaultError(ValueError):
 class Fault:
     """One fault over [start_s, start_s + duration_s), repeated every `every_s` if given."""
 
-    kind: str
+    kind: FaultKind
     channel: str = ""
     start_s: float = 0.0
     duration_s: float = math.inf
@@ -68,6 +92,7 @@ class Fault:
     def __post_init__(self):
         if self.kind not in KINDS:
             raise FaultError(f"fault kind {self.kind!r}: expected one of {', '.join(KINDS)}")
+        object.__setattr__(self, "kind", FaultKind(self.kind))
         if self.kind in NO_CHANNEL_KINDS:
             if self.channel:
                 raise FaultError(f"fault {self.kind}: takes no channel, got {self.channel!r}")
@@ -197,13 +222,16 @@ def _channel_frames() -> dict[str, tuple[int, str]]:
     return out
 
 
-class FaultyBus:
-    """A python-can bus with frame faults applied on one side (see the module docstring); any other
-    attribute is the wrapped bus's. `clock()` gives the time the faults' windows are on."""
+class FaultyBus(can.BusABC):
+    """A python-can bus around another, with frame faults applied on one side (see the module
+    docstring). `clock()` gives the time the faults' windows are on (the owner's: the rig node's
+    clock, or the time of the owning backend's current read)."""
 
     def __init__(self, bus: can.BusABC, faults, clock, *, side: str = "send", on_event=None, seed: int = 0):
         if side not in ("send", "recv"):
             raise ValueError(f"side must be 'send' or 'recv', got {side!r}")
+        super().__init__(channel=bus.channel_info)
+        self.channel_info = f"faults on {bus.channel_info}"
         self.bus, self.side, self.clock = bus, side, clock
         self.windows = FaultWindows(faults, FRAME_KINDS, on_event)
         self._db = load_database()
@@ -217,9 +245,6 @@ class FaultyBus:
                                   data=bytes(rng.getrandbits(8) for _ in range(8))) for _ in range(256)]
         self._pool_next = 0
         self.injected = 0  # foreign frames put on the bus / into the receive path
-
-    def __getattr__(self, name):
-        return getattr(self.bus, name)
 
     # ------------------------------------------------------------------ the two sides
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -243,19 +268,20 @@ class FaultyBus:
             for msg in out:
                 self.bus.send(msg)
 
-    def recv(self, timeout: float | None = None) -> can.Message | None:
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        """The next frame as the faults make it (recv side; the wrapped bus filtered it already)."""
         if self.side != "recv":
-            return self.bus.recv(timeout)
+            return self.bus.recv(timeout), True
         while not self._ready:
             now = self.clock()
             msg = self.bus.recv(timeout=0.0)
             if msg is None:
                 self._ready.extend(self._through(None, now))
                 if not self._ready:
-                    return None
+                    return None, True
                 break
             self._ready.extend(self._through(msg, now))
-        return self._ready.popleft()
+        return self._ready.popleft(), True
 
     def pump(self) -> None:
         """Send side: put out what is due (delayed frames, the flood) without a frame of one's own."""
@@ -264,6 +290,7 @@ class FaultyBus:
                 self.bus.send(out)
 
     def shutdown(self) -> None:
+        super().shutdown()
         self.bus.shutdown()
 
     # ------------------------------------------------------------------ the faults
@@ -276,21 +303,21 @@ class FaultyBus:
             held.timestamp = max(held.timestamp, due)
             out.append(held)
         for f in active:
-            if f.kind == "flood":
+            if f.kind is K.FLOOD:
                 out.extend(self._flood(f, now))
         for f in [f for f in self._flood_sent if f not in active]:
             del self._flood_sent[f]  # a repeating flood counts its frames afresh in each window
         if msg is None:
             return out
         for f in active:
-            if f.kind == "flood":
+            if f.kind is K.FLOOD:
                 continue
             frame_id, signal = self._where[f.channel]
             if msg.arbitration_id != frame_id or msg.is_extended_id:
                 continue
-            if f.kind == "drop":
+            if f.kind is K.DROP:
                 return out
-            if f.kind == "delay":
+            if f.kind is K.DELAY:
                 self._held.append((now + f.delay_s, msg))
                 return out
             msg = self._changed(msg, f, frame_id, signal)
@@ -314,18 +341,18 @@ class FaultyBus:
     def _changed(self, msg: can.Message, f: Fault, frame_id: int, signal: str) -> can.Message:
         m = self._db.get_message_by_frame_id(frame_id)
         data = bytes(msg.data)
-        if f.kind == "bad_checksum":
+        if f.kind is K.BAD_CHECKSUM:
             k = m.get_signal_by_name("Checksum").start // 8
             data = data[:k] + bytes([data[k] ^ 0xFF]) + data[k + 1:]
-        elif f.kind == "wrong_dlc":
+        elif f.kind is K.WRONG_DLC:
             data = data[:-1]
-        elif f.kind in ("freeze", "out_of_range"):
+        elif f.kind in (K.FREEZE, K.OUT_OF_RANGE):
             try:
                 raw = m.decode(data, decode_choices=False, scaling=False)
             except Exception:  # a frame already broken by another fault: leave it as it is
                 return msg
             s = m.get_signal_by_name(signal)
-            if f.kind == "freeze":
+            if f.kind is K.FREEZE:
                 raw[signal] = self._frozen.setdefault((frame_id, signal), raw[signal])
             else:
                 physical = f.value if f.value is not None else s.maximum
@@ -338,55 +365,96 @@ class FaultyBus:
 
 
 class FaultyDaq(DaqBackend):
-    """Any DAQ backend with value faults applied to its `Measurement` (see the module docstring).
-    `clock()` gives the time the faults' windows are on (the loop's)."""
+    """A DAQ backend around another, with value faults applied to its `Measurement` (see the module
+    docstring) at the time passed to `read`. The lifecycle is the inner backend's; `inner` stays
+    reachable."""
 
-    def __init__(self, daq: DaqBackend, faults, clock, on_event=None, kinds: frozenset | None = None):
-        """`kinds`: the fault kinds applied here (default `VALUE_KINDS`); on a bus backend only what
-        the frame layer cannot do (nan)."""
-        self.daq, self.clock = daq, clock
-        self.period_s = daq.period_s
-        self.windows = FaultWindows(faults, VALUE_KINDS if kinds is None else kinds & VALUE_KINDS, on_event)
+    def __init__(self, inner: DaqBackend, faults, on_event=None):
+        """`faults`: all of `VALUE_KINDS` (`with_faults` sorts them)."""
+        refused = [f for f in faults if f.kind not in VALUE_KINDS]
+        if refused:
+            raise FaultError(f"fault {refused[0].label}: works on frames, not on a measurement")
+        self.inner = inner
+        self.name = inner.name
+        self.period_s = inner.period_s
+        self.windows = FaultWindows(faults, VALUE_KINDS, on_event)
         self._held: dict[tuple[Fault, int], tuple[float, float, float]] = {}  # (fault, channel) → (start, value, age)
         db = load_database()
         frames = _channel_frames()
         self._full_scale = {c: db.get_message_by_frame_id(i).get_signal_by_name(s).maximum for c, (i, s) in frames.items()}
 
-    def __getattr__(self, name):
-        return getattr(self.daq, name)
+    # The lifecycle and what a run records are the inner backend's.
+    def configure(self):
+        status = self.inner.configure()
+        self.state, self.reason = self.inner.state, self.inner.reason
+        return status
 
-    def read(self) -> Measurement:
-        m = self.daq.read()
-        t = self.clock()
+    def activate(self, readiness: Readiness = Readiness()):
+        status = self.inner.activate(readiness)
+        self.state, self.reason = self.inner.state, self.inner.reason
+        return status
+
+    def deactivate(self):
+        status = self.inner.deactivate()
+        self.state, self.reason = self.inner.state, self.inner.reason
+        return status
+
+    def close(self):
+        status = self.inner.close()
+        self.state = self.inner.state
+        return status
+
+    @property
+    def bus_info(self) -> dict | None:
+        return self.inner.bus_info
+
+    def start_trace(self, folder: Path) -> Path | None:
+        return self.inner.start_trace(folder)
+
+    def _read(self, t_s: float, period_s: float) -> Measurement:
+        m = self.inner.read(t_s, period_s)
+        t = t_s
         active = self.windows.update(t)
         for key in [key for key in self._held if key[0] not in active]:
             del self._held[key]
         for f in active:
-            channels = range(len(CHANNELS)) if f.kind == "stop_rig" else (CHANNEL_INDEX[f.channel],)
+            channels = range(len(CHANNELS)) if f.kind is K.STOP_RIG else (CHANNEL_INDEX[f.channel],)
             for k in channels:
                 key = (f, k)
                 if key not in self._held:
                     self._held[key] = (t, float(m.values[k]), float(m.age_s[k]))
                 t0, value, age0 = self._held[key]
-                if f.kind == "freeze":
+                if f.kind is K.FREEZE:
                     m.values[k] = value
-                elif f.kind == "out_of_range":
+                elif f.kind is K.OUT_OF_RANGE:
                     m.values[k] = f.value if f.value is not None else self._full_scale[CHANNELS[k]]
-                elif f.kind == "nan":
+                elif f.kind is K.NAN:
                     m.values[k] = math.nan
                 else:  # drop, stop_rig: no new data, the last value ageing
                     m.values[k] = value
                     m.fresh[k] = False
                     m.age_s[k] = age0 + (t - t0)
-            if f.kind == "stop_rig" and t - self._held[(f, 0)][0] > HEARTBEAT_TIMEOUT_S:
+            if f.kind is K.STOP_RIG and t - self._held[(f, 0)][0] > HEARTBEAT_TIMEOUT_S:
                 m.rig_alive = False
         return m
 
-    def write(self, valve_command: float) -> None:
-        self.daq.write(valve_command)
+    def _write(self, t_s: float, period_s: float, valve_command: float) -> None:
+        self.inner.write(t_s, period_s, valve_command)
 
     def set_operating_point(self, speed_rpm: float, delta_p_pa: float) -> None:
-        self.daq.set_operating_point(speed_rpm, delta_p_pa)
+        self.inner.set_operating_point(speed_rpm, delta_p_pa)
 
-    def close(self) -> None:
-        self.daq.close()
+
+def with_faults(backend: DaqBackend, faults, on_event=None) -> DaqBackend:
+    """`backend` with `faults` applied (module docstring): the kinds it declares in its own data path,
+    the value kinds on its measurement by a `FaultyDaq` around it; FaultError (one line) for a fault
+    neither can apply. Call before `configure`."""
+    faults = list(faults)
+    native = [f for f in faults if f.kind in backend.fault_kinds]
+    rest = [f for f in faults if f.kind not in backend.fault_kinds]
+    refused = [f for f in rest if f.kind not in VALUE_KINDS]
+    if refused:
+        why = backend.no_frames_hint or f"the {backend.name} backend cannot apply it"
+        raise FaultError(f"fault {refused[0].label}: works on frames; {why}")
+    backend.apply_faults(native, on_event)
+    return FaultyDaq(backend, rest, on_event) if rest else backend

@@ -1,15 +1,17 @@
 """The `replay` backend: a recorded CAN trace (`.blf`, `.asc`, `.log`, … through `can.LogReader`)
 played back into the same `Measurement` as the live `can` backend, on the trace's own clock.
 
-Each `read()` advances the trace clock by `period_s` and applies every frame stamped up to it. The
+Each `read(t_s, period_s)` advances the trace clock by period_s and applies every frame stamped up
+to it (the trace keeps its own clock: t_s is the caller's and only orders the calls). The
 clock starts half a period after the first frame, so that each read takes one whole group of
 frames the rig sent together (they span tens of µs); frames the application sent do not hold the
 clock back (they are stamped when sent, so a trace may hold them before frames received earlier,
 and they change no channel). `seek(t_s)` moves the clock to any time
 (forward only), e.g. to line the trace up with a model run. Ages are on the trace clock. `write()`
 and `set_operating_point()` cannot change a recording: they are kept (`last_command`) and ignored.
-A file that cannot be read gives one `DaqError` line; a file corrupt part-way ends the replay there
-(counted as one `decode_error`), as the end of the file does (`finished`).
+A file that cannot be read gives one `DaqError` line (from the constructor, or `configure`'s
+FAILURE); a file corrupt part-way ends the replay there (counted as one `decode_error`), as the end
+of the file does (`finished`). Activation succeeds when the trace holds a frame.
 """
 
 from __future__ import annotations
@@ -20,11 +22,13 @@ from pathlib import Path
 import can
 
 from drivers.codec import HEARTBEAT_TIMEOUT_S, MeasurementDecoder
-from drivers.daq import DaqBackend, DaqError, Measurement
+from drivers.daq import DaqBackend, DaqError, Measurement, Readiness, no_more_options
 
 
 class ReplayDaq(DaqBackend):
     """A recorded trace behind the DAQ interface; see the module docstring."""
+
+    name = "replay"
 
     def __init__(self, path: str | Path, *, period_s: float = 1e-3, calibration=None,
                  heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S):
@@ -37,25 +41,42 @@ class ReplayDaq(DaqBackend):
         # stamped at sending, they may sit in the file before frames received earlier.
         self._ignored_ids = {m.frame_id for m in self.decoder.codec.db.messages} - self.decoder.codec.receives
         self.last_command: float | None = None
-        self.finished = False
+        self.finished = True
+        self.start_s = math.nan
+        """The first frame's time on the trace clock (after `configure`)."""
+        self.clock_s = math.nan
+
+    def _on_configure(self) -> None:
+        """Open the trace and take its first frame."""
         try:
             self._reader = can.LogReader(str(self.path))
             self._frames = iter(self._reader)
             self._pending = next(self._frames, None)
         except (OSError, ValueError, EOFError) as exc:
             raise DaqError(f"cannot replay {self.path}: {getattr(exc, 'strerror', None) or exc}") from None
-        if self._pending is None:
-            self.finished = True
+        self.finished = self._pending is None
+        if self.finished:
+            self._reader.stop()
         self.start_s = self._pending.timestamp if self._pending is not None else math.nan
-        """The first frame's time on the trace clock."""
-        self.clock_s = self.start_s - period_s / 2
+        self.clock_s = self.start_s - self.period_s / 2
+
+    @classmethod
+    def from_options(cls, config, period_s: float, *, path=None, **options) -> ReplayDaq:
+        if path is None:
+            raise ValueError("open_daq('replay'): needs path= (a recorded CAN trace)")
+        no_more_options(cls.name, options)
+        return cls(path, period_s=period_s, calibration=config.calibration)
 
     @property
     def measurement(self) -> Measurement:
         return self.decoder.measurement
 
-    def read(self) -> Measurement:
-        return self.seek(self.clock_s + self.period_s)
+    def _on_activate(self, readiness: Readiness) -> None:
+        if self.finished:
+            raise DaqError(f"cannot replay {self.path}: no frames")
+
+    def _read(self, t_s: float, period_s: float) -> Measurement:
+        return self.seek(self.clock_s + period_s)
 
     def seek(self, t_s: float) -> Measurement:
         """Apply every frame stamped up to t_s [s, trace clock] and return the measurement there."""
@@ -76,13 +97,13 @@ class ReplayDaq(DaqBackend):
             self._reader.stop()
         return d.end_read(self.clock_s)
 
-    def write(self, valve_command: float) -> None:
+    def _write(self, t_s: float, period_s: float, valve_command: float) -> None:
         self.last_command = float(valve_command)
 
     def set_operating_point(self, speed_rpm: float, delta_p_pa: float) -> None:
         """A recording's operating point is what it was; nothing to do."""
 
-    def close(self) -> None:
+    def _on_close(self) -> None:
         if not self.finished:
             self._reader.stop()
             self.finished = True

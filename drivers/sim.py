@@ -1,34 +1,65 @@
 """The `sim` backend: the simulated rig (`plant.rig.Rig`) in-process, no bus.
 
-Each `write()` applies the valve command and advances the rig by one period, so a loop that reads,
-computes and writes once per period runs the rig in step with itself, in simulated time as fast as
-the computer allows or paced to the wall clock by the caller. Readings go through the rig's sensor
-models and the nominal calibration, as frames from the real DAQ would.
+Each `write(t_s, period_s, command)` applies the valve command and advances the rig by period_s, so
+a loop that reads, computes and writes once per period runs the rig in step with itself, in
+simulated time as fast as the computer allows or paced to the wall clock by the caller. Readings go
+through the rig's sensor models and the nominal calibration, as frames from the real DAQ would.
+
+Lifecycle: `configure` builds the rig (when given a factory) and loads its compiled kernels by
+stepping a copy once (~10 ms, off the loop's schedule); `activate` checks the first reading;
+`deactivate` leaves the rig where it is (nothing drives it any more). Faults: none of its own (no
+frames); the value faults of `drivers.faults.FaultyDaq` apply.
 """
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Callable
+
 import numpy as np
 
-from drivers.daq import CHANNELS, DaqBackend, Measurement
+from drivers.daq import CHANNELS, DaqBackend, DaqError, Measurement, RunSetup, no_more_options, simulated_rig_factory
 from plant.rig import Rig
 
 
 class SimDaq(DaqBackend):
     """The in-process simulated rig behind the DAQ interface; `rig` stays reachable for tests."""
 
-    def __init__(self, rig: Rig, period_s: float = 1e-3, calibration=None):
-        """`calibration`: a rig config's (`drivers.calibration.Calibration`), applied after the nominal
-        calibration as the `can` backend applies it after the DBC's conversion."""
+    name = "sim"
+    no_frames_hint = "the sim backend has no frames (use --backend virtual)"
+
+    def __init__(self, rig: Rig | Callable[[], Rig], period_s: float = 1e-3, calibration=None):
+        """`rig`: the rig, or a function that builds it at `configure`; `calibration`: a rig config's
+        (`drivers.calibration.Calibration`), applied after the nominal calibration as the `can`
+        backend applies it after the DBC's conversion."""
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
-        self.rig = rig
+        self._make_rig = None if isinstance(rig, Rig) else rig
+        self.rig: Rig | None = rig if isinstance(rig, Rig) else None
         self.calibration = None if calibration is None or calibration.is_identity else calibration
         self.period_s = period_s
         self.measurement = Measurement(rig_alive=True)
 
-    def read(self) -> Measurement:
+    @classmethod
+    def from_options(cls, config, period_s: float, *, rig=None, params=None, **options) -> SimDaq:
+        no_more_options(cls.name, options)
+        return cls(rig or simulated_rig_factory(config, params), period_s, config.calibration)
+
+    @classmethod
+    def for_run(cls, setup: RunSetup) -> SimDaq:
+        if setup.bus_options:
+            raise DaqError(f"--{sorted(setup.bus_options)[0]}: the {cls.name} backend has no bus (use --backend can)")
+        return cls(setup.make_rig, setup.period_s, setup.config.calibration)
+
+    def _on_configure(self) -> None:
+        if self.rig is None:
+            self.rig = self._make_rig()
+        copy.deepcopy(self.rig).step(0.0, self.period_s)  # loads the compiled kernels off the schedule
+
+    def _read(self, t_s: float, period_s: float) -> Measurement:
         m = self.measurement
+        if self.rig.t == m.t_s:  # no new sample since the last read (the activation's, say): the same one
+            return m
         si = self.rig.suite.to_si(self.rig.sensors())
         m.t_s = si.t_s
         for k, name in enumerate(CHANNELS):
@@ -40,8 +71,8 @@ class SimDaq(DaqBackend):
             self.calibration.apply_all(m.values)
         return m
 
-    def write(self, valve_command: float) -> None:
-        self.rig.step(float(np.clip(valve_command, -1.0, 1.0)), self.period_s)
+    def _write(self, t_s: float, period_s: float, valve_command: float) -> None:
+        self.rig.step(float(np.clip(valve_command, -1.0, 1.0)), period_s)
 
     def set_operating_point(self, speed_rpm: float, delta_p_pa: float) -> None:
         self.rig.set_operating_point(speed_rpm, delta_p_pa)

@@ -40,7 +40,7 @@ def run_sim(rig, periods: int, ring: SampleRing, events: EventLog, setpoint_stro
     events.append(Event(0.0, "phase", "step 0: 100 % -> 50 %", step=0))
     alarmed = False
     for k in range(periods):
-        m = daq.read()
+        m = daq.read(k * period_s, period_s)
         slot = ring.slot()
         slot["period"], slot["t_s"], slot["daq_t_s"], slot["step"] = k, k * period_s, m.t_s, 0
         for i, name in enumerate(CHANNELS):
@@ -54,5 +54,5 @@ def run_sim(rig, periods: int, ring: SampleRing, events: EventLog, setpoint_stro
             slot["alarm_bits"] = 1
             events.append(Event(k * period_s, "alarm", "stroke error above 5 mm", channel="actuator_stroke_m",
                                 value=float(m["actuator_stroke_m"]), action="indicate", step=0))
-        daq.write(command)
+        daq.write(k * period_s, period_s, command)
         ring.commit()

@@ -3,6 +3,7 @@ the other end ticked by hand (frames keep the node's timestamps, 1 ms apart)."""
 
 import itertools
 import math
+import re
 import time
 
 import can
@@ -13,7 +14,7 @@ from drivers import open_daq
 from drivers.calibration import RIGS_DIR, Calibration, NodeSettings, load_rig_config
 from drivers.can_daq import CanDaq
 from drivers.codec import FrameCodec, checksum
-from drivers.daq import CHANNEL_INDEX, CHANNELS, ERROR_KINDS, DaqError
+from drivers.daq import CHANNEL_INDEX, CHANNELS, ERROR_KINDS, BackendState, DaqError, Status
 from drivers.replay import ReplayDaq
 from drivers.rig_node import COUNT_FIELDS, RigNode
 from plant.parameters import ParameterError
@@ -66,7 +67,7 @@ def test_measurement_equals_the_rig_readings(make_node, rig_factory, channel):
         t0 = time.time()
         for k in range(40):
             node.tick(t0 + k * 1e-3)
-            m = daq.read()
+            m = daq.read(0.0, 1e-3)
             si = _nominal(node)
             for name in CHANNELS[:-1]:
                 assert m[name] == getattr(si, name), name
@@ -82,14 +83,14 @@ def test_measurement_equals_the_rig_readings(make_node, rig_factory, channel):
 def test_commands_and_operating_point_reach_the_rig(make_node, rig_factory, channel):
     node = make_node(rig_factory(), channel)
     with CanDaq("virtual", channel) as daq:
-        daq.write(0.5)
+        daq.write(0.0, 1e-3, 0.5)
         daq.set_operating_point(96.0, 8e6)
         node.tick(time.time())
         assert node.valve_command == pytest.approx(0.5, abs=1 / 32767)
         assert node.state == "Running" and node.commands == 1
         assert abs(node.rig.omega) == pytest.approx(96.0 * 2 * math.pi / 60, abs=0.01 * 2 * math.pi / 60)
         assert node.operating_point == pytest.approx((96.0, 8e6))
-        daq.write(7.0)  # clipped to full opening
+        daq.write(0.0, 1e-3, 7.0)  # clipped to full opening
         node.tick(time.time())
         assert node.valve_command == 1.0
         with pytest.raises(ValueError, match="outside the DBC's range"):
@@ -130,7 +131,7 @@ def test_each_bad_frame_kind_is_counted_and_read_keeps_working(kind, channel):
     with can.Bus(interface="virtual", channel=channel) as injector, CanDaq("virtual", channel) as daq:
         for msg in BAD_FRAMES[kind]():
             injector.send(msg)
-        m = daq.read()
+        m = daq.read(0.0, 1e-3)
         assert m.errors[kind] == 1 and sum(m.errors.values()) == 1, m.errors
         if kind == "out_of_range":  # the frame's other signals are kept
             assert m.fresh[CHANNEL_INDEX["actuator1_cap_pa"]] and not m.fresh[stroke]
@@ -138,7 +139,7 @@ def test_each_bad_frame_kind_is_counted_and_read_keeps_working(kind, channel):
             assert not m.fresh.any()
         counter = 6 if kind == "counter_jump" else 1
         injector.send(_raw_frame("RigActuator1", {**GOOD, "ActuatorStroke": 1234}, counter))
-        m = daq.read()
+        m = daq.read(0.0, 1e-3)
         assert m["actuator_stroke_m"] == pytest.approx(1234 * 2.5e-5, abs=1e-12) and m.fresh[stroke]
         assert sum(m.errors.values()) == 1, m.errors
         assert set(m.errors) == set(ERROR_KINDS)
@@ -153,14 +154,14 @@ def test_random_traffic_never_raises(channel):
             n = int(rng.integers(0, 9))
             injector.send(can.Message(arbitration_id=int(rng.choice(ids)), data=rng.integers(0, 256, n).tobytes(),
                                       is_extended_id=False))
-        m = daq.read()
+        m = daq.read(0.0, 1e-3)
         assert sum(m.errors.values()) > 1950  # nearly all rejected: 1 in 256 passes the checksum by chance
         assert m.errors["unknown_id"] > 0 and m.errors["wrong_dlc"] > 0 and m.errors["bad_checksum"] > 0
 
 
 def test_an_empty_bus_reads_no_rig():
     with CanDaq("virtual", "test_can_daq_empty") as daq:
-        m = daq.read()
+        m = daq.read(0.0, 1e-3)
         assert math.isnan(m.t_s) and np.all(np.isinf(m.age_s)) and not m.fresh.any() and not m.rig_alive
         assert daq.rig_state is None
 
@@ -176,8 +177,8 @@ def test_a_recorded_trace_replays_to_the_same_measurements(make_node, rig_factor
         t0 = time.time()
         for k in range(60):
             node.tick(t0 + k * 1e-3)
-            live.append(daq.read().copy())
-            daq.write(0.1)  # sent frames are in the trace too; replay ignores them
+            live.append(daq.read(0.0, 1e-3).copy())
+            daq.write(0.0, 1e-3, 0.1)  # sent frames are in the trace too; replay ignores them
     frames = list(can.LogReader(str(trace)))
     received = [f.arbitration_id for f in frames if f.is_rx]
     sent = [f.arbitration_id for f in frames if not f.is_rx]
@@ -185,12 +186,12 @@ def test_a_recorded_trace_replays_to_the_same_measurements(make_node, rig_factor
     assert sent.count(0x080) == 60 and sent.count(0x702) >= 2  # commands; heartbeats every 100 ms and at close
     with ReplayDaq(trace) as replay:
         for k, expected in enumerate(live):
-            m = replay.read()
+            m = replay.read(0.0, 1e-3)
             np.testing.assert_array_equal(m.values, expected.values, err_msg=f"period {k}")
             np.testing.assert_array_equal(m.fresh, expected.fresh, err_msg=f"period {k}")
             assert m.errors == expected.errors and m.rig_alive
             assert m.t_s - replay.start_s == pytest.approx(expected.t_s - t0, abs=1e-6)
-        replay.read()
+        replay.read(0.0, 1e-3)
         assert replay.finished
     with ReplayDaq(trace) as replay:  # seek: straight to a time, the state there
         m = replay.seek(replay.start_s + 30.2e-3)
@@ -198,11 +199,14 @@ def test_a_recorded_trace_replays_to_the_same_measurements(make_node, rig_factor
 
 
 def test_replay_of_a_missing_or_foreign_file_is_one_line(tmp_path):
-    with pytest.raises(DaqError, match=r"cannot replay .*nothing\.blf"):
-        ReplayDaq(tmp_path / "nothing.blf")
+    """Opening the file is the replay's configure: FAILURE with the line as its reason (DaqError from `with`)."""
+    missing = ReplayDaq(tmp_path / "nothing.blf")
+    assert missing.configure() is Status.FAILURE and missing.state is BackendState.UNCONFIGURED
+    assert re.search(r"cannot replay .*nothing\.blf", missing.reason) and "\n" not in missing.reason
     (tmp_path / "x.unknownsuffix").write_text("")
     with pytest.raises(DaqError, match="cannot replay"):
-        ReplayDaq(tmp_path / "x.unknownsuffix")
+        with ReplayDaq(tmp_path / "x.unknownsuffix"):
+            pass
 
 
 @pytest.mark.parametrize("interface, channel, options, said", [
@@ -211,9 +215,10 @@ def test_replay_of_a_missing_or_foreign_file_is_one_line(tmp_path):
     ("nosuchinterface", "x", {}, "Unknown interface"),
 ])
 def test_a_bus_that_cannot_be_opened_is_one_line(interface, channel, options, said):
-    with pytest.raises(DaqError) as exc:
-        CanDaq(interface, channel, **options)
-    text = str(exc.value)
+    """Opening the bus is the backend's configure: FAILURE, the backend still unconfigured, one line."""
+    daq = CanDaq(interface, channel, **options)
+    assert daq.configure() is Status.FAILURE and daq.state is BackendState.UNCONFIGURED
+    text = daq.reason
     assert "\n" not in text and f"interface {interface!r}" in text and f"channel {channel!r}" in text
     assert len(text.split(": ", 1)[1]) > 5  # what the OS (or python-can) said
     if said:
@@ -239,14 +244,15 @@ def test_the_rig_configs_calibration_is_applied_on_top_of_the_dbc(make_node, rig
     node = make_node(rig_factory(), channel)
     with open_daq("can", interface="virtual", channel=channel, config=config) as daq:
         node.tick(time.time())
-        m = daq.read()
+        m = daq.read(0.0, 1e-3)
         si = _nominal(node)
         assert m["actuator1_cap_pa"] == 1000.0 + 2.0 * si.actuator1_cap_pa
         x = si.piston_travel_m
         assert m["piston_travel_m"] == pytest.approx(1e-4 + x + 3.0 * x * x, rel=1e-15)
         assert m["actuator1_rod_pa"] == si.actuator1_rod_pa
     sim = open_daq("sim", rig=rig_factory(), config=config)
-    ms = sim.read()
+    sim.configure()
+    ms = sim.read(0.0, 1e-3)
     raw = rig_factory().suite.to_si(rig_factory().sensors())  # the same seed reads the same
     assert ms["actuator1_cap_pa"] == 1000.0 + 2.0 * raw.actuator1_cap_pa
     assert ms["actuator1_rod_pa"] == raw.actuator1_rod_pa
@@ -280,5 +286,6 @@ def test_the_prototype_rig_config_loads():
 def test_open_daq_names_its_backends():
     with pytest.raises(ValueError, match="unknown DAQ backend 'serial'"):
         open_daq("serial")
-    assert isinstance(open_daq("sim").read().values, np.ndarray)
+    with open_daq("sim") as sim:  # the rig built from the rig config at configure
+        assert isinstance(sim.read(0.0, 1e-3).values, np.ndarray)
     assert Calibration().is_identity

@@ -51,14 +51,14 @@ def test_force_and_displacement_against_the_rigs_truth(proto, kin, dmap):
     bound_one = (est.cap_area_m2 + est.rod_area_m2) * e_pa
     errors, errors1, errors2, forces, l14_errors = [], [], [], [], []
     for k in range(300):
-        est.update(daq.read())
+        est.update(daq.read(k * 1e-3, 1e-3))
         truth = rig.truth()  # the rig's two actuators share one pair of chambers: each carries half
         errors.append(est.force_n - truth.hydraulic_force_n)
         errors1.append(est.force1_n - truth.hydraulic_force_n / 2)
         errors2.append(est.force2_n - truth.hydraulic_force_n / 2)
         forces.append(truth.hydraulic_force_n)
         l14_errors.append(est.l14_m - truth.l14_m)
-        daq.write(0.3 * math.sin(k / 15))
+        daq.write(k * 1e-3, 1e-3, 0.3 * math.sin(k / 15))
     assert np.ptp(forces) > 1000.0
     assert np.max(np.abs(errors1)) <= bound_one and np.max(np.abs(errors2)) <= bound_one
     assert np.max(np.abs(errors)) <= 2 * bound_one

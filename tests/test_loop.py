@@ -13,7 +13,7 @@ from drivers.sim import SimDaq
 from plant.rig import Rig
 from vdlm_hil.run.controller import PiController, PiGains, eq7_reference, hold_reference
 from vdlm_hil.run.estimator import DisplacementMap, Estimator
-from vdlm_hil.run.loop import ControlLoop, LoopConfig
+from vdlm_hil.run.loop import ControlLoop, LoopConfig, Outcome
 from vdlm_hil.run.safety import Safety, SafetyConfig
 from vdlm_hil.run.samples import EventLog, SampleRing
 
@@ -22,26 +22,30 @@ TIMING_FIELDS = ("period", "t_s", "lateness_s", "work_s")
 
 
 class RecordingDaq(DaqBackend):
-    """A DAQ around another that keeps every command and can be slow or ask to stop at given periods
-    (the loop's period numbers)."""
+    """A DAQ around another that keeps every command and the times it was given, and can be slow or
+    ask to stop at given periods (the period number from the loop's time)."""
+
+    name = "recording"
 
     def __init__(self, inner, slow_from=None, delay_s=0.0, stop_at=None, loop=None):
         self.inner, self.period_s = inner, inner.period_s
         self.slow_from, self.delay_s, self.stop_at, self.loop = slow_from, delay_s, stop_at, loop
-        self.k, self.written = 0, []
+        self.written, self.read_at, self.written_at = [], [], []
 
-    def read(self):
-        return self.inner.read()
+    def _read(self, t_s, period_s):
+        self.read_at.append((t_s, period_s))
+        return self.inner.read(t_s, period_s)
 
-    def write(self, valve_command):
-        self.inner.write(valve_command)
+    def _write(self, t_s, period_s, valve_command):
+        self.inner.write(t_s, period_s, valve_command)
         self.written.append(valve_command)
-        if self.slow_from is not None and self.loop.k >= self.slow_from:
+        self.written_at.append((t_s, period_s))
+        k = round(t_s / period_s)
+        if self.slow_from is not None and k >= self.slow_from:
             self.slow_from = None  # once: the first period run from there on
             time.sleep(self.delay_s)
-        if self.loop.k == self.stop_at:
+        if k == self.stop_at:
             self.loop.stop_requested = "SIGTERM"
-        self.k += 1
 
     def set_operating_point(self, speed_rpm, delta_p_pa):
         self.inner.set_operating_point(speed_rpm, delta_p_pa)
@@ -67,7 +71,8 @@ def make(parts, kin, realtime=False, **daq_options):
 def test_simulated_time_records_every_period(parts, kin):
     loop, daq, ring, events = make(parts, kin)
     ref = eq7_reference(0.121, 0.130, 0.05, 150, T)
-    assert loop.run_step(ref[:50], 0) == "completed" and loop.run_step(ref[50:], 1) == "completed"
+    assert loop.run_step(ref[:50], 0).outcome is Outcome.COMPLETED
+    assert str(loop.run_step(ref[50:], 1)) == "completed"
     rec = ring.buffer[:ring.count]
     assert ring.count == 150 and np.array_equal(rec["period"], np.arange(150))
     assert np.allclose(rec["t_s"], np.arange(150) * T) and np.all(rec["lateness_s"] == 0)
@@ -78,6 +83,8 @@ def test_simulated_time_records_every_period(parts, kin):
     assert np.allclose(rec["pi_p"] + rec["pi_i"], rec["valve_command"])  # unsaturated throughout
     assert np.all(rec["fresh_mask"][1:] == (1 << 9) - 1)  # the sim backend refreshes every channel
     assert np.allclose(rec["daq_t_s"], np.arange(150) * T)  # the rig's clock, one period per write
+    # The backend is given the loop's clock: each period's time and length, the same for read and write.
+    assert daq.read_at == daq.written_at == [(k * T, T) for k in range(150)]
     assert events.all() == []
 
 
@@ -118,13 +125,15 @@ def test_overrun_skips_the_missed_deadlines(parts, kin):
 
 def test_stop_request_ends_after_the_current_period(parts, kin):
     loop, daq, ring, events = make(parts, kin, stop_at=5)
-    assert loop.run_step(hold_reference(0.121, 100), 0) == "stopped: SIGTERM"  # simulated time: no skips
+    result = loop.run_step(hold_reference(0.121, 100), 0)  # simulated time: no skips
+    assert (result.outcome, result.reason, str(result)) == (Outcome.STOPPED, "SIGTERM", "stopped: SIGTERM")
     assert ring.count == 6
 
 
 class StillDaq(DaqBackend):
     """A DAQ that never changes: isolates the loop's own work."""
 
+    name = "still"
     period_s = T
 
     def __init__(self):
@@ -133,10 +142,10 @@ class StillDaq(DaqBackend):
         self.m.age_s[:] = 0.0
         self.m.fresh[:] = True
 
-    def read(self):
+    def _read(self, t_s, period_s):
         return self.m
 
-    def write(self, valve_command):
+    def _write(self, t_s, period_s, valve_command):
         pass
 
     def set_operating_point(self, speed_rpm, delta_p_pa):

@@ -39,19 +39,19 @@ def test_valve_goes_to_its_safe_command_when_commands_stop(rig):
         node.tick(t)
         assert node.state == "SafeValve" and node.valve_command == -0.05  # none yet
         for k in range(1, 4):
-            daq.write(0.3)
+            daq.write(0.0, 1e-3, 0.3)
             node.tick(t + k * 1e-3)
             assert node.state == "Running" and node.valve_command == pytest.approx(0.3, abs=1e-4)
-        daq.read()
+        daq.read(0.0, 1e-3)
         assert daq.rig_state == "Running"
         for k in range(4, 9):  # 5 ms without a command: still within the timeout
             node.tick(t + k * 1e-3)
         assert node.valve_command == pytest.approx(0.3, abs=1e-4)
         node.tick(t + 9.5e-3)
         assert node.state == "SafeValve" and node.valve_command == -0.05
-        daq.read()
+        daq.read(0.0, 1e-3)
         assert daq.rig_state == "SafeValve"
-        daq.write(0.1)
+        daq.write(0.0, 1e-3, 0.1)
         node.tick(t + 10e-3)
         assert node.state == "Running" and node.valve_command == pytest.approx(0.1, abs=1e-4)
 
@@ -69,7 +69,7 @@ def test_bad_command_frames_are_counted_by_the_node_and_reported(rig):
         node.tick(time.time())
         assert node.codec.errors["bad_checksum"] == 1 and node.codec.errors["unknown_id"] == 1
         assert node.valve_command == 0.0 and node.commands == 0
-        daq.read()
+        daq.read(0.0, 1e-3)
         assert daq.decoder.rig_bad_frames == 2
 
 
@@ -149,10 +149,10 @@ def test_application_and_rig_node_across_two_processes(proto, tmp_path):
         with open_daq("can", **node.daq_options) as daq:
             start = deadline = time.perf_counter()
             while len(samples) < 1000 and time.perf_counter() - start < 20:
-                m = daq.read()
+                m = daq.read(0.0, 1e-3)
                 if m.fresh.any():
                     samples.append((m.copy(), daq.decoder.stamp_s.copy()))
-                daq.write(0.02 if len(samples) < 500 else -0.02)
+                daq.write(0.0, 1e-3, 0.02 if len(samples) < 500 else -0.02)
                 deadline += 1e-3
                 time.sleep(max(0.0, deadline - time.perf_counter()))
             assert daq.rig_state in ("Running", "SafeValve")  # SafeValve if this loop stalled for 20 ms
@@ -161,7 +161,7 @@ def test_application_and_rig_node_across_two_processes(proto, tmp_path):
             assert node.process.returncode == 0, summary
             assert "stopped after" in summary and "bad frames: none" in summary
             time.sleep(daq.decoder.heartbeat_timeout_s)
-            m = daq.read()  # the node is gone: no exception, the rig is not alive, the ages grow
+            m = daq.read(0.0, 1e-3)  # the node is gone: no exception, the rig is not alive, the ages grow
             assert not m.rig_alive and daq.rig_state == "Stopping" and m.age_s.min() >= 0.3
     assert len(samples) >= 900
     log = np.load(truth_log)

@@ -24,7 +24,10 @@ SAFE = -0.05  # not the controller's output near rest, so the override is visibl
 
 
 class FaultyDaq(DaqBackend):
-    """SimDaq with a fault applied to the measurement from period `start` on (and a slow write, for overruns)."""
+    """SimDaq with a fault applied to the measurement from period `start` on (and a slow write, for
+    overruns); `k` the number of periods written."""
+
+    name = "faulty"
 
     def __init__(self, inner, fault=None, start=FAULT_AT, write_delay_s=0.0):
         self.inner, self.fault, self.start, self.write_delay_s = inner, fault, start, write_delay_s
@@ -32,15 +35,15 @@ class FaultyDaq(DaqBackend):
         self.k = 0
         self.written = []
 
-    def read(self):
-        m = self.inner.read()
+    def _read(self, t_s, period_s):
+        m = self.inner.read(t_s, period_s)
         if self.fault is not None and self.k >= self.start:
             self.fault(m)
         return m
 
-    def write(self, valve_command):
+    def _write(self, t_s, period_s, valve_command):
         self.written.append(valve_command)
-        self.inner.write(valve_command)
+        self.inner.write(t_s, period_s, valve_command)
         if self.write_delay_s and self.k >= self.start:
             end = time.perf_counter() + self.write_delay_s
             while time.perf_counter() < end:
@@ -87,7 +90,7 @@ CASES = [
 @pytest.mark.parametrize("name, fault, signal, value, action", CASES, ids=[f"{c[0]}-{c[3]}" for c in CASES])
 def test_alarm_trips_in_the_period_of_the_fault(base, kin, name, fault, signal, value, action):
     loop, daq, ring, events = make_loop(base, kin, fault)
-    outcome = loop.run_step(hold_reference(kin.proto.motor.l14_full_m, 30), 0)
+    outcome = str(loop.run_step(hold_reference(kin.proto.motor.l14_full_m, 30), 0))
     rec = ring.buffer[:ring.count]
     bit = next(k for k, s in enumerate(loop.safety.specs) if s.name == name)
     tripped = np.flatnonzero(rec["alarm_bits"] & (1 << bit))
@@ -128,7 +131,7 @@ def test_overrun_budget_aborts(base, kin):
     budget — aborts with the safe valve command."""
     loop, daq, ring, events = make_loop(base, kin, config=SafetyConfig(safe_valve_command=SAFE, overrun_budget=2),
                                         realtime=True, write_delay_s=2.5e-3)
-    outcome = loop.run_step(hold_reference(kin.proto.motor.l14_full_m, 60), 0)
+    outcome = str(loop.run_step(hold_reference(kin.proto.motor.l14_full_m, 60), 0))
     assert outcome.startswith("aborted: loop_overruns")
     overruns = [e for e in events.all() if e.kind == "overrun"]
     assert len(overruns) >= 3 and loop.overruns == len(overruns)
@@ -146,8 +149,8 @@ def test_persistence_and_hysteresis(base, kin):
                                  (24, 7.9e6), (25, 7.9e6), (26, 7.5e6)]}
 
     class Pattern(FaultyDaq):
-        def read(self):
-            m = self.inner.read()
+        def _read(self, t_s, period_s):
+            m = self.inner.read(t_s, period_s)
             if self.k in pattern:
                 m.values[cap] = pattern[self.k]
             else:

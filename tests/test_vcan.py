@@ -67,9 +67,9 @@ def test_rig_node_on_vcan0_in_another_process():
             deadline = time.monotonic() + 10
             fresh = 0
             while time.monotonic() < deadline and fresh < 500:
-                m = daq.read()
+                m = daq.read(0.0, 1e-3)
                 fresh += bool(m.fresh.all())
-                daq.write(0.0)
+                daq.write(0.0, 1e-3, 0.0)
                 time.sleep(1e-3)
             assert fresh >= 500 and m.rig_alive
             assert not any(m.errors.values()), m.errors

@@ -12,6 +12,16 @@ than running them back to back (the record's `period` numbers jump, the schedule
 the safety's `loop_overruns` alarm aborts the run once the count exceeds its budget. Simulated time
 never overruns.
 
+The backend is driven through its period interface with the loop's clock passed in:
+`daq.read(t_s, period_s)` and `daq.write(t_s, period_s, command)`, t_s the period's time on the
+schedule (the deadline's, simulated or since `start`). Its lifecycle (configure, activate,
+deactivate, close) is the runner's.
+
+Hooks: `run_step` keeps the schedule (deadlines, overruns, the stop request) and calls
+`run_period` once per period (read → estimate → safety → control → write → record); `wait` is how a
+real-time period waits for its deadline (sleep, then spin); `stop_requested` set from anywhere stops
+the loop after the current period.
+
 Hot path: no file I/O and no array allocation; the record is written through column views made once.
 """
 
@@ -19,6 +29,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
@@ -71,6 +82,26 @@ def bare_lateness_ns(periods: int, period_ns: int, spin_ns: int) -> tuple[np.nda
     return np.array(late), overruns
 
 
+class Outcome(StrEnum):
+    """How a step's periods ended."""
+
+    COMPLETED = "completed"
+    ABORTED = "aborted"  # an abort alarm
+    STOPPED = "stopped"  # `stop_requested` (a signal, a failed log write, an operator)
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """A step's outcome and its cause ("" when completed); `str()` gives "completed",
+    "aborted: <cause>" or "stopped: <reason>", the form in the summary."""
+
+    outcome: Outcome
+    reason: str = ""
+
+    def __str__(self) -> str:
+        return f"{self.outcome}: {self.reason}" if self.reason else str(self.outcome)
+
+
 class ControlLoop:
     """One run's loop; `run_step` runs the periods of one campaign step (see the module docstring)."""
 
@@ -89,7 +120,9 @@ class ControlLoop:
         self._started = False
         self._reset_pending = True
         buf = ring.buffer
-        self._cols = {name: buf[name] for name in buf.dtype.names}
+        self._record_columns = tuple(buf[n] for n in (
+            "period", "t_s", "daq_t_s", "lateness_s", "work_s", "step", "fresh_mask", "displacement", "setpoint",
+            "force_n", "force1_n", "force2_n", "valve_command", "pi_p", "pi_i", "alarm_bits", "safe_state"))
         first = buf.dtype.fields[CHANNELS[0]][1]
         assert all(buf.dtype.fields[c][1] == first + 8 * k for k, c in enumerate(CHANNELS))
         self._channels = np.ndarray((ring.capacity, len(CHANNELS)), np.float64, buf, first, (buf.itemsize, 8))
@@ -103,77 +136,29 @@ class ControlLoop:
         """Bumpless restart of the controller at the next period (after a safe state)."""
         self._reset_pending = True
 
-    def run_step(self, reference_m: np.ndarray, step: int) -> str:
+    def wait(self, deadline_ns: int) -> int:
+        """Wait for a real-time period's deadline; the wake-up time [ns] (sleep, then spin)."""
+        return wait_until(deadline_ns, self.spin_ns)
+
+    def run_step(self, reference_m: np.ndarray, step: int) -> StepResult:
         """Run the step's periods, `reference_m` holding the actuator length [m] for each (a skipped
-        deadline skips its entry, so the step lasts its duration on the schedule); returns "completed",
-        "aborted: <cause>" (an abort alarm) or "stopped: <reason>" (`stop_requested`)."""
+        deadline skips its entry, so the step lasts its duration on the schedule)."""
         if not self._started:
             self.start()
-        cfg = self.config
-        realtime = cfg.realtime
-        period_ns, spin_ns = self.period_ns, self.spin_ns
-        daq, est, safety, ctrl, ring = self.daq, self.est, self.safety, self.ctrl, self.ring
-        fraction_at = est.map.fraction_at
-        c = self._cols
-        c_period, c_t, c_daq_t, c_late, c_work, c_step = (c[n] for n in ("period", "t_s", "daq_t_s", "lateness_s",
-                                                                         "work_s", "step"))
-        c_fresh, c_disp, c_set, c_f, c_f1, c_f2 = (c[n] for n in ("fresh_mask", "displacement", "setpoint", "force_n",
-                                                                  "force1_n", "force2_n"))
-        c_u, c_p, c_i, c_bits, c_safe = (c[n] for n in ("valve_command", "pi_p", "pi_i", "alarm_bits", "safe_state"))
-        channels = self._channels
-        n_channels = len(CHANNELS)
-        capacity = ring.capacity
+        realtime = self.config.realtime
+        period_ns, period_s = self.period_ns, self.config.period_s
+        safety = self.safety
         k0, n = self.k, len(reference_m)
         while self.k - k0 < n:
             k = self.k
-            j = k - k0  # the reference keeps the schedule: skipped deadlines skip their entries too
             deadline_ns = self.start_ns + k * period_ns
             if realtime:
-                wake_ns = wait_until(deadline_ns, spin_ns)
+                wake_ns = self.wait(deadline_ns)
                 t_s = (deadline_ns - self.start_ns) * 1e-9
             else:
-                wake_ns = time.perf_counter_ns()
-                t_s = k * cfg.period_s
-            m = daq.read()
-            est.update(m)
-            reference = float(reference_m[j])
-            safe = safety.check(t_s, step, m)
-            if safe is not None:
-                u = safe
-                self._reset_pending = True
-            else:
-                if self._reset_pending:
-                    ctrl.reset(reference, est.l14_m, self.applied)
-                    self._reset_pending = False
-                u = ctrl.update(reference, est.l14_m)
-            daq.write(u)
-            self.applied = u
-            end_ns = time.perf_counter_ns()
-            i = ring.count % capacity
-            c_period[i] = k
-            c_t[i] = t_s
-            c_daq_t[i] = m.t_s
-            c_late[i] = (wake_ns - deadline_ns) * 1e-9 if realtime else 0.0
-            c_work[i] = (end_ns - wake_ns) * 1e-9
-            c_step[i] = step
-            channels[i] = m.values
-            fresh = m.fresh
-            mask = 0
-            for b in range(n_channels):
-                if fresh[b]:
-                    mask |= 1 << b
-            c_fresh[i] = mask
-            c_disp[i] = est.displacement
-            c_set[i] = fraction_at(reference)
-            c_f[i] = est.force_n
-            c_f1[i] = est.force1_n
-            c_f2[i] = est.force2_n
-            c_u[i] = u
-            c_p[i] = ctrl.p
-            c_i[i] = ctrl.i
-            c_bits[i] = safety.alarm_bits
-            c_safe[i] = safe is not None
-            ring.commit()
+                wake_ns = deadline_ns = time.perf_counter_ns()  # simulated time is never late
+                t_s = k * period_s
+            end_ns = self.run_period(k, t_s, wake_ns, deadline_ns, float(reference_m[k - k0]), step)
             self.k = k + 1
             if realtime and end_ns > deadline_ns + period_ns:
                 missed = (end_ns - deadline_ns) // period_ns  # deadlines already behind us
@@ -185,7 +170,55 @@ class ControlLoop:
                                          f"after its deadline; {missed} deadline(s) skipped",
                                          value=(end_ns - deadline_ns) * 1e-9, action="indicate", step=step))
             if safety.abort:
-                return f"aborted: {safety.abort_cause}"
+                return StepResult(Outcome.ABORTED, safety.abort_cause)
             if self.stop_requested:
-                return f"stopped: {self.stop_requested}"
-        return "completed"
+                return StepResult(Outcome.STOPPED, self.stop_requested)
+        return StepResult(Outcome.COMPLETED)
+
+    def run_period(self, k: int, t_s: float, wake_ns: int, deadline_ns: int, reference_m: float, step: int) -> int:
+        """One period at t_s [s] (read → estimate → safety → control → write), its record committed
+        to the ring; the time its work ended [ns]."""
+        period_s = self.config.period_s
+        daq, est, safety, ctrl, ring = self.daq, self.est, self.safety, self.ctrl, self.ring
+        m = daq.read(t_s, period_s)
+        est.update(m)
+        safe = safety.check(t_s, step, m)
+        if safe is not None:
+            u = safe
+            self._reset_pending = True
+        else:
+            if self._reset_pending:
+                ctrl.reset(reference_m, est.l14_m, self.applied)
+                self._reset_pending = False
+            u = ctrl.update(reference_m, est.l14_m)
+        daq.write(t_s, period_s, u)
+        self.applied = u
+        end_ns = time.perf_counter_ns()
+        i = ring.count % ring.capacity
+        (c_period, c_t, c_daq_t, c_late, c_work, c_step, c_fresh, c_disp, c_set, c_f, c_f1, c_f2, c_u, c_p, c_i,
+         c_bits, c_safe) = self._record_columns
+        c_period[i] = k
+        c_t[i] = t_s
+        c_daq_t[i] = m.t_s
+        c_late[i] = (wake_ns - deadline_ns) * 1e-9
+        c_work[i] = (end_ns - wake_ns) * 1e-9
+        c_step[i] = step
+        self._channels[i] = m.values
+        fresh = m.fresh
+        mask = 0
+        for b in range(len(fresh)):
+            if fresh[b]:
+                mask |= 1 << b
+        c_fresh[i] = mask
+        c_disp[i] = est.displacement
+        c_set[i] = est.map.fraction_at(reference_m)
+        c_f[i] = est.force_n
+        c_f1[i] = est.force1_n
+        c_f2[i] = est.force2_n
+        c_u[i] = u
+        c_p[i] = ctrl.p
+        c_i[i] = ctrl.i
+        c_bits[i] = safety.alarm_bits
+        c_safe[i] = safe is not None
+        ring.commit()
+        return end_ns

@@ -1,24 +1,31 @@
 """`vdlm-hil run [CAMPAIGN.toml] [--backend sim|can ...]`: one campaign on a rig, its files in logs/<run-id>/.
 
-Order: the campaign, parameters and rig config are checked, the references, model forces and
-predicted settling times computed, and the DAQ opened, all before the run folder exists (a bad file
-or an unreachable bus leaves nothing behind). Then the recorder (run.mcap, run.rrd) starts with the
-run's metadata, the loop runs each step (the operating point is set between steps), a progress bar
-follows the ring from its own thread, and summary.json / summary.md are written, also after an
-abort or a SIGINT/SIGTERM (the loop stops after the current period; the valve gets its safe value).
+The run's lifecycle, each stage in the module named after it:
 
-Backends: `sim` (the rig in-process), `virtual` (the rig node and the CAN backend on an in-process
-python-can bus, in simulated time: the frame path, deterministic), `can` (a rig over a bus).
-Pacing: simulated time on sim and virtual (as fast as the computer goes), real time on can.
+    plan        vdlm_hil.run.plan      campaign → references, model forces, predicted settling; no hardware
+    configure   vdlm_hil.run.backends  the backend from the registry, its faults; `configure()` loads,
+                                       opens, compiles (FAILURE: one line, exit 2, no run folder)
+    folder      vdlm_hil.run.folders   the log folder checked before, the run's own folder made atomically
+    activate    the backend's readiness handshake (FAILURE: one line, exit 2, the run folder removed)
+    steps       vdlm_hil.run.steps     per step the operating point, then the loop's periods
+    deactivate  the safe command out (always, also after an abort or a signal), then `close()`
+    judge, summary                     each step against its criteria; summary.json / summary.md
+
+The recorder (run.mcap, run.rrd) starts with the run's metadata once the folder exists; a progress
+bar follows the ring from its own thread; SIGINT/SIGTERM stop the loop after the current period.
+
+Backends (`drivers.BACKENDS`): `sim` (the rig in-process), `virtual` (the rig node and the CAN backend
+on an in-process python-can bus, in simulated time: the frame path, deterministic), `can` (a rig over
+a bus). Pacing: each backend's default (simulated time on sim and virtual, real time on can).
 
 Faults (`drivers.faults`): a step's `[step.fault]` tables (times from the step's start) and
-`--fault SPEC` (times from the run's start) are injected by the layer that can apply them: frame
-faults in the virtual rig node (or in front of the application on can), value faults on the
-measurement (every backend); each start and end is an event of kind `fault`.
+`--fault SPEC` (times from the run's start) are injected by the layer that can apply them: the
+kinds a backend declares in its own data path (frames in the virtual rig node, or in front of the
+application on can), value faults on the measurement (every backend); each start and end is an
+event of kind `fault`. A fault no layer of the backend can apply is refused with one line.
 
-Log folder: before anything is run the folder must be writable and hold `MIN_FREE_BYTES` plus
-`LOG_BYTES_PER_S` per second of campaign; a sink that fails during the run (disk full) stops the
-run within `_Progress`'s 0.2 s, the valve safe, with the stop reason "log write failed: …".
+A sink that fails during the run (disk full) stops the run within `_Progress`'s 0.2 s, the valve
+safe, with the stop reason "log write failed: …".
 Exit codes: 0 every step passed; 1 a step failed; 3 the run aborted (alarm) or was stopped by a
 signal; 2 bad input or a rig that cannot be reached (nothing run).
 """
@@ -26,9 +33,9 @@ signal; 2 bad input or a rig that cannot be reached (nothing run).
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import math
+import shutil
 import signal
 import socket
 import sys
@@ -41,50 +48,21 @@ from pathlib import Path
 import numpy as np
 
 from plant.parameters import DEFAULT_PARAMETER_FILE
+from vdlm_hil.run.folders import LogFolderError
 
-SAFE_START_TIMEOUT_S = 5.0
-"""How long a bus backend may take to deliver every control channel and the rig's heartbeat."""
-RIG_READY_S = 0.5
-"""How long the data must have been steady before the first step starts."""
 REALTIME_SWITCH_INTERVAL_S = 1e-4
 """The interpreter's thread switch interval during a real-time run (Python's default is 5 ms)."""
 EXIT_PASSED, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 3
-MIN_FREE_BYTES = 100 << 20
-"""Free space the log folder's file system must keep beyond the run's own files (100 MiB)."""
-LOG_BYTES_PER_S = 2 << 20
-"""Room asked for per second of campaign: run.mcap + run.rrd at 1 kHz take ~0.6 MB/s (measured on
-the default campaign), the bus trace on can about as much again; 2 MiB/s leaves a margin."""
-
-
-class LogFolderError(OSError):
-    """The log folder cannot take the run: one line naming it and why."""
-
-
-def check_log_folder(out: Path, duration_s: float) -> None:
-    """The run's folder can be written and its file system has room for the run (see the module docstring)."""
-    import shutil
-    import tempfile
-
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-check-"):
-            pass
-    except OSError as exc:
-        raise LogFolderError(f"log folder {out}: not writable: {exc.strerror or exc}") from None
-    need = MIN_FREE_BYTES + int(LOG_BYTES_PER_S * duration_s)
-    free = shutil.disk_usage(out).free
-    if free < need:
-        raise LogFolderError(f"log folder {out}: {free / 2**20:.0f} MiB free, the run needs {need / 2**20:.0f} MiB "
-                             f"({duration_s:g} s × {LOG_BYTES_PER_S / 2**20:g} MiB/s + {MIN_FREE_BYTES / 2**20:g} MiB)")
 
 
 def add_parser(sub) -> None:
     """Register `vdlm-hil run`."""
+    from drivers import RUN_BACKENDS
     from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN
 
     p = sub.add_parser("run", help="run a test campaign on the simulated rig or on a rig over CAN")
     p.add_argument("campaign", nargs="?", default=str(DEFAULT_CAMPAIGN), help="campaign file (default: campaigns/default.toml)")
-    p.add_argument("--backend", choices=("sim", "virtual", "can"), default="sim",
+    p.add_argument("--backend", choices=RUN_BACKENDS, default="sim",
                    help="sim: the rig in-process (default); virtual: the rig node on an in-process CAN bus; can: over a CAN bus")
     p.add_argument("--interface", help="python-can interface (default: the rig config's)")
     p.add_argument("--channel", help="python-can channel (default: the rig config's)")
@@ -103,121 +81,15 @@ def add_parser(sub) -> None:
 
 
 @dataclass
-class Plan:
-    """Everything computed before a run starts."""
-
-    references_m: list[np.ndarray]
-    start_l14_m: list[float]
-    target_l14_m: list[float]
-    model_force_n: list[float | None]
-    predicted_settling_s: list[float | None]
-
-
-@dataclass
 class RunResult:
+    """A run's folder, its summary and, for tests and benchmarks, every record and event."""
+
     run_dir: Path
     status: str  # "passed", "failed", "aborted"
     exit_code: int
     summary: dict = field(default_factory=dict)
     records: np.ndarray | None = None  # every period's record (SAMPLE_DTYPE)
     events: list = field(default_factory=list)  # every Event
-
-
-def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
-    """References per step (Eq 7 or a held setpoint, as l14 [m]), the model's mean actuator force for
-    steps judged on it, and the linear model's settling time for steps that move the setpoint (the
-    rig linearised half-way through the move, in its direction; at the target instead the 50 -> 100 %
-    prediction was 40 % off, against 2 % here)."""
-    from vdlm_hil.run.controller import eq7_reference, hold_reference, settling_time
-
-    period = campaign.period_s
-    refs, starts, targets, forces, predicted = [], [], [], [], []
-    force_cache, gain_cache = {}, {}
-    for step in campaign.steps:
-        n = int(round(step.duration_s / period))
-        try:
-            start = displacement_map.l14_at(step.previous_displacement)
-            target = displacement_map.l14_at(step.displacement)
-        except ValueError as exc:
-            raise ValueError(f"{campaign.path}: [[step]] {step.index + 1} ({step.name!r}) displacement: {exc}") from None
-        if step.settling_time_s is not None:
-            ref = eq7_reference(start, target, step.settling_time_s, n, period, proto.cam.tolerance_fraction)
-        else:
-            ref = hold_reference(target, n)
-        refs.append(ref)
-        starts.append(start)
-        targets.append(target)
-        force = None
-        if step.criteria.mean_force_within is not None:
-            key = (step.speed_rpm, step.delta_p_pa, step.displacement)
-            if key not in force_cache:
-                force_cache[key] = model_mean_force(proto, kin, step.speed_rpm, step.delta_p_pa, target)
-            force = force_cache[key]
-        forces.append(force)
-        settle = None
-        if step.moves:
-            from vdlm_hil.analysis.tune import evaluate, linearise, plant_model, predict
-
-            mid = 0.5 * (start + target)
-            key = (step.speed_rpm, step.delta_p_pa, round(mid, 6))
-            if key not in gain_cache:
-                gain_cache[key] = linearise(proto, kin, step.speed_rpm, step.delta_p_pa, mid, period, campaign.seed)
-            kv = gain_cache[key].towards(target - start)
-            model = evaluate(plant_model(kv, proto, period), kv, campaign.gains, period, margins=False)
-            t = np.arange(n) * period
-            settle = settling_time(t, predict(model, ref, start), start, target, proto.cam.tolerance_fraction)
-        predicted.append(settle)
-    return Plan(refs, starts, targets, forces, predicted)
-
-
-def model_mean_force(proto, kin, speed_rpm: float, delta_p_pa: float, l14_m: float) -> float:
-    """The model's mean actuator force [N] at constant displacement (inverse dynamics with friction,
-    the paper's §3.1 mid-band force), over one lobe period (five force periods) after the pressures'
-    start-up, sampled at 4 kHz (within 0.05 % of the 20 kHz default, a tenth of the time)."""
-    from plant.analysis import MotorModel, analyse
-    from plant.dynamics import InverseDynamics
-
-    model = MotorModel(proto, kin, InverseDynamics(kin))
-    lobe_s = 2 * math.pi / proto.motor.n_lobes / (speed_rpm * 2 * math.pi / 60)
-    a = analyse(model, speed_rpm, delta_p_pa, l14_m, duration_s=3 * lobe_s, dt_s=2.5e-4)
-    return float(np.mean(a.actuator_force_n[a.window(a.t_step_s)]))
-
-
-def new_run_dir(out: Path, name: str) -> Path:
-    """logs/<UTC time>-<campaign name>, with -2, -3, … if taken (not created here)."""
-    slug = "".join(c if c.isalnum() or c in "-_" else "-" for c in name.lower()).strip("-") or "campaign"
-    base = f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-{slug}"
-    run_dir, k = out / base, 2
-    while run_dir.exists():
-        run_dir, k = out / f"{base}-{k}", k + 1
-    return run_dir
-
-
-def wait_for_rig(daq, safe_command: float, period_s: float, timeout_s: float = SAFE_START_TIMEOUT_S) -> None:
-    """Send the safe command once a period until every control channel has been fresh and the rig's
-    heartbeat seen for `RIG_READY_S` in a row (the bus's backlog drained, its code paths warm);
-    DaqError if that does not happen within timeout_s."""
-    from drivers.daq import CHANNEL_INDEX, DaqError
-    from vdlm_hil.run.safety import CONTROL_CHANNELS
-
-    needed = [CHANNEL_INDEX[c] for c in CONTROL_CHANNELS]
-    end = time.monotonic() + timeout_s
-    ready_since = None
-    while True:
-        m = daq.read()
-        now = time.monotonic()
-        if m.rig_alive and all(m.age_s[k] < 5 * period_s for k in needed):
-            ready_since = ready_since or now
-            if now - ready_since >= RIG_READY_S:
-                return
-        else:
-            ready_since = None
-        if now > end:
-            missing = [c for c, k in zip(CONTROL_CHANNELS, needed) if not m.age_s[k] < 5 * period_s]
-            raise DaqError(f"no steady data from the rig within {timeout_s:g} s (rig heartbeat "
-                           f"{'seen' if m.rig_alive else 'missing'}; stale: {', '.join(missing) or 'none'})")
-        daq.write(safe_command)
-        time.sleep(period_s)
 
 
 def metadata(campaign, proto, alarms, rig_config, backend: str, bus: dict | None, pacing: str, run_id: str) -> dict:
@@ -281,80 +153,65 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             logs: bool = True, viewer: bool = False, progress: bool = False, faults=()) -> RunResult:
     """Run a loaded campaign (see the module docstring); the run folder and its summary. `faults`:
     `drivers.faults.Fault`s on the run's clock, beside the campaign steps' own."""
-    from drivers import open_daq
     from drivers.calibration import SIM_RIG, load_rig_config
-    from drivers.daq import DaqError
-    from drivers.faults import FRAME_KINDS, VALUE_KINDS, FaultyBus, FaultyDaq
+    from drivers.daq import DaqError, Pacing, RunSetup, Status
     from plant.kinematics import MotorKinematics
     from plant.parameters import load_prototype
     from plant.rig import Rig
+    from vdlm_hil.run.backends import open_run_backend, run_pacing, run_readiness
     from vdlm_hil.run.controller import PiController
     from vdlm_hil.run.estimator import DisplacementMap, Estimator
+    from vdlm_hil.run.folders import check_log_folder, make_run_dir
     from vdlm_hil.run.loop import ControlLoop, LoopConfig
+    from vdlm_hil.run.plan import campaign_faults, plan_campaign
     from vdlm_hil.run.safety import Safety
     from vdlm_hil.run.samples import Event, EventLog, SampleRing
+    from vdlm_hil.run.steps import StepSequence
 
-    pacing = pacing or ("realtime" if backend == "can" else "simulated")
-    if backend == "can" and pacing == "simulated":
-        raise ValueError("--pacing simulated needs the sim or virtual backend (a rig on a bus runs on its own clock)")
+    # plan: nothing touched yet (the backend built, not configured: a setup that does not fit it is one line now)
+    pacing = run_pacing(backend, pacing)
     proto = load_prototype(params)
     rig_config = load_rig_config(rig_config_path or SIM_RIG)
-    kin = MotorKinematics(proto)
-    dmap = DisplacementMap(kin)
-    plan = plan_campaign(campaign, proto, kin, dmap)
-    faults = [*faults, *campaign_faults(campaign)]
-    frame_only = sorted({f.label for f in faults if backend == "sim" and f.kind not in VALUE_KINDS})
-    if frame_only:
-        raise ValueError(f"fault {frame_only[0]}: works on frames; the sim backend has none (use --backend virtual)")
-    check_log_folder(Path(out), campaign.duration_s)  # the summary files need it too, with or without logs
-    run_dir = new_run_dir(Path(out), campaign.name)
     events = EventLog()
-    loop = None
-    current_step = [-1]
+    sequence: list[StepSequence] = []
+    model: dict = {}  # the kinematics and the displacement map, once planned
 
     def on_fault(t_s, fault, started):
+        step = sequence[0].current_step if sequence else -1
         events.append(Event(t_s, "fault", f"{fault.describe()}: {'injected' if started else 'cleared'}",
-                            fault.channel, action="inject" if started else "clear", step=current_step[0]))
+                            fault.channel, action="inject" if started else "clear", step=step))
 
-    def loop_time() -> float:
-        return (loop.k if loop is not None else 0) * campaign.period_s
-
-    bus = None
-    if backend in ("sim", "virtual"):
+    def make_rig():
         first = campaign.steps[0]
-        rig = Rig(proto, first.speed_rpm, first.delta_p_pa, dmap.l14_at(campaign.initial_displacement),
-                  seed=campaign.seed, kin=kin, as_built=rig_config.as_built)
-        copy.deepcopy(rig).step(0.0, campaign.period_s)  # loads the rig's compiled kernels (~10 ms) off the schedule
-        if backend == "sim":
-            daq = open_daq("sim", rig=rig, config=rig_config, period_s=campaign.period_s)
-        else:
-            daq = open_daq("virtual", rig=rig, config=rig_config, period_s=campaign.period_s, faults=faults,
-                           on_event=on_fault)
-            bus = {"interface": daq.interface, "channel": daq.channel}
-    else:
-        options = dict(bus_options or {})
-        daq = open_daq("can", config=rig_config, period_s=campaign.period_s, trace_path=run_dir / "bus.blf", **options)
-        bus = {**options, "interface": daq.interface, "channel": daq.channel}
-        if any(f.kind in FRAME_KINDS for f in faults):  # in front of the application: on frames as received
-            daq.bus = FaultyBus(daq.bus, faults, loop_time, side="recv", on_event=on_fault)
-    value_kinds = {"sim": None, "virtual": frozenset(("nan",)), "can": frozenset(("nan", "stop_rig"))}[backend]
-    if faults:
-        daq = FaultyDaq(daq, faults, loop_time, on_fault, kinds=value_kinds)
-    stop_reason = "completed"
-    with daq:
-        if backend == "can":
-            wait_for_rig(daq, campaign.safety.safe_valve_command, campaign.period_s)
-        run_dir.mkdir(parents=True, exist_ok=True)
+        return Rig(proto, first.speed_rpm, first.delta_p_pa, model["dmap"].l14_at(campaign.initial_displacement),
+                   seed=campaign.seed, kin=model["kin"], as_built=rig_config.as_built)
+
+    faults = [*faults, *campaign_faults(campaign)]
+    daq = open_run_backend(backend, RunSetup(rig_config, campaign.period_s, make_rig, dict(bus_options or {})),
+                           faults, on_fault)
+    kin = model["kin"] = MotorKinematics(proto)
+    dmap = model["dmap"] = DisplacementMap(kin)
+    plan = plan_campaign(campaign, proto, kin, dmap)
+    check_log_folder(Path(out), campaign.duration_s)  # the summary files need it too, with or without logs
+    # configure
+    if daq.configure() is not Status.SUCCESS:
+        raise DaqError(daq.reason)
+    recorder = None
+    try:
+        run_dir = make_run_dir(Path(out), campaign.name)
+        daq.start_trace(run_dir)
+        bus = daq.bus_info
         # The ring holds the whole run, so that the steps are judged after it, off the schedule
         # (np.zeros is lazy: memory is taken as records are written).
-        ring = SampleRing(sum(len(r) for r in plan.references_m) + 4096)
+        ring = SampleRing(plan.periods + 4096)
         for f in faults:
             events.append(Event(0.0, "fault", f"planned: {f.describe()}", f.channel, action="planned"))
         est = Estimator(kin, dmap)
         safety = Safety(campaign.safety, est, events, campaign.period_s)
         loop = ControlLoop(daq, est, safety, PiController(campaign.gains, campaign.period_s), ring, events,
-                           LoopConfig(campaign.period_s, realtime=pacing == "realtime"))
-        recorder = None
+                           LoopConfig(campaign.period_s, realtime=pacing is Pacing.REALTIME))
+        steps = StepSequence(campaign, plan, loop)
+        sequence.append(steps)
         if logs:
             from vdlm_hil.recording.mcap_log import McapSink
             from vdlm_hil.recording.recorder import Recorder
@@ -363,49 +220,21 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             sinks = [McapSink(run_dir / "run.mcap"), RerunSink(run_dir / "run.rrd", kin, spawn=viewer)]
             recorder = Recorder(ring, events, sinks)
             recorder.start(metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name))
-        previous = {s: signal.signal(s, lambda sig, _f: setattr(loop, "stop_requested", signal.Signals(sig).name))
-                    for s in (signal.SIGINT, signal.SIGTERM)}
-        def watch_logs():  # a sink that failed (disk full, folder gone) stops the run, the valve safe
-            if recorder is not None and recorder.report.errors and not loop.stop_requested:
-                name, error = next(iter(recorder.report.errors.items()))
-                loop.stop_requested = f"log write failed: {name}: {error}"
-
-        bar = _Progress(ring, sum(len(r) for r in plan.references_m), disable=not progress, watch=watch_logs)
-        ran = []
-        switch = sys.getswitchinterval()
-        if pacing == "realtime":  # a logger thread holding the GIL then hands it over within 0.1 ms, not 5 ms
-            sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
-        wall0 = time.perf_counter()
-        try:
-            if backend == "can":  # again just before the loop: drain what queued during the set-up, warm the paths
-                wait_for_rig(daq, campaign.safety.safe_valve_command, campaign.period_s)
-                wall0 = time.perf_counter()
-            for step, ref in zip(campaign.steps, plan.references_m):
-                bar.step_name = step.name
-                current_step[0] = step.index
-                daq.set_operating_point(step.speed_rpm, step.delta_p_pa)
-                if safety.safe_state and safety.release():
-                    loop.request_reset()
-                t_now = loop.k * campaign.period_s
-                events.append(Event(t_now, "phase", f"step {step.index + 1}: {step.name}", step=step.index))
-                first = ring.count
-                outcome = loop.run_step(ref, step.index)
-                ran.append((step, first, ring.count, outcome))
-                if outcome != "completed":
-                    stop_reason = outcome.split(": ", 1)[1] if outcome.startswith("stopped: ") else outcome
-                    break
-        except DaqError as exc:
-            stop_reason = f"fail: {exc}"
-        finally:
-            wall_s = time.perf_counter() - wall0
-            sys.setswitchinterval(switch)
-            daq.write(campaign.safety.safe_valve_command)
-            for s, handler in previous.items():
-                signal.signal(s, handler)
-            bar.close()
-            events.append(Event(loop.k * campaign.period_s, "stop", stop_reason))
-            recorder_report = recorder.stop(stop_reason) if recorder else None
-    results = [_judge(campaign, step, ring.buffer[a:b], events, plan, proto, outcome) for step, a, b, outcome in ran]
+        # activate: just before the steps (a bus's backlog drained, its code paths warm)
+        if daq.activate(run_readiness(campaign)) is not Status.SUCCESS:
+            if recorder is not None:
+                recorder.stop(f"fail: {daq.reason}")
+            daq.close()
+            shutil.rmtree(run_dir, ignore_errors=True)  # nothing ran: nothing is left behind
+            raise DaqError(daq.reason)
+        # steps
+        wall_s, recorder_report = _run_steps(steps, recorder, pacing, progress)
+    finally:
+        daq.close()
+    # judge, summary
+    stop_reason = steps.stop_reason
+    results = [_judge(campaign, r.step, ring.buffer[r.first:r.end], events, plan, proto, str(r.result))
+               for r in steps.ran]
     summary = _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
                        recorder_report)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
@@ -413,13 +242,40 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     return RunResult(run_dir, summary["status"], summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
 
 
-def campaign_faults(campaign) -> list:
-    """The steps' faults on the run's clock (a step's times count from its start on the schedule)."""
-    out, start = [], 0.0
-    for step in campaign.steps:
-        out += [f.shifted(start) for f in step.faults]
-        start += round(step.duration_s / campaign.period_s) * campaign.period_s
-    return out
+def _run_steps(steps, recorder, pacing, progress: bool):
+    """The steps on the active backend, then its deactivation (the safe command out), whatever
+    happened: signals stop the loop after the current period, a failed log sink too; the loop's
+    wall time and the recorder's report."""
+    from drivers.daq import Pacing
+    from vdlm_hil.run.samples import Event
+
+    loop = steps.loop
+    previous = {s: signal.signal(s, lambda sig, _f: steps.stop(signal.Signals(sig).name))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def watch_logs():  # a sink that failed (disk full, folder gone) stops the run, the valve safe
+        if recorder is not None and recorder.report.errors:
+            name, error = next(iter(recorder.report.errors.items()))
+            steps.stop(f"log write failed: {name}: {error}")
+
+    bar = _Progress(loop.ring, steps.plan.periods, disable=not progress, watch=watch_logs)
+    steps.on_step = lambda step: setattr(bar, "step_name", step.name)
+    switch = sys.getswitchinterval()
+    if pacing is Pacing.REALTIME:  # a logger thread holding the GIL then hands it over within 0.1 ms, not 5 ms
+        sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
+    wall0 = time.perf_counter()
+    try:
+        steps.run()
+    finally:
+        wall_s = time.perf_counter() - wall0
+        sys.setswitchinterval(switch)
+        loop.daq.deactivate()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        bar.close()
+        loop.events.append(Event(loop.k * steps.campaign.period_s, "stop", steps.stop_reason))
+        recorder_report = recorder.stop(steps.stop_reason) if recorder else None
+    return wall_s, recorder_report
 
 
 def _json_default(value):
@@ -559,9 +415,6 @@ def _command(args: argparse.Namespace) -> int:
     faults = [parse_fault(spec) for spec in args.fault]  # FaultError: one line, exit 2
     bus_options = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("host", args.host),
                                      ("port", args.port)) if v is not None}
-    if args.backend != "can" and bus_options:
-        print("vdlm-hil: --interface/--channel/--host/--port need --backend can", file=sys.stderr)
-        return EXIT_BAD_INPUT
     try:
         result = execute(campaign, backend=args.backend, out=args.out, params=args.params,
                          rig_config_path=args.rig_config, bus_options=bus_options, pacing=args.pacing,
