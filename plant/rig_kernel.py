@@ -21,6 +21,7 @@ from numba import njit
 
 from plant.cylinder_pressure import pressure_step
 from plant.dam_dynamics import pistons_at, row_fraction, velocity_terms
+from plant.servo_hydraulics import _actuator_force_n
 from plant.servo_hydraulics import _step as servo_step
 
 T, CAM, L14, V, A, FRICTION, STUCK, LOAD = range(8)
@@ -47,7 +48,7 @@ def advance(n, h, command, dam, servo, cyl_p, piston_s, piston_v, coef,
         l14, v, cam = dam[L14], dam[V], dam[CAM]
         servo_step(servo, command, l14, v, h, 1, flows, ps, pt, gain, wn, zeta, leak, a_cap, a_rod, retracted, stroke,
                    v_cap0, v_rod0, air, p_ref, oil, poly, transition_servo)
-        hydraulic = servo[2] * a_cap - servo[3] * a_rod
+        hydraulic = _actuator_force_n(servo[2], servo[3], a_cap, a_rod)
         # The required force without acceleration, at the substep's start (pressures included; the
         # pressure coefficients are those the previous substep left for this state).
         j, fy = row_fraction(grid, l14)

@@ -27,6 +27,17 @@ from numba import njit
 from plant.cylinder_pressure import fluid_state, signed_root
 from plant.parameters import Prototype
 
+
+def actuator_force_n(cap_pressure_pa, rod_pressure_pa, cap_area_m2, rod_area_m2):
+    """The force an actuator's chambers give, positive extending: p_cap·A_cap − p_rod·A_rod [N]
+    (floats or arrays; the one definition: the rig's kernel compiles this function, the estimator,
+    the comparison and `ServoCircuit.force_n` call it)."""
+    return cap_pressure_pa * cap_area_m2 - rod_pressure_pa * rod_area_m2
+
+
+_actuator_force_n = njit(cache=True)(actuator_force_n)
+"""The same, compiled for the numba kernels."""
+
 STATE_FIELDS = ("spool", "spool_rate", "cap_pressure_pa", "rod_pressure_pa")
 FLOW_FIELDS = ("supply_m3_s", "tank_m3_s", "cap_in_m3_s", "rod_in_m3_s")
 NEWTON_RTOL = 1e-12
@@ -74,7 +85,7 @@ class ServoCircuit:
 
     def force_n(self, cap_pressure_pa: float, rod_pressure_pa: float) -> float:
         """Hydraulic force of all actuators, positive extending."""
-        return cap_pressure_pa * self.cap_area_m2 - rod_pressure_pa * self.rod_area_m2
+        return actuator_force_n(cap_pressure_pa, rod_pressure_pa, self.cap_area_m2, self.rod_area_m2)
 
     def _args(self):
         return (self.supply_pa, self.tank_pa, self.gain, self.wn, self.zeta, self.leakage, self.cap_area_m2,

@@ -47,21 +47,24 @@ def test_end_stop_holds_the_actuator(rig_args):
 
 
 def run_pi(rig, target_l14_m, steps, kp=150.0, ki=2000.0):
-    """A PI on the Hall sensor's reading at 1 kHz (gains per metre of l14 error, anti-windup by
-    conditional integration); returns the true and the measured l14 of every period."""
-    retracted = rig.proto.servo.actuator_retracted_l14_m
-    integral, true, measured = 0.0, [], []
-    for _ in range(steps):
-        l14 = rig.suite.to_si(rig.sensors()).actuator_stroke_m + retracted
-        error = target_l14_m - l14
-        u = kp * error + integral
-        command = float(np.clip(u, -1.0, 1.0))
-        if command == u:
-            integral += ki * error * 1e-3
-        rig.step(command, 1e-3)
-        true.append(rig.l14)
-        measured.append(l14)
-    return np.array(true), np.array(measured)
+    """The run's loop (`ControlLoop` on the sim backend, standard alarms) with a PI on the Hall
+    sensor's reading at 1 kHz (gains per metre of l14 error, anti-windup by conditional integration):
+    the first period's setpoint where the rig is (the loop's bumpless start from a centred valve),
+    then the target; returns the measured l14 of every period."""
+    from drivers.sim import SimDaq
+    from vdlm_hil.run.controller import PiController, PiGains
+    from vdlm_hil.run.estimator import Estimator
+    from vdlm_hil.run.loop import ControlLoop, LoopConfig, Outcome
+    from vdlm_hil.run.safety import Safety, SafetyConfig
+    from vdlm_hil.run.samples import EventLog, SampleRing
+
+    est, events, ring = Estimator(rig.kin), EventLog(), SampleRing(steps + 1)
+    loop = ControlLoop(SimDaq(rig, 1e-3), est, Safety(SafetyConfig(), est, events, 1e-3),
+                       PiController(PiGains(kp, ki), 1e-3), ring, events, LoopConfig(1e-3))
+    reference = np.r_[rig.l14, np.full(steps - 1, target_l14_m)]
+    assert loop.run_step(reference, 0).outcome is Outcome.COMPLETED and not events.all()  # no alarm
+    records = ring.buffer[:ring.count]
+    return records["actuator_stroke_m"] + rig.proto.servo.actuator_retracted_l14_m
 
 
 def test_pi_holds_100_percent_within_the_papers_band(rig_args):
@@ -70,7 +73,7 @@ def test_pi_holds_100_percent_within_the_papers_band(rig_args):
     0.04 % each."""
     rig = Rig(**rig_args, l14_m=0.121)
     lo, hi = rig.kin.l14_range_m
-    _, measured = run_pi(rig, rig.proto.motor.l14_full_m, 1500)
+    measured = run_pi(rig, rig.proto.motor.l14_full_m, 1500)
     frac = rig.kin.fractional_displacement(np.clip(measured[-1000::4], lo, hi))
     assert np.max(np.abs(frac - 1.0)) < 0.002
 
@@ -82,7 +85,7 @@ def test_pi_settles_100_to_50_percent(rig_args):
     ripple of 100 %."""
     rig = Rig(**rig_args, l14_m=0.121)
     lo, hi = rig.kin.l14_range_m
-    true, measured = run_pi(rig, rig.proto.motor.l14_half_m, 2000)
+    measured = run_pi(rig, rig.proto.motor.l14_half_m, 2000)
     frac = rig.kin.fractional_displacement(np.clip(measured[::4], lo, hi))
     settled = np.flatnonzero(np.abs(frac - 0.5) > 0.004)[-1] * 4e-3
     assert settled < 1.0  # no late excursion beyond the band

@@ -1,7 +1,7 @@
 """`vdlm-hil tune`: PI gains for the displacement loop from a linearised model of the simulated rig.
 
 Linearisation: the simulated rig is held at the operating point (speed, Δp, displacement) by a
-proportional controller, then the valve is opened by ±`PROBE_COMMAND` for 25 ms each way; the
+proportional controller in the run's loop (`ControlLoop` on the `sim` backend), then the valve is opened by ±`PROBE_COMMAND` for 25 ms each way; the
 actuator's speed per unit command is the gain Kv [m/s] of the integrator the valve and actuator
 make. It differs between extending and retracting (the load's sign; up to 4× here), so a design is
 for one direction or for the mean of both. With the spool's
@@ -76,19 +76,41 @@ class ValveGain:
 
 
 def linearise(proto: Prototype, kin: MotorKinematics, speed_rpm: float, delta_p_pa: float, l14_m: float,
-              period_s: float, seed: int = 0) -> ValveGain:
-    """The valve gains of the simulated rig at the operating point (module docstring)."""
+              period_s: float, seed: int = 0, displacement_map=None) -> ValveGain:
+    """The valve gains of the simulated rig at the operating point (module docstring): the rig starts
+    at l14_m with its load balanced and is held there by the run's loop (`ControlLoop` on the `sim`
+    backend, a proportional controller on the Hall reading, the standard alarms; the loop's bumpless
+    start makes it hold the position it starts from, whatever the Hall sensor's offset); the probe
+    then opens the valve by hand and follows the rig's true length."""
+    from drivers.daq import Readiness, Status
+    from drivers.sim import SimDaq
     from plant.rig import Rig
+    from vdlm_hil.run.controller import PiController, PiGains, hold_reference
+    from vdlm_hil.run.estimator import Estimator
+    from vdlm_hil.run.loop import ControlLoop, LoopConfig, Outcome
+    from vdlm_hil.run.safety import CONTROL_CHANNELS, Safety, SafetyConfig
+    from vdlm_hil.run.samples import EventLog, SampleRing
 
+    hold = int(round(0.4 / period_s))  # the pressures and the spool settle
+    probe = int(round(0.025 / period_s))
+    est = Estimator(kin, displacement_map)
     gains = []
     for sign in (1.0, -1.0):
-        rig = Rig(proto, speed_rpm, delta_p_pa, proto.motor.l14_full_m, seed=seed, kin=kin)
-        for _ in range(int(round(0.4 / period_s))):  # reach and settle at l14_m
-            rig.step(float(np.clip(HOLD_GAIN_PER_M * (l14_m - rig.truth().l14_m), -1, 1)), period_s)
-        track = []
-        for _ in range(int(round(0.025 / period_s))):
-            rig.step(sign * PROBE_COMMAND, period_s)
-            track.append(rig.truth().l14_m)
+        daq = SimDaq(Rig(proto, speed_rpm, delta_p_pa, l14_m, seed=seed, kin=kin), period_s)
+        events = EventLog()
+        loop = ControlLoop(daq, est, Safety(SafetyConfig(), est, events, period_s),
+                           PiController(PiGains(HOLD_GAIN_PER_M, 0.0), period_s), SampleRing(hold + 1), events,
+                           LoopConfig(period_s))
+        with daq:
+            if daq.activate(Readiness(CONTROL_CHANNELS)) is not Status.SUCCESS:
+                raise RuntimeError(f"the simulated rig did not start: {daq.reason}")
+            result = loop.run_step(hold_reference(l14_m, hold), 0)
+            if result.outcome is not Outcome.COMPLETED:
+                raise RuntimeError(f"the hold before the probe at l14 = {l14_m:.4f} m did not complete: {result}")
+            track = []
+            for k in range(hold, hold + probe):
+                daq.write(k * period_s, period_s, sign * PROBE_COMMAND)
+                track.append(daq.rig.truth().l14_m)
         last = int(round(0.010 / period_s))  # the last 10 ms: spool open, speed steady
         gains.append((track[-1] - track[-1 - last]) / (last * period_s) / (sign * PROBE_COMMAND))
     return ValveGain(*gains)

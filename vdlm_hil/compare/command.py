@@ -31,7 +31,7 @@ def _run_cli(args: argparse.Namespace) -> int:
     out = args.out or (run if run.is_dir() else run.parent)
     out.mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before any work
     record = load_record(run, args.delta_p_pa, args.speed_rpm, args.columns)
-    params = args.params or record.metadata.get("parameters") or record.metadata.get("params") or DEFAULT_PARAMETER_FILE
+    params = args.params or record.metadata.get("parameters") or DEFAULT_PARAMETER_FILE
     model = CompareModel(load_prototype(params))
     result = compare(record, model, overrides)
     paths = write_outputs(result, out, run if run.is_dir() else run.parent)

@@ -15,8 +15,8 @@ and what the campaign held (Δp). The model predicts the instrumented cylinder's
 The Hall stroke is quantised (25 µm) and noisy, the encoder angle counted in 0.1° steps: both are
 smoothed by a Savitzky–Golay filter (centred, no lag) that also gives their derivatives.
 
-`simulated_record` produces a run's samples from the in-process simulated rig under a proportional
-controller, for tests and benchmarks.
+`simulated_record` produces a run's samples with the run's own loop (`ControlLoop` on the `sim`
+backend) under a proportional controller, for tests and benchmarks.
 """
 
 from __future__ import annotations
@@ -185,50 +185,46 @@ def actuator_areas_m2(proto: Prototype) -> tuple[float, float]:
 
 def simulated_record(model: CompareModel, steps: list[SimStep], seed: int = 0, as_built: AsBuilt | None = None,
                      gain_per_m: float = 150.0, period_s: float = 1e-3, clockwise: bool = True):
-    """A run on the simulated rig (`drivers.sim.SimDaq`) under a proportional controller on the Hall
-    position (gain per metre of l14 error, as tests/test_rig.py): (samples of SAMPLE_DTYPE, events, metadata)."""
-    from drivers.daq import CHANNELS
+    """A run on the simulated rig: the run's own loop (`ControlLoop`) on the `sim` backend, with a
+    proportional controller on the Hall position (`gain_per_m` per metre of l14 error, no integral)
+    and the standard alarms: (records of SAMPLE_DTYPE, events, metadata)."""
+    from drivers.daq import Readiness, Status
     from drivers.sim import SimDaq
     from plant.rig import Rig
-    from vdlm_hil.run.samples import SAMPLE_DTYPE, Event
+    from vdlm_hil.run.controller import PiController, PiGains, hold_reference
+    from vdlm_hil.run.estimator import Estimator
+    from vdlm_hil.run.loop import ControlLoop, LoopConfig, Outcome
+    from vdlm_hil.run.safety import CONTROL_CHANNELS, Safety, SafetyConfig
+    from vdlm_hil.run.samples import Event, EventLog, SampleRing
 
     proto = model.proto
     first = steps[0]
     rig = Rig(proto, first.speed_rpm, first.delta_p_pa, float(model.l14_at(first.displacement)), seed=seed,
               clockwise=clockwise, kin=model.kin, as_built=as_built)
-    daq = SimDaq(rig, period_s)
     counts = [int(round(st.duration_s / period_s)) for st in steps]
-    samples = np.zeros(sum(counts), dtype=SAMPLE_DTYPE)
-    a_cap, a_rod = actuator_areas_m2(proto)
-    retracted = proto.servo.actuator_retracted_l14_m
-    events, k = [], 0
-    for index, (st, n) in enumerate(zip(steps, counts)):
-        daq.set_operating_point(st.speed_rpm, st.delta_p_pa)
-        target = float(model.l14_at(st.displacement))
-        events.append(Event(k * period_s, "phase", f"step {index}: {st.speed_rpm:g} rpm, {st.delta_p_pa:g} Pa, "
-                            f"{st.displacement:g}", step=index))
-        for _ in range(n):
-            m = daq.read()
-            rec = samples[k]
-            rec["period"], rec["t_s"], rec["daq_t_s"], rec["step"] = k, k * period_s, m.t_s, index
-            for c, name in enumerate(CHANNELS):
-                rec[name] = m.values[c]
-            rec["fresh_mask"] = int(np.sum(m.fresh.astype(np.int64) << np.arange(len(CHANNELS))))
-            command = float(np.clip(gain_per_m * (target - (retracted + m["actuator_stroke_m"])), -1, 1))
-            rec["setpoint"], rec["valve_command"], rec["pi_p"] = st.displacement, command, command
-            daq.write(command)
-            k += 1
-    samples["displacement"] = model.fraction(retracted + samples["actuator_stroke_m"])
-    samples["force1_n"] = samples["actuator1_cap_pa"] * a_cap - samples["actuator1_rod_pa"] * a_rod
-    samples["force2_n"] = samples["actuator2_cap_pa"] * a_cap - samples["actuator2_rod_pa"] * a_rod
-    samples["force_n"] = samples["force1_n"] + samples["force2_n"]
-    events.append(Event(k * period_s, "stop", "completed"))
+    est = Estimator(model.kin, model.map)
+    events, ring = EventLog(), SampleRing(sum(counts) + 1)
+    safety = Safety(SafetyConfig(), est, events, period_s)
+    daq = SimDaq(rig, period_s)
+    loop = ControlLoop(daq, est, safety, PiController(PiGains(gain_per_m, 0.0), period_s), ring, events,
+                       LoopConfig(period_s))
+    with daq:
+        if daq.activate(Readiness(CONTROL_CHANNELS)) is not Status.SUCCESS:
+            raise RuntimeError(f"the simulated rig did not start: {daq.reason}")
+        for index, (st, n) in enumerate(zip(steps, counts)):
+            daq.set_operating_point(st.speed_rpm, st.delta_p_pa)
+            events.append(Event(loop.k * period_s, "phase", f"step {index}: {st.speed_rpm:g} rpm, "
+                                f"{st.delta_p_pa:g} Pa, {st.displacement:g}", step=index))
+            result = loop.run_step(hold_reference(float(model.l14_at(st.displacement)), n), index)
+            if result.outcome is not Outcome.COMPLETED:
+                break
+    events.append(Event(loop.k * period_s, "stop", str(result)))
     metadata = {
-        "backend": "sim", "seed": seed, "params": proto.source, "clockwise": clockwise,
+        "backend": "sim", "seed": seed, "parameters": str(proto.source), "clockwise": clockwise,
         "as_built": None if as_built is None else {"lobe_lift_errors": list(as_built.lobe_lift_errors),
                                                     "stroke_lengthening": as_built.stroke_lengthening,
                                                     "friction_scale": as_built.friction_scale},
         "campaign": {"steps": [{"speed_rpm": st.speed_rpm, "delta_p_pa": st.delta_p_pa, "displacement": st.displacement,
                                 "duration_s": st.duration_s} for st in steps]},
     }
-    return samples, events, metadata
+    return ring.buffer[:ring.count].copy(), events.all(), metadata

@@ -33,6 +33,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 from scipy.signal import correlate
 
+from plant.servo_hydraulics import actuator_force_n
 from vdlm_hil.compare.model import SMOOTHING_WINDOW_S, CompareModel, ModelInputs, Prediction, actuator_areas_m2
 from vdlm_hil.compare.records import CompareError, Record
 
@@ -269,7 +270,8 @@ def _force_from_pressures(ch, model) -> np.ndarray | None:
     if not all(n in ch for n in names):
         return None
     a_cap, a_rod = actuator_areas_m2(model.proto)
-    return (ch[names[0]] + ch[names[2]]) * a_cap - (ch[names[1]] + ch[names[3]]) * a_rod
+    return actuator_force_n(ch[names[0]], ch[names[1]], a_cap, a_rod) + actuator_force_n(ch[names[2]], ch[names[3]],
+                                                                                          a_cap, a_rod)
 
 
 def _required_cap_pressure(force_n, measured, model) -> np.ndarray | None:

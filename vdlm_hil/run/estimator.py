@@ -17,6 +17,7 @@ from scipy.interpolate import CubicSpline
 
 from drivers.daq import CHANNEL_INDEX, Measurement
 from plant.kinematics import MotorKinematics
+from plant.servo_hydraulics import actuator_force_n
 
 MAP_NODES = 34
 """Kinematic solves of the displacement map (about 1 mm apart over the end stops' span)."""
@@ -80,6 +81,6 @@ class Estimator:
         self.displacement = self.map.fraction_at(self.l14_m)
         c1, r1, c2, r2 = self._p
         a_cap, a_rod = self.cap_area_m2, self.rod_area_m2
-        self.force1_n = float(v[c1]) * a_cap - float(v[r1]) * a_rod
-        self.force2_n = float(v[c2]) * a_cap - float(v[r2]) * a_rod
+        self.force1_n = actuator_force_n(float(v[c1]), float(v[r1]), a_cap, a_rod)
+        self.force2_n = actuator_force_n(float(v[c2]), float(v[r2]), a_cap, a_rod)
         self.force_n = self.force1_n + self.force2_n

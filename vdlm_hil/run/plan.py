@@ -68,7 +68,8 @@ def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
             mid = 0.5 * (start + target)
             key = (step.speed_rpm, step.delta_p_pa, round(mid, 6))
             if key not in gain_cache:
-                gain_cache[key] = linearise(proto, kin, step.speed_rpm, step.delta_p_pa, mid, period, campaign.seed)
+                gain_cache[key] = linearise(proto, kin, step.speed_rpm, step.delta_p_pa, mid, period, campaign.seed,
+                                           displacement_map)
             kv = gain_cache[key].towards(target - start)
             model = evaluate(plant_model(kv, proto, period), kv, campaign.gains, period, margins=False)
             t = np.arange(n) * period

@@ -19,27 +19,60 @@ import numpy as np
 
 from drivers.daq import CHANNELS
 
-SAMPLE_FIELDS = [
-    ("period", np.int64),  # period number from 0
-    ("t_s", np.float64),  # the loop's time at the period's deadline (simulated or monotonic since start)
-    ("daq_t_s", np.float64),  # time of the measurement on the DAQ's clock
-    ("lateness_s", np.float64),  # wake-up time minus deadline
-    ("work_s", np.float64),  # read → write duration
-    ("step", np.int32),  # campaign step index, -1 outside steps
-    *[(name, np.float64) for name in CHANNELS],  # measured channels, SI, pressures absolute
-    ("fresh_mask", np.uint16),  # bit k: channel k updated this period
-    ("displacement", np.float64),  # fractional displacement from the Hall position (0 … 1)
-    ("setpoint", np.float64),  # fractional displacement setpoint
-    ("force_n", np.float64),  # actuator force, both actuators: sum of p_cap·A_cap - p_rod·A_rod
-    ("force1_n", np.float64),  # actuator 1 alone
-    ("force2_n", np.float64),  # actuator 2 alone
-    ("valve_command", np.float64),  # sent this period, -1 … 1
-    ("pi_p", np.float64),  # proportional part of the controller output
-    ("pi_i", np.float64),  # integral part
-    ("alarm_bits", np.uint32),  # bit per alarm that is active
-    ("safe_state", np.bool_),  # the valve is held at its safe value
-]
-SAMPLE_DTYPE = np.dtype(SAMPLE_FIELDS)
+@dataclass(frozen=True)
+class SampleField:
+    """One field of the sample record: its numpy type, SI unit ("1" for a fraction, "count"/"bits"/
+    "bool" for the rest), what it means and, for measured channels, the sensor that produced it.
+    The one description of each field: the run logs (MCAP schemas, rerun) take theirs from here."""
+
+    name: str
+    dtype: type
+    unit: str
+    description: str
+    sensor: str = ""
+
+
+_PX4201 = "Omega PX4201-3KGV strain-gauge transducer, 0-3000 psi gauge, ±0.25 % FS, 16-bit DAQ channel"
+_MEASURED = {  # the measured channels (drivers.daq.CHANNELS): unit, description, sensor
+    "actuator1_cap_pa": ("Pa", "actuator 1 cap-side pressure, absolute", _PX4201),
+    "actuator1_rod_pa": ("Pa", "actuator 1 rod-side pressure, absolute", _PX4201),
+    "actuator2_cap_pa": ("Pa", "actuator 2 cap-side pressure, absolute", _PX4201),
+    "actuator2_rod_pa": ("Pa", "actuator 2 rod-side pressure, absolute", _PX4201),
+    "cylinder_pa": ("Pa", "instrumented cylinder pressure, absolute",
+                    "pressure transducer 0-10000 psi gauge, ±0.25 % FS, 16-bit DAQ channel"),
+    "actuator_stroke_m": ("m", "actuator stroke from fully retracted",
+                          "Active Sensors MHL1122 Hall-effect position sensor, 100 mm, 0.025 mm steps, ±1 mm"),
+    "piston_travel_m": ("m", "instrumented piston travel s from the 100 % top dead centre",
+                        "LVDT ±10 mm with signal conditioner, ±0.25 % FS, 16-bit DAQ channel"),
+    "shaft_angle_rad": ("rad", "shaft (cam) angle, unwrapped",
+                        "incremental encoder, 3600 counts/rev (900 lines, 4x quadrature), homed to its index"),
+    "shaft_speed_rad_s": ("rad/s", "shaft speed from the encoder count over its speed window (null until the "
+                          "window spans time)", "incremental encoder, speed from its count window"),
+}
+F = SampleField
+SAMPLE_FIELDS: tuple[SampleField, ...] = (
+    F("period", np.int64, "count", "period number from 0"),
+    F("t_s", np.float64, "s", "loop time at the period's deadline (simulated, or monotonic since the start)"),
+    F("daq_t_s", np.float64, "s", "time of the measurement on the DAQ's clock"),
+    F("lateness_s", np.float64, "s", "wake-up time minus the period's deadline"),
+    F("work_s", np.float64, "s", "read → write duration of the period"),
+    F("step", np.int32, "count", "campaign step index, -1 outside steps"),
+    *[F(name, np.float64, *_MEASURED[name]) for name in CHANNELS],
+    F("fresh_mask", np.uint16, "bits", "bit k: measured channel k updated this period"),
+    F("displacement", np.float64, "1", "fractional displacement from the stroke through the kinematic map (derived)"),
+    F("setpoint", np.float64, "1", "fractional displacement setpoint"),
+    F("force_n", np.float64, "N", "actuator force of both actuators, sum of p_cap·A_cap - p_rod·A_rod (derived)"),
+    F("force1_n", np.float64, "N", "actuator 1 force (derived from its cap and rod pressures)"),
+    F("force2_n", np.float64, "N", "actuator 2 force (derived from its cap and rod pressures)"),
+    F("valve_command", np.float64, "1", "servo valve command sent this period, -1 (retract) … 1 (extend)"),
+    F("pi_p", np.float64, "1", "proportional part of the controller output"),
+    F("pi_i", np.float64, "1", "integral part of the controller output"),
+    F("alarm_bits", np.uint32, "bits", "one bit per active alarm"),
+    F("safe_state", np.bool_, "bool", "the valve is held at its safe value"),
+)
+"""The record of one period, in its order in memory (the measured channels contiguous, as `CHANNELS`)."""
+SAMPLE_DTYPE = np.dtype([(f.name, f.dtype) for f in SAMPLE_FIELDS])
+FIELDS: dict[str, SampleField] = {f.name: f for f in SAMPLE_FIELDS}
 
 
 @dataclass(frozen=True)
