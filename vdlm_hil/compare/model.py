@@ -195,7 +195,7 @@ def simulated_record(model: CompareModel, steps: list[SimStep], seed: int = 0, a
     from vdlm_hil.run.estimator import Estimator
     from vdlm_hil.run.loop import ControlLoop, LoopConfig, Outcome
     from vdlm_hil.run.safety import CONTROL_CHANNELS, Safety, SafetyConfig
-    from vdlm_hil.run.samples import Event, EventLog, SampleRing
+    from vdlm_hil.run.samples import Event, EventKind, EventLog, SampleRing
 
     proto = model.proto
     first = steps[0]
@@ -213,12 +213,12 @@ def simulated_record(model: CompareModel, steps: list[SimStep], seed: int = 0, a
             raise RuntimeError(f"the simulated rig did not start: {daq.reason}")
         for index, (st, n) in enumerate(zip(steps, counts)):
             daq.set_operating_point(st.speed_rpm, st.delta_p_pa)
-            events.append(Event(loop.k * period_s, "phase", f"step {index}: {st.speed_rpm:g} rpm, "
+            events.append(Event(loop.k * period_s, EventKind.PHASE, f"step {index}: {st.speed_rpm:g} rpm, "
                                 f"{st.delta_p_pa:g} Pa, {st.displacement:g}", step=index))
             result = loop.run_step(hold_reference(float(model.l14_at(st.displacement)), n), index)
             if result.outcome is not Outcome.COMPLETED:
                 break
-    events.append(Event(loop.k * period_s, "stop", str(result)))
+    events.append(Event(loop.k * period_s, EventKind.STOP, str(result)))
     metadata = {
         "backend": "sim", "seed": seed, "parameters": str(proto.source), "clockwise": clockwise,
         "as_built": None if as_built is None else {"lobe_lift_errors": list(as_built.lobe_lift_errors),

@@ -37,7 +37,7 @@ from drivers.daq import CHANNELS, DaqBackend
 from vdlm_hil.run.controller import PiController
 from vdlm_hil.run.estimator import Estimator
 from vdlm_hil.run.safety import Safety
-from vdlm_hil.run.samples import Event, EventLog, SampleRing
+from vdlm_hil.run.samples import Event, EventKind, EventLog, SampleRing
 
 
 @dataclass(frozen=True)
@@ -166,7 +166,7 @@ class ControlLoop:
                 self.skipped += missed
                 self.k = k + missed + 1
                 safety.overruns = self.overruns
-                self.events.append(Event(t_s, "overrun", f"period {k} ended {(end_ns - deadline_ns) * 1e-6:.3f} ms "
+                self.events.append(Event(t_s, EventKind.OVERRUN, f"period {k} ended {(end_ns - deadline_ns) * 1e-6:.3f} ms "
                                          f"after its deadline; {missed} deadline(s) skipped",
                                          value=(end_ns - deadline_ns) * 1e-9, action="indicate", step=step))
             if safety.abort:

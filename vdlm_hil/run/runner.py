@@ -43,6 +43,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -80,12 +81,20 @@ def add_parser(sub) -> None:
     p.set_defaults(func=_command)
 
 
+class RunStatus(StrEnum):
+    """A run's verdict (summary.json's "status")."""
+
+    PASSED = "passed"  # every step passed
+    FAILED = "failed"  # a step failed its criteria
+    ABORTED = "aborted"  # an abort alarm, a signal, the rig's data lost
+
+
 @dataclass
 class RunResult:
     """A run's folder, its summary and, for tests and benchmarks, every record and event."""
 
     run_dir: Path
-    status: str  # "passed", "failed", "aborted"
+    status: RunStatus
     exit_code: int
     summary: dict = field(default_factory=dict)
     records: np.ndarray | None = None  # every period's record (SAMPLE_DTYPE)
@@ -165,7 +174,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from vdlm_hil.run.loop import ControlLoop, LoopConfig
     from vdlm_hil.run.plan import campaign_faults, plan_campaign
     from vdlm_hil.run.safety import Safety
-    from vdlm_hil.run.samples import Event, EventLog, SampleRing
+    from vdlm_hil.run.samples import Event, EventKind, EventLog, SampleRing
     from vdlm_hil.run.steps import StepSequence
 
     # plan: nothing touched yet (the backend built, not configured: a setup that does not fit it is one line now)
@@ -178,7 +187,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
 
     def on_fault(t_s, fault, started):
         step = sequence[0].current_step if sequence else -1
-        events.append(Event(t_s, "fault", f"{fault.describe()}: {'injected' if started else 'cleared'}",
+        events.append(Event(t_s, EventKind.FAULT, f"{fault.describe()}: {'injected' if started else 'cleared'}",
                             fault.channel, action="inject" if started else "clear", step=step))
 
     def make_rig():
@@ -205,7 +214,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         # (np.zeros is lazy: memory is taken as records are written).
         ring = SampleRing(plan.periods + 4096)
         for f in faults:
-            events.append(Event(0.0, "fault", f"planned: {f.describe()}", f.channel, action="planned"))
+            events.append(Event(0.0, EventKind.FAULT, f"planned: {f.describe()}", f.channel, action="planned"))
         est = Estimator(kin, dmap)
         safety = Safety(campaign.safety, est, events, campaign.period_s)
         loop = ControlLoop(daq, est, safety, PiController(campaign.gains, campaign.period_s), ring, events,
@@ -239,7 +248,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                        recorder_report)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
     (run_dir / "summary.md").write_text(summary_markdown(summary), encoding="utf-8")
-    return RunResult(run_dir, summary["status"], summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
+    return RunResult(run_dir, RunStatus(summary["status"]), summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
 
 
 def _run_steps(steps, recorder, pacing, progress: bool):
@@ -247,7 +256,7 @@ def _run_steps(steps, recorder, pacing, progress: bool):
     happened: signals stop the loop after the current period, a failed log sink too; the loop's
     wall time and the recorder's report."""
     from drivers.daq import Pacing
-    from vdlm_hil.run.samples import Event
+    from vdlm_hil.run.samples import Event, EventKind
 
     loop = steps.loop
     previous = {s: signal.signal(s, lambda sig, _f: steps.stop(signal.Signals(sig).name))
@@ -273,7 +282,7 @@ def _run_steps(steps, recorder, pacing, progress: bool):
         for s, handler in previous.items():
             signal.signal(s, handler)
         bar.close()
-        loop.events.append(Event(loop.k * steps.campaign.period_s, "stop", steps.stop_reason))
+        loop.events.append(Event(loop.k * steps.campaign.period_s, EventKind.STOP, steps.stop_reason))
         recorder_report = recorder.stop(steps.stop_reason) if recorder else None
     return wall_s, recorder_report
 

@@ -19,12 +19,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 from drivers.daq import CHANNEL_INDEX, CHANNELS, Measurement
 from vdlm_hil.run.estimator import Estimator
-from vdlm_hil.run.samples import Event, EventLog
+from vdlm_hil.run.samples import Event, EventKind, EventLog
 
-ACTIONS = ("indicate", "safe_state", "abort")
+class AlarmAction(StrEnum):
+    """What an alarm does when it trips; the values are the names in campaign files and events."""
+
+    INDICATE = "indicate"  # an event, nothing else
+    SAFE_STATE = "safe_state"  # the safe valve command, latched until the next step with the alarm cleared
+    ABORT = "abort"  # the safe state, and the run stops after this period
+
+
+ACTIONS = tuple(AlarmAction)
 ESTIMATES = ("displacement", "l14_m", "force_n", "force1_n", "force2_n")
 """Estimator outputs an alarm may watch."""
 ACTUATOR_PRESSURES = ("actuator1_cap_pa", "actuator1_rod_pa", "actuator2_cap_pa", "actuator2_rod_pa")
@@ -50,13 +59,14 @@ class AlarmSpec:
     high: float = math.inf
     hysteresis: float = 0.0
     persistence_s: float = 0.0
-    action: str = "indicate"
+    action: AlarmAction = AlarmAction.INDICATE
 
     def __post_init__(self):
         if self.signal not in signal_names():
             raise ValueError(f"alarm {self.name!r}: unknown signal {self.signal!r}")
         if self.action not in ACTIONS:
             raise ValueError(f"alarm {self.name!r}: action must be one of {', '.join(ACTIONS)}, got {self.action!r}")
+        object.__setattr__(self, "action", AlarmAction(self.action))
         if not self.low < self.high:
             raise ValueError(f"alarm {self.name!r}: low must be < high, got {self.low!r}, {self.high!r}")
         if not (self.hysteresis >= 0 and self.persistence_s >= 0):
@@ -95,17 +105,17 @@ class SafetyConfig:
         displacement is flat near 100 %, and a length beyond an end stop can only be a bad reading."""
         lo, hi = l14_range_m
         out = [AlarmSpec(f"over_pressure:{c}", c, high=self.max_actuator_pressure_pa, hysteresis=0.2e6,
-                         action="safe_state") for c in ACTUATOR_PRESSURES]
+                         action=AlarmAction.SAFE_STATE) for c in ACTUATOR_PRESSURES]
         out.append(AlarmSpec("displacement_range", "l14_m", lo - self.position_margin_m, hi + self.position_margin_m,
-                             hysteresis=0.5e-3, action="abort"))
+                             hysteresis=0.5e-3, action=AlarmAction.ABORT))
         out += [AlarmSpec(f"stale:{c}", f"age_periods:{c}", high=self.stale_periods,
-                          action="safe_state" if c in CONTROL_CHANNELS else "indicate") for c in CHANNELS]
-        out += [AlarmSpec(f"frozen:{c}", f"frozen_periods:{c}", high=self.frozen_periods - 0.5, action="safe_state")
+                          action=AlarmAction.SAFE_STATE if c in CONTROL_CHANNELS else AlarmAction.INDICATE) for c in CHANNELS]
+        out += [AlarmSpec(f"frozen:{c}", f"frozen_periods:{c}", high=self.frozen_periods - 0.5, action=AlarmAction.SAFE_STATE)
                 for c in CONTROL_CHANNELS]
-        out.append(AlarmSpec("bad_frames", "bad_frames", high=0.5, action="indicate"))
-        out.append(AlarmSpec("foreign_frames", "foreign_frames", high=self.foreign_frames_per_period, action="indicate"))
-        out.append(AlarmSpec("rig_heartbeat", "rig_alive", low=0.5, action="safe_state"))
-        out.append(AlarmSpec("loop_overruns", "overruns", high=self.overrun_budget + 0.5, action="abort"))
+        out.append(AlarmSpec("bad_frames", "bad_frames", high=0.5, action=AlarmAction.INDICATE))
+        out.append(AlarmSpec("foreign_frames", "foreign_frames", high=self.foreign_frames_per_period, action=AlarmAction.INDICATE))
+        out.append(AlarmSpec("rig_heartbeat", "rig_alive", low=0.5, action=AlarmAction.SAFE_STATE))
+        out.append(AlarmSpec("loop_overruns", "overruns", high=self.overrun_budget + 0.5, action=AlarmAction.ABORT))
         return out + list(self.extra)
 
 
@@ -171,7 +181,7 @@ class Safety:
 
     def release(self) -> bool:
         """Leave the latched safe state if no safe-state alarm is active; True if released."""
-        if any(a.active and a.spec.action != "indicate" for a in self._alarms):
+        if any(a.active and a.spec.action is not AlarmAction.INDICATE for a in self._alarms):
             return False
         self.safe_state = False
         return True
@@ -202,7 +212,7 @@ class Safety:
                 if s.low + h <= value <= s.high - h:
                     a.active, a.count = False, 0
                     bits &= ~(1 << a.bit)
-                    self.events.append(Event(t_s, "alarm_cleared", f"{s.name} back within limits", s.signal, value,
+                    self.events.append(Event(t_s, EventKind.ALARM_CLEARED, f"{s.name} back within limits", s.signal, value,
                                              s.action, step))
                 continue
             if s.low <= value <= s.high:
@@ -219,10 +229,10 @@ class Safety:
                 cause = f"{s.name}: {value:.6g} above {s.high:.6g}"
             else:
                 cause = f"{s.name}: not a number"
-            self.events.append(Event(t_s, "alarm", cause, s.signal, value, s.action, step))
-            if s.action != "indicate":
+            self.events.append(Event(t_s, EventKind.ALARM, cause, s.signal, value, s.action, step))
+            if s.action is not AlarmAction.INDICATE:
                 self.safe_state = True
-            if s.action == "abort" and not self.abort:
+            if s.action is AlarmAction.ABORT and not self.abort:
                 self.abort, self.abort_cause = True, cause
         self.alarm_bits = bits
         return self.config.safe_valve_command if self.safe_state else None

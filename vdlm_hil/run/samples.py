@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import asdict, dataclass
+from enum import StrEnum
 from typing import Protocol
 
 import numpy as np
@@ -75,17 +76,32 @@ SAMPLE_DTYPE = np.dtype([(f.name, f.dtype) for f in SAMPLE_FIELDS])
 FIELDS: dict[str, SampleField] = {f.name: f for f in SAMPLE_FIELDS}
 
 
+class EventKind(StrEnum):
+    """What an `Event` is; the values are the kinds in the run logs."""
+
+    ALARM = "alarm"
+    ALARM_CLEARED = "alarm_cleared"
+    PHASE = "phase"  # a campaign step begins
+    FAULT = "fault"  # a fault planned, injected or cleared
+    OVERRUN = "overrun"
+    LOG_LOST = "log_lost"  # the recorder fell behind the ring
+    STOP = "stop"
+
+
 @dataclass(frozen=True)
 class Event:
     """Something that happened at t_s [s, loop time]: an alarm, a phase change, a fault, the stop."""
 
     t_s: float
-    kind: str  # "alarm", "alarm_cleared", "phase", "fault", "overrun", "stop", ...
+    kind: EventKind
     cause: str  # human-readable, one line
     channel: str = ""
     value: float = float("nan")
     action: str = ""  # "indicate", "safe_state", "abort", ...
     step: int = -1
+
+    def __post_init__(self):
+        object.__setattr__(self, "kind", EventKind(self.kind))
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from drivers.daq import DaqError
 from vdlm_hil.run.loop import ControlLoop, Outcome, StepResult
-from vdlm_hil.run.samples import Event
+from vdlm_hil.run.samples import Event, EventKind
 
 
 @dataclass
@@ -59,7 +59,7 @@ class StepSequence:
                 if self.on_step is not None:
                     self.on_step(step)
                 self.before_step(step)
-                loop.events.append(Event(loop.k * period, "phase", f"step {step.index + 1}: {step.name}",
+                loop.events.append(Event(loop.k * period, EventKind.PHASE, f"step {step.index + 1}: {step.name}",
                                          step=step.index))
                 first = loop.ring.count
                 result = loop.run_step(ref, step.index)
