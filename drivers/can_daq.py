@@ -190,18 +190,21 @@ class CanDaq(DaqBackend):
         """The handshake on the wall clock (module docstring); DaqError naming what is missing."""
         period = self.period_s
         end = time.monotonic() + readiness.timeout_s
-        ready_since = None
+        ready_since, longest = None, 0.0
         while True:
             why = readiness.unready(self._read(BEFORE_RUN_S, period), period)
             now = time.monotonic()
             if not why:
                 ready_since = ready_since or now
+                longest = max(longest, now - ready_since)
                 if now - ready_since >= readiness.steady_s:
                     return
             else:
                 ready_since = None
             if now > end:
-                raise DaqError(f"no steady data from the rig within {readiness.timeout_s:g} s ({why or 'unsteady'})")
+                detail = why or (f"ready for {longest:.2f} s at most in a row, {readiness.steady_s:g} s needed: "
+                                 "the data keep stalling")
+                raise DaqError(f"no steady data from the rig within {readiness.timeout_s:g} s ({detail})")
             self._write(BEFORE_RUN_S, period, readiness.safe_command)
             time.sleep(period)
 

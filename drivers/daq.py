@@ -38,9 +38,15 @@ import math
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from drivers.calibration import RigConfig
+    from plant.rig import Rig
 
 CHANNELS = (
     "actuator1_cap_pa",
@@ -70,19 +76,6 @@ def no_more_options(backend: str, options: dict) -> None:
     """ValueError naming the first option `drivers.open_daq(backend, ...)` did not take."""
     if options:
         raise ValueError(f"open_daq({backend!r}): unknown option {sorted(options)[0]!r}")
-
-
-def simulated_rig_factory(config, params=None):
-    """A function building the simulated rig of a rig config (its [node] speed, Δp and seed, its
-    [as_built]) from a parameter file (default: the package's)."""
-    def make_rig():
-        from plant.parameters import DEFAULT_PARAMETER_FILE, load_prototype
-        from plant.rig import Rig
-
-        n = config.node
-        return Rig(load_prototype(params or DEFAULT_PARAMETER_FILE), n.speed_rpm, n.delta_p_pa, seed=n.seed,
-                   as_built=config.as_built)
-    return make_rig
 
 
 @dataclass
@@ -167,9 +160,9 @@ class RunSetup:
     needs. `make_rig` builds the simulated rig at the campaign's first operating point; `bus_options`
     are the command line's interface/channel/host/port."""
 
-    config: object  # drivers.calibration.RigConfig
+    config: RigConfig
     period_s: float
-    make_rig: object = None  # Callable[[], plant.rig.Rig]
+    make_rig: Callable[[], Rig] | None = None
     bus_options: dict = field(default_factory=dict)
 
 

@@ -18,8 +18,20 @@ from collections.abc import Callable
 
 import numpy as np
 
-from drivers.daq import CHANNELS, DaqBackend, DaqError, Measurement, RunSetup, no_more_options, simulated_rig_factory
+from drivers.daq import CHANNELS, DaqBackend, DaqError, Measurement, RunSetup, no_more_options
 from plant.rig import Rig
+
+
+def simulated_rig_factory(config, params=None) -> Callable[[], Rig]:
+    """A function building the simulated rig of a rig config (its [node] speed, Δp and seed, its
+    [as_built]) from a parameter file (default: the package's)."""
+    def make_rig():
+        from plant.parameters import DEFAULT_PARAMETER_FILE, load_prototype
+
+        n = config.node
+        return Rig(load_prototype(params or DEFAULT_PARAMETER_FILE), n.speed_rpm, n.delta_p_pa, seed=n.seed,
+                   as_built=config.as_built)
+    return make_rig
 
 
 class SimDaq(DaqBackend):

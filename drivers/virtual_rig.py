@@ -22,9 +22,10 @@ from dataclasses import replace
 import can
 
 from drivers.can_daq import CanDaq
-from drivers.daq import DaqBackend, DaqError, Measurement, RunSetup, Status, no_more_options, simulated_rig_factory
+from drivers.daq import DaqBackend, DaqError, Measurement, RunSetup, Status, no_more_options
 from drivers.faults import FRAME_KINDS, FaultKind, FaultWindows, FaultyBus
 from drivers.rig_node import RigNode
+from drivers.sim import simulated_rig_factory
 from plant.rig import Rig
 
 _channels = itertools.count()

@@ -24,8 +24,8 @@ kinds a backend declares in its own data path (frames in the virtual rig node, o
 application on can), value faults on the measurement (every backend); each start and end is an
 event of kind `fault`. A fault no layer of the backend can apply is refused with one line.
 
-A sink that fails during the run (disk full) stops the run within `_Progress`'s 0.2 s, the valve
-safe, with the stop reason "log write failed: …".
+A sink that fails during the run (disk full) stops the run within 0.2 s (`vdlm_hil.run.watch`, the
+thread that also updates the progress bar), the valve safe, with the stop reason "log write failed: …".
 Exit codes: 0 every step passed; 1 a step failed; 3 the run aborted (alarm) or was stopped by a
 signal; 2 bad input or a rig that cannot be reached (nothing run).
 """
@@ -39,7 +39,6 @@ import shutil
 import signal
 import socket
 import sys
-import threading
 import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
@@ -130,30 +129,21 @@ def metadata(campaign, proto, alarms, rig_config, backend: str, bus: dict | None
 
 
 class _Progress:
-    """A tqdm bar over the campaign's periods, updated from its own thread (no terminal I/O in the loop)."""
+    """A tqdm bar over the campaign's periods; `update` from a `Watch`'s thread (no terminal I/O in the loop)."""
 
-    def __init__(self, ring, total: int, disable: bool, watch=None):
+    def __init__(self, ring, total: int, disable: bool):
         from tqdm import tqdm
 
-        self.ring, self.step_name, self.watch = ring, "", watch
+        self.ring, self.step_name, self.shown = ring, "", 0
         self.bar = tqdm(total=total, unit="period", unit_scale=True, disable=disable, file=sys.stderr, leave=False)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="vdlm-hil progress", daemon=True)
-        self._thread.start()
 
-    def _run(self):
-        shown = 0
-        while not self._stop.wait(0.2):
-            if self.watch is not None:
-                self.watch()
-            count = self.ring.count
-            self.bar.set_description(self.step_name, refresh=False)
-            self.bar.update(count - shown)
-            shown = count
+    def update(self) -> None:
+        count = self.ring.count
+        self.bar.set_description(self.step_name, refresh=False)
+        self.bar.update(count - self.shown)
+        self.shown = count
 
-    def close(self):
-        self._stop.set()
-        self._thread.join()
+    def close(self) -> None:
         self.bar.close()
 
 
@@ -257,6 +247,7 @@ def _run_steps(steps, recorder, pacing, progress: bool):
     wall time and the recorder's report."""
     from drivers.daq import Pacing
     from vdlm_hil.run.samples import Event, EventKind
+    from vdlm_hil.run.watch import Watch
 
     loop = steps.loop
     previous = {s: signal.signal(s, lambda sig, _f: steps.stop(signal.Signals(sig).name))
@@ -267,8 +258,9 @@ def _run_steps(steps, recorder, pacing, progress: bool):
             name, error = next(iter(recorder.report.errors.items()))
             steps.stop(f"log write failed: {name}: {error}")
 
-    bar = _Progress(loop.ring, steps.plan.periods, disable=not progress, watch=watch_logs)
+    bar = _Progress(loop.ring, steps.plan.periods, disable=not progress)
     steps.on_step = lambda step: setattr(bar, "step_name", step.name)
+    watch = Watch(bar.update, watch_logs)
     switch = sys.getswitchinterval()
     if pacing is Pacing.REALTIME:  # a logger thread holding the GIL then hands it over within 0.1 ms, not 5 ms
         sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
@@ -281,6 +273,7 @@ def _run_steps(steps, recorder, pacing, progress: bool):
         loop.daq.deactivate()
         for s, handler in previous.items():
             signal.signal(s, handler)
+        watch.close()
         bar.close()
         loop.events.append(Event(loop.k * steps.campaign.period_s, EventKind.STOP, steps.stop_reason))
         recorder_report = recorder.stop(steps.stop_reason) if recorder else None
