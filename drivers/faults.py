@@ -384,25 +384,21 @@ class FaultyDaq(DaqBackend):
         self._full_scale = {c: db.get_message_by_frame_id(i).get_signal_by_name(s).maximum for c, (i, s) in frames.items()}
 
     # The lifecycle and what a run records are the inner backend's.
-    def configure(self):
-        status = self.inner.configure()
+    def _follow(self, status):
         self.state, self.reason = self.inner.state, self.inner.reason
         return status
+
+    def configure(self):
+        return self._follow(self.inner.configure())
 
     def activate(self, readiness: Readiness = Readiness()):
-        status = self.inner.activate(readiness)
-        self.state, self.reason = self.inner.state, self.inner.reason
-        return status
+        return self._follow(self.inner.activate(readiness))
 
     def deactivate(self):
-        status = self.inner.deactivate()
-        self.state, self.reason = self.inner.state, self.inner.reason
-        return status
+        return self._follow(self.inner.deactivate())
 
     def close(self):
-        status = self.inner.close()
-        self.state = self.inner.state
-        return status
+        return self._follow(self.inner.close())
 
     @property
     def bus_info(self) -> dict | None:

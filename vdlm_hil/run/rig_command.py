@@ -97,15 +97,15 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    start = time.time()
+    node_bus = FaultyBus(bus, faults, lambda: time.time() - start, side="send") if faults else bus
     try:
-        start = time.time()
-        node_bus = FaultyBus(bus, faults, lambda: time.time() - start, side="send") if faults else bus
         rig = Rig(proto, node.speed_rpm, node.delta_p_pa, seed=node.seed, as_built=config.as_built)
         emulator = RigNode(node_bus, rig, node, keep_truth=args.truth_log is not None)
         print(f"vdlm-hil rig: {where}, period {node.period_s * 1e3:g} ms, seed {node.seed}", flush=True)
         emulator.run(stop, args.duration_s)
     finally:
-        bus.shutdown()
+        node_bus.shutdown()  # a FaultyBus shuts the bus inside down too
     if args.truth_log:
         emulator.save_truth(args.truth_log)
     errors = ", ".join(f"{k} {v}" for k, v in emulator.codec.errors.items() if v) or "none"
