@@ -11,11 +11,6 @@ from __future__ import annotations
 
 from drivers.daq import DaqBackend, Pacing, Readiness, RunSetup
 
-RIG_READY_S = 0.5
-"""How long a bus backend's data must have been steady before the first step starts."""
-SAFE_START_TIMEOUT_S = 5.0
-"""How long a bus backend may take to deliver every control channel and the rig's heartbeat."""
-
 
 def run_pacing(backend: str, pacing: str | None) -> Pacing:
     """The run's pacing: the one asked for if the backend allows it, else its default; ValueError (one line)."""
@@ -41,7 +36,8 @@ def open_run_backend(backend: str, setup: RunSetup, faults, on_fault) -> DaqBack
 
 def run_readiness(campaign) -> Readiness:
     """What activation waits for: the channels the controller and the safety need fresh, the rig
-    alive; the campaign's safe valve command meanwhile."""
+    alive (steady for `drivers.daq.READY_STEADY_S`, within `READY_TIMEOUT_S` on a bus); the
+    campaign's safe valve command meanwhile."""
     from vdlm_hil.run.safety import CONTROL_CHANNELS
 
-    return Readiness(CONTROL_CHANNELS, campaign.safety.safe_valve_command, RIG_READY_S, SAFE_START_TIMEOUT_S)
+    return Readiness(CONTROL_CHANNELS, campaign.safety.safe_valve_command)
