@@ -137,3 +137,19 @@ def test_no_fault_window_is_open_during_the_handshake(rig):
         assert daq.activate(Readiness(CONTROL_CHANNELS)) is Status.SUCCESS
         m = daq.read(0.0, T)
         assert not m.fresh[stroke] and math.isfinite(m.values[stroke])
+
+
+def test_a_run_whose_rig_never_answers_leaves_no_folder(tmp_path):
+    """`can` on a bus where no rig answers: configure succeeds (the bus opens), activation fails after
+    its 5 s on the wall clock; the run stops with that one line (DaqError: exit 2 on the command line),
+    the recorder's files and the run folder made for them removed."""
+    from vdlm_hil.run.campaign import load_campaign
+    from vdlm_hil.run.runner import execute
+
+    path = tmp_path / "c.toml"
+    path.write_text('[campaign]\nname = "c"\n[controller]\nkp_per_m = 49.29\nki_per_m_s = 1446.0\n[[step]]\n'
+                    'name = "hold"\nspeed_rpm = 40.0\ndelta_p_pa = 5e6\ndisplacement = 1.0\nduration_s = 0.1\n')
+    out = tmp_path / "logs"
+    with pytest.raises(DaqError, match=r"no steady data from the rig within 5 s \(rig heartbeat missing") as err:
+        execute(load_campaign(path), backend="can", out=out, bus_options={"interface": "virtual", "channel": "nobody"})
+    assert "\n" not in str(err.value) and list(out.iterdir()) == []
