@@ -7,7 +7,7 @@ through the rig's sensor models and the nominal calibration, as frames from the 
 
 Lifecycle: `configure` builds the rig (when given a factory) and loads its compiled kernels by
 stepping a copy once (~10 ms, off the loop's schedule); `activate` checks the first reading;
-`deactivate` leaves the rig where it is (nothing drives it any more). Faults: none of its own (no
+`deactivate` applies the safe command for one period (as a bus backend sends it once). Faults: none of its own (no
 frames); the value faults of `drivers.faults.FaultyDaq` apply.
 """
 
@@ -67,6 +67,9 @@ class SimDaq(DaqBackend):
         if self.rig is None:
             self.rig = self._make_rig()
         copy.deepcopy(self.rig).step(0.0, self.period_s)  # loads the compiled kernels off the schedule
+
+    def _on_deactivate(self) -> None:
+        self.rig.step(float(np.clip(self.readiness.safe_command, -1.0, 1.0)), self.period_s)
 
     def _read(self, t_s: float, period_s: float) -> Measurement:
         m = self.measurement
