@@ -69,7 +69,7 @@ class SimDaq(DaqBackend):
         copy.deepcopy(self.rig).step(0.0, self.period_s)  # loads the compiled kernels off the schedule
 
     def _on_deactivate(self) -> None:
-        self.rig.step(float(np.clip(self.readiness.safe_command, -1.0, 1.0)), self.period_s)
+        self._write(self.rig.t, self.period_s, self.readiness.safe_command)
 
     def _read(self, t_s: float, period_s: float) -> Measurement:
         m = self.measurement
