@@ -211,11 +211,13 @@ def test_read_cost_per_foreign_frame(tmp_path):
     import time
 
     from drivers.can_daq import CanDaq
+    from drivers.daq import Status
 
     clock = [0.0]
     channel = f"flood-cost-{id(tmp_path)}"
     tx = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     daq = CanDaq("virtual", channel, period_s=PERIOD_S, clock=lambda: clock[0], preserve_timestamps=True)
+    assert daq.configure() is Status.SUCCESS, daq.reason
     node = FrameCodec(receives=())
     sensors = [("RigActuator1", {"Actuator1CapPressure": 1e6, "Actuator1RodPressure": 1e6, "ActuatorStroke": 0.05}),
                ("RigActuator2", {"Actuator2CapPressure": 1e6, "Actuator2RodPressure": 1e6})]
@@ -233,7 +235,7 @@ def test_read_cost_per_foreign_frame(tmp_path):
                     msg.timestamp = clock[0]
                     tx.send(msg)
             t0 = time.perf_counter_ns()
-            m = daq.read()
+            m = daq.read(clock[0], PERIOD_S)
             cost[flooded].append(time.perf_counter_ns() - t0)
             assert m.values[0] == pytest.approx(1e6, rel=1e-3)
     finally:

@@ -181,8 +181,8 @@ def test_a_sink_failing_in_the_logger_process_stops_the_run_with_the_valve_safe(
     from vdlm_hil.recording.recover import rerun_cli
 
     written = []
-    real_write = SimDaq.write
-    monkeypatch.setattr(SimDaq, "write", lambda self, u: (written.append(u), real_write(self, u))[1])
+    real_write = SimDaq._write  # every command out, the loop's and the deactivation's safe one
+    monkeypatch.setattr(SimDaq, "_write", lambda self, t_s, period_s, u: (written.append(u), real_write(self, t_s, period_s, u))[1])
     monkeypatch.setattr(mcap_log, "McapSink", FullDiskMcap)  # the factory the child unpickles names this class
     campaign = load_campaign(tmp_path_campaign(tmp_path).parent / "hold.toml")
     long = tmp_path / "long.toml"
@@ -233,6 +233,7 @@ def test_a_loop_that_cannot_keep_up_stops_safely_at_the_shipped_budget(proto, ki
     every such period overruns, and the shipped budget (within its 1 s window) aborts the run at the
     first overrun past it, ~3 ms per overrun after the slowdown, with the safe valve command in that
     same period and a cause naming the setting."""
+    from drivers.daq import Status
     from drivers.sim import SimDaq
     from plant.rig import Rig
     from vdlm_hil.run.controller import PiController, PiGains, hold_reference
@@ -242,8 +243,8 @@ def test_a_loop_that_cannot_keep_up_stops_safely_at_the_shipped_budget(proto, ki
     from vdlm_hil.run.samples import EventLog, SampleRing
 
     class SlowDaq(SimDaq):
-        def write(self, valve_command):
-            super().write(valve_command)
+        def _write(self, t_s, period_s, valve_command):
+            super()._write(t_s, period_s, valve_command)
             self.k = getattr(self, "k", 0) + 1
             if self.k > 100:
                 end = time.perf_counter() + 2.5e-3
@@ -259,7 +260,8 @@ def test_a_loop_that_cannot_keep_up_stops_safely_at_the_shipped_budget(proto, ki
     est, events, ring = Estimator(kin, DisplacementMap(kin)), EventLog(), SampleRing(4096)
     loop = ControlLoop(daq, est, Safety(config, est, events, period), PiController(PiGains(49.29, 1446.0), period),
                        ring, events, LoopConfig(period, realtime=True))
-    outcome = loop.run_step(hold_reference(proto.motor.l14_full_m, 3000), 0)
+    assert daq.configure() is Status.SUCCESS
+    outcome = str(loop.run_step(hold_reference(proto.motor.l14_full_m, 3000), 0))
     assert outcome.startswith(f"aborted: loop_overruns: {budget + 1} above {budget + 0.5:g} "
                               f"([safety] overrun_budget = {budget} "), outcome
     rec = ring.buffer[:ring.count]

@@ -237,7 +237,8 @@ def _judge_steps(meta: dict, samples: np.ndarray, events: list) -> list[dict] | 
     from plant.parameters import ParameterError, load_prototype
     from vdlm_hil.run.campaign import CampaignError, load_campaign
     from vdlm_hil.run.estimator import DisplacementMap
-    from vdlm_hil.run.runner import _judge, plan_campaign
+    from vdlm_hil.run.plan import plan_campaign
+    from vdlm_hil.run.runner import _judge
 
     camp = meta.get("campaign") or {}
     if not camp.get("text") or not meta.get("parameters"):

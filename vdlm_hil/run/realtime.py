@@ -46,13 +46,14 @@ import time
 from dataclasses import asdict, dataclass, field
 
 from drivers.calibration import SIM_RIG, RealtimeSettings, load_rig_config
+from plant.errors import UserError
 
 DEFAULT_PRIORITY = RealtimeSettings.priority
 """SCHED_FIFO priority of the loop and the rig node unless the rig config's [realtime] says otherwise."""
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 
 
-class RealtimeRefused(RuntimeError):
+class RealtimeRefused(UserError, RuntimeError):
     """Real-time scheduling was required (`--require-rt`) and the OS refused it: one line saying why."""
 
 

@@ -108,9 +108,9 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    start = time.time()
+    node_bus = FaultyBus(bus, faults, lambda: time.time() - start, side="send") if faults else bus
     try:
-        start = time.time()
-        node_bus = FaultyBus(bus, faults, lambda: time.time() - start, side="send") if faults else bus
         rig = Rig(proto, node.speed_rpm, node.delta_p_pa, seed=node.seed, as_built=config.as_built)
         emulator = RigNode(node_bus, rig, node, keep_truth=args.truth_log is not None)
         grant = rt.enter()
@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         emulator.run(stop, args.duration_s)
     finally:
         rt.leave()
-        bus.shutdown()
+        node_bus.shutdown()  # a FaultyBus shuts the bus inside down too
     if args.truth_log:
         emulator.save_truth(args.truth_log)
     errors = ", ".join(f"{k} {v}" for k, v in emulator.codec.errors.items() if v) or "none"
