@@ -13,6 +13,12 @@ and clears when the signal is back inside by the hysteresis. Actions:
 - `abort`: safe state, and the run stops after this period.
 
 Every trip and clear goes into the `EventLog` with time, channel, value, cause and action.
+
+A channel's age counts from its last update, or, before its first one, from the first period
+checked: a channel that never comes is stale after `stale_periods` like one that stopped, while a
+rig whose first frames lack one value (the shaft speed needs two encoder readings) raises nothing.
+`safe_cause` is the cause of the alarm that took the safe state (the runner's safe-state policy
+and the console name it).
 """
 
 from __future__ import annotations
@@ -140,7 +146,10 @@ class Safety:
         self._bad_total = self._foreign_total = 0
         self.bad_frames = self.foreign_frames = 0  # received in the last period checked
         self.alarm_bits = 0
+        self._t0_s = math.nan  # the first period checked
+        self._checked_s = math.inf  # time since it, plus one period: the age of a channel never seen
         self.safe_state = False
+        self.safe_cause = ""
         self.abort = False
         self.abort_cause = ""
 
@@ -153,7 +162,7 @@ class Safety:
         if signal.startswith("age_periods:"):
             k = CHANNEL_INDEX[signal.split(":", 1)[1]]
             inv = 1.0 / self.period_s
-            return lambda: float(self._m.age_s[k]) * inv
+            return lambda: min(float(self._m.age_s[k]), self._checked_s) * inv
         if signal.startswith("frozen_periods:"):
             k = CHANNEL_INDEX[signal.split(":", 1)[1]]
             return lambda: float(self._same[k] + 1)
@@ -180,6 +189,9 @@ class Safety:
         """Evaluate every alarm on this period's measurement and estimate; the safe valve command if
         the safe state holds, else None."""
         self._m = m
+        if self._t0_s != self._t0_s:  # NaN: the first check
+            self._t0_s = t_s
+        self._checked_s = t_s - self._t0_s + self.period_s
         values, fresh = m.values, m.fresh
         for k in self._frozen:
             if fresh[k]:
@@ -221,6 +233,8 @@ class Safety:
                 cause = f"{s.name}: not a number"
             self.events.append(Event(t_s, "alarm", cause, s.signal, value, s.action, step))
             if s.action != "indicate":
+                if not self.safe_state:
+                    self.safe_cause = cause
                 self.safe_state = True
             if s.action == "abort" and not self.abort:
                 self.abort, self.abort_cause = True, cause
