@@ -1,4 +1,4 @@
-"""The run's rerun recording (`logs/<run-id>/run.rrd`, and live in a viewer with `--spawn`).
+"""The run's rerun recording (`logs/<run-id>/run.rrd`, and live in a viewer: `vdlm-hil run --viewer`).
 
 Entity paths: every sample field `f` of group `g` (`vdlm_hil.recording.channels`) is a scalar series at
 `/measured<g.topic>/<f>` (e.g. `/measured/motor/cylinder/cylinder_pa`); a model prediction of the
@@ -16,7 +16,14 @@ run in the viewer (`rerun run.rrd model.rrd`) or on disk (`rerun rrd merge`).
 
 from __future__ import annotations
 
+import collections
 import json
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -149,46 +156,215 @@ def linkage_strips(kin: MotorKinematics, shaft_angle_rad: np.ndarray, l14_m: np.
     return out
 
 
-def send_linkage(rec: rr.RecordingStream, kin: MotorKinematics, t_s, shaft_angle_rad, l14_m, prefix: str = MEASURED) -> None:
-    """Draw the linkage at the given instants under `prefix`/linkage (one `send_columns`)."""
+def linkage_call(kin: MotorKinematics, t_s, shaft_angle_rad, l14_m, prefix: str = MEASURED) -> tuple:
+    """The `send_columns` call (method, args, kwargs) drawing the linkage at the given instants
+    under `prefix`/linkage."""
     t_s = np.atleast_1d(np.asarray(t_s, dtype=float))
-    if not t_s.size:
-        return
     strips = linkage_strips(kin, np.atleast_1d(shaft_angle_rad), np.atleast_1d(l14_m))
     columns = rr.LineStrips2D.columns(strips=list(strips.reshape(-1))).partition([strips.shape[1]] * strips.shape[0])
-    rec.send_columns(f"{prefix}/linkage", indexes=_indexes(t_s), columns=columns)
+    return "send_columns", (f"{prefix}/linkage",), {"indexes": _indexes(t_s), "columns": columns}
 
 
-def log_linkage_style(rec: rr.RecordingStream, kin: MotorKinematics, prefix: str = MEASURED) -> None:
-    """Static colours and widths of the linkage's strips (the model's drawn lighter and thinner)."""
+def send_linkage(rec: rr.RecordingStream, kin: MotorKinematics, t_s, shaft_angle_rad, l14_m, prefix: str = MEASURED) -> None:
+    """Draw the linkage at the given instants under `prefix`/linkage (one `send_columns`)."""
+    if np.size(t_s):
+        name, args, kwargs = linkage_call(kin, t_s, shaft_angle_rad, l14_m, prefix)
+        getattr(rec, name)(*args, **kwargs)
+
+
+def linkage_style_call(kin: MotorKinematics, prefix: str = MEASURED) -> tuple:
+    """The static `log` call (method, args, kwargs) of the linkage strips' colours and widths (the
+    model's drawn lighter and thinner)."""
     alpha = 255 if prefix == MEASURED else 110
     colours = [(*_LINKAGE_COLOURS[p], alpha) for p in linkage_parts(kin)]
     radius = LINE_RADIUS_M if prefix == MEASURED else LINE_RADIUS_M / 2
-    rec.log(f"{prefix}/linkage", rr.LineStrips2D.from_fields(colors=colours, radii=[radius] * len(colours)), static=True)
+    return "log", (f"{prefix}/linkage", rr.LineStrips2D.from_fields(colors=colours, radii=[radius] * len(colours))), \
+        {"static": True}
+
+
+def log_linkage_style(rec: rr.RecordingStream, kin: MotorKinematics, prefix: str = MEASURED) -> None:
+    """Log the linkage strips' static style (`linkage_style_call`) to a recording."""
+    name, args, kwargs = linkage_style_call(kin, prefix)
+    getattr(rec, name)(*args, **kwargs)
+
+
+# ---------------------------------------------------------------------- the live view
+VIEWER_START_TIMEOUT_S = 5.0
+"""How long a spawned viewer or a viewer's URL may take to accept connections (a viewer's window
+opens in 1-3 s here); the run does not wait for it: the live view's own thread does."""
+VIEWER_CLOSE_TIMEOUT_S = 2.0
+"""How long the end of a run waits for the live view to send what is left to the viewer."""
+LIVE_QUEUE_BATCHES = 64
+"""Batches (~250 records each) the live view holds for a viewer that is slow or still starting; older
+ones are dropped (and counted): the viewer then shows the run from later on, the file has it all."""
+
+
+def viewer_address(url: str) -> tuple[str, int]:
+    """Host and port of a viewer's gRPC URL (`rerun+http://127.0.0.1:9876/proxy`); ValueError if it has none."""
+    from urllib.parse import urlparse
+
+    parsed = urlparse(url)
+    try:
+        port = parsed.port
+    except ValueError:
+        port = None
+    if not parsed.hostname or port is None or not parsed.scheme.startswith("rerun"):
+        raise ValueError(f"--viewer-url {url!r}: not a rerun gRPC URL (e.g. rerun+http://127.0.0.1:9876/proxy)")
+    return parsed.hostname, port
+
+
+def spawn_viewer(port: int, log) -> subprocess.Popen:
+    """Start the rerun viewer shipped with rerun-sdk listening on 127.0.0.1:port, in its own session
+    (Ctrl-C in the run's terminal leaves it open); its output goes to `log` (a file object)."""
+    from vdlm_hil.recording.recover import rerun_cli
+
+    return subprocess.Popen([rerun_cli(), "--bind", "127.0.0.1", "--port", str(port), "--memory-limit", "25%"],
+                            stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def _notify(line: str) -> None:
+    print(f"vdlm-hil: {line}", file=sys.stderr, flush=True)
+
+
+class LiveView:
+    """A second recording stream, to a viewer, fed from its own thread.
+
+    A gRPC sink with nothing listening blocks every send for seconds (measured: 5 s per batch) and
+    its shutdown as long; so the file's stream never shares a sink with the viewer. The sink hands
+    each batch of calls (`RecordingStream` method, arguments) to `submit`, which never waits; the
+    thread first waits up to `VIEWER_START_TIMEOUT_S` for the viewer's port to accept a connection
+    (and for a spawned viewer, that it still runs), then replays the static calls and sends the
+    batches. A viewer that does not come is one line (`notify`) and the run goes on with its files.
+    `close` waits at most `VIEWER_CLOSE_TIMEOUT_S` (the thread is a daemon: a viewer that hangs
+    mid-run cannot hold the end of a run; rerun's own exit handler then waits at most its 5 s).
+    """
+
+    def __init__(self, url: str, recording_id: str, *, process: subprocess.Popen | None = None, log=None,
+                 notify=_notify, start_timeout_s: float = VIEWER_START_TIMEOUT_S):
+        self.url = url
+        self.host, self.port = viewer_address(url)
+        self.recording_id = recording_id
+        self.process, self.log, self.notify = process, log, notify
+        self.start_timeout_s = start_timeout_s
+        self.dropped = 0  # batches dropped for a slow viewer
+        self.connected = False
+        self.failure = ""
+        self._static: list[tuple] = []
+        self._queue: collections.deque = collections.deque()
+        self._cond = threading.Condition()
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="vdlm-hil live view", daemon=True)
+        self._thread.start()
+
+    def static(self, calls: list[tuple]) -> None:
+        """Calls every viewer must get first (recording name, start document, styles)."""
+        with self._cond:
+            self._static += calls
+            if self.connected:
+                self._queue.append(calls)
+                self._cond.notify()
+
+    def submit(self, calls: list[tuple]) -> None:
+        """Queue one batch of calls; never blocks (the oldest batch goes when the queue is full)."""
+        with self._cond:
+            if len(self._queue) >= LIVE_QUEUE_BATCHES:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append(calls)
+            self._cond.notify()
+
+    def close(self, calls: list[tuple], timeout_s: float = VIEWER_CLOSE_TIMEOUT_S) -> bool:
+        """Send the last calls and end the stream within timeout_s; whether it ended in time."""
+        with self._cond:
+            self._queue.append(calls)
+            self._closing = True
+            self._cond.notify()
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            self.notify(f"viewer {self.url}: did not take the end of the run within {timeout_s:g} s; "
+                        "left behind (the files are complete)")
+            return False
+        return True
+
+    def _reachable(self) -> bool:
+        deadline = time.monotonic() + self.start_timeout_s
+        while True:
+            with socket.socket() as s:
+                s.settimeout(0.2)
+                if s.connect_ex((self.host, self.port)) == 0:
+                    return True
+            if self.process is not None and self.process.poll() is not None:
+                self.failure = f"the viewer exited (code {self.process.returncode}): {self._last_output()}"
+                return False
+            with self._cond:
+                if self._closing or time.monotonic() > deadline:
+                    self.failure = f"nothing accepts connections on {self.host}:{self.port} within {self.start_timeout_s:g} s"
+                    return False
+                self._cond.wait(0.1)
+
+    def _last_output(self) -> str:
+        if self.log is None:
+            return "no output"
+        self.log.seek(0)
+        lines = [ln.strip() for ln in self.log.read().decode(errors="replace").splitlines() if ln.strip()]
+        errors = [ln for ln in lines if ln.startswith("Error")]
+        return re.sub(r" at \S+\.rs:\d+:", ":", (errors or lines or ["no output"])[-1])[:200]
+
+    def _run(self) -> None:
+        if not self._reachable():
+            self.notify(f"viewer {self.url}: {self.failure}; the run records to its files only")
+            return
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
+        try:
+            rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=default_blueprint())
+            with self._cond:
+                self.connected = True
+                pending, self._queue = [self._static, *self._queue], collections.deque()
+            while True:
+                for calls in pending:
+                    for name, args, kwargs in calls:
+                        getattr(rec, name)(*args, **kwargs)
+                with self._cond:
+                    while not self._queue and not self._closing:
+                        self._cond.wait(0.5)
+                    if not self._queue and self._closing:
+                        break
+                    pending, self._queue = list(self._queue), collections.deque()
+            rec.flush(timeout_sec=VIEWER_CLOSE_TIMEOUT_S)
+        except Exception as exc:  # a viewer gone mid-run: the files go on, the line says so
+            self.notify(f"viewer {self.url}: stopped streaming: {exc}")
+        finally:
+            rec.disconnect()
 
 
 # ---------------------------------------------------------------------- the sink
 class RerunSink:
-    """`SampleSink` writing the run's recording to `path` (and to a spawned viewer with `spawn`).
+    """`SampleSink` writing the run's recording to `path`, and live to a viewer.
 
     The recording id is the run folder's name (`logs/<run-id>/run.rrd`) unless given. Live: `spawn`
-    starts a local viewer on `port` and streams to it; `connect` streams to a viewer or server already
-    running (a gRPC URL, e.g. `rerun+http://127.0.0.1:9876/proxy`). The file is written either way.
+    starts the rerun viewer on 127.0.0.1:`port`; `connect` streams to a viewer or server already
+    running (a gRPC URL, e.g. `rerun+http://127.0.0.1:9876/proxy`); either goes through a `LiveView`,
+    which nothing of the run waits for beyond `VIEWER_CLOSE_TIMEOUT_S`. The file is written either way.
     `kin` draws the linkage from the measured shaft angle and actuator stroke (l14 = stroke +
     [servo] actuator_retracted_l14_m); every numeric field is a series (see the module docstring).
     """
 
     def __init__(self, path: str | Path, kin: MotorKinematics, *, spawn: bool = False, port: int = 9876,
-                 connect: str | None = None, recording_id: str | None = None, linkage_rate_hz: float = LINKAGE_RATE_HZ):
+                 connect: str | None = None, recording_id: str | None = None, linkage_rate_hz: float = LINKAGE_RATE_HZ,
+                 notify=_notify):
+        if connect is not None:
+            viewer_address(connect)  # a malformed URL is bad input, before anything runs
         self.path = Path(path)
         self.kin = kin
         self.spawn = spawn
         self.port = port
         self.connect = connect
         self.recording_id = recording_id
+        self.notify = notify
         self.linkage_period_s = 1.0 / linkage_rate_hz
         self.retracted_l14_m = kin.proto.servo.actuator_retracted_l14_m
         self.rec: rr.RecordingStream | None = None
+        self.live: LiveView | None = None
         self._next_frame_t = -np.inf
         self._fields = [f for g in GROUPS for f in g.fields]
         self._last_t = 0.0
@@ -204,23 +380,39 @@ class RerunSink:
 
         return cls(path, MotorKinematics(load_prototype(params_file or DEFAULT_PARAMETER_FILE)), **kwargs)
 
+    def _apply(self, calls: list[tuple], static: bool = False) -> None:
+        """Make the calls on the file's stream and hand them to the live view."""
+        for name, args, kwargs in calls:
+            getattr(self.rec, name)(*args, **kwargs)
+        if self.live is not None:
+            (self.live.static if static else self.live.submit)(calls)
+
+    def _start_live(self, run_id: str) -> None:
+        url, process, log = self.connect, None, None
+        if self.spawn and not url:
+            url = f"rerun+http://127.0.0.1:{self.port}/proxy"
+            log = tempfile.TemporaryFile()
+            try:
+                process = spawn_viewer(self.port, log)
+            except OSError as exc:
+                self.notify(f"viewer: cannot start {exc.filename or 'rerun'}: {exc.strerror or exc}; "
+                            "the run records to its files only")
+                return
+        if url:
+            self.live = LiveView(url, run_id, process=process, log=log, notify=self.notify)
+
     def open(self, metadata: dict) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         run_id = self.recording_id or self.path.parent.name  # logs/<run-id>/run.rrd
-        rec = self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
-        sinks = [rr.FileSink(str(self.path))]
-        url = self.connect
-        if self.spawn:  # a local viewer process, then stream to it as to any other
-            rr.spawn(port=self.port, connect=False)
-            url = url or f"rerun+http://127.0.0.1:{self.port}/proxy"
-        if url:
-            sinks.append(rr.GrpcSink(url))
-        rec.set_sinks(*sinks, default_blueprint=default_blueprint())
-        rec.send_recording_name(run_id)
-        rec.log("/run/start", rr.TextDocument(_document("run start", metadata), media_type=rr.MediaType.MARKDOWN), static=True)
-        for f in self._fields:
-            rec.log(entity(f.name), series_style(f.name), static=True)
-        log_linkage_style(rec, self.kin)
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
+        self.rec.set_sinks(rr.FileSink(str(self.path)), default_blueprint=default_blueprint())
+        self._start_live(run_id)
+        calls = [("send_recording_name", (run_id,), {}),
+                 ("log", ("/run/start", rr.TextDocument(_document("run start", metadata),
+                                                        media_type=rr.MediaType.MARKDOWN)), {"static": True})]
+        calls += [("log", (entity(f.name), series_style(f.name)), {"static": True}) for f in self._fields]
+        calls.append(linkage_style_call(self.kin))
+        self._apply(calls, static=True)
         self._last_send = time.monotonic()
 
     def write(self, samples: np.ndarray, events: list[Event]) -> None:
@@ -231,7 +423,7 @@ class RerunSink:
             if self._pending_n >= SEND_SAMPLES or time.monotonic() - self._last_send >= SEND_INTERVAL_S:
                 self._send_pending()
         if events:
-            self._send_events(events)
+            self._apply([self._events_call(events)])
 
     def _send_pending(self) -> None:
         if not self._pending:
@@ -239,13 +431,14 @@ class RerunSink:
         samples = np.concatenate(self._pending)
         self._pending, self._pending_n = [], 0
         indexes = _indexes(samples["t_s"])
-        for f in self._fields:
-            self.rec.send_columns(entity(f.name), indexes=indexes,
-                                  columns=rr.Scalars.columns(scalars=samples[f.name].astype(np.float64)))
-        self._send_linkage(samples)
+        calls = [("send_columns", (entity(f.name),),
+                  {"indexes": indexes, "columns": rr.Scalars.columns(scalars=samples[f.name].astype(np.float64))})
+                 for f in self._fields]
+        calls += self._linkage_calls(samples)
+        self._apply(calls)
         self._last_send = time.monotonic()
 
-    def _send_linkage(self, samples: np.ndarray) -> None:
+    def _linkage_calls(self, samples: np.ndarray) -> list[tuple]:
         """Frames at the display rate: the first sample at or after each frame time (after a gap in
         the records, the schedule restarts at the next sample). A frame the kinematics cannot solve
         (a reading far off the mechanism) is left out: the drawing is for the eye, the data is in the
@@ -259,30 +452,40 @@ class RerunSink:
                 self._next_frame_t = step if step > tk else tk + self.linkage_period_s
         s = samples[picks]
         s = s[np.isfinite(s["shaft_angle_rad"]) & np.isfinite(s["actuator_stroke_m"])]
-        if len(s):
-            try:
-                send_linkage(self.rec, self.kin, s["t_s"], s["shaft_angle_rad"], s["actuator_stroke_m"] + self.retracted_l14_m)
-            except ValueError:
-                pass
+        if not len(s):
+            return []
+        try:
+            return [linkage_call(self.kin, s["t_s"], s["shaft_angle_rad"], s["actuator_stroke_m"] + self.retracted_l14_m)]
+        except ValueError:
+            return []
 
-    def _send_events(self, events: list[Event]) -> None:
+    def _events_call(self, events: list[Event]) -> tuple:
         text = [_event_text(e) for e in events]
         level = [_LEVEL.get(e.kind, "INFO") for e in events]
         t = np.array([e.t_s if np.isfinite(e.t_s) else self._last_t for e in events])
-        self.rec.send_columns(EVENTS_ENTITY, indexes=_indexes(t), columns=rr.TextLog.columns(text=text, level=level))
+        return ("send_columns", (EVENTS_ENTITY,), {"indexes": _indexes(t),
+                                                   "columns": rr.TextLog.columns(text=text, level=level)})
 
     def close(self, stop_reason: str) -> None:
         if self.rec is None:
             return
         rec = self.rec
         self._send_pending()
-        rec.send_columns(EVENTS_ENTITY, indexes=_indexes(np.array([self._last_t])),
-                         columns=rr.TextLog.columns(text=[f"run stopped: {stop_reason}"], level=["INFO"]))
-        rec.log("/run/stop", rr.TextDocument(_document("run stop", {"reason": stop_reason}),
-                                             media_type=rr.MediaType.MARKDOWN), static=True)
+        calls = [("send_columns", (EVENTS_ENTITY,),
+                  {"indexes": _indexes(np.array([self._last_t])),
+                   "columns": rr.TextLog.columns(text=[f"run stopped: {stop_reason}"], level=["INFO"])}),
+                 ("log", ("/run/stop", rr.TextDocument(_document("run stop", {"reason": stop_reason}),
+                                                       media_type=rr.MediaType.MARKDOWN)), {"static": True})]
+        for name, args, kwargs in calls:
+            getattr(rec, name)(*args, **kwargs)
         rec.flush()
         rec.disconnect()
         self.rec = None
+        if self.live is not None:
+            self.live.close(calls)
+            if self.live.dropped:
+                self.notify(f"viewer {self.live.url}: {self.live.dropped} batches dropped for a slow viewer "
+                            "(the files have every record)")
 
 
 def _event_text(e: Event) -> str:

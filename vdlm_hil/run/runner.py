@@ -96,6 +96,9 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="logs", help="folder of the run folders (default: logs)")
     p.add_argument("--no-logs", action="store_true", help="no run.mcap / run.rrd (summary files only)")
     p.add_argument("--viewer", action="store_true", help="also show the run live in a spawned rerun viewer")
+    p.add_argument("--viewer-port", type=int, default=9876, help="port of the viewer --viewer spawns (default 9876)")
+    p.add_argument("--viewer-url", metavar="URL",
+                   help="stream live to a rerun viewer or server already running, e.g. rerun+http://127.0.0.1:9876/proxy")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault, KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value] (repeatable; see drivers/faults.py)")
@@ -278,7 +281,8 @@ class _Progress:
 
 def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params: str | Path = DEFAULT_PARAMETER_FILE,
             rig_config_path: str | Path | None = None, bus_options: dict | None = None, pacing: str | None = None,
-            logs: bool = True, viewer: bool = False, progress: bool = False, faults=()) -> RunResult:
+            logs: bool = True, viewer: bool = False, progress: bool = False, faults=(),
+            viewer_url: str | None = None, viewer_port: int = 9876) -> RunResult:
     """Run a loaded campaign (see the module docstring); the run folder and its summary. `faults`:
     `drivers.faults.Fault`s on the run's clock, beside the campaign steps' own."""
     from drivers import open_daq
@@ -360,7 +364,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             from vdlm_hil.recording.recorder import Recorder
             from vdlm_hil.recording.rerun_log import RerunSink
 
-            sinks = [McapSink(run_dir / "run.mcap"), RerunSink(run_dir / "run.rrd", kin, spawn=viewer)]
+            sinks = [McapSink(run_dir / "run.mcap"), RerunSink(run_dir / "run.rrd", kin, spawn=viewer,
+                                                                         port=viewer_port, connect=viewer_url)]
             recorder = Recorder(ring, events, sinks)
             recorder.start(metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name))
         previous = {s: signal.signal(s, lambda sig, _f: setattr(loop, "stop_requested", signal.Signals(sig).name))
@@ -557,6 +562,10 @@ def _command(args: argparse.Namespace) -> int:
 
     campaign = load_campaign(args.campaign)  # a bad file: CampaignError, one line, exit 2 (cli.main)
     faults = [parse_fault(spec) for spec in args.fault]  # FaultError: one line, exit 2
+    if args.viewer_url:
+        from vdlm_hil.recording.rerun_log import viewer_address
+
+        viewer_address(args.viewer_url)  # ValueError: one line, exit 2
     bus_options = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("host", args.host),
                                      ("port", args.port)) if v is not None}
     if args.backend != "can" and bus_options:
@@ -565,7 +574,8 @@ def _command(args: argparse.Namespace) -> int:
     try:
         result = execute(campaign, backend=args.backend, out=args.out, params=args.params,
                          rig_config_path=args.rig_config, bus_options=bus_options, pacing=args.pacing,
-                         logs=not args.no_logs, viewer=args.viewer, progress=not args.quiet, faults=faults)
+                         logs=not args.no_logs, viewer=args.viewer, progress=not args.quiet, faults=faults,
+                         viewer_url=args.viewer_url, viewer_port=args.viewer_port)
     except (DaqError, LogFolderError) as exc:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -1,0 +1,107 @@
+"""`vdlm-hil run --viewer`: a viewer that cannot be reached, or one that is served, never holds the run
+(the old sink blocked for ever in its gRPC shutdown); both files pass rerun's own checks."""
+
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from vdlm_hil.recording.recover import rerun_cli
+from vdlm_hil.recording.rerun_log import VIEWER_CLOSE_TIMEOUT_S
+
+CAMPAIGN = """
+[campaign]
+name = "viewer"
+[controller]
+kp_per_m = 49.29
+ki_per_m_s = 1446.0
+[[step]]
+name = "hold"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 1.0
+duration_s = 1.0
+"""
+MARGIN_S = VIEWER_CLOSE_TIMEOUT_S + 6.0
+"""What a viewer may add to a run: the close's bounded wait, plus the shared machine's variation
+between two runs of the same command (seen up to ~3 s when neighbours start their suites)."""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run(tmp_path, *extra) -> tuple[subprocess.CompletedProcess, float]:
+    path = tmp_path / "viewer.toml"
+    path.write_text(CAMPAIGN)
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "run", str(path), "--out", str(tmp_path / "logs"),
+                           "--quiet", *extra], capture_output=True, text=True, timeout=300)
+    return proc, time.monotonic() - t0
+
+
+def verified(proc):
+    """Both files of the run the output names pass `rerun rrd verify` and `rerun mcap` can read the MCAP."""
+    from pathlib import Path
+
+    from vdlm_hil.recording.mcap_log import read_run
+
+    run_dir = Path(proc.stdout.strip().splitlines()[-1].removeprefix("run folder: "))
+    check = subprocess.run([rerun_cli(), "rrd", "verify", str(run_dir / "run.rrd")], capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+    samples, _, meta = read_run(run_dir / "run.mcap")
+    assert meta["complete"] and meta["stop"]["reason"] == "completed" and len(samples) == 1000
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def baseline_s(tmp_path_factory):
+    proc, wall = run(tmp_path_factory.mktemp("baseline"))
+    assert proc.returncode == 0, proc.stderr
+    return wall
+
+
+def test_unreachable_viewer_is_one_line_and_the_run_ends_in_time(tmp_path, baseline_s):
+    """Nothing listens at --viewer-url: one line on stderr, the run passes within the margin, files good."""
+    proc, wall = run(tmp_path, "--viewer-url", f"rerun+http://127.0.0.1:{free_port()}/proxy")
+    assert proc.returncode == 0, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if "viewer" in ln]
+    assert len(lines) == 1 and "records to its files only" in lines[0], proc.stderr
+    assert wall < baseline_s + MARGIN_S, (wall, baseline_s)
+    verified(proc)
+
+
+def test_spawned_viewer_that_cannot_start_is_one_line(tmp_path, baseline_s):
+    """--viewer on a machine where the viewer cannot open a window (no display here): it exits, the
+    line says why, the run goes on. Where a display exists the viewer opens and the run ends in time."""
+    proc, wall = run(tmp_path, "--viewer", "--viewer-port", str(free_port()))
+    assert proc.returncode == 0, proc.stderr
+    assert len([ln for ln in proc.stderr.splitlines() if "viewer" in ln]) <= 1, proc.stderr
+    assert wall < baseline_s + MARGIN_S, (wall, baseline_s)
+    verified(proc)
+
+
+def test_served_viewer_gets_the_run_and_the_run_ends_in_time(tmp_path, baseline_s):
+    """A headless viewer server (`rerun --serve-grpc`) at --viewer-url: no complaint, the run ends in time."""
+    port = free_port()
+    server = subprocess.Popen([rerun_cli(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        proc, wall = run(tmp_path, "--viewer-url", f"rerun+http://127.0.0.1:{port}/proxy")
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    assert "viewer" not in proc.stderr, proc.stderr
+    assert wall < baseline_s + MARGIN_S, (wall, baseline_s)
+    verified(proc)
