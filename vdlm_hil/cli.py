@@ -100,6 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune_command.add_parser(sub)
     recover_command.add_parser(sub)
     __import__("vdlm_hil.analysis.fault_matrix", fromlist=["add_parser"]).add_parser(sub)  # vdlm-hil faults
+    __import__("vdlm_hil.operator.ctl", fromlist=["add_parser"]).add_parser(sub)  # vdlm-hil ctl
     return parser
 
 

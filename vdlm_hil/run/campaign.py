@@ -16,6 +16,17 @@
                     over the hold window). [step.fault] (or [[step.fault]] for several): a fault
                     injected during the step (`drivers.faults.Fault`: kind, channel, start_s and
                     duration_s from the step's start, delay_s, value, rate_hz, every_s).
+    [safe_state]    what a safe state (an alarm with action `safe_state`) does to the campaign:
+                    policy = "abort" (the run stops, exit 3), "continue" (default: the step fails at
+                    once and the campaign goes on with the next step) or "retry" (the step fails and
+                    runs again from its start, at most `retries` times, default 1; once they are spent
+                    the run aborts); recovery_timeout_s (default 10: how long the alarms may take to
+                    clear, the valve held safe, before the run aborts); reapproach_settling_time_s
+                    (default 0.3: leaving the safe state, the setpoint goes from the measured position
+                    to where the next step starts along the paper's Eq 7 with this settling time,
+                    never as a step; twice the default campaign's moves: a recovery is no time to be
+                    fast); on_pause = "hold" (default: an operator's pause holds the displacement
+                    under control) or "safe_state" (the valve safe while paused).
 
 `load_campaign` checks everything before a run starts; the first problem raises `CampaignError`
 with one line naming the file, the step and the key.
@@ -40,6 +51,21 @@ MAX_CAMPAIGN_S = 600.0
 
 class CampaignError(ValueError):
     """A campaign file is unreadable or wrong: one line naming file, step and key."""
+
+
+SAFE_STATE_POLICIES = ("abort", "continue", "retry")
+PAUSE_ACTIONS = ("hold", "safe_state")
+
+
+@dataclass(frozen=True)
+class SafeStatePolicy:
+    """What a safe state does to the campaign and how the run leaves it (see the module docstring)."""
+
+    policy: str = "continue"
+    retries: int = 1
+    recovery_timeout_s: float = 10.0
+    reapproach_settling_time_s: float = 0.3
+    on_pause: str = "hold"
 
 
 @dataclass(frozen=True)
@@ -90,6 +116,7 @@ class Campaign:
     gains: PiGains
     safety: SafetyConfig
     steps: tuple[Step, ...]
+    safe_state: SafeStatePolicy = SafeStatePolicy()
 
     @property
     def duration_s(self) -> float:
@@ -164,9 +191,10 @@ def load_campaign(path: str | Path) -> Campaign:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise CampaignError(f"{path}: not valid TOML: {exc}") from None
-    unknown = sorted(set(data) - {"campaign", "controller", "safety", "step"})
+    unknown = sorted(set(data) - {"campaign", "controller", "safety", "safe_state", "step"})
     if unknown:
-        raise CampaignError(f"{path}: [{unknown[0]}]: unknown section (expected campaign, controller, safety, step)")
+        raise CampaignError(f"{path}: [{unknown[0]}]: unknown section (expected campaign, controller, safety, "
+                            "safe_state, step)")
 
     where = f"{path}: [campaign]"
     meta = _table(f"{path}: [campaign]", data, "campaign", _CAMPAIGN_KEYS, required=True)
@@ -187,10 +215,33 @@ def load_campaign(path: str | Path) -> Campaign:
         raise CampaignError(f"{where}: {exc}") from None
 
     safety = _safety(path, data)
+    policy = _safe_state(path, data)
     steps = _steps(path, data, initial, period_s)
     return Campaign(str(path), text, name, _string(f"{path}: [campaign]", meta, "operator", ""),
                     _string(f"{path}: [campaign]", meta, "rig", ""), _string(f"{path}: [campaign]", meta, "description", ""),
-                    period_s, seed, initial, gains, safety, steps)
+                    period_s, seed, initial, gains, safety, steps, policy)
+
+
+def _choice(where: str, table: dict, key: str, default: str, choices: tuple[str, ...]) -> str:
+    value = _string(where, table, key, default)
+    if value not in choices:
+        raise CampaignError(f"{where} {key}: must be one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
+def _safe_state(path: Path, data: dict) -> SafeStatePolicy:
+    where = f"{path}: [safe_state]"
+    table = _table(where, data, "safe_state", tuple(f.name for f in fields(SafeStatePolicy)))
+    d = SafeStatePolicy()
+    return SafeStatePolicy(
+        _choice(where, table, "policy", d.policy, SAFE_STATE_POLICIES),
+        _number(where, table, "retries", d.retries, check=lambda v: 1 <= v <= 10, problem="must lie in [1, 10]",
+                integer=True),
+        _number(where, table, "recovery_timeout_s", d.recovery_timeout_s, check=lambda v: 0 < v <= 120,
+                problem="must lie in (0, 120]"),
+        _number(where, table, "reapproach_settling_time_s", d.reapproach_settling_time_s,
+                check=lambda v: 0.02 <= v <= 10, problem="must lie in [0.02, 10]"),
+        _choice(where, table, "on_pause", d.on_pause, PAUSE_ACTIONS))
 
 
 def _safety(path: Path, data: dict) -> SafetyConfig:

@@ -8,6 +8,10 @@ the first output equals the valve command already applied.
 
 References are arrays over a step's periods, computed before the run starts (no work or allocation
 in the loop): a held value, or the paper's critically damped step (Eq 7, `plant.reference_motion`).
+Where the rig is not where the plan expects it (leaving a safe state, resuming a pause) the
+reference starts at the measured position and goes along Eq 7 again (`reapproach_reference`,
+`resume_reference`): the setpoint never steps, its acceleration stays within Eq 7's
+ω_n²·|distance| (ω_n = 5.8339/T_s), where a step released the controller into the valve's limit.
 """
 
 from __future__ import annotations
@@ -80,6 +84,30 @@ def eq7_reference(start_m: float, end_m: float, settling_time_s: float, n_period
     """The paper's critically damped adjustment (Eq 7) from start_m to end_m, sampled at each period."""
     t = np.arange(n_periods) * period_s
     return step_motion(t, start_m, end_m, settling_time_s, 0.0, tolerance_fraction).l14_m
+
+
+REAPPROACH_SETTLING_TIMES = 2.0
+"""A re-approach lasts this many settling times: Eq 7 is then within 1e-4 of the distance of its end
+(3 µm over the full 29 mm stroke), so the step that follows starts where its reference does."""
+
+
+def reapproach_reference(measured_m: float, target_m: float, settling_time_s: float, period_s: float,
+                         tolerance_fraction: float = 0.02) -> np.ndarray:
+    """From the measured actuator length to target_m along Eq 7, `REAPPROACH_SETTLING_TIMES`·T_s long."""
+    n = max(1, int(round(REAPPROACH_SETTLING_TIMES * settling_time_s / period_s)))
+    return eq7_reference(measured_m, target_m, settling_time_s, n, period_s, tolerance_fraction)
+
+
+def resume_reference(measured_m: float, remaining_m: np.ndarray, settling_time_s: float, period_s: float,
+                     tolerance_fraction: float = 0.02) -> np.ndarray:
+    """The rest of a paused step: Eq 7 from the measured length to the step's last setpoint, over the
+    step's remaining periods (from rest, as the DAM is held while paused; a move paused half-way
+    starts again from where it stands instead of jumping to the planned speed)."""
+    remaining_m = np.asarray(remaining_m, dtype=float)
+    if not remaining_m.size:
+        return remaining_m
+    return eq7_reference(measured_m, float(remaining_m[-1]), settling_time_s, remaining_m.size, period_s,
+                         tolerance_fraction)
 
 
 def settling_time(t_s: np.ndarray, y: np.ndarray, start: float, target: float, tolerance_fraction: float = 0.02) -> float:

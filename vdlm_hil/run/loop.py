@@ -86,6 +86,8 @@ class ControlLoop:
         self.overruns = 0
         self.skipped = 0
         self.stop_requested = ""  # set from a signal handler: the loop stops after the current period
+        self.interrupt = ""  # set by the operator's control (pause, skip): the step ends after the current period
+        self.end_on_safe_state = False  # the step ends in the period a safe state begins (the campaign's policy)
         self._started = False
         self._reset_pending = True
         buf = ring.buffer
@@ -103,10 +105,12 @@ class ControlLoop:
         """Bumpless restart of the controller at the next period (after a safe state)."""
         self._reset_pending = True
 
-    def run_step(self, reference_m: np.ndarray, step: int) -> str:
+    def run_step(self, reference_m: np.ndarray, step: int, record_step: int | None = None) -> str:
         """Run the step's periods, `reference_m` holding the actuator length [m] for each (a skipped
         deadline skips its entry, so the step lasts its duration on the schedule); returns "completed",
-        "aborted: <cause>" (an abort alarm) or "stopped: <reason>" (`stop_requested`)."""
+        "aborted: <cause>" (an abort alarm), "stopped: <reason>" (`stop_requested`), "interrupted:
+        <what>" (`interrupt`) or, with `end_on_safe_state`, "safe state: <cause>". `record_step`: the
+        records' step number if not `step` (-1: periods outside the step's clock, e.g. a pause)."""
         if not self._started:
             self.start()
         cfg = self.config
@@ -124,6 +128,7 @@ class ControlLoop:
         n_channels = len(CHANNELS)
         capacity = ring.capacity
         k0, n = self.k, len(reference_m)
+        record = step if record_step is None else record_step
         while self.k - k0 < n:
             k = self.k
             j = k - k0  # the reference keeps the schedule: skipped deadlines skip their entries too
@@ -155,7 +160,7 @@ class ControlLoop:
             c_daq_t[i] = m.t_s
             c_late[i] = (wake_ns - deadline_ns) * 1e-9 if realtime else 0.0
             c_work[i] = (end_ns - wake_ns) * 1e-9
-            c_step[i] = step
+            c_step[i] = record
             channels[i] = m.values
             fresh = m.fresh
             mask = 0
@@ -188,4 +193,8 @@ class ControlLoop:
                 return f"aborted: {safety.abort_cause}"
             if self.stop_requested:
                 return f"stopped: {self.stop_requested}"
+            if self.interrupt:
+                return f"interrupted: {self.interrupt}"
+            if self.end_on_safe_state and safety.safe_state:
+                return f"safe state: {safety.safe_cause}"
         return "completed"

@@ -282,7 +282,8 @@ class _Progress:
 def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params: str | Path = DEFAULT_PARAMETER_FILE,
             rig_config_path: str | Path | None = None, bus_options: dict | None = None, pacing: str | None = None,
             logs: bool = True, viewer: bool = False, progress: bool = False, faults=(),
-            viewer_url: str | None = None, viewer_port: int = 9876) -> RunResult:
+            viewer_url: str | None = None, viewer_port: int = 9876, operator: str | None = None,
+            socket_folder: str | Path | None = None) -> RunResult:
     """Run a loaded campaign (see the module docstring); the run folder and its summary. `faults`:
     `drivers.faults.Fault`s on the run's clock, beside the campaign steps' own."""
     from drivers import open_daq
@@ -297,6 +298,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from vdlm_hil.run.loop import ControlLoop, LoopConfig
     from vdlm_hil.run.safety import Safety
     from vdlm_hil.run.samples import Event, EventLog, SampleRing
+    from vdlm_hil.operator.sequencer import Sequencer, ring_capacity
+    from vdlm_hil.operator.session import OperatorSession
 
     pacing = pacing or ("realtime" if backend == "can" else "simulated")
     if backend == "can" and pacing == "simulated":
@@ -351,7 +354,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         run_dir.mkdir(parents=True, exist_ok=True)
         # The ring holds the whole run, so that the steps are judged after it, off the schedule
         # (np.zeros is lazy: memory is taken as records are written).
-        ring = SampleRing(sum(len(r) for r in plan.references_m) + 4096)
+        ring = SampleRing(ring_capacity(campaign, plan))  # the plan, retries, pauses (vdlm_hil.operator)
         for f in faults:
             events.append(Event(0.0, "fault", f"planned: {f.describe()}", f.channel, action="planned"))
         est = Estimator(kin, dmap)
@@ -367,7 +370,10 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             sinks = [McapSink(run_dir / "run.mcap"), RerunSink(run_dir / "run.rrd", kin, spawn=viewer,
                                                                          port=viewer_port, connect=viewer_url)]
             recorder = Recorder(ring, events, sinks)
-            recorder.start(metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name))
+            recorder.start(metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name)
+                           | {"operator": operator or campaign.operator})
+        session = OperatorSession(events, campaign.period_s, run_dir.name, console=progress, socket_folder=socket_folder)
+        session.attach(loop)
         previous = {s: signal.signal(s, lambda sig, _f: setattr(loop, "stop_requested", signal.Signals(sig).name))
                     for s in (signal.SIGINT, signal.SIGTERM)}
         def watch_logs():  # a sink that failed (disk full, folder gone) stops the run, the valve safe
@@ -375,8 +381,17 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                 name, error = next(iter(recorder.report.errors.items()))
                 loop.stop_requested = f"log write failed: {name}: {error}"
 
-        bar = _Progress(ring, sum(len(r) for r in plan.references_m), disable=not progress, watch=watch_logs)
-        ran = []
+        bar = _Progress(ring, sum(len(r) for r in plan.references_m), disable=not progress,
+                        watch=lambda: (watch_logs(), session.poll()))
+        if session.hint:
+            bar.bar.set_postfix_str(session.hint, refresh=False)
+
+        def on_step(step, state):
+            bar.step_name = f"{step.name} [{state}]" if state else step.name
+            current_step[0] = step.index
+        sequencer = Sequencer(campaign, plan, loop, daq, events, session.control, on_step=on_step,
+                              tolerance_fraction=proto.cam.tolerance_fraction)
+        ran = sequencer.attempts  # what ran, also if the rig's data is lost mid-run
         switch = sys.getswitchinterval()
         if pacing == "realtime":  # a logger thread holding the GIL then hands it over within 0.1 ms, not 5 ms
             sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
@@ -385,20 +400,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             if backend == "can":  # again just before the loop: drain what queued during the set-up, warm the paths
                 wait_for_rig(daq, campaign.safety.safe_valve_command, campaign.period_s)
                 wall0 = time.perf_counter()
-            for step, ref in zip(campaign.steps, plan.references_m):
-                bar.step_name = step.name
-                current_step[0] = step.index
-                daq.set_operating_point(step.speed_rpm, step.delta_p_pa)
-                if safety.safe_state and safety.release():
-                    loop.request_reset()
-                t_now = loop.k * campaign.period_s
-                events.append(Event(t_now, "phase", f"step {step.index + 1}: {step.name}", step=step.index))
-                first = ring.count
-                outcome = loop.run_step(ref, step.index)
-                ran.append((step, first, ring.count, outcome))
-                if outcome != "completed":
-                    stop_reason = outcome.split(": ", 1)[1] if outcome.startswith("stopped: ") else outcome
-                    break
+            _, stop_reason = sequencer.run()
         except DaqError as exc:
             stop_reason = f"fail: {exc}"
         finally:
@@ -408,11 +410,14 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             for s, handler in previous.items():
                 signal.signal(s, handler)
             bar.close()
-            events.append(Event(loop.k * campaign.period_s, "stop", stop_reason))
+            events.append(Event(loop.k * campaign.period_s, "stop", stop_reason, "valve_command",
+                                campaign.safety.safe_valve_command, "safe_valve"))  # what the line above wrote
+            session.close()
             recorder_report = recorder.stop(stop_reason) if recorder else None
-    results = [_judge(campaign, step, ring.buffer[a:b], events, plan, proto, outcome) for step, a, b, outcome in ran]
+    results = _step_rows([(a, _judge(campaign, a.step, ring.buffer[a.first:a.last], events, plan, proto, a.outcome))
+                          for a in ran])
     summary = _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
-                       recorder_report)
+                       recorder_report) | {"operator": operator or campaign.operator}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
     (run_dir / "summary.md").write_text(summary_markdown(summary), encoding="utf-8")
     return RunResult(run_dir, summary["status"], summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
@@ -448,10 +453,12 @@ def timing(records: np.ndarray, overruns: int) -> dict:
 
 def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
     """One step's row: each criterion measured against its limit, settling measured and predicted."""
+    from vdlm_hil.operator.console import failed_by
+    from vdlm_hil.operator.sequencer import step_clock
     from vdlm_hil.run.controller import settling_time
 
     k = step.index
-    t = records["t_s"] - (records["t_s"][0] if len(records) else 0.0)
+    records, t = step_clock(records, k)  # a pause is outside the step's clock
     l14 = records["actuator_stroke_m"] + proto.servo.actuator_retracted_l14_m
     hold = records[t >= step.hold_start_s - 1e-9]
     c = step.criteria
@@ -479,7 +486,8 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
     passed = complete and not safe and all(r["passed"] for r in rows)
     step_events = [e for e in events.all() if e.step == k and e.kind in ("alarm", "overrun")]
     return {
-        "index": k + 1, "name": step.name, "status": "pass" if passed else "fail", "outcome": outcome,
+        "index": k + 1, "name": step.name, "status": "pass" if passed else "skipped" if outcome.startswith("skipped")
+        else "fail", "outcome": outcome, "failed_by": None if passed else failed_by(outcome, rows, safe),
         "speed_rpm": step.speed_rpm, "delta_p_pa": step.delta_p_pa, "displacement": step.displacement,
         "settling_time_s": step.settling_time_s, "duration_s": step.duration_s,
         "criteria": rows, "safe_state": safe,
@@ -489,13 +497,26 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
     }
 
 
+def _step_rows(judged: list) -> list[dict]:
+    """A row per step that ran: its last attempt's, with the attempts before it (`retry`) listed."""
+    rows: dict[int, dict] = {}
+    for attempt, row in judged:
+        earlier = rows.get(row["index"])
+        row["attempts"] = ([*earlier["attempts"], {"outcome": earlier["outcome"], "failed_by": earlier["failed_by"]}]
+                           if earlier else [])
+        rows[row["index"]] = row
+    return sorted(rows.values(), key=lambda r: r["index"])
+
+
 def _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
              recorder_report) -> dict:
     records = ring.buffer[:ring.count]
     aborted = stop_reason != "completed"  # an abort alarm, a signal, or the rig's data lost
     failed = any(r["status"] != "pass" for r in results)
     status = "aborted" if aborted else "failed" if failed else "passed"
-    not_run = [{"index": s.index + 1, "name": s.name, "status": "not run"} for s in campaign.steps[len(results):]]
+    ran = {r["index"] for r in results}
+    not_run = [{"index": s.index + 1, "name": s.name, "status": "not run"} for s in campaign.steps
+               if s.index + 1 not in ran]
     loop_s = loop.k * campaign.period_s
     return {
         "run_id": run_dir.name, "campaign": campaign.name, "campaign_file": str(campaign.path),
@@ -504,8 +525,9 @@ def _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, event
         "backend": backend, "bus": bus, "pacing": pacing, "period_s": campaign.period_s,
         "loop_time_s": loop_s, "wall_time_s": wall_s, "realtime_factor": loop_s / wall_s if wall_s > 0 else None,
         "timing": timing(records, loop.overruns) | {"skipped_periods": loop.skipped},
-        "steps": results + not_run,
-        "events": [e.to_dict() for e in events.all() if e.kind in ("alarm", "alarm_cleared", "overrun", "fault", "stop")][:200],
+        "steps": sorted(results + not_run, key=lambda r: r["index"]),
+        "events": [e.to_dict() for e in events.all() if e.kind in ("alarm", "alarm_cleared", "overrun", "fault", "recovery",
+                                                             "operator", "stop")][:200],
         "recorder": asdict(recorder_report) if recorder_report else None,
     }
 
@@ -586,7 +608,8 @@ def _command(args: argparse.Namespace) -> int:
         settle = step.get("settling")
         if settle:
             detail += f"; settling {_fmt(settle['measured_s'], 's')} measured, {_fmt(settle['predicted_s'], 's')} predicted"
-        print(f"step {step['index']} {step['name']}: {step['status']}" + (f" — {detail.lstrip('; ')}" if detail else ""))
+        why = f" ({step['failed_by']})" if step.get("failed_by") else ""
+        print(f"step {step['index']} {step['name']}: {step['status']}{why}" + (f" — {detail.lstrip('; ')}" if detail else ""))
     t = s["timing"]
     print(f"{s['status']}: {s['stop_reason'].removeprefix('aborted: ')}; {s['loop_time_s']:.2f} s of loop time in "
           f"{s['wall_time_s']:.2f} s; "

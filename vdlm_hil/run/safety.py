@@ -178,11 +178,23 @@ class Safety:
     def specs(self) -> list[AlarmSpec]:
         return [a.spec for a in self._alarms]
 
+    def enter_safe_state(self, cause: str) -> None:
+        """Take the safe state without an alarm (an operator's pause with `on_pause = "safe_state"`);
+        `release` leaves it like any other."""
+        if not self.safe_state:
+            self.safe_cause = cause
+        self.safe_state = True
+
+    def active_safe_alarms(self) -> list[str]:
+        """Names of the active alarms that hold the safe state (what keeps `release` from leaving it)."""
+        return [a.spec.name for a in self._alarms if a.active and a.spec.action != "indicate"]
+
     def release(self) -> bool:
         """Leave the latched safe state if no safe-state alarm is active; True if released."""
-        if any(a.active and a.spec.action != "indicate" for a in self._alarms):
+        if self.active_safe_alarms():
             return False
         self.safe_state = False
+        self.safe_cause = ""
         return True
 
     def check(self, t_s: float, step: int, m: Measurement) -> float | None:

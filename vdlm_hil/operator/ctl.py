@@ -1,0 +1,58 @@
+"""`vdlm-hil ctl [RUN] pause | resume | abort --reason TEXT | skip | note TEXT`: act on a running
+campaign from a second terminal, over its control socket (`vdlm_hil.operator.channel`).
+
+RUN is the run id (`20261215T092651Z-default`) or its folder (`logs/<run-id>`); without it the one
+run of this user that is running. Exit codes: 0 the run took the command, 1 it refused it (e.g.
+resume when not paused), 2 no such run, several running and none named, or bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import getpass
+import os
+import sys
+from pathlib import Path
+
+from vdlm_hil.operator.control import ACTIONS
+
+
+def add_parser(sub) -> None:
+    """Register `vdlm-hil ctl`."""
+    p = sub.add_parser("ctl", help="pause, resume, abort, skip or annotate a running campaign from another terminal")
+    p.add_argument("words", nargs="+", metavar="[RUN] ACTION [TEXT]",
+                   help=f"ACTION: {', '.join(ACTIONS)}; TEXT: the note (note) or the reason (abort)")
+    p.add_argument("--reason", default="", help="why (abort: required; any action: kept with the event)")
+    p.set_defaults(func=command)
+
+
+def command(args: argparse.Namespace) -> int:
+    from vdlm_hil.operator.channel import ChannelError, running_runs, send
+
+    words = list(args.words)
+    run = None
+    if words[0] not in ACTIONS:
+        run = Path(words.pop(0)).name  # a run folder names its run
+    if not words or words[0] not in ACTIONS:
+        print(f"vdlm-hil: ctl: expected an action ({', '.join(ACTIONS)}), got {' '.join(args.words)!r}", file=sys.stderr)
+        return 2
+    action, text = words[0], " ".join([args.reason, *words[1:]]).strip()
+    if action in ("abort", "note") and not text:
+        what = "--reason TEXT" if action == "abort" else "TEXT"
+        print(f"vdlm-hil: ctl {action}: needs {what}", file=sys.stderr)
+        return 2
+    try:
+        if run is None:
+            runs = running_runs()
+            if len(runs) != 1:
+                listing = f": {', '.join(runs)}; name one" if runs else ""
+                print(f"vdlm-hil: ctl: {len(runs) or 'no'} run(s) of this user running{listing}", file=sys.stderr)
+                return 2
+            run = runs[0]
+        reply = send(run, action, text, source=f"ctl pid {os.getpid()} ({getpass.getuser()})")
+    except ChannelError as exc:
+        print(f"vdlm-hil: ctl: {exc}", file=sys.stderr)
+        return 2
+    print(f"{run}: {reply.message}" if reply.ok else f"vdlm-hil: ctl: {run}: refused: {reply.message}",
+          file=sys.stdout if reply.ok else sys.stderr)
+    return 0 if reply.ok else 1
