@@ -45,8 +45,9 @@ def command(args: argparse.Namespace) -> int:
         if run is None:
             runs = running_runs()
             if len(runs) != 1:
-                listing = f": {', '.join(runs)}; name one" if runs else ""
-                print(f"vdlm-hil: ctl: {len(runs) or 'no'} run(s) of this user running{listing}", file=sys.stderr)
+                state = f"{len(runs)} runs of this user are running: {', '.join(runs)}; name one" if runs else \
+                    "no run of this user is running"
+                print(f"vdlm-hil: ctl: {state}", file=sys.stderr)
                 return 2
             run = runs[0]
         reply = send(run, action, text, source=f"ctl pid {os.getpid()} ({getpass.getuser()})")

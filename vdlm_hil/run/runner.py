@@ -99,7 +99,8 @@ def add_parser(sub) -> None:
     p.add_argument("--viewer-port", type=int, default=9876, help="port of the viewer --viewer spawns (default 9876)")
     p.add_argument("--viewer-url", metavar="URL",
                    help="stream live to a rerun viewer or server already running, e.g. rerun+http://127.0.0.1:9876/proxy")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no event lines, no keys")
+    p.add_argument("--operator", help="who runs the campaign (default: the campaign's [campaign] operator)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault, KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value] (repeatable; see drivers/faults.py)")
     p.set_defaults(func=_command)
@@ -508,6 +509,23 @@ def _step_rows(judged: list) -> list[dict]:
     return sorted(rows.values(), key=lambda r: r["index"])
 
 
+SUMMARY_EVENTS = 200
+"""Events the summary lists per kind at most: overruns on a loaded machine must not push the
+operator's actions, recoveries and the stop out of the list (run.mcap holds every event)."""
+
+
+def summary_events(events: list) -> list[dict]:
+    """The events summary.json lists, in time order, at most `SUMMARY_EVENTS` of each kind."""
+    kinds = ("alarm", "alarm_cleared", "overrun", "fault", "recovery", "operator", "stop")
+    count = dict.fromkeys(kinds, 0)
+    out = []
+    for e in events:
+        if e.kind in count and count[e.kind] < SUMMARY_EVENTS:
+            count[e.kind] += 1
+            out.append(e.to_dict())
+    return out
+
+
 def _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
              recorder_report) -> dict:
     records = ring.buffer[:ring.count]
@@ -526,8 +544,7 @@ def _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, event
         "loop_time_s": loop_s, "wall_time_s": wall_s, "realtime_factor": loop_s / wall_s if wall_s > 0 else None,
         "timing": timing(records, loop.overruns) | {"skipped_periods": loop.skipped},
         "steps": sorted(results + not_run, key=lambda r: r["index"]),
-        "events": [e.to_dict() for e in events.all() if e.kind in ("alarm", "alarm_cleared", "overrun", "fault", "recovery",
-                                                             "operator", "stop")][:200],
+        "events": summary_events(events.all()),
         "recorder": asdict(recorder_report) if recorder_report else None,
     }
 
@@ -597,7 +614,7 @@ def _command(args: argparse.Namespace) -> int:
         result = execute(campaign, backend=args.backend, out=args.out, params=args.params,
                          rig_config_path=args.rig_config, bus_options=bus_options, pacing=args.pacing,
                          logs=not args.no_logs, viewer=args.viewer, progress=not args.quiet, faults=faults,
-                         viewer_url=args.viewer_url, viewer_port=args.viewer_port)
+                         viewer_url=args.viewer_url, viewer_port=args.viewer_port, operator=args.operator)
     except (DaqError, LogFolderError) as exc:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -1,0 +1,143 @@
+"""Operator control of a running campaign through `vdlm-hil ctl` from a second process: pause,
+resume, abort with a typed reason, in simulated and in real-time pacing. The events are in
+summary.json, run.mcap and run.rrd; while paused the displacement is held within the step's hold
+criterion; the abort leaves the valve at its safe command and exits 3 with the reason."""
+
+import json
+import os
+import shutil
+import stat
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from vdlm_hil.operator.channel import ChannelError, private_folder, send
+from vdlm_hil.recording.mcap_log import read_run
+from vdlm_hil.recording.recover import rerun_cli
+
+HOLD_WITHIN = 0.002
+CAMPAIGN = f"""
+[campaign]
+name = "operated"
+operator = "campaign-operator"
+[controller]
+kp_per_m = 49.29
+ki_per_m_s = 1446.0
+[safety]
+stale_periods = 250         # a shared machine stalls processes for up to ~120 ms: not what this test is about
+overrun_budget = 1000000
+[[step]]
+name = "long hold"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 1.0
+duration_s = 300.0
+[step.criteria]
+hold_after_s = 0.5
+hold_within = {HOLD_WITHIN}
+[[step]]
+name = "never reached"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 1.0
+duration_s = 1.0
+"""
+
+
+_cleanup = []
+
+
+def request_cleanup(path):
+    _cleanup.append(path)
+
+
+@pytest.fixture(autouse=True)
+def _remove_runtime_folders():
+    yield
+    while _cleanup:
+        shutil.rmtree(_cleanup.pop(), ignore_errors=True)
+
+
+def ctl(env, *args):
+    return subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "ctl", *args], env=env, capture_output=True,
+                          text=True, timeout=60)
+
+
+@pytest.mark.parametrize("pacing", ["simulated", "realtime"])
+def test_pause_resume_abort_through_ctl(tmp_path, pacing):
+    runtime = Path(tempfile.mkdtemp(prefix="vh-", dir="/tmp"))  # a Unix socket's path has 107 bytes at most
+    request_cleanup(runtime)
+    env = {**os.environ, "XDG_RUNTIME_DIR": str(runtime)}
+    path = tmp_path / "operated.toml"
+    path.write_text(CAMPAIGN)
+    out = tmp_path / "logs"
+    proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "run", str(path), "--out", str(out), "--quiet",
+                             "--pacing", pacing, "--operator", "tester"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        folder = runtime / "vdlm-hil"
+        deadline = time.monotonic() + 120
+        while not list(folder.glob("*.sock")) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        (sock,) = folder.glob("*.sock")
+        assert stat.S_IMODE(folder.stat().st_mode) == 0o700 and stat.S_IMODE(sock.stat().st_mode) == 0o600
+        time.sleep(1.0)  # past the hold's start-up
+        first = ctl(env, "pause")
+        assert first.returncode == 0, first.stderr
+        assert ctl(env, "pause").returncode == 1  # refused: already paused
+        time.sleep(1.5)
+        assert ctl(env, sock.stem, "note", "checked the gauges").returncode == 0
+        resumed = ctl(env, "resume")
+        assert resumed.returncode == 0, resumed.stderr
+        time.sleep(0.5)
+        assert ctl(env, "abort").returncode == 2  # a reason is required
+        aborted = ctl(env, "abort", "--reason", "test: typed reason")
+        assert aborted.returncode == 0, aborted.stderr
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 3, stderr
+    assert not list(folder.glob("*.sock"))  # the socket goes with the run
+    run_dir = next(out.iterdir())
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["status"] == "aborted" and s["stop_reason"] == "operator abort: test: typed reason"
+    assert s["operator"] == "tester"
+    assert s["steps"][0]["failed_by"] == "operator abort: test: typed reason"
+    assert "operator abort: test: typed reason" in stdout  # the step's line names it
+    ops = [e for e in s["events"] if e["kind"] == "operator"]
+    assert [e["action"] for e in ops] == ["pause", "note", "resume", "abort"]
+    assert all(e["channel"].startswith("ctl pid") for e in ops) and ops[1]["cause"] == "note: checked the gauges"
+    stop = [e for e in s["events"] if e["kind"] == "stop"][-1]
+    assert stop["channel"] == "valve_command" and stop["value"] == 0.0  # the safe command, written last
+
+    samples, events, meta = read_run(run_dir / "run.mcap")
+    assert meta["complete"] and meta["stop"]["reason"] == "operator abort: test: typed reason"
+    assert [e.action for e in events if e.kind == "operator"] == ["pause", "note", "resume", "abort"]
+    t_pause, t_resume = ops[0]["t_s"], ops[2]["t_s"]
+    paused = samples[(samples["t_s"] > t_pause + 0.05) & (samples["t_s"] < t_resume)]
+    assert len(paused) > 500 and (paused["step"] == -1).all()  # the step's clock stopped
+    assert abs(paused["displacement"] - 1.0).max() <= HOLD_WITHIN  # held within the step's criterion
+    assert not paused["safe_state"].any()  # on_pause = "hold": under control
+
+    verify = subprocess.run([rerun_cli(), "rrd", "verify", str(run_dir / "run.rrd")], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    text = subprocess.run([rerun_cli(), "rrd", "print", "-vvv", str(run_dir / "run.rrd")], capture_output=True,
+                          text=True).stdout
+    for action in ("operator: pause", "operator: resume", "operator: abort: test: typed reason"):
+        assert action in text, action
+
+
+def test_socket_folder_must_be_private(tmp_path):
+    """A folder others can open (a planted /tmp folder) carries no commands: one line, not a traceback."""
+    loose = tmp_path / "loose"
+    loose.mkdir()
+    loose.chmod(0o755)
+    with pytest.raises(ChannelError, match="mode 0755"):
+        private_folder(loose)
+    assert stat.S_IMODE(private_folder(tmp_path / "new").stat().st_mode) == 0o700
+    with pytest.raises(ChannelError, match="no control socket"):
+        send("nothing-running", "pause", folder=tmp_path / "new")
