@@ -101,6 +101,10 @@ def add_parser(sub) -> None:
                    help="stream live to a rerun viewer or server already running, e.g. rerun+http://127.0.0.1:9876/proxy")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no event lines, no keys")
     p.add_argument("--operator", help="who runs the campaign (default: the campaign's [campaign] operator)")
+    p.add_argument("--yes", action="store_true", help="on a real rig (--backend can, not virtual/vcan/loopback): "
+                   "start without asking after the pre-run summary")
+    p.add_argument("--allow-uncalibrated", action="store_true",
+                   help="drive a real rig although its rig config's certificates read 'to enter'")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault, KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value] (repeatable; see drivers/faults.py)")
     p.set_defaults(func=_command)
@@ -610,6 +614,13 @@ def _command(args: argparse.Namespace) -> int:
     if args.backend != "can" and bus_options:
         print("vdlm-hil: --interface/--channel/--host/--port need --backend can", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.backend == "can":  # before a real rig is driven: the summary, the confirmation (vdlm_hil.operator.prerun)
+        from drivers.calibration import SIM_RIG, load_rig_config
+        from vdlm_hil.operator.prerun import check_before_hardware
+
+        rig_config = load_rig_config(args.rig_config or SIM_RIG)
+        check_before_hardware(campaign, rig_config, {**rig_config.bus, **bus_options}, yes=args.yes,
+                              allow_uncalibrated=args.allow_uncalibrated)  # PreRunRefused: one line, exit 2
     try:
         result = execute(campaign, backend=args.backend, out=args.out, params=args.params,
                          rig_config_path=args.rig_config, bus_options=bus_options, pacing=args.pacing,
