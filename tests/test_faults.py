@@ -196,7 +196,8 @@ def test_foreign_id_flood_keeps_the_loop_at_rate(tmp_path):
     # The overrun budget out of the way: this machine's own stalls overrun a few periods a second,
     # flood or not; what is measured here is the lateness.
     text = (load_campaign("campaigns/faults.toml").text.replace("duration_s = 1.0", "duration_s = 5.0")
-            .replace("overrun_budget = 10", "overrun_budget = 100000"))
+            .replace("overrun_budget = 10", "overrun_budget = 100000")
+            .replace("stale_periods = 20 ", "stale_periods = 250 "))  # a stall of the shared machine is no safe state here
     path = tmp_path / "flood.toml"
     path.write_text(text)
     campaign = load_campaign(path)

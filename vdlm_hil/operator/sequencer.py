@@ -7,7 +7,8 @@
   campaign's `[safe_state] policy` decides: `abort` stops the run; `continue` goes on with the next
   step; `retry` runs the step again, `retries` times at most, then aborts.
 - Before the step that follows a safe state the run recovers: the valve stays safe until no
-  safe-state alarm is active (at most `recovery_timeout_s`, else the run aborts), then the setpoint
+  safe-state alarm has been active for `clear_for_s` (within `recovery_timeout_s` of the safe
+  state's start, else the run aborts), then the setpoint
   goes from the measured actuator length to where that step's reference begins along Eq 7
   (`controller.reapproach_reference`, `reapproach_settling_time_s`): never a step.
 - Pause (`OperatorControl`) stops the step's clock: the loop holds the measured length under
@@ -232,11 +233,15 @@ class Sequencer:
         start = self._now()
         while True:
             loop.end_on_safe_state = False
-            while not safety.release():
-                if self._now() - start > policy.recovery_timeout_s:
+            while True:
+                now = self._now()
+                active = safety.active_safe_alarms()
+                if not active and now - safety.last_safe_alarm_s >= policy.clear_for_s - 1e-9 and safety.release():
+                    break
+                if now - start > policy.recovery_timeout_s:
                     loop.end_on_safe_state = True
-                    return (f"aborted: safe state did not clear within {policy.recovery_timeout_s:g} s "
-                            f"({', '.join(safety.active_safe_alarms())} active)")
+                    what = f"{', '.join(active)} active" if active else f"not clear for {policy.clear_for_s:g} s"
+                    return f"aborted: safe state did not clear within {policy.recovery_timeout_s:g} s ({what})"
                 outcome = self._hold_chunk(loop.est.l14_m, step)
                 if outcome.startswith("interrupted: "):
                     self._pending_skip |= self._take_interrupt() == "skip"

@@ -20,8 +20,10 @@
                     policy = "abort" (the run stops, exit 3), "continue" (default: the step fails at
                     once and the campaign goes on with the next step) or "retry" (the step fails and
                     runs again from its start, at most `retries` times, default 1; once they are spent
-                    the run aborts); recovery_timeout_s (default 10: how long the alarms may take to
-                    clear, the valve held safe, before the run aborts); reapproach_settling_time_s
+                    the run aborts); clear_for_s (default 0.5: the safe-state alarms must have been
+                    clear this long before the run leaves the safe state: a flapping alarm is not a
+                    rig that came back); recovery_timeout_s (default 10: how long that may take, the
+                    valve held safe, before the run aborts); reapproach_settling_time_s
                     (default 0.3: leaving the safe state, the setpoint goes from the measured position
                     to where the next step starts along the paper's Eq 7 with this settling time,
                     never as a step; twice the default campaign's moves: a recovery is no time to be
@@ -63,6 +65,7 @@ class SafeStatePolicy:
 
     policy: str = "continue"
     retries: int = 1
+    clear_for_s: float = 0.5
     recovery_timeout_s: float = 10.0
     reapproach_settling_time_s: float = 0.3
     on_pause: str = "hold"
@@ -237,6 +240,7 @@ def _safe_state(path: Path, data: dict) -> SafeStatePolicy:
         _choice(where, table, "policy", d.policy, SAFE_STATE_POLICIES),
         _number(where, table, "retries", d.retries, check=lambda v: 1 <= v <= 10, problem="must lie in [1, 10]",
                 integer=True),
+        _number(where, table, "clear_for_s", d.clear_for_s, check=lambda v: 0 <= v <= 60, problem="must lie in [0, 60]"),
         _number(where, table, "recovery_timeout_s", d.recovery_timeout_s, check=lambda v: 0 < v <= 120,
                 problem="must lie in (0, 120]"),
         _number(where, table, "reapproach_settling_time_s", d.reapproach_settling_time_s,

@@ -150,6 +150,7 @@ class Safety:
         self._checked_s = math.inf  # time since it, plus one period: the age of a channel never seen
         self.safe_state = False
         self.safe_cause = ""
+        self.last_safe_alarm_s = -math.inf  # the last trip or clear of a safe-state or abort alarm
         self.abort = False
         self.abort_cause = ""
 
@@ -226,6 +227,8 @@ class Safety:
                 if s.low + h <= value <= s.high - h:
                     a.active, a.count = False, 0
                     bits &= ~(1 << a.bit)
+                    if s.action != "indicate":
+                        self.last_safe_alarm_s = t_s
                     self.events.append(Event(t_s, "alarm_cleared", f"{s.name} back within limits", s.signal, value,
                                              s.action, step))
                 continue
@@ -245,6 +248,7 @@ class Safety:
                 cause = f"{s.name}: not a number"
             self.events.append(Event(t_s, "alarm", cause, s.signal, value, s.action, step))
             if s.action != "indicate":
+                self.last_safe_alarm_s = t_s
                 if not self.safe_state:
                     self.safe_cause = cause
                 self.safe_state = True
