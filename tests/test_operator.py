@@ -116,6 +116,7 @@ def test_pause_resume_abort_through_ctl(tmp_path, pacing):
 
     samples, events, meta = read_run(run_dir / "run.mcap")
     assert meta["complete"] and meta["stop"]["reason"] == "operator abort: test: typed reason"
+    assert meta["stop"]["exit_status"] == "abort"
     assert [e.action for e in events if e.kind == "operator"] == ["pause", "note", "resume", "abort"]
     t_pause, t_resume = ops[0]["t_s"], ops[2]["t_s"]
     paused = samples[(samples["t_s"] > t_pause + 0.05) & (samples["t_s"] < t_resume)]
@@ -141,3 +142,59 @@ def test_socket_folder_must_be_private(tmp_path):
     assert stat.S_IMODE(private_folder(tmp_path / "new").stat().st_mode) == 0o700
     with pytest.raises(ChannelError, match="no control socket"):
         send("nothing-running", "pause", folder=tmp_path / "new")
+
+
+def test_keys_in_the_runs_terminal(tmp_path):
+    """On a terminal (a pty here) the progress line shows the keys; p pauses, r resumes, a aborts."""
+    import fcntl
+    import pty
+    import struct
+    import termios
+    import threading
+
+    runtime = Path(tempfile.mkdtemp(prefix="vh-", dir="/tmp"))
+    request_cleanup(runtime)
+    env = {**os.environ, "XDG_RUNTIME_DIR": str(runtime)}
+    path = tmp_path / "operated.toml"
+    path.write_text(CAMPAIGN)
+    out = tmp_path / "logs"
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 200, 0, 0))  # a terminal's size (tqdm fits it)
+    proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "run", str(path), "--out", str(out), "--no-logs"],
+                            env=env, stdin=slave, stdout=subprocess.PIPE, stderr=slave, text=True)
+    os.close(slave)
+    seen = []
+
+    def drain():
+        while True:
+            try:
+                data = os.read(master, 4096)
+            except OSError:
+                return
+            if not data:
+                return
+            seen.append(data.decode(errors="replace"))
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        while "keys: p pause" not in "".join(seen) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+        assert "keys: p pause, r resume, s skip, a abort" in "".join(seen)
+        os.write(master, b"p")
+        time.sleep(1.0)
+        os.write(master, b"r")
+        time.sleep(0.5)
+        os.write(master, b"a")
+        stdout, _ = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+        os.close(master)
+    assert proc.returncode == 3
+    s = json.loads((next(out.iterdir()) / "summary.json").read_text())
+    ops = [e for e in s["events"] if e["kind"] == "operator"]
+    assert [(e["action"], e["channel"]) for e in ops] == [("pause", "keyboard"), ("resume", "keyboard"),
+                                                           ("abort", "keyboard")]
+    assert s["stop_reason"] == "operator abort: abort key in the run's terminal"
+    assert "OPERATOR pause" in "".join(seen)  # the console's line for it

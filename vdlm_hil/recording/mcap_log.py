@@ -50,7 +50,8 @@ CHUNK_SIZE_BYTES = 4 << 20
 RESERVED_START_KEYS = ("uid", "time", "time_origin_ns", "log_format", "software", "sample_dtype", "channels")
 """Keys of the start document the log writes itself; the run's metadata may not use them."""
 
-_EXIT_STATUS_ABORT = ("aborted", "abort", "stopped", "sigterm", "sigint", "interrupted", "keyboardinterrupt")
+_EXIT_STATUS_ABORT = ("aborted", "abort", "stopped", "sigterm", "sigint", "interrupted", "keyboardinterrupt",
+                      "operator abort")
 
 
 class _Json:
