@@ -1,4 +1,5 @@
-"""Single keys in the run's terminal: p pause, r resume, s skip, a abort (only when stdin is a TTY).
+"""Single keys in the run's terminal: p pause, r resume, s skip, a abort (only when stdin is a TTY
+and the run is in the terminal's foreground).
 
 The terminal goes to cbreak mode for the run (a key acts without Enter; Ctrl-C still sends SIGINT)
 and back to what it was at the end, also after an error. A thread reads the keys (select with a
@@ -36,6 +37,11 @@ class KeyReader:
         except (AttributeError, OSError, ValueError):
             return
         if not os.isatty(fd):
+            return
+        try:  # a run started in the background (`&`) leaves the terminal alone: tcsetattr would stop it
+            if os.tcgetpgrp(fd) != os.getpgrp():
+                return
+        except OSError:
             return
         import termios
         import tty

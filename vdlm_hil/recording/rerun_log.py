@@ -47,7 +47,8 @@ SEND_INTERVAL_S = 0.25
 chunks (each chunk costs ~2 kB and ~0.1 ms per entity) at a live-view delay of at most ~0.3 s."""
 
 _TOPIC = {f.name: g.topic for g in GROUPS for f in g.fields}
-_LEVEL = {"alarm": "WARN", "overrun": "WARN", "fault": "ERROR", "log_lost": "ERROR", "stop": "INFO"}
+_LEVEL = {"alarm": "WARN", "overrun": "WARN", "fault": "ERROR", "log_lost": "ERROR", "stop": "INFO", "recovery": "WARN",
+          "operator": "INFO"}
 
 
 def entity(field: str, prefix: str = MEASURED) -> str:

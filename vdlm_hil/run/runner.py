@@ -21,6 +21,10 @@ Log folder: before anything is run the folder must be writable and hold `MIN_FRE
 run within `_Progress`'s 0.2 s, the valve safe, with the stop reason "log write failed: …".
 Exit codes: 0 every step passed; 1 a step failed; 3 the run aborted (alarm) or was stopped by a
 signal; 2 bad input or a rig that cannot be reached (nothing run).
+
+Operator (vdlm_hil.operator): the steps run through its `Sequencer` (the safe-state policy, pause,
+resume, skip, recovery along Eq 7), its `OperatorSession` gives the control socket of `vdlm-hil ctl`,
+the keys and the console lines, and `_command` runs its pre-run check before a real rig is driven.
 """
 
 from __future__ import annotations
@@ -571,7 +575,8 @@ def summary_markdown(summary: dict) -> str:
     lines = [f"# Run {summary['run_id']}: {summary['campaign']} — {summary['status'].upper()}", "",
              f"- campaign file: `{summary['campaign_file']}`; backend {summary['backend']}, {summary['pacing']} pacing, "
              f"period {1e3 * summary['period_s']:g} ms",
-             f"- stop reason: {summary['stop_reason']}; exit code {summary['exit_code']}",
+             f"- stop reason: {summary['stop_reason']}; exit code {summary['exit_code']}; "
+             f"operator: {summary.get('operator') or '(not given)'}",
              f"- loop time {summary['loop_time_s']:.3f} s in {summary['wall_time_s']:.2f} s wall "
              f"(real-time factor {summary['realtime_factor']:.2f})" if summary["realtime_factor"] else "",
              "- lateness p50/p99/p99.9/max: " + " / ".join(_fmt(v) for v in t["lateness_us"].values()) + " µs; "
@@ -593,8 +598,15 @@ def summary_markdown(summary: dict) -> str:
             tail = (f" {settle_text} | {_fmt(s['timing']['work_us']['p99'])} µs | {s['timing']['overruns']} |"
                     if j == 0 else " | | |")
             lines.append(head + crit + tail)
+        if s.get("failed_by"):
+            lines.append(f"| | | | failed by: {s['failed_by']} | | | | | |")
         for cause in s["alarms"][:5]:
             lines.append(f"| | | | alarm: {cause} | | | | | |")
+    actions = [e for e in summary["events"] if e["kind"] in ("operator", "recovery")]
+    if actions:
+        lines += ["", "Operator actions and recoveries:", ""]
+        lines += [f"- t = {e['t_s']:.3f} s: {e['cause']}" + (f" (from {e['channel']})" if e["channel"] else "")
+                  for e in actions]
     return "\n".join(line for line in lines) + "\n"
 
 
