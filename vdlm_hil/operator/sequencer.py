@@ -172,6 +172,8 @@ class Sequencer:
         """The step's periods, with the operator's pauses and skips (see the module docstring)."""
         loop = self.loop
         reference, j = ref, 0
+        if self.control is not None and self.control.paused:  # paused during the recovery: the step starts paused
+            loop.interrupt = "pause"
         while True:
             k0 = loop.k
             outcome = loop.run_step(reference[j:], step.index)
