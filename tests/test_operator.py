@@ -198,3 +198,52 @@ def test_keys_in_the_runs_terminal(tmp_path):
                                                            ("abort", "keyboard")]
     assert s["stop_reason"] == "operator abort: abort key in the run's terminal"
     assert "OPERATOR pause" in "".join(seen)  # the console's line for it
+
+
+def test_pause_in_safe_state_then_skip(tmp_path):
+    """`on_pause = "safe_state"`: while paused the valve is at its safe command; resume re-approaches
+    and the step goes on; skip ends the next step as skipped (exit 1), the rest runs."""
+    import threading
+
+    import numpy as np
+
+    from vdlm_hil.run.campaign import load_campaign
+    from vdlm_hil.run.runner import execute
+
+    folder = Path(tempfile.mkdtemp(prefix="vh-", dir="/tmp"))
+    request_cleanup(folder)
+    text = CAMPAIGN.replace("duration_s = 300.0", "duration_s = 60.0").replace('name = "never reached"',
+                                                                             'name = "skipped"')
+    text += '[[step]]\nname = "last"\nspeed_rpm = 40.0\ndelta_p_pa = 5e6\ndisplacement = 1.0\nduration_s = 0.5\n'
+    text += '[safe_state]\non_pause = "safe_state"\n'
+    path = tmp_path / "safe_pause.toml"
+    path.write_text(text)
+    replies = []
+
+    def operate():
+        deadline = time.monotonic() + 120
+        while not list(folder.glob("*.sock")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        run = next(folder.glob("*.sock")).stem
+        time.sleep(0.5)
+        for action, wait in (("pause", 1.0), ("resume", 0.5), ("skip", 0.3), ("skip", 0.0)):
+            replies.append(send(run, action, source="test", folder=folder))
+            time.sleep(wait)
+
+    helper = threading.Thread(target=operate, daemon=True)
+    helper.start()
+    result = execute(load_campaign(path), out=tmp_path / "logs", logs=False, socket_folder=folder)
+    helper.join(5)
+    assert all(r.ok for r in replies), replies
+    s = result.summary
+    assert [st["status"] for st in s["steps"]] == ["skipped", "skipped", "pass"] and result.exit_code == 1
+    assert s["steps"][0]["failed_by"] == "skipped: skipped by test"
+    ops = {e.action: e.t_s for e in result.events if e.kind == "operator"}
+    r = result.records
+    paused = r[(r["t_s"] > ops["pause"] + 0.01) & (r["t_s"] < ops["resume"])]
+    assert len(paused) > 300 and paused["safe_state"].all() and (paused["valve_command"] == 0.0).all()
+    resumed = [e for e in result.events if e.kind == "recovery" and e.action == "resume"]
+    assert len(resumed) == 1
+    after = r[(r["t_s"] > ops["resume"] + 0.3) & (r["t_s"] < ops["skip"])]
+    assert len(after) and not after["safe_state"].any()
+    assert np.max(np.abs(after["displacement"] - 1.0)) <= HOLD_WITHIN  # back under control, holding
