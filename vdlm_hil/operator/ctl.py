@@ -21,7 +21,8 @@ def add_parser(sub) -> None:
     """Register `vdlm-hil ctl`."""
     p = sub.add_parser("ctl", help="pause, resume, abort, skip or annotate a running campaign from another terminal",
                        usage="vdlm-hil ctl [-h] [RUN] pause | resume | abort --reason TEXT | skip | note TEXT")
-    p.add_argument("words", nargs="+", metavar="WORDS", help="[RUN] ACTION [TEXT]; 
+    p.add_argument("words", nargs="+", metavar="WORDS",
+                   help="[RUN] ACTION [TEXT]; "
                    f"ACTION: {', '.join(ACTIONS)}; TEXT: the note (note) or the reason (abort); RUN: the run id "
                    "or its folder (default: the one running)")
     p.add_argument("--reason", default="", help="why (abort: required; any action: kept with the event)")
