@@ -160,8 +160,13 @@ def test_keys_in_the_runs_terminal(tmp_path):
     out = tmp_path / "logs"
     master, slave = pty.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 200, 0, 0))  # a terminal's size (tqdm fits it)
+    def controlling_terminal():  # the pty is the run's terminal and the run its foreground, as in a shell
+        os.setsid()
+        fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
     proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "run", str(path), "--out", str(out), "--no-logs"],
-                            env=env, stdin=slave, stdout=subprocess.PIPE, stderr=slave, text=True)
+                            env=env, stdin=slave, stdout=subprocess.PIPE, stderr=slave, text=True,
+                            preexec_fn=controlling_terminal)
     os.close(slave)
     seen = []
 

@@ -193,6 +193,9 @@ def log_linkage_style(rec: rr.RecordingStream, kin: MotorKinematics, prefix: str
 VIEWER_START_TIMEOUT_S = 5.0
 """How long a spawned viewer or a viewer's URL may take to accept connections (a viewer's window
 opens in 1-3 s here); the run does not wait for it: the live view's own thread does."""
+SPAWN_GRACE_S = 1.0
+"""A spawned viewer listens on its port before it opens its window (and exits without a display,
+~0.1 s later here): it counts as started once it still runs this long after it listens."""
 VIEWER_CLOSE_TIMEOUT_S = 2.0
 """How long the end of a run waits for the live view to send what is left to the viewer."""
 LIVE_QUEUE_BATCHES = 64
@@ -254,6 +257,7 @@ class LiveView:
         self._queue: collections.deque = collections.deque()
         self._cond = threading.Condition()
         self._closing = False
+        self._abandoned = False
         self._thread = threading.Thread(target=self._run, name="vdlm-hil live view", daemon=True)
         self._thread.start()
 
@@ -282,6 +286,7 @@ class LiveView:
             self._cond.notify()
         self._thread.join(timeout_s)
         if self._thread.is_alive():
+            self._abandoned = True  # one line for the viewer's failure: the thread says nothing more
             self.notify(f"viewer {self.url}: did not take the end of the run within {timeout_s:g} s; "
                         "left behind (the files are complete)")
             return False
@@ -292,7 +297,13 @@ class LiveView:
         while True:
             with socket.socket() as s:
                 s.settimeout(0.2)
-                if s.connect_ex((self.host, self.port)) == 0:
+                listening = s.connect_ex((self.host, self.port)) == 0
+            if listening and self.process is None:
+                return True
+            if listening:  # the viewer serves its port before it opens its window: it must outlive that
+                with self._cond:
+                    self._cond.wait(SPAWN_GRACE_S)
+                if self.process.poll() is None:
                     return True
             if self.process is not None and self.process.poll() is not None:
                 self.failure = f"the viewer exited (code {self.process.returncode}): {self._last_output()}"
@@ -333,7 +344,8 @@ class LiveView:
                     pending, self._queue = list(self._queue), collections.deque()
             rec.flush(timeout_sec=VIEWER_CLOSE_TIMEOUT_S)
         except Exception as exc:  # a viewer gone mid-run: the files go on, the line says so
-            self.notify(f"viewer {self.url}: stopped streaming: {exc}")
+            if not self._abandoned:
+                self.notify(f"viewer {self.url}: stopped streaming: {exc}")
         finally:
             rec.disconnect()
 
