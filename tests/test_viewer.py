@@ -85,8 +85,10 @@ def test_spawned_viewer_that_cannot_start_is_one_line(tmp_path, baseline_s):
     verified(proc)
 
 
-def test_served_viewer_gets_the_run_and_the_run_ends_in_time(tmp_path, baseline_s):
-    """A headless viewer server (`rerun --serve-grpc`) at --viewer-url: no complaint, the run ends in time."""
+@pytest.mark.parametrize("how", ["--viewer-url", "--viewer"])
+def test_served_viewer_gets_the_run_and_the_run_ends_in_time(tmp_path, baseline_s, how):
+    """A headless viewer server (`rerun --serve-grpc`) at --viewer-url, or on the port --viewer would
+    spawn one on (the spawned viewer hands over to it and exits 0): no complaint, the run ends in time."""
     port = free_port()
     server = subprocess.Popen([rerun_cli(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -97,7 +99,8 @@ def test_served_viewer_gets_the_run_and_the_run_ends_in_time(tmp_path, baseline_
                 if s.connect_ex(("127.0.0.1", port)) == 0:
                     break
             time.sleep(0.1)
-        proc, wall = run(tmp_path, "--viewer-url", f"rerun+http://127.0.0.1:{port}/proxy")
+        args = (how, f"rerun+http://127.0.0.1:{port}/proxy") if how == "--viewer-url" else (how, "--viewer-port", str(port))
+        proc, wall = run(tmp_path, *args)
     finally:
         server.terminate()
         server.wait(timeout=30)

@@ -295,9 +295,7 @@ class LiveView:
     def _reachable(self) -> bool:
         deadline = time.monotonic() + self.start_timeout_s
         while True:
-            with socket.socket() as s:
-                s.settimeout(0.2)
-                listening = s.connect_ex((self.host, self.port)) == 0
+            listening = self._listening()
             if listening and self.process is None:
                 return True
             if listening:  # the viewer serves its port before it opens its window: it must outlive that
@@ -305,7 +303,9 @@ class LiveView:
                     self._cond.wait(SPAWN_GRACE_S)
                 if self.process.poll() is None:
                     return True
-            if self.process is not None and self.process.poll() is not None:
+                if self.process.returncode == 0 and self._listening():  # a viewer already ran there: use it
+                    return True
+            if self.process is not None and self.process.poll() is not None and not self._listening():
                 self.failure = f"the viewer exited (code {self.process.returncode}): {self._last_output()}"
                 return False
             with self._cond:
@@ -313,6 +313,11 @@ class LiveView:
                     self.failure = f"nothing accepts connections on {self.host}:{self.port} within {self.start_timeout_s:g} s"
                     return False
                 self._cond.wait(0.1)
+
+    def _listening(self) -> bool:
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            return s.connect_ex((self.host, self.port)) == 0
 
     def _last_output(self) -> str:
         if self.log is None:
