@@ -26,12 +26,21 @@ policy decision and every recovery is an `Event` of kind "recovery".
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vdlm_hil.run.controller import hold_reference, reapproach_reference, resume_reference
-from vdlm_hil.run.samples import Event
+from vdlm_hil.run.samples import Event, EventLog
+
+if TYPE_CHECKING:
+    from drivers.daq import DaqBackend
+    from vdlm_hil.operator.control import OperatorControl
+    from vdlm_hil.run.campaign import Campaign, Step
+    from vdlm_hil.run.loop import ControlLoop
+    from vdlm_hil.run.runner import Plan
 
 HOLD_CHUNK_PERIODS = 20
 """A pause or a recovery runs the loop in pieces of this many periods; a command acts within one."""
@@ -44,14 +53,14 @@ plan; np.zeros takes the memory only as records come); then the run aborts, the 
 class Attempt:
     """One run of a step: its records are ring.buffer[first:last]."""
 
-    step: object  # campaign.Step
+    step: Step
     first: int
     last: int
     outcome: str  # "completed", "skipped: …", "safe state: …", "aborted: …", "stopped: …"
     attempt: int = 1
 
 
-def ring_capacity(campaign, plan) -> int:
+def ring_capacity(campaign: Campaign, plan: Plan) -> int:
     """Records a run may need: the plan (again per retry), pauses and recoveries, a margin."""
     planned = sum(len(r) for r in plan.references_m)
     policy = campaign.safe_state
@@ -73,8 +82,9 @@ def step_clock(records: np.ndarray, step_index: int) -> tuple[np.ndarray, np.nda
 class Sequencer:
     """Runs a planned campaign through a loop (see the module docstring)."""
 
-    def __init__(self, campaign, plan, loop, daq, events, control=None, *, tolerance_fraction: float = 0.02,
-                 on_step=None):
+    def __init__(self, campaign: Campaign, plan: Plan, loop: ControlLoop, daq: DaqBackend, events: EventLog,
+                 control: OperatorControl | None = None, *, tolerance_fraction: float = 0.02,
+                 on_step: Callable[[Step, str], None] | None = None):
         self.campaign, self.plan, self.loop, self.daq, self.events = campaign, plan, loop, daq, events
         self.control = control
         self.tolerance = tolerance_fraction

@@ -10,16 +10,20 @@ push operators to run without the check.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from vdlm_hil.operator.channel import ChannelError, ControlServer
 from vdlm_hil.operator.console import Console, _write
 from vdlm_hil.operator.control import OperatorControl
 from vdlm_hil.operator.keys import HINT, KeyReader
+from vdlm_hil.run.samples import EventLog
 
 
 class OperatorSession:
     """See the module docstring; `console=False` (a quiet run) prints no event lines and reads no keys."""
 
-    def __init__(self, events, period_s: float, run_id: str, *, console: bool = True, socket_folder=None):
+    def __init__(self, events: EventLog, period_s: float, run_id: str, *, console: bool = True,
+                 socket_folder: str | Path | None = None):
         self.control = OperatorControl(events, period_s)
         self.console = Console(events) if console else None
         self.server = None
@@ -34,7 +38,8 @@ class OperatorSession:
         """What the progress line shows of the keys ("" without a TTY)."""
         return HINT if self.keys is not None and self.keys.active else ""
 
-    def attach(self, loop) -> None:
+    def attach(self, loop: object) -> None:
+        """The run's `ControlLoop`, once it exists."""
         self.control.attach(loop)
 
     def poll(self) -> None:
