@@ -87,13 +87,16 @@ class Outcome(StrEnum):
 
     COMPLETED = "completed"
     ABORTED = "aborted"  # an abort alarm
-    STOPPED = "stopped"  # `stop_requested` (a signal, a failed log write, an operator)
+    STOPPED = "stopped"  # `stop_requested` (a signal, a failed log write, an operator's abort)
+    INTERRUPTED = "interrupted"  # `interrupt`: the operator's pause or skip
+    SAFE_STATE = "safe state"  # with `end_on_safe_state`: the period a safe state began
 
 
 @dataclass(frozen=True)
 class StepResult:
     """A step's outcome and its cause ("" when completed); `str()` gives "completed",
-    "aborted: <cause>" or "stopped: <reason>", the form in the summary."""
+    "aborted: <cause>", "stopped: <reason>", "interrupted: <what>" or "safe state: <cause>", the
+    form in the summary."""
 
     outcome: Outcome
     reason: str = ""
@@ -118,6 +121,8 @@ class ControlLoop:
         self.skipped = 0
         self.stop_requested = ""  # set from a signal handler: the loop stops after the current period
         self.stop_flag = None  # an Event with a `reason` (the recorder's `failed`): checked every period, stops likewise
+        self.interrupt = ""  # set by the operator's control (pause, skip): the step ends after the current period
+        self.end_on_safe_state = False  # the step ends in the period a safe state begins (the campaign's policy)
         self._started = False
         self._reset_pending = True
         buf = ring.buffer
@@ -141,9 +146,10 @@ class ControlLoop:
         """Wait for a real-time period's deadline; the wake-up time [ns] (sleep, then spin)."""
         return wait_until(deadline_ns, self.spin_ns)
 
-    def run_step(self, reference_m: np.ndarray, step: int) -> StepResult:
+    def run_step(self, reference_m: np.ndarray, step: int, record_step: int | None = None) -> StepResult:
         """Run the step's periods, `reference_m` holding the actuator length [m] for each (a skipped
-        deadline skips its entry, so the step lasts its duration on the schedule)."""
+        deadline skips its entry, so the step lasts its duration on the schedule). `record_step`: the
+        records' step number if not `step` (-1: periods outside the step's clock, e.g. a pause)."""
         if not self._started:
             self.start()
         realtime = self.config.realtime
@@ -151,6 +157,7 @@ class ControlLoop:
         safety = self.safety
         stop_flag = self.stop_flag
         k0, n = self.k, len(reference_m)
+        record = step if record_step is None else record_step
         while self.k - k0 < n:
             k = self.k
             deadline_ns = self.start_ns + k * period_ns
@@ -160,7 +167,7 @@ class ControlLoop:
             else:
                 wake_ns = deadline_ns = time.perf_counter_ns()  # simulated time is never late
                 t_s = k * period_s
-            end_ns = self.run_period(k, t_s, wake_ns, deadline_ns, float(reference_m[k - k0]), step)
+            end_ns = self.run_period(k, t_s, wake_ns, deadline_ns, float(reference_m[k - k0]), step, record)
             self.k = k + 1
             if realtime and end_ns > deadline_ns + period_ns:
                 missed = (end_ns - deadline_ns) // period_ns  # deadlines already behind us
@@ -177,11 +184,16 @@ class ControlLoop:
                 return StepResult(Outcome.STOPPED, self.stop_requested)
             if stop_flag is not None and stop_flag.is_set():
                 return StepResult(Outcome.STOPPED, stop_flag.reason)
+            if self.interrupt:
+                return StepResult(Outcome.INTERRUPTED, self.interrupt)
+            if self.end_on_safe_state and safety.safe_state:
+                return StepResult(Outcome.SAFE_STATE, safety.safe_cause)
         return StepResult(Outcome.COMPLETED)
 
-    def run_period(self, k: int, t_s: float, wake_ns: int, deadline_ns: int, reference_m: float, step: int) -> int:
+    def run_period(self, k: int, t_s: float, wake_ns: int, deadline_ns: int, reference_m: float, step: int,
+                   record_step: int | None = None) -> int:
         """One period at t_s [s] (read → estimate → safety → control → write), its record committed
-        to the ring; the time its work ended [ns]."""
+        to the ring under `record_step` (default `step`); the time its work ended [ns]."""
         period_s = self.config.period_s
         daq, est, safety, ctrl, ring = self.daq, self.est, self.safety, self.ctrl, self.ring
         m = daq.read(t_s, period_s)
@@ -206,7 +218,7 @@ class ControlLoop:
         c_daq_t[i] = m.t_s
         c_late[i] = (wake_ns - deadline_ns) * 1e-9
         c_work[i] = (end_ns - wake_ns) * 1e-9
-        c_step[i] = step
+        c_step[i] = step if record_step is None else record_step
         self._channels[i] = m.values
         fresh = m.fresh
         mask = 0

@@ -7,7 +7,7 @@ The run's lifecycle, each stage in the module named after it:
                                        opens, compiles (FAILURE: one line, exit 2, no run folder)
     folder      vdlm_hil.run.folders   the log folder checked before, the run's own folder made atomically
     activate    the backend's readiness handshake (FAILURE: one line, exit 2, the run folder removed)
-    steps       vdlm_hil.run.steps     per step the operating point, then the loop's periods
+    steps       vdlm_hil.operator.sequencer  per step the operating point, the safe-state policy, the operator, the loop
     deactivate  the safe command out (always, also after an abort or a signal), then `close()`
     judge, summary                     each step against its criteria; summary.json / summary.md
 
@@ -34,6 +34,10 @@ In real time the sinks run in the logger process (`Recorder(process=True)`), in 
 the recorder's thread. A sink that fails during the run (disk full, an exception) sets the
 recorder's `failed` flag, which the loop checks every period: the run stops within about 0.1 s, the
 valve safe, with the stop reason "log write failed: …".
+Operator (`vdlm_hil.operator`): the steps run through its `Sequencer` (the safe-state policy, pause,
+resume, skip, recovery along Eq 7), its `OperatorSession` gives the control socket of `vdlm-hil ctl`,
+the keys and the console lines, and `_command` runs its pre-run check before a real rig is driven.
+
 Exit codes: 0 every step passed; 1 a step failed; 3 the run aborted (alarm) or was stopped by a
 signal; 2 bad input or a rig that cannot be reached (nothing run).
 """
@@ -83,7 +87,15 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="logs", help="folder of the run folders (default: logs)")
     p.add_argument("--no-logs", action="store_true", help="no run.mcap / run.rrd (summary files only)")
     p.add_argument("--viewer", action="store_true", help="also show the run live in a spawned rerun viewer")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--viewer-port", type=int, default=9876, help="port of the viewer --viewer spawns (default 9876)")
+    p.add_argument("--viewer-url", metavar="URL",
+                   help="stream live to a rerun viewer or server already running, e.g. rerun+http://127.0.0.1:9876/proxy")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no event lines, no keys")
+    p.add_argument("--operator", help="who runs the campaign (default: the campaign's [campaign] operator)")
+    p.add_argument("--yes", action="store_true", help="on a real rig (--backend can, not virtual/vcan/loopback): "
+                   "start without asking after the pre-run summary")
+    p.add_argument("--allow-uncalibrated", action="store_true",
+                   help="drive a real rig although its rig config's certificates read 'to enter'")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault, KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value] (repeatable; see drivers/faults.py)")
     from vdlm_hil.run.realtime import add_arguments as add_realtime_arguments
@@ -192,11 +204,15 @@ class _Progress:
 
 def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params: str | Path = DEFAULT_PARAMETER_FILE,
             rig_config_path: str | Path | None = None, bus_options: dict | None = None, pacing: str | None = None,
-            logs: bool = True, viewer: bool = False, progress: bool = False, faults=(), realtime=None) -> RunResult:
+            logs: bool = True, viewer: bool = False, progress: bool = False, faults=(), realtime=None,
+            viewer_url: str | None = None, viewer_port: int = 9876, operator: str | None = None,
+            socket_folder: str | Path | None = None) -> RunResult:
     """Run a loaded campaign (see the module docstring); the run folder and its summary. `faults`:
     `drivers.faults.Fault`s on the run's clock, beside the campaign steps' own. `realtime`: a
     `RealtimeRequest` for a run paced in real time (default: SCHED_FIFO at the rig config's priority);
-    `RealtimeRefused` if it is required and refused."""
+    `RealtimeRefused` if it is required and refused. `viewer_url`/`viewer_port`: the live view
+    (`vdlm_hil.recording.rerun_log`); `operator`: who runs it (default the campaign's);
+    `socket_folder`: where the control socket of `vdlm-hil ctl` goes (`vdlm_hil.operator.channel`)."""
     from drivers.calibration import SIM_RIG, load_rig_config
     from drivers.daq import DaqError, Pacing, RunSetup, Status
     from plant.kinematics import MotorKinematics
@@ -210,14 +226,15 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from vdlm_hil.run.plan import campaign_faults, plan_campaign
     from vdlm_hil.run.safety import Safety
     from vdlm_hil.run.samples import Event, EventKind, EventLog, SampleRing
-    from vdlm_hil.run.steps import StepSequence
+    from vdlm_hil.operator.sequencer import Sequencer, ring_capacity
+    from vdlm_hil.operator.session import OperatorSession
 
     # plan: nothing touched yet (the backend built, not configured: a setup that does not fit it is one line now)
     pacing = run_pacing(backend, pacing)
     proto = load_prototype(params)
     rig_config = load_rig_config(rig_config_path or SIM_RIG)
     events = EventLog()
-    sequence: list[StepSequence] = []
+    sequence: list[Sequencer] = []
     model: dict = {}  # the kinematics and the displacement map, once planned
 
     def on_fault(t_s, fault, started):
@@ -254,15 +271,15 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         bus = daq.bus_info
         # The ring holds the whole run, so that the steps are judged after it, off the schedule
         # (np.zeros is lazy: memory is taken as records are written).
-        ring = SampleRing(plan.periods + 4096)
+        ring = SampleRing(ring_capacity(campaign, plan))  # the plan, retries, pauses (vdlm_hil.operator)
         for f in faults:
             events.append(Event(0.0, EventKind.FAULT, f"planned: {f.describe()}", f.channel, action="planned"))
         est = Estimator(kin, dmap)
         safety = Safety(campaign.safety, est, events, campaign.period_s)
         loop = ControlLoop(daq, est, safety, PiController(campaign.gains, campaign.period_s), ring, events,
                            LoopConfig(campaign.period_s, realtime=pacing is Pacing.REALTIME))
-        steps = StepSequence(campaign, plan, loop)
-        sequence.append(steps)
+        sequencer = Sequencer(campaign, plan, loop, daq, events, tolerance_fraction=proto.cam.tolerance_fraction)
+        sequence.append(sequencer)
         if logs:
             from functools import partial
 
@@ -273,13 +290,15 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             if rt:  # the sinks in the logger process, off the loop's interpreter lock
                 recorder = Recorder(ring, events, [partial(McapSink, run_dir / "run.mcap"),
                                                    partial(RerunSink.from_parameters, run_dir / "run.rrd", proto.source,
-                                                           spawn=viewer)],
+                                                           spawn=viewer, port=viewer_port, connect=viewer_url)],
                                     process=True, cpus=rt.logger_cpus,
                                     nice=LOGGER_NICE_BESIDE_FIFO if grant.fifo else LOGGER_NICE)
             else:
                 recorder = Recorder(ring, events, [McapSink(run_dir / "run.mcap"),
-                                                   RerunSink(run_dir / "run.rrd", kin, spawn=viewer)])
-            meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name)
+                                                   RerunSink(run_dir / "run.rrd", kin, spawn=viewer, port=viewer_port,
+                                                             connect=viewer_url)])
+            meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name) \
+                | {"operator": operator or campaign.operator}
             with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command, campaign.period_s):
                 recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
             loop.stop_flag = recorder.failed  # a sink that failed (disk full, folder gone) stops the run, the valve safe
@@ -291,52 +310,61 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             shutil.rmtree(run_dir, ignore_errors=True)  # nothing ran: nothing is left behind
             raise DaqError(daq.reason)
         # steps
-        wall_s, recorder_report = _run_steps(steps, recorder, pacing, progress, rt)
+        session = OperatorSession(events, campaign.period_s, run_dir.name, console=progress, socket_folder=socket_folder)
+        session.attach(loop)
+        sequencer.control = session.control
+        wall_s, stop_reason, recorder_report = _run_steps(sequencer, recorder, session, pacing, progress, rt)
     finally:
         if rt:
             rt.leave()
         daq.close()
     # judge, summary
-    stop_reason = steps.stop_reason
-    results = [_judge(campaign, r.step, ring.buffer[r.first:r.end], events, plan, proto, str(r.result))
-               for r in steps.ran]
+    results = _step_rows([(a, _judge(campaign, a.step, ring.buffer[a.first:a.last], events, plan, proto, a.outcome))
+                          for a in sequencer.attempts])
     summary = _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
                        recorder_report)
     summary["realtime"] = rt.grant.to_dict() if rt else None
+    summary["operator"] = operator or campaign.operator
     write_summary(run_dir, summary, ring.buffer[:ring.count])
     return RunResult(run_dir, RunStatus(summary["status"]), summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
 
 
-def _run_steps(steps, recorder, pacing, progress: bool, rt=None):
-    """The steps on the active backend, then its deactivation (the safe command out), whatever
-    happened: signals stop the loop after the current period, a failed log sink too (the loop
-    checks the recorder's flag); under real time (`rt`, a RealtimeSession) the helper threads join
-    the loop's CPU and the collector runs between steps; the loop's wall time and the recorder's report."""
-    from drivers.daq import Pacing
+def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None):
+    """The steps on the active backend through the operator's `Sequencer`, then the backend's
+    deactivation (the safe command out), whatever happened: signals stop the loop after the current
+    period, a failed log sink too (the loop checks the recorder's flag); the operator's session is
+    polled beside the progress bar; under real time (`rt`, a RealtimeSession) the helper threads join
+    the loop's CPU and the collector runs between steps. The loop's wall time, the run's stop reason
+    and the recorder's report."""
+    from drivers.daq import DaqError, Pacing
     from vdlm_hil.run.samples import Event, EventKind
     from vdlm_hil.run.watch import Watch
 
-    loop = steps.loop
-    previous = {s: signal.signal(s, lambda sig, _f: steps.stop(signal.Signals(sig).name))
+    loop, campaign = sequencer.loop, sequencer.campaign
+    previous = {s: signal.signal(s, lambda sig, _f: setattr(loop, "stop_requested", signal.Signals(sig).name))
                 for s in (signal.SIGINT, signal.SIGTERM)}
+    bar = _Progress(loop.ring, sequencer.plan.periods, disable=not progress)
+    if session.hint:
+        bar.bar.set_postfix_str(session.hint, refresh=False)
 
-    bar = _Progress(loop.ring, steps.plan.periods, disable=not progress)
-
-    def on_step(step):
-        if rt:  # the collector runs here, between steps, never inside one
+    def on_step(step, state):
+        if rt and not state:  # the collector runs here, between steps, never inside one
             rt.between_steps()
-        bar.step_name = step.name
+        bar.step_name = f"{step.name} [{state}]" if state else step.name
 
-    steps.on_step = on_step
-    watch = Watch(bar.update)
+    sequencer.on_step = on_step
+    watch = Watch(bar.update, session.poll)
     switch = sys.getswitchinterval()
     if pacing is Pacing.REALTIME:  # a logger thread holding the GIL then hands it over within 0.1 ms, not 5 ms
         sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
     wall0 = time.perf_counter()
+    stop_reason = "completed"
     try:
         if rt:  # the recorder's, the progress bar's and the bus's threads onto the loop's CPU, just below it
             rt.adopt_threads()
-        steps.run()
+        _, stop_reason = sequencer.run()
+    except DaqError as exc:
+        stop_reason = f"fail: {exc}"
     finally:
         wall_s = time.perf_counter() - wall0
         sys.setswitchinterval(switch)
@@ -345,17 +373,22 @@ def _run_steps(steps, recorder, pacing, progress: bool, rt=None):
             signal.signal(s, handler)
         watch.close()
         bar.close()
-        loop.events.append(Event(loop.k * steps.campaign.period_s, EventKind.STOP, steps.stop_reason))
-        recorder_report = recorder.stop(steps.stop_reason) if recorder else None
-    return wall_s, recorder_report
+        safe = campaign.safety.safe_valve_command  # what the deactivation wrote
+        loop.events.append(Event(loop.k * campaign.period_s, EventKind.STOP, stop_reason, "valve_command", safe,
+                                 "safe_valve"))
+        session.close()
+        recorder_report = recorder.stop(stop_reason) if recorder else None
+    return wall_s, stop_reason, recorder_report
 
 
 def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
     """One step's row: each criterion measured against its limit, settling measured and predicted."""
+    from vdlm_hil.operator.console import failed_by
+    from vdlm_hil.operator.sequencer import step_clock
     from vdlm_hil.run.controller import settling_time
 
     k = step.index
-    t = records["t_s"] - (records["t_s"][0] if len(records) else 0.0)
+    records, t = step_clock(records, k)  # a pause is outside the step's clock
     l14 = records["actuator_stroke_m"] + proto.servo.actuator_retracted_l14_m
     hold = records[t >= step.hold_start_s - 1e-9]
     c = step.criteria
@@ -383,7 +416,8 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
     passed = complete and not safe and all(r["passed"] for r in rows)
     step_events = [e for e in events.all() if e.step == k and e.kind in ("alarm", "overrun")]
     return {
-        "index": k + 1, "name": step.name, "status": "pass" if passed else "fail", "outcome": outcome,
+        "index": k + 1, "name": step.name, "status": "pass" if passed else "skipped" if outcome.startswith("skipped")
+        else "fail", "outcome": outcome, "failed_by": None if passed else failed_by(outcome, rows, safe),
         "speed_rpm": step.speed_rpm, "delta_p_pa": step.delta_p_pa, "displacement": step.displacement,
         "settling_time_s": step.settling_time_s, "duration_s": step.duration_s,
         "criteria": rows, "safe_state": safe,
@@ -391,6 +425,17 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
         "alarms": [e.cause for e in step_events if e.kind == "alarm"],
         "timing": timing(records, sum(1 for e in step_events if e.kind == "overrun")),
     }
+
+
+def _step_rows(judged: list) -> list[dict]:
+    """A row per step that ran: its last attempt's, with the attempts before it (`retry`) listed."""
+    rows: dict[int, dict] = {}
+    for _attempt, row in judged:
+        earlier = rows.get(row["index"])
+        row["attempts"] = ([*earlier["attempts"], {"outcome": earlier["outcome"], "failed_by": earlier["failed_by"]}]
+                           if earlier else [])
+        rows[row["index"]] = row
+    return sorted(rows.values(), key=lambda r: r["index"])
 
 
 def _command(args: argparse.Namespace) -> int:
@@ -402,13 +447,25 @@ def _command(args: argparse.Namespace) -> int:
     faults = [parse_fault(spec) for spec in args.fault]  # FaultError: one line, exit 2
     bus_options = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("host", args.host),
                                      ("port", args.port)) if v is not None}
+    if args.viewer_url:
+        from vdlm_hil.recording.rerun_log import viewer_address
+
+        viewer_address(args.viewer_url)  # a malformed URL: one line, exit 2
+    if args.backend == "can":  # before a real rig is driven: the summary, the confirmation (vdlm_hil.operator.prerun)
+        from drivers.calibration import SIM_RIG, load_rig_config
+        from vdlm_hil.operator.prerun import check_before_hardware
+
+        rig_config = load_rig_config(args.rig_config or SIM_RIG)
+        check_before_hardware(campaign, rig_config, {**rig_config.bus, **bus_options}, yes=args.yes,
+                              allow_uncalibrated=args.allow_uncalibrated)  # PreRunRefused: one line, exit 2
     from vdlm_hil.run.realtime import request_from_args
 
     try:
         result = execute(campaign, backend=args.backend, out=args.out, params=args.params,
                          rig_config_path=args.rig_config, bus_options=bus_options, pacing=args.pacing,
                          logs=not args.no_logs, viewer=args.viewer, progress=not args.quiet, faults=faults,
-                         realtime=request_from_args(args, args.rig_config))
+                         realtime=request_from_args(args, args.rig_config), viewer_url=args.viewer_url,
+                         viewer_port=args.viewer_port, operator=args.operator)
     except (DaqError, LogFolderError) as exc:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -419,7 +476,8 @@ def _command(args: argparse.Namespace) -> int:
         settle = step.get("settling")
         if settle:
             detail += f"; settling {_fmt(settle['measured_s'], 's')} measured, {_fmt(settle['predicted_s'], 's')} predicted"
-        print(f"step {step['index']} {step['name']}: {step['status']}" + (f" — {detail.lstrip('; ')}" if detail else ""))
+        why = f" ({step['failed_by']})" if step.get("failed_by") else ""
+        print(f"step {step['index']} {step['name']}: {step['status']}{why}" + (f" — {detail.lstrip('; ')}" if detail else ""))
     t = s["timing"]
     print(f"{s['status']}: {s['stop_reason'].removeprefix('aborted: ')}; {s['loop_time_s']:.2f} s of loop time in "
           f"{s['wall_time_s']:.2f} s; "

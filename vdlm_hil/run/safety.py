@@ -25,6 +25,12 @@ are this virtual machine's, a bare sleep-and-spin loop sees them too): 70–115 
 bursts of up to 27 within one second for the bare loop, 14 for the sim backend's; 50 leaves
 about 2× the worst second seen. A loop that cannot keep up overruns every period or two and is
 stopped within ~0.1 s.
+
+A channel's age counts from its last update, or, before its first one, from the first period
+checked: a channel that never comes is stale after `stale_periods` like one that stopped, while a
+rig whose first frames lack one value (the shaft speed needs two encoder readings) raises nothing.
+`safe_cause` is the cause of the alarm that took the safe state (the runner's safe-state policy
+and the console name it).
 """
 
 from __future__ import annotations
@@ -172,7 +178,11 @@ class Safety:
         self._bad_total = self._foreign_total = 0
         self.bad_frames = self.foreign_frames = 0  # received in the last period checked
         self.alarm_bits = 0
+        self._t0_s = math.nan  # the first period checked
+        self._checked_s = math.inf  # time since it, plus one period: the age of a channel never seen
         self.safe_state = False
+        self.safe_cause = ""
+        self.last_safe_alarm_s = -math.inf  # the last trip or clear of a safe-state or abort alarm
         self.abort = False
         self.abort_cause = ""
 
@@ -185,7 +195,7 @@ class Safety:
         if signal.startswith("age_periods:"):
             k = CHANNEL_INDEX[signal.split(":", 1)[1]]
             inv = 1.0 / self.period_s
-            return lambda: float(self._m.age_s[k]) * inv
+            return lambda: min(float(self._m.age_s[k]), self._checked_s) * inv
         if signal.startswith("frozen_periods:"):
             k = CHANNEL_INDEX[signal.split(":", 1)[1]]
             return lambda: float(self._same[k] + 1)
@@ -201,11 +211,23 @@ class Safety:
     def specs(self) -> list[AlarmSpec]:
         return [a.spec for a in self._alarms]
 
+    def enter_safe_state(self, cause: str) -> None:
+        """Take the safe state without an alarm (an operator's pause with `on_pause = "safe_state"`);
+        `release` leaves it like any other."""
+        if not self.safe_state:
+            self.safe_cause = cause
+        self.safe_state = True
+
+    def active_safe_alarms(self) -> list[str]:
+        """Names of the active alarms that hold the safe state (what keeps `release` from leaving it)."""
+        return [a.spec.name for a in self._alarms if a.active and a.spec.action is not AlarmAction.INDICATE]
+
     def release(self) -> bool:
         """Leave the latched safe state if no safe-state alarm is active; True if released."""
-        if any(a.active and a.spec.action is not AlarmAction.INDICATE for a in self._alarms):
+        if self.active_safe_alarms():
             return False
         self.safe_state = False
+        self.safe_cause = ""
         return True
 
     def check(self, t_s: float, step: int, m: Measurement) -> float | None:
@@ -218,6 +240,9 @@ class Safety:
             self._overruns_seen = self.overruns
         while times and times[0] <= t_s - self._window_s:
             times.popleft()
+        if self._t0_s != self._t0_s:  # NaN: the first check
+            self._t0_s = t_s
+        self._checked_s = t_s - self._t0_s + self.period_s
         values, fresh = m.values, m.fresh
         for k in self._frozen:
             if fresh[k]:
@@ -240,6 +265,8 @@ class Safety:
                 if s.low + h <= value <= s.high - h:
                     a.active, a.count = False, 0
                     bits &= ~(1 << a.bit)
+                    if s.action is not AlarmAction.INDICATE:
+                        self.last_safe_alarm_s = t_s
                     self.events.append(Event(t_s, EventKind.ALARM_CLEARED, f"{s.name} back within limits", s.signal, value,
                                              s.action, step))
                 continue
@@ -261,6 +288,9 @@ class Safety:
                 cause += f" ({s.setting})"
             self.events.append(Event(t_s, EventKind.ALARM, cause, s.signal, value, s.action, step))
             if s.action is not AlarmAction.INDICATE:
+                self.last_safe_alarm_s = t_s
+                if not self.safe_state:
+                    self.safe_cause = cause
                 self.safe_state = True
             if s.action is AlarmAction.ABORT and not self.abort:
                 self.abort, self.abort_cause = True, cause

@@ -87,6 +87,8 @@ class EventKind(StrEnum):
     FAULT = "fault"  # a fault planned, injected or cleared
     OVERRUN = "overrun"
     LOG_LOST = "log_lost"  # the recorder fell behind the ring
+    RECOVERY = "recovery"  # the safe-state policy's decisions, the re-approach after a safe state
+    OPERATOR = "operator"  # an operator's pause, resume, skip, abort or note
     STOP = "stop"
 
 

@@ -61,7 +61,7 @@ def run_info(start: dict | None, campaign=None, run_id: str = "", at_run_end: bo
     mine = build_info() if at_run_end and not recorded else {"version": None, "commit": None, "dirty": None}
     cal = start.get("calibration")
     return {
-        "operator": camp.get("operator", getattr(campaign, "operator", None)),
+        "operator": start.get("operator") or camp.get("operator", getattr(campaign, "operator", None)),
         "rig": camp.get("rig", getattr(campaign, "rig", None)),
         "description": camp.get("description", getattr(campaign, "description", None)),
         "start_time_utc": when,
@@ -103,6 +103,23 @@ def timing(records: np.ndarray, overruns: int) -> dict:
             "work_us": _stats_us(records["work_s"]), "overruns": overruns}
 
 
+SUMMARY_EVENTS = 200
+"""Events the summary lists per kind at most: overruns on a loaded machine must not push the
+operator's actions, recoveries and the stop out of the list (run.mcap holds every event)."""
+
+
+def summary_events(events: list) -> list[dict]:
+    """The events summary.json lists, in time order, at most `SUMMARY_EVENTS` of each kind."""
+    kinds = ("alarm", "alarm_cleared", "overrun", "fault", "recovery", "operator", "stop")
+    count = dict.fromkeys(kinds, 0)
+    out = []
+    for e in events:
+        if e.kind in count and count[e.kind] < SUMMARY_EVENTS:
+            count[e.kind] += 1
+            out.append(e.to_dict())
+    return out
+
+
 def build_summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
                   recorder_report) -> dict:
     """The run's summary document: verdict, exit code, steps, timing, events, recorder report."""
@@ -110,7 +127,9 @@ def build_summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, 
     aborted = stop_reason != "completed"  # an abort alarm, a signal, or the rig's data lost
     failed = any(r["status"] != "pass" for r in results)
     status = "aborted" if aborted else "failed" if failed else "passed"
-    not_run = [{"index": s.index + 1, "name": s.name, "status": "not run"} for s in campaign.steps[len(results):]]
+    ran = {r["index"] for r in results}
+    not_run = [{"index": s.index + 1, "name": s.name, "status": "not run"} for s in campaign.steps
+               if s.index + 1 not in ran]
     loop_s = loop.k * campaign.period_s
     return {
         "run_id": run_dir.name, "campaign": campaign.name, "campaign_file": str(campaign.path),
@@ -120,8 +139,8 @@ def build_summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, 
         "backend": backend, "bus": bus, "pacing": pacing, "period_s": campaign.period_s,
         "loop_time_s": loop_s, "wall_time_s": wall_s, "realtime_factor": loop_s / wall_s if wall_s > 0 else None,
         "timing": timing(records, loop.overruns) | {"skipped_periods": loop.skipped},
-        "steps": results + not_run,
-        "events": [e.to_dict() for e in events.all() if e.kind in ("alarm", "alarm_cleared", "overrun", "fault", "stop")][:200],
+        "steps": sorted(results + not_run, key=lambda r: r["index"]),
+        "events": summary_events(events.all()),
         "recorder": asdict(recorder_report) if recorder_report else None,
     }
 
@@ -183,6 +202,13 @@ def summary_markdown(summary: dict) -> str:
             tail = (f" {settle_text} | {fmt(s['timing']['work_us']['p99'])} µs | {s['timing']['overruns']} |"
                     if j == 0 else " | | |")
             lines.append(head + crit + tail)
+        if s.get("failed_by"):
+            lines.append(f"| | | | failed by: {s['failed_by']} | | | | | | |")
         for cause in s["alarms"][:5]:
             lines.append(f"| | | | alarm: {cause} | | | | | | |")
+    actions = [e for e in summary["events"] if e["kind"] in ("operator", "recovery")]
+    if actions:
+        lines += ["", "Operator actions and recoveries:", ""]
+        lines += [f"- t = {e['t_s']:.3f} s: {e['cause']}" + (f" (from {e['channel']})" if e["channel"] else "")
+                  for e in actions]
     return "\n".join(line for line in lines) + "\n"

@@ -1,0 +1,53 @@
+"""A nominal run raises no alarm, on every backend: operators must not learn to ignore alarms.
+Before, every `--backend virtual` run raised `stale:shaft_speed_rad_s: inf above 20` at t = 0 (the
+DAQ's speed estimate needs two encoder readings, so the first frame has none)."""
+
+import pytest
+
+from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
+from vdlm_hil.run.runner import execute
+
+def alarms(result):
+    return [e for e in result.events if e.kind == "alarm"]
+
+
+@pytest.mark.parametrize("backend", ["sim", "virtual"])
+def test_default_campaign_raises_no_alarm(tmp_path, backend):
+    result = execute(load_campaign(DEFAULT_CAMPAIGN), backend=backend, out=tmp_path, logs=False)
+    assert result.exit_code == 0
+    assert [e.cause for e in alarms(result)] == []
+    assert "alarm" not in (result.run_dir / "summary.md").read_text()
+
+
+CAN = DEFAULT_CAMPAIGN.read_text().split("[[step]]")[0] + """
+[[step]]
+name = "hold 100 %"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 1.0
+duration_s = 1.5
+[step.criteria]
+hold_after_s = 0.5
+hold_within = 0.002
+[[step]]
+name = "100 -> 50 %"
+speed_rpm = 40.0
+delta_p_pa = 5e6
+displacement = 0.5
+settling_time_s = 0.15
+duration_s = 1.0
+"""
+
+
+def test_cross_process_bus_raises_no_alarm(tmp_path, fifo_granted):
+    """The rig node in its own process over socketcand, real time under SCHED_FIFO (skipped, with the
+    OS's reason, where it is refused), the default campaign's safety settings: no alarm at all, and
+    every step passes."""
+    from vdlm_hil.run.rig_command import start_rig_process
+
+    path = tmp_path / "can.toml"
+    path.write_text(CAN)
+    with start_rig_process() as node:
+        result = execute(load_campaign(path), backend="can", out=tmp_path, bus_options=node.daq_options, logs=False)
+    assert [e.cause for e in alarms(result)] == []
+    assert result.exit_code == 0, [(s["name"], s.get("failed_by")) for s in result.summary["steps"]]
