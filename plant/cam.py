@@ -24,8 +24,7 @@ class PitchCurve:
         self.b = np.asarray(b, dtype=float)
         self.period = 2.0 * np.pi / self.n_lobes
         self.node_spacing = self.period / TABLE_NODES
-        nodes = np.arange(TABLE_NODES + 1) * self.node_spacing
-        self.table = np.stack([self.series(nodes, n) for n in range(6)])
+        self.table = self._tabulate(np.arange(TABLE_NODES + 1) * self.node_spacing, 6)
 
     @classmethod
     def fit(cls, phi: np.ndarray, rho: np.ndarray, n_lobes: int, harmonics: int) -> "PitchCurve":
@@ -45,6 +44,19 @@ class PitchCurve:
         shift = order * np.pi / 2.0
         out = (w**order * (self.a * np.cos(arg + shift) + self.b * np.sin(arg + shift))).sum(axis=-1)
         return out + (self.a0 if order == 0 else 0.0)
+
+    def _tabulate(self, phi: np.ndarray, orders: int) -> np.ndarray:
+        """`series(phi, n)` for n < orders, from one cosine and one sine table: the n-th derivative
+        turns (cos, sin) by n quarter turns, i.e. (cos, sin) → (−sin, cos)."""
+        w = self.n_lobes * np.arange(1, self.a.size + 1)
+        arg = np.multiply.outer(phi, w)
+        cos, sin = np.cos(arg), np.sin(arg)
+        a, b = self.a, self.b
+        rows = []
+        for n in range(orders):
+            rows.append(cos @ (w**n * a) + sin @ (w**n * b) + (self.a0 if n == 0 else 0.0))
+            a, b = b, -a  # a·cos(x + pi/2) + b·sin(x + pi/2) = b·cos(x) − a·sin(x)
+        return np.stack(rows)
 
     def taylor_error_bound(self) -> float:
         """Bound on the table's error in rho: max|rho^(6)|·(h/2)^6/6!."""

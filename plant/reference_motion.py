@@ -25,6 +25,10 @@ def natural_frequency(settling_time_s: float, tolerance_fraction: float = 0.02) 
     return settling_constant(tolerance_fraction) / settling_time_s
 
 
+FASTEST_FRACTION = 1.0 - 2.0 / np.e
+"""Share of the step's amplitude covered when Eq 7's velocity peaks (t = 1/omega_n): 0.264."""
+
+
 @dataclass(frozen=True)
 class ActuatorMotion:
     """Actuator length and its first two time derivatives, arrays over time."""

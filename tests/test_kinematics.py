@@ -77,11 +77,11 @@ def test_dead_centres_keep_their_phase(kin):
 
 
 def test_top_dead_centre_stays_inside_the_dead_volume(kin, proto):
-    """TDC moves by a few millimetres with displacement (up to 3.3 mm at the end stop); the cylinder
-    keeps at least a quarter of its dead volume."""
+    """TDC moves by a few millimetres with displacement (5.5 mm towards the head at the 152 mm end
+    stop); the cylinder keeps at least a quarter of its dead volume."""
     m = proto.motor
     top, _ = kin.dead_centres(np.linspace(m.l14_min_m, m.l14_max_m, 17))
-    assert np.max(np.abs(top)) < 4e-3
+    assert np.max(np.abs(top)) < 6e-3
     assert proto.cylinder.dead_volume_m3 + m.piston_area_m2 * np.min(top) > 0.25 * proto.cylinder.dead_volume_m3
 
 
@@ -117,6 +117,21 @@ def test_derivatives_match_central_differences(kin):
         exact = getattr(getattr(s0, part), rate)
         err = np.max(np.abs(fd - exact)) / np.max(np.abs(exact))
         assert err < 1e-5, f"{part}.{rate}: relative error {err:.2e}"
+
+
+def test_identified_geometry_meets_its_kinematic_goals(kin, proto):
+    """The goals of plant/geometry_design.py, measured by the kinematics' own functions (not the
+    search's): 6.00 mm at l14 = 0.150 m within 0.05 mm (Table 1's 50 %; the search trades 0.1 mm
+    for one unit of its objective), dead-centre phase shift at most PHASE_LIMIT_DEG at every
+    displacement from end stop to end stop, transmission angles above the bound."""
+    from plant.geometry_design import PHASE_LIMIT_DEG
+
+    m = proto.motor
+    assert float(kin.stroke(m.l14_half_m)[0]) == pytest.approx(0.006, abs=5e-5)
+    tdc, bdc = kin.dead_centre_phases(np.linspace(m.l14_min_m, m.l14_max_m, 23))
+    wrap = lambda a: np.rad2deg(np.mod(a + np.pi, 2 * np.pi) - np.pi)  # noqa: E731
+    assert max(np.max(np.abs(wrap(tdc))), np.max(np.abs(wrap(bdc - np.pi)))) <= PHASE_LIMIT_DEG
+    assert transmission_angles(kin).worst() > TRANSMISSION_BOUND_RAD
 
 
 def test_no_toggle_in_the_working_range(kin):

@@ -14,7 +14,7 @@ TEXT = DEFAULT_PARAMETER_FILE.read_text(encoding="utf-8")
 def test_every_value_says_where_it_comes_from():
     for line in TEXT.splitlines():
         if re.match(r"^\s*\w+\s*=", line):
-            assert re.search(r"#\s*(paper|assumed):", line), f"no source comment: {line!r}"
+            assert re.search(r"#\s*(paper|assumed|fitted):", line), f"no source comment: {line!r}"
 
 
 def test_table1_values_in_si(proto):

@@ -19,7 +19,7 @@ def _mechanism(args: argparse.Namespace) -> int:
 
     proto = load_prototype(args.params)
     if args.choose_geometry:
-        return _choose_geometry(proto)
+        return _choose_geometry(args, proto)
     Path(args.out).mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before any output
     kin = MotorKinematics(proto)
     print(f"parameters: {proto.source}")
@@ -29,45 +29,30 @@ def _mechanism(args: argparse.Namespace) -> int:
     return 0
 
 
-def _choose_geometry(proto) -> int:
-    from plant.geometry_design import choose_geometry, transmission_angles
-    from plant.kinematics import MotorKinematics
+def _choose_geometry(args: argparse.Namespace, proto) -> int:
+    import time
 
-    print("searching the free angles (about two minutes)...", file=sys.stderr)
-    chosen = choose_geometry(proto)
-    kin = MotorKinematics(chosen)
-    g = chosen.geometry
-    print("# [geometry] values for the parameter file:")
-    for name in ("theta8_rad", "theta12_full_rad", "tdc_x_m", "tdc_y_m", "fourbar_branch", "rocker_branch", "coupler_side"):
-        print(f"{name} = {getattr(g, name)!r}")
-    stroke = kin.stroke([chosen.motor.l14_full_m, chosen.motor.l14_half_m])
-    print(f"# stroke at 100 % / 50 %: {stroke[0] * 1e3:.4f} / {stroke[1] * 1e3:.4f} mm")
-    worst = transmission_angles(kin).worst()
-    print(f"# worst transmission angle margin: {worst * 57.29577951308232:.1f} deg")
+    from plant.geometry_design import choose_geometry
+    from vdlm_hil.analysis.mechanism import geometry_toml
+    from vdlm_hil.analysis.sweep import open_executor
+
+    print("identifying the free angles (under a minute on 2 cores)...", file=sys.stderr)
+    start = time.perf_counter()
+    with open_executor(args.workers, args.scheduler) as executor:
+        ident = choose_geometry(proto, executor)
+    print(geometry_toml(ident, time.perf_counter() - start))
     return 0
 
 
 def _paper(args: argparse.Namespace) -> int:
-    import concurrent.futures as cf
-
     from vdlm_hil.analysis.paper import run_paper
+    from vdlm_hil.analysis.sweep import open_executor
 
-    if args.workers < 0:
-        raise ValueError(f"--workers: must be >= 0 (0: one per core), got {args.workers}")
-    load_prototype(args.params)  # a bad file stops here with one line, before any worker starts
-    executor = None
-    if args.scheduler:
-        try:
-            from distributed import Client
-        except ImportError:
-            print("vdlm-hil: --scheduler needs dask.distributed: pip install -e '.[dask]'", file=sys.stderr)
-            return 2
-        executor = Client(args.scheduler).get_executor()
-    elif args.workers:
-        executor = cf.ProcessPoolExecutor(max_workers=args.workers)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before the sweep
-    rows = run_paper(out, executor, args.params, progress=not args.quiet)
+    with open_executor(args.workers, args.scheduler) as executor:  # checks --workers first; workers start lazily
+        load_prototype(args.params)  # a bad file stops here with one line, before any worker starts
+        out.mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before the sweep
+        rows = run_paper(out, executor, args.params, progress=not args.quiet)
     width = max(len(r.result) for r in rows)
     for r in rows:
         paper = "—" if r.paper is None else f"{r.paper:g}"
@@ -84,7 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     mech.add_argument("--params", default=str(DEFAULT_PARAMETER_FILE), help="parameter file (TOML)")
     mech.add_argument("--out", default="logs", help="folder for mechanism.png (default: logs)")
     mech.add_argument("--choose-geometry", action="store_true",
-                      help="search the angles the paper leaves open and print them for the parameter file")
+                      help="identify the angles the paper leaves open and print them for the parameter file")
+    mech.add_argument("--workers", type=int, default=0, help="worker processes for --choose-geometry (default: one per core)")
+    mech.add_argument("--scheduler", default="", help="dask.distributed scheduler address for --choose-geometry")
     mech.set_defaults(func=_mechanism)
     paper = sub.add_parser("paper", help="reproduce the paper's results and Figs 9-12 with the model")
     paper.add_argument("--params", default=str(DEFAULT_PARAMETER_FILE), help="parameter file (TOML)")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plant.geometry_design import HOLDING_TARGET, PHASE_LIMIT_DEG, TRANSMISSION_BOUND_RAD, Identification
 from plant.kinematics import MotorKinematics
 
 
@@ -31,6 +32,32 @@ def format_table(rows: list[DisplacementRow]) -> str:
     lines = ["  l14 [mm]   stroke [mm]   displacement [%]   [cc/rev]"]
     for r in rows:
         lines.append(f"  {r.l14_m * 1e3:8.2f}   {r.stroke_m * 1e3:11.4f}   {r.fraction * 100:16.2f}   {r.displacement_m3 * 1e6:8.1f}")
+    return "\n".join(lines)
+
+
+GEOMETRY_FIELDS = ("theta8_rad", "theta12_full_rad", "tdc_x_m", "tdc_y_m", "fourbar_branch", "rocker_branch", "coupler_side")
+
+
+def geometry_toml(ident: Identification, seconds: float) -> str:
+    """The identified [geometry] values as lines of valid TOML (floats by repr(float)), with the
+    targets they meet as comments."""
+    g, f, m = ident.proto.geometry, ident.figures, ident.proto.motor
+    t = HOLDING_TARGET
+    lines = [f"# [geometry] values for {Path(str(ident.proto.source)).name}, identified from {ident.candidates} seeds in {seconds:.1f} s:"]
+    for name in GEOMETRY_FIELDS:
+        value = getattr(g, name)
+        lines.append(f"{name} = {repr(float(value)) if isinstance(value, float) else int(value)}")
+    lines += [
+        f"# stroke at l14 = {m.l14_half_m * 1e3:.1f} mm: {f.stroke_half_m * 1e3:.4f} mm (target {m.stroke_max_m / 2 * 1e3:.3f} mm, Table 1)",
+        f"# holding force at 100 %, {t.speed_rpm:.0f} rpm, {t.delta_p_pa / 1e6:.0f} MPa: {ident.holding_force_n:.1f} N mean, "
+        f"{ident.holding_force_peak_n:.1f} N peak magnitude (target {t.force_n:.1f} N, §3.1; "
+        f"virtual-work proxy {f.holding_force_proxy_n:.1f} N, offset {ident.proxy_offset_n:.1f} N)",
+        f"# largest dead-centre phase shift: {f.max_phase_shift_deg:.2f} deg (limit {PHASE_LIMIT_DEG:.0f} deg)",
+        f"# worst transmission angle: {f.worst_transmission_deg:.2f} deg (bound {TRANSMISSION_BOUND_RAD * 180 / np.pi:.0f} deg)",
+        f"# dead-centre slopes ds/dl14 where the actuator is fastest (100->50 %, 50->100 %): "
+        f"TDC {f.tdc_slopes[0]:+.3f}, {f.tdc_slopes[1]:+.3f}; BDC {f.bdc_slopes[0]:+.3f}, {f.bdc_slopes[1]:+.3f}",
+        f"# TDC drift 100 -> 50 %: {f.tdc_drift_rms_m * 1e3:.2f} mm rms; objective {ident.objective:.4g}",
+    ]
     return "\n".join(lines)
 
 

@@ -8,12 +8,15 @@ model once and returns a compact summary of each case (the full time series stay
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from plant.analysis import Analysis, MotorModel, analyse
@@ -52,8 +55,10 @@ def _model(path: str) -> MotorModel:
 
 
 def run_case(case: Case, parameter_file: str = str(DEFAULT_PARAMETER_FILE)) -> Summary:
-    """Analyse one case in this process (the model is built once per process and file)."""
-    return summarise(case, analyse_case(_model(parameter_file), case))
+    """Analyse one case in this process (the model is built once per process and file), with one
+    BLAS thread: the workers share the cores, and threaded BLAS on small matrices only contends."""
+    with threadpool_limits(limits=1):
+        return summarise(case, analyse_case(_model(parameter_file), case))
 
 
 def analyse_case(model: MotorModel, case: Case) -> Analysis:
@@ -78,9 +83,36 @@ def summarise(case: Case, a: Analysis) -> Summary:
     )
 
 
+def _one_blas_thread() -> None:
+    """Worker initialiser: one BLAS thread per worker process (a least-squares fit in a search loop
+    is 25× slower with threaded BLAS on 2 cores)."""
+    threadpool_limits(limits=1)
+
+
 def default_executor(max_workers: int | None = None) -> cf.Executor:
-    """A process pool with one worker per core (2 on the development machine)."""
-    return cf.ProcessPoolExecutor(max_workers=max_workers or os.cpu_count() or 1)
+    """A process pool with one worker per core (2 on the development machine), one BLAS thread each."""
+    return cf.ProcessPoolExecutor(max_workers=max_workers or os.cpu_count() or 1, initializer=_one_blas_thread)
+
+
+@contextlib.contextmanager
+def open_executor(workers: int = 0, scheduler: str = "") -> Iterator[cf.Executor]:
+    """The executor of a command's `--workers` / `--scheduler`: a dask.distributed cluster's if a
+    scheduler address is given, else a process pool (0 workers: one per core); shut down on exit."""
+    if workers < 0:
+        raise ValueError(f"--workers: must be >= 0 (0: one per core), got {workers}")
+    if scheduler:
+        try:
+            from distributed import Client
+        except ImportError:
+            raise ValueError("--scheduler needs dask.distributed: pip install -e '.[dask]'") from None
+        with Client(scheduler) as client:
+            yield client.get_executor()
+        return
+    executor = default_executor(workers or None)
+    try:
+        yield executor
+    finally:
+        executor.shutdown()
 
 
 def run_sweep(
