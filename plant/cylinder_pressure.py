@@ -109,6 +109,31 @@ def orifice_flow(area_m2, pressure_drop_pa, cyl: Cylinder) -> np.ndarray:
     return gain * _signed_root_value(np.asarray(pressure_drop_pa, dtype=float), cyl.laminar_transition_pa)
 
 
+# ---------------------------------------------------------------------------------- check valves
+def check_valves(cyl: Cylinder) -> tuple[float, float]:
+    """(k, cracking pressure) of each cylinder's two check valves, Q = k·r(dp − crack), k = C_d·A·sqrt(2/rho)."""
+    return cyl.discharge_coefficient * cyl.check_valve_area_m2 * math.sqrt(2.0 / cyl.density_kg_m3), cyl.check_cracking_pa
+
+
+def check_valve_flows(pressure_pa, p_high_pa: float, p_low_pa: float, cyl: Cylinder) -> tuple[np.ndarray, np.ndarray]:
+    """Flows [m³/s] of the relief check (cylinder → high-pressure port, open above p_high + crack)
+    and the make-up check (low-pressure port → cylinder, open below p_low − crack)."""
+    p = np.asarray(pressure_pa, dtype=float)
+    k, crack = check_valves(cyl)
+    area = cyl.check_valve_area_m2
+    relief = orifice_flow(area, np.maximum(p - p_high_pa - crack, 0.0), cyl)
+    makeup = orifice_flow(area, np.maximum(p_low_pa - crack - p, 0.0), cyl)
+    return relief, makeup
+
+
+def pressure_bounds_pa(p_high_pa: float, p_low_pa: float, max_flow_m3_s: float, cyl: Cylinder) -> tuple[float, float]:
+    """The range the check valves keep a cylinder in while at most `max_flow_m3_s` is displaced:
+    p_high + crack + the drop that flow needs through the relief check, and p_low − crack − that
+    drop, but at least 0 Pa absolute (the oil–air mixture's modulus n·p → 0 there: cavitation)."""
+    drop = 0.5 * cyl.density_kg_m3 * (max_flow_m3_s / (cyl.discharge_coefficient * cyl.check_valve_area_m2)) ** 2
+    return max(0.0, p_low_pa - cyl.check_cracking_pa - drop), p_high_pa + cyl.check_cracking_pa + drop
+
+
 # ---------------------------------------------------------------------------------- valve timing
 def stroke_phase(shaft_angle_rad, n_pistons: int, n_lobes: int, rotation: int) -> np.ndarray:
     """Stroke phase [rad] of each cylinder, shape (n_pistons, steps): 0 at TDC, pi at BDC, rising in time.
@@ -156,9 +181,19 @@ def valve_areas(stroke_phase_rad, cyl: Cylinder) -> tuple[np.ndarray, np.ndarray
 
 # ---------------------------------------------------------------------------------- the integrator
 @njit(cache=True)
-def _solve_step(phi_star, c, volume, piston_flow, k_in, k_out, p_high, p_low, guess, fluid, transition):
-    """Root p of Phi(p) − phi_star − c·G(p) = 0, G = (Q_in − Q_out − piston_flow)/V; NaN if none found."""
+def _one_sided_root(dp, transition):
+    """signed_root for dp > 0, zero (and slope zero) below: a check valve passes flow one way."""
+    if dp <= 0.0:
+        return 0.0, 0.0
+    return signed_root(dp, transition)
+
+
+@njit(cache=True)
+def _solve_step(phi_star, c, volume, piston_flow, k_in, k_out, p_high, p_low, guess, fluid, transition, check):
+    """Root p of Phi(p) − phi_star − c·G(p) = 0, G = (Q_in − Q_out − Q_relief + Q_makeup − piston_flow)/V;
+    NaN if none found. `check` = (k_check, cracking pressure) of the two check valves."""
     air, p_ref, oil, poly = fluid
+    k_check, crack = check
     lo, hi = 0.0, math.inf
     p = guess
     last = math.inf
@@ -166,8 +201,11 @@ def _solve_step(phi_star, c, volume, piston_flow, k_in, k_out, p_high, p_low, gu
         phi, compliance = fluid_state(p, air, p_ref, oil, poly)
         r_in, d_in = signed_root(p_high - p, transition)
         r_out, d_out = signed_root(p - p_low, transition)
-        residual = phi - phi_star - c * (k_in * r_in - k_out * r_out - piston_flow) / volume
-        slope = compliance + c * (k_in * d_in + k_out * d_out) / volume
+        r_relief, d_relief = _one_sided_root(p - p_high - crack, transition)
+        r_makeup, d_makeup = _one_sided_root(p_low - crack - p, transition)
+        net = k_in * r_in - k_out * r_out - k_check * (r_relief - r_makeup) - piston_flow
+        residual = phi - phi_star - c * net / volume
+        slope = compliance + c * (k_in * d_in + k_out * d_out + k_check * (d_relief + d_makeup)) / volume
         step = residual / slope
         if abs(step) <= NEWTON_RTOL * p:
             return p - step
@@ -187,7 +225,7 @@ def _solve_step(phi_star, c, volume, piston_flow, k_in, k_out, p_high, p_low, gu
 
 
 @njit(cache=True)
-def _integrate(t, volume, piston_flow, k_in, k_out, p_high, p_low, p_start, fluid, transition, out):
+def _integrate(t, volume, piston_flow, k_in, k_out, p_high, p_low, p_start, fluid, transition, check, out):
     """Fill out (cylinders, steps) with pressures by variable-step BDF2 in Phi; False if a step failed."""
     air, p_ref, oil, poly = fluid
     n_cyl, n_steps = volume.shape
@@ -208,7 +246,7 @@ def _integrate(t, volume, piston_flow, k_in, k_out, p_high, p_low, p_start, flui
                 guess = max(out[i, k] + w * (out[i, k] - out[i, k - 1]), 0.5 * out[i, k])
             p = _solve_step(
                 phi_star, c, volume[i, k + 1], piston_flow[i, k + 1], k_in[i, k + 1], k_out[i, k + 1],
-                p_high, p_low, guess, fluid, transition,
+                p_high, p_low, guess, fluid, transition, check,
             )
             if not p > 0.0:
                 return False
@@ -221,16 +259,17 @@ def _integrate(t, volume, piston_flow, k_in, k_out, p_high, p_low, p_start, flui
 
 @njit(cache=True)
 def pressure_step(p_old, s, s_dot, phase, dt, area, dead, gain, in_max, out_max, in_open, in_close, out_open,
-                  out_close, ramp, p_high, p_low, fluid, transition, out):
+                  out_close, ramp, p_high, p_low, fluid, transition, check, out):
     """One backward-Euler step of Eq 12 for every cylinder into `out`, for callers that own the clock
     (the rig): the state at the step's end (travel, rate, stroke phase), pressures at its start;
-    `gain` = C_d·sqrt(2/rho). False if a cylinder's step found no root."""
+    `gain` = C_d·sqrt(2/rho), `check` = (k_check, cracking pressure). False if a cylinder's step found no root."""
     air, p_ref, oil, poly = fluid
     for i in range(p_old.size):
         k_in = gain * in_max * _open(phase[i], in_open, in_close, ramp)
         k_out = gain * out_max * _open(phase[i], out_open, out_close, ramp)
         phi = fluid_state(p_old[i], air, p_ref, oil, poly)[0]
-        p = _solve_step(phi, dt, dead + area * s[i], area * s_dot[i], k_in, k_out, p_high, p_low, p_old[i], fluid, transition)
+        p = _solve_step(phi, dt, dead + area * s[i], area * s_dot[i], k_in, k_out, p_high, p_low, p_old[i], fluid, transition,
+                        check)
         if not p > 0.0:
             return False
         out[i] = p
@@ -250,6 +289,8 @@ class CylinderPressures:
     pressure_pa: np.ndarray
     q_in_m3_s: np.ndarray
     q_out_m3_s: np.ndarray
+    q_relief_m3_s: np.ndarray
+    q_makeup_m3_s: np.ndarray
     piston_flow_m3_s: np.ndarray
     area_in_m2: np.ndarray
     area_out_m2: np.ndarray
@@ -261,12 +302,12 @@ class CylinderPressures:
     steps: int
 
     def volume_balance(self) -> tuple[np.ndarray, np.ndarray]:
-        """Cumulative ∫(Q_in − Q_out − v_p·A_p) dt and ∫ V/beta_eff dp [m³] from the start (trapezoid on this grid).
+        """Cumulative ∫(Q_in − Q_out − Q_relief + Q_makeup − v_p·A_p) dt and ∫ V/beta_eff dp [m³] from the start (trapezoid on this grid).
 
         The two agree when the volume bookkeeping holds: what flows in and is not swept by the piston
         is stored by compressing the fluid.
         """
-        net = self.q_in_m3_s - self.q_out_m3_s - self.piston_flow_m3_s
+        net = self.q_in_m3_s - self.q_out_m3_s - self.q_relief_m3_s + self.q_makeup_m3_s - self.piston_flow_m3_s
         inflow = np.cumsum(0.5 * (net[:, 1:] + net[:, :-1]) * np.diff(self.t_s), axis=1)
         compliance = self.volume_m3 / self.bulk_modulus_pa
         stored = np.cumsum(0.5 * (compliance[:, 1:] + compliance[:, :-1]) * np.diff(self.pressure_pa, axis=1), axis=1)
@@ -323,18 +364,21 @@ def integrate_pressures(
     fine_p = np.empty_like(volume)
     ok = _integrate(
         fine_t, volume, area_p * s_dot, gain * a_in, gain * a_out, float(p_high_pa), float(p_low_pa),
-        p_start, fluid, cyl.laminar_transition_pa, fine_p,
+        p_start, fluid, cyl.laminar_transition_pa, check_valves(cyl), fine_p,
     )
     if not ok:
         raise RuntimeError("cylinder pressure step did not converge")
 
     p = fine_p[:, at]
     a_in, a_out = a_in[:, at], a_out[:, at]
+    relief, makeup = check_valve_flows(p, p_high_pa, p_low_pa, cyl)
     return CylinderPressures(
         t_s=t,
         pressure_pa=p,
         q_in_m3_s=orifice_flow(a_in, p_high_pa - p, cyl),
         q_out_m3_s=orifice_flow(a_out, p - p_low_pa, cyl),
+        q_relief_m3_s=relief,
+        q_makeup_m3_s=makeup,
         piston_flow_m3_s=area_p * s_dot[:, at],
         area_in_m2=a_in,
         area_out_m2=a_out,

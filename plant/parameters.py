@@ -229,6 +229,8 @@ class Cylinder:
     inlet_close_rad: float = _check()
     outlet_open_rad: float = _check()
     outlet_close_rad: float = _check()
+    check_valve_area_m2: float = _check(_positive)
+    check_cracking_pa: float = _check(_non_negative)
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.cylinder_pressure import stroke_phase
+from plant.cylinder_pressure import check_valves, stroke_phase
 from plant.dam_dynamics import DamLoadMaps, pistons_at
 from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
@@ -150,7 +150,7 @@ class Rig:
                     cyl.inlet_area_max_m2, cyl.outlet_area_max_m2, cyl.inlet_open_rad, cyl.inlet_close_rad,
                     cyl.outlet_open_rad, cyl.outlet_close_rad, cyl.valve_ramp_rad,
                     (cyl.air_fraction, cyl.reference_pressure_pa, cyl.oil_bulk_modulus_pa, cyl.polytropic_index),
-                    cyl.laminar_transition_pa)
+                    cyl.laminar_transition_pa, check_valves(cyl))
         return servo, tables, friction, cylinder
 
     def advance_substeps(self, n: int, h_s: float, command: float) -> None:

@@ -34,7 +34,7 @@ def advance(n, h, command, dam, servo, cyl_p, piston_s, piston_v, coef,
             ps, pt, gain, wn, zeta, leak, a_cap, a_rod, retracted, stroke, v_cap0, v_rod0, transition_servo,
             grid, period, lobe, module_angles, lift_factor, m_t, ll_t, lw_t, ww_t, p_t, s_t, s_theta_t, area, case_pa,
             seal_n, pin_ratio, stick_speed, lo, hi, locked, omega, rotation, p_high, p_low,
-            dead, orifice_gain, in_max, out_max, in_open, in_close, out_open, out_close, ramp, fluid, transition):
+            dead, orifice_gain, in_max, out_max, in_open, in_close, out_open, out_close, ramp, fluid, transition, check):
     """n substeps of h seconds; returns OK or PRESSURE_FAILED (a cylinder step found no root).
     `locked`: the DAM is pinned where it is (no motion; the pin takes the net force)."""
     air, p_ref, oil, poly = fluid
@@ -80,7 +80,7 @@ def advance(n, h, command, dam, servo, cyl_p, piston_s, piston_v, coef,
         for m in range(module_angles.size):
             phase[m] = (rotation * n_lobes * (dam[CAM] - module_angles[m])) % (2.0 * math.pi)
         if not pressure_step(cyl_p, piston_s, piston_v, phase, h, area, dead, orifice_gain, in_max, out_max, in_open,
-                              in_close, out_open, out_close, ramp, p_high, p_low, fluid, transition, new_p):
+                              in_close, out_open, out_close, ramp, p_high, p_low, fluid, transition, check, new_p):
             return PRESSURE_FAILED
         cyl_p[:] = new_p
     return OK

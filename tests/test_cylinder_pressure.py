@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -49,21 +50,28 @@ def test_pressures_stay_between_the_port_pressures(kin, rpm, delta_p):
     assert np.all(r.pressure_pa <= r.p_high_pa + 1e3)
 
 
-def test_trapped_expansion_never_goes_negative(proto):
-    """A closed cylinder expanded by 19 % from 35 MPa (oil alone would lose ~300 MPa) keeps a positive
-    pressure that falls below 0.1 MPa: the entrained air takes up the volume. The trapped mass V/v(p)
-    is conserved to 1e-6 (integration error of a smooth expansion at 1 µs steps)."""
-    cyl = proto.cylinder
+def _trapped_expansion(proto):
+    """A cylinder held between its ports' windows (stroke phase 175°) and expanded by 3 mm in 5 ms from 35 MPa."""
     trapped = np.deg2rad(175.0)  # between the inlet's close (170°) and the outlet's open (180°)
     shaft = -trapped / proto.motor.n_lobes  # cylinder 0 at stroke phase 175° when turning clockwise
     duration, stroke = 5e-3, 3e-3
-    r = cp.integrate_pressures(
+    return cp.integrate_pressures(
         proto, np.linspace(0.0, duration, 501),
         lambda t: np.tile(0.010 + stroke * t / duration, (5, 1)),
         lambda t: np.full((5, t.size), stroke / duration),
         lambda t: np.full(t.size, shaft),
         rotation=-1, p_high_pa=35e6, p_low_pa=2e6, p_start_pa=np.full(5, 35e6), max_step_s=1e-6,
     )
+
+
+def test_trapped_expansion_never_goes_negative(proto):
+    """A closed cylinder expanded by 19 % from 35 MPa (oil alone would lose ~300 MPa) keeps a positive
+    pressure that falls below 0.1 MPa: the entrained air takes up the volume (check valves held shut
+    by a cracking pressure of 1 GPa). The trapped mass V/v(p) is conserved to 1e-6 (integration error
+    of a smooth expansion at 1 µs steps)."""
+    shut = dataclasses.replace(proto, cylinder=dataclasses.replace(proto.cylinder, check_cracking_pa=1e9))
+    cyl = shut.cylinder
+    r = _trapped_expansion(shut)
     assert r.area_in_m2[0].max() == 0.0 and r.area_out_m2[0].max() == 0.0
     p = r.pressure_pa[0]
     assert np.all(p > 0.0) and np.all(np.diff(p) < 0.0)
@@ -73,6 +81,47 @@ def test_trapped_expansion_never_goes_negative(proto):
     ) ** (1.0 / cyl.polytropic_index)
     mass = r.volume_m3[0] / v
     assert np.max(np.abs(mass / mass[0] - 1.0)) < 1e-6
+
+
+def test_make_up_check_valve_catches_a_trapped_expansion(proto):
+    """The same expansion with the make-up check: the pressure stops falling within the check's
+    range, p_low − crack − the drop for the piston's flow (1.8 MPa at 0.42 l/s through 12 mm²), and
+    the check's flow is what the piston displaces once it is open."""
+    r = _trapped_expansion(proto)
+    cyl = proto.cylinder
+    piston_flow = float(r.piston_flow_m3_s[0].max())
+    floor, _ = cp.pressure_bounds_pa(35e6, 2e6, piston_flow, cyl)
+    p = r.pressure_pa[0]
+    assert np.all(p >= floor - 1e3)
+    assert p[-1] < 2e6 - cyl.check_cracking_pa
+    assert r.q_makeup_m3_s[0, -1] == pytest.approx(piston_flow, rel=0.02)
+
+
+PAPER_GRID = [(rpm, dp, start, end) for rpm in (96.0, 148.0) for dp in (22e6, 33e6)
+              for start, end in (("full", "half"), ("half", "full"))]
+
+
+@pytest.mark.parametrize("rpm, delta_p, start, end", PAPER_GRID)
+def test_pressures_stay_physical_over_the_paper_grid(kin, rpm, delta_p, start, end):
+    """The paper's fastest adjustments (T_s 19 ms) at both pressures and its two higher speeds: every
+    cylinder pressure stays inside [floor, bound] of the check valves (`pressure_bounds_pa` for the
+    largest flow a piston displaces, A_p·max|ds/dt|): never below 0 Pa absolute, never above p_high +
+    crack + that flow's drop; and in practice within 8 MPa of p_high (42 MPa at 33 MPa: the usual peak
+    rating of a 35 MPa radial-piston motor is 40-45 MPa). Without the checks trapped oil reaches ~480 MPa."""
+    from plant.reference_motion import step_motion
+
+    m, cyl = kin.proto.motor, kin.proto.cylinder
+    l14 = {"full": m.l14_full_m, "half": m.l14_half_m}
+    speed = -rpm * 2.0 * math.pi / 60.0
+    lobe = lobe_time(speed)
+    t = np.arange(0.0, 2 * lobe + 0.019 + lobe, 5e-5)
+    motion = step_motion(t, l14[start], l14[end], 0.019, 2 * lobe)
+    r = cp.motor_pressures(kin, speed, delta_p, t, motion)
+    floor, bound = cp.pressure_bounds_pa(r.p_high_pa, r.p_low_pa, float(np.max(np.abs(r.piston_flow_m3_s))), cyl)
+    p = r.pressure_pa[:, t > lobe]
+    assert floor >= 0.0 and np.all(p > floor)
+    assert np.max(p) <= bound, f"{np.max(p) / 1e6:.1f} MPa above the bound {bound / 1e6:.1f} MPa"
+    assert np.max(p) < r.p_high_pa + 8e6
 
 
 def test_volume_bookkeeping(kin):
