@@ -138,6 +138,8 @@ class DesignFigures:
     tdc_drift_rms_m: float
     worst_transmission_deg: float
     holding_force_proxy_n: float
+    """Virtual-work holding force at 100 % [N]; `holding_forces_proxy_n` at 5 lengths from 100 to 50 %."""
+    holding_forces_proxy_n: tuple[float, ...]
     tdc_slopes: tuple[float, float]
     bdc_slopes: tuple[float, float]
 
@@ -166,14 +168,15 @@ def design_figures(proto: Prototype, phase_points: int = PHASE_POINTS, table_poi
     p = proto.cylinder
     local_phase = stroke_phase(phase, 1, m.n_lobes, -1)[0]  # clockwise, the paper's motoring direction
     gauge = np.where(local_phase < np.pi, p.low_pressure_pa + target.delta_p_pa, p.low_pressure_pa) - proto.dynamics.case_pressure_pa
-    force = -m.n_pistons * m.piston_area_m2 * float(np.mean(gauge * ds[0]))
+    forces = -m.n_pistons * m.piston_area_m2 * np.mean(gauge * ds[:5], axis=1)
     angles = transmission_angles(kin, points=transmission_points)
     return DesignFigures(
         stroke_half_m=float(bottom[4] - top[4]),
         max_phase_shift_deg=float(np.max(np.abs(shift))),
         tdc_drift_rms_m=float(np.sqrt(np.mean((top[:5] - top[0]) ** 2))),
         worst_transmission_deg=float(np.rad2deg(angles.worst())),
-        holding_force_proxy_n=force,
+        holding_force_proxy_n=float(forces[0]),
+        holding_forces_proxy_n=tuple(float(v) for v in forces),
         tdc_slopes=(float(ds[5, i_top[5]]), float(ds[6, i_top[6]])),
         bdc_slopes=(float(ds[5, i_bottom[5]]), float(ds[6, i_bottom[6]])),
     )
@@ -187,6 +190,16 @@ def _refined(samples: np.ndarray, i: np.ndarray, sign: int) -> tuple[np.ndarray,
     denom = ym - 2 * y0 + yp
     shift = np.where(denom != 0, 0.5 * (ym - yp) / np.where(denom != 0, denom, 1), 0.0)
     return sign * (y0 - 0.25 * (ym - yp) * shift), i + shift
+
+
+def actuator_force_limits_n(proto: Prototype) -> tuple[float, float]:
+    """Largest retraction (negative) and extension force the rig's actuators give at full valve
+    opening with the chambers at supply and tank pressure (paper §2.7: 10.34 MPa supply)."""
+    d, sv = proto.dynamics, proto.servo
+    cap, rod = d.actuator_cap_area_m2, d.actuator_rod_area_m2
+    extend = d.n_actuators * (sv.supply_pressure_pa * cap - sv.tank_pressure_pa * rod)
+    retract = d.n_actuators * (sv.supply_pressure_pa * rod - sv.tank_pressure_pa * cap)
+    return -retract, extend
 
 
 def _wrapped(angle):

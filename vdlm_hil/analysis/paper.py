@@ -1,7 +1,10 @@
 """`vdlm-hil paper`: the paper's results beside the model's, and the analogues of its Figs 9–12.
 
-Every number of the table is computed here from the model; the paper's values are quoted with
-where they come from. Writes `paper.md`, `paper.json` and `fig9.png` … `fig12.png`.
+Every number of the table and of its notes is computed here from the model; the paper's values are
+quoted with where they come from. Forces are signed: positive = extension (the paper's Fig 9
+convention), the total of both actuators. Rows are "fitted" (a paper number the geometry was
+identified against, `plant.geometry_design`; at most three) or "predicted" (the real test).
+Writes `paper.md`, `paper.json` and `fig9.png` … `fig12.png`.
 """
 
 from __future__ import annotations
@@ -17,33 +20,39 @@ import numpy as np
 from scipy.signal import find_peaks
 
 from plant.analysis import Analysis, MotorModel
+from plant.geometry_design import HOLDING_TARGET
 from plant.parameters import DEFAULT_PARAMETER_FILE
+from plant.reference_motion import natural_frequency
 from vdlm_hil import __version__
-from vdlm_hil.analysis.sweep import Case, Summary, analyse_case, run_sweep
+from vdlm_hil.analysis.sweep import Case, Summary, run_sweep
 
 SPEEDS_RPM = (40.0, 96.0, 148.0)
 PRESSURES_PA = (22e6, 33e6)
 SETTLING_TIMES_S = (0.019, 0.025, 0.050, 0.075, 0.100, 0.150)
 SIZING_PRESSURE_PA = 13.79e6  # paper §3.2: 2000 psi
-CONSTANT_CASE_DP_PA = 22e6
-"""Δp of the constant-displacement row (40 rpm, 100 %): the paper does not state the test's Δp; the
-lower of its two analysis pressures is taken (not fitted)."""
-HOLDING_NOTE = "0.27–0.37 at 100 % with the chosen ones; 1.86 kN would need about 0.04"
-PEAK_NOTE = ("peaks include trapped-oil spikes: the DAM moves the pistons while a valve window is closed; "
-             "the baseline is the large holding force")
+CONSTANT_CASE_DP_PA = HOLDING_TARGET.delta_p_pa
+"""Δp of the constant-displacement row (40 rpm, 100 %): the paper does not state Fig 8's; 22 MPa is
+assumed, for the reasons `plant.geometry_design.HoldingTarget` gives."""
 INERTIA_THRESHOLD = 0.10
 """Inertia "matters" once the inertial force reaches this fraction of the constant-displacement peak."""
+TOLERANCE = {"fitted": 0.02, "predicted": 0.10}
+"""Relative difference a row must stay within: fitted rows 2 %, predicted rows 10 % (the paper's own
+model-to-experiment difference, 10.47 %, rounded)."""
+EXPERIMENT_FORCE_N = 1664.9
+"""§3.1: the measured holding force at 100 %, 40 rpm (unsigned in the paper)."""
 
 
 @dataclass(frozen=True)
 class Row:
     """One result of the paper beside the model's value."""
 
+    key: str
     result: str
     paper: float | None
     model: float
     unit: str
     source: str
+    status: str = "predicted"
     note: str = ""
 
     @property
@@ -53,13 +62,17 @@ class Row:
         return (self.model - self.paper) / abs(self.paper)
 
     @property
+    def tolerance(self) -> float | None:
+        return None if self.paper is None else TOLERANCE[self.status]
+
+    @property
     def verdict(self) -> str:
         d = self.difference
-        if d is None:
+        if self.paper is None:
             return "no paper value"
-        if not math.isfinite(self.model):
+        if d is None:
             return "not reached"
-        return "within 10 %" if abs(d) <= 0.10 else "misses 10 %"
+        return f"within {self.tolerance:.0%}" if abs(d) <= self.tolerance else f"misses {self.tolerance:.0%}"
 
 
 def grid_cases(model: MotorModel) -> list[Case]:
@@ -75,13 +88,26 @@ def grid_cases(model: MotorModel) -> list[Case]:
     return list(dict.fromkeys(cases))
 
 
-def _find(summaries: dict, speed, dp, start, end=None, ts=None) -> Summary:
-    return summaries[Case(speed, dp, start, end, ts)]
+def series_cases(model: MotorModel) -> dict[str, Case]:
+    """The cases whose whole time series the rows and figures need, by name."""
+    full, half = model.proto.motor.l14_full_m, model.proto.motor.l14_half_m
+    return {
+        "constant": Case(96.0, 33e6, full),
+        "fig9": Case(96.0, 33e6, full, half, 0.3),
+        **{f"dec{ts}": Case(96.0, 33e6, full, half, ts) for ts in (0.019, 0.050, 0.150)},
+        **{f"inc{ts}": Case(96.0, 33e6, half, full, ts) for ts in (0.019, 0.050, 0.150)},
+        "flow25": Case(96.0, 33e6, full, half, 0.025),
+        "flow50": Case(96.0, 33e6, full, half, 0.050),
+    }
 
 
 def _growth(a: Summary, b: Summary) -> float:
     """Percent by which a's peak force magnitude exceeds b's."""
     return 100.0 * (a.max_abs_force_n / b.max_abs_force_n - 1.0)
+
+
+def _kn(force_n: float) -> str:
+    return f"{force_n / 1e3:+.2f} kN"
 
 
 def force_peaks_per_revolution(a: Analysis) -> int:
@@ -100,8 +126,8 @@ def inertia_threshold_s(summaries: dict, speed, dp, full, half) -> float:
     """Longest settling time at which the inertial force (with minus without inertia) reaches
     `INERTIA_THRESHOLD` of the peak force at constant start displacement (interpolated in T_s)."""
     ts = np.array(SETTLING_TIMES_S)
-    base = _find(summaries, speed, dp, full).max_abs_force_n
-    share = np.array([_find(summaries, speed, dp, full, half, t).max_inertial_force_n / base for t in ts])
+    base = summaries[Case(speed, dp, full)].max_abs_force_n
+    share = np.array([summaries[Case(speed, dp, full, half, t)].max_inertial_force_n / base for t in ts])
     above = share >= INERTIA_THRESHOLD
     if above.all():
         return float(ts[-1])
@@ -111,95 +137,175 @@ def inertia_threshold_s(summaries: dict, speed, dp, full, half) -> float:
     return float(np.interp(INERTIA_THRESHOLD, [share[i + 1], share[i]], [ts[i + 1], ts[i]]))
 
 
+def _peak_note(run: Summary, base: Summary, base_name: str) -> str:
+    return (f"peak |F| {run.max_abs_force_n / 1e3:.2f} kN (extension {run.max_extension_force_n / 1e3:.2f}, retraction "
+            f"{run.max_retraction_force_n / 1e3:.2f}; inertial part up to {run.max_inertial_force_n / 1e3:.2f} kN) against "
+            f"{base.max_abs_force_n / 1e3:.2f} kN {base_name}")
+
+
 def paper_rows(model: MotorModel, summaries: dict, constant: Analysis, adjust_25: Analysis, adjust_50: Analysis) -> list[Row]:
-    full, half = model.proto.motor.l14_full_m, model.proto.motor.l14_half_m
+    """The table: every paper result the model can compute, signed, with computed notes."""
+    m = model.proto.motor
+    full, half = m.l14_full_m, m.l14_half_m
     n_act = model.proto.dynamics.n_actuators
+    s = lambda *k: summaries[Case(*k)]  # noqa: E731
     rows = []
-    c40 = _find(summaries, 40.0, CONSTANT_CASE_DP_PA, full)
-    rows.append(Row("actuator force, constant 100 %, 40 rpm (mean magnitude)", 1859.6, abs(c40.mean_force_n), "N",
-                    "§3.1 (model; experiment 1664.9 N)",
-                    f"Δp = {CONSTANT_CASE_DP_PA / 1e6:.0f} MPa assumed; the holding force is the pistons' virtual work "
-                    f"-Σ p·A·∂s/∂l14, and ∂s/∂l14 depends on the angles the paper does not give ({HOLDING_NOTE})"))
-    rows.append(Row("force peaks per revolution, constant 100 %", 35, force_peaks_per_revolution(constant), "1", "§3.1",
-                    f"{constant.speed_rpm:.0f} rpm, Δp = {constant.delta_p_pa / 1e6:.0f} MPa"))
-    s = lambda *k: _find(summaries, *k)  # noqa: E731
-    rows.append(Row("100→50 % at T_s 19 ms vs constant 100 %", 55.8, _growth(s(96.0, 33e6, full, half, 0.019), s(96.0, 33e6, full)),
-                    "%", "§3.2, Fig 10(a), 96 rpm, 33 MPa", PEAK_NOTE))
-    rows.append(Row("50→100 % at T_s 19 ms vs constant 50 %", 12.6, _growth(s(96.0, 33e6, half, full, 0.019), s(96.0, 33e6, half)),
-                    "%", "§3.2, Fig 10(b), 96 rpm, 33 MPa",
-                    "the holding force at 50 % exceeds every force of the way to 100 %, so the peak is the constant one"))
-    rows.append(Row("T_s 50 → 19 ms (100→50 %)", 75.6, _growth(s(96.0, 33e6, full, half, 0.019), s(96.0, 33e6, full, half, 0.050)),
-                    "%", "§5, 96 rpm, 33 MPa", PEAK_NOTE))
+    rows.append(Row("displacement_50", f"displacement at l14 = {half * 1e3:.0f} mm", 50.0,
+                    100.0 * float(model.kin.fractional_displacement(half)[0]), "%", "Table 1", "fitted",
+                    f"stroke {float(model.kin.stroke(half)[0]) * 1e3:.4f} mm of {m.stroke_max_m * 1e3:.0f} mm"))
+    c40 = s(40.0, CONSTANT_CASE_DP_PA, full)
+    rows.append(Row("holding_force_100", "actuator force, constant 100 %, 40 rpm (mean, signed)", HOLDING_TARGET.force_n,
+                    c40.mean_force_n, "N", "§3.1 (model; experiment 1664.9 N)", "fitted",
+                    f"Δp = {CONSTANT_CASE_DP_PA / 1e6:.0f} MPa assumed; a retraction (sign from the paper's percentages); "
+                    f"peak |F| {c40.max_abs_force_n:.0f} N; the experiment's {EXPERIMENT_FORCE_N:g} N is "
+                    f"{100 * (EXPERIMENT_FORCE_N / abs(c40.mean_force_n) - 1):+.1f} % of the model's magnitude (paper: −10.47 %)"))
+    rows.append(Row("peaks_per_revolution", "force peaks per revolution, constant 100 %", 35, force_peaks_per_revolution(constant),
+                    "1", "§3.1", note=f"{constant.speed_rpm:.0f} rpm, Δp = {constant.delta_p_pa / 1e6:.0f} MPa; "
+                    f"{m.n_pistons} pistons × {m.n_lobes} lobes = {m.n_pistons * m.n_lobes}"))
+    dec19, c100, c50 = s(96.0, 33e6, full, half, 0.019), s(96.0, 33e6, full), s(96.0, 33e6, half)
+    rows.append(Row("dec19_vs_constant", "100→50 % at T_s 19 ms vs constant 100 %", 55.8, _growth(dec19, c100), "%",
+                    "§3.2, Fig 10(a), 96 rpm, 33 MPa", note=_peak_note(dec19, c100, "at constant 100 %") +
+                    f"; constant 50 %: {_kn(c50.mean_force_n)} mean"))
+    inc19 = s(96.0, 33e6, half, full, 0.019)
+    rows.append(Row("inc19_vs_constant", "50→100 % at T_s 19 ms vs constant 50 %", 12.6, _growth(inc19, c50), "%",
+                    "§3.2, Fig 10(b), 96 rpm, 33 MPa", note=_peak_note(inc19, c50, "at constant 50 %")))
+    dec50 = s(96.0, 33e6, full, half, 0.050)
+    rows.append(Row("dec50_to_19", "T_s 50 → 19 ms (100→50 %)", 75.6, _growth(dec19, dec50), "%", "§5, 96 rpm, 33 MPa",
+                    note=_peak_note(dec19, dec50, "at T_s 50 ms")))
     for dp, paper in ((33e6, 33.33), (22e6, 47.1)):
-        rows.append(Row(f"T_s 150 → 25 ms at 148 rpm, {dp / 1e6:.0f} MPa (100→50 %)", paper,
-                        _growth(s(148.0, dp, full, half, 0.025), s(148.0, dp, full, half, 0.150)), "%", "§4", PEAK_NOTE))
-    rows.append(Row("settling time below which inertia matters", 75.0,
-                    1e3 * inertia_threshold_s(summaries, 96.0, 33e6, full, half), "ms", "§4, §5",
-                    f"inertial force ≥ {INERTIA_THRESHOLD:.0%} of the constant 100 % peak (96 rpm, 33 MPa, 100→50 %)"))
-    at25 = [v for k, v in summaries.items() if k.settling_time_s == 0.025]
-    f_ext = max(v.max_extension_force_n for v in at25)
-    f_ret = max(v.max_retraction_force_n for v in at25)
+        fast, slow = s(148.0, dp, full, half, 0.025), s(148.0, dp, full, half, 0.150)
+        rows.append(Row(f"dec150_to_25_{dp / 1e6:.0f}", f"T_s 150 → 25 ms at 148 rpm, {dp / 1e6:.0f} MPa (100→50 %)", paper,
+                        _growth(fast, slow), "%", "§4", note=_peak_note(fast, slow, "at T_s 150 ms")))
+    threshold = inertia_threshold_s(summaries, 96.0, 33e6, full, half)
+    share75 = s(96.0, 33e6, full, half, 0.075).max_inertial_force_n / c100.max_abs_force_n
+    rows.append(Row("inertia_threshold", "settling time below which inertia matters", 75.0, 1e3 * threshold, "ms", "§4, §5",
+                    note=f"inertial force ≥ {INERTIA_THRESHOLD:.0%} of the constant 100 % peak (96 rpm, 33 MPa, 100→50 %); "
+                    f"at 75 ms it is {share75:.1%}"))
+    at25 = {k: v for k, v in summaries.items() if k.settling_time_s == 0.025}
+    ext_case = max(at25, key=lambda k: at25[k].max_extension_force_n)
+    ret_case = max(at25, key=lambda k: at25[k].max_retraction_force_n)
+    f_ext, f_ret = at25[ext_case].max_extension_force_n, at25[ret_case].max_retraction_force_n
     a_cap = f_ext / (n_act * SIZING_PRESSURE_PA)
     a_rod = f_ret / (n_act * SIZING_PRESSURE_PA)
-    per = f"per actuator ({n_act} share the force), every speed and Δp at T_s 25 ms"
-    rows.append(Row("minimum cap area at T_s 25 ms, 13.79 MPa", 328, a_cap * 1e6, "mm²", "§3.2", per))
-    rows.append(Row("minimum rod-side area at T_s 25 ms, 13.79 MPa", 299, a_rod * 1e6, "mm²", "§3.2", per))
+    rows.append(Row("cap_area", "minimum cap area at T_s 25 ms, 13.79 MPa", 328, a_cap * 1e6, "mm²", "§3.2",
+                    note=f"largest extension {f_ext / 1e3:.2f} kN ({_case_name(ext_case, full)}) / ({n_act} × 13.79 MPa)"))
+    rows.append(Row("rod_area", "minimum rod-side area at T_s 25 ms, 13.79 MPa", 299, a_rod * 1e6, "mm²", "§3.2",
+                    note=f"largest retraction {f_ret / 1e3:.2f} kN ({_case_name(ret_case, full)}) / ({n_act} × 13.79 MPa)"))
     cap_15 = 1.5 * a_rod
-    rows.append(Row("cap area with A_cap/A_rod = 1.5", 448, cap_15 * 1e6, "mm²", "§3.2",
-                    "sized from the peak forces, so it inherits their differences"))
-    for a, paper in ((adjust_25, 137.0), (adjust_50, None)):
+    rows.append(Row("cap_area_15", "cap area with A_cap/A_rod = 1.5", 448, cap_15 * 1e6, "mm²", "§3.2",
+                    note=f"1.5 × the rod-side area {a_rod * 1e6:.1f} mm²"))
+    for key, a, paper in (("flow_25", adjust_25, 137.0), ("flow_50", adjust_50, None)):
         flow = n_act * cap_15 * np.max(a.l14_dot_m_s) * 60e3
-        rows.append(Row(f"servo flow, 100→50 % at T_s {a.settling_time_s * 1e3:.0f} ms", paper, flow, "l/min",
-                        "§3.2, Fig 12", f"{n_act} actuators of {cap_15 * 1e6:.0f} mm² cap area"))
+        rows.append(Row(key, f"servo flow, 100→50 % at T_s {a.settling_time_s * 1e3:.0f} ms", paper, flow, "l/min",
+                        "§3.2, Fig 12", note=f"{n_act} actuators of {cap_15 * 1e6:.0f} mm² at the peak speed "
+                        f"{np.max(a.l14_dot_m_s):.3f} m/s of Eq 7"))
     w = constant.window(constant.t_step_s)
     ratio = constant.shaft_torque_n_m[w].mean() / constant.ideal_torque_n_m[:, w].sum(axis=0).mean()
-    rows.append(Row("computed / ideal torque (Eq 38), constant 100 %", None, ratio, "1", "§3.2: 'slightly smaller'",
-                    "below 1 means the computed torque is smaller in magnitude"))
+    rows.append(Row("torque_ratio", "computed / ideal torque (Eq 38), constant 100 %", None, ratio, "1",
+                    "§3.2: 'slightly smaller'", note="below 1 means the computed torque is smaller in magnitude"))
     return rows
 
 
-def write_report(rows: list[Row], out: Path, meta: dict) -> None:
+def _case_name(case: Case, full: float) -> str:
+    direction = "100→50 %" if case.l14_start_m == full else "50→100 %"
+    return f"{case.speed_rpm:.0f} rpm, {case.delta_p_pa / 1e6:.0f} MPa, {direction}"
+
+
+def inconsistencies(model: MotorModel, summaries: dict) -> list[str]:
+    """Where the paper's own numbers disagree with each other (or agree), with the arithmetic; the
+    model supplies only the inertial force it takes for a 19 ms move."""
+    m = model.proto.motor
+    full, half = m.l14_full_m, m.l14_half_m
+    cap_force = 2 * 328e-6 * SIZING_PRESSURE_PA
+    rod_force = 2 * 299e-6 * SIZING_PRESSURE_PA
+    inertial = summaries[Case(96.0, 33e6, half, full, 0.019)].max_inertial_force_n
+    f50 = inertial / 0.126
+    ratio = 1.558 / 1.756
+    wn = natural_frequency(0.025, model.proto.cam.tolerance_fraction)
+    v_peak = (half - full) * wn * math.exp(-1.0)
+    flow = 2 * 448e-6 * v_peak * 60e3
+    return [
+        f"**+12.6 % (50→100 % at 19 ms) against the cap sizing.** The peak of a 19 ms move from 50 % can exceed the "
+        f"constant 50 % peak only by the inertial force, {inertial / 1e3:.2f} kN in this model (96 rpm, 33 MPa). "
+        f"+12.6 % then needs a constant 50 % peak of {inertial / 1e3:.2f} / 0.126 = {f50 / 1e3:.1f} kN; the paper's own "
+        f"sizing at T_s 25 ms allows at most 2 × 328 mm² × 13.79 MPa = {cap_force / 1e3:.2f} kN of extension and "
+        f"2 × 299 mm² × 13.79 MPa = {rod_force / 1e3:.2f} kN of retraction over all its cases.",
+        f"**+55.8 % against +75.6 %.** With P₀ the constant 100 % peak, the 19 ms peak is 1.558·P₀ (§3.2) and 1.756 × "
+        f"the 50 ms peak (§5), so the 50 ms peak would be 1.558 / 1.756 = {ratio:.3f}·P₀, below P₀; but a 50 ms move "
+        f"starts at constant 100 % and its peak is at least P₀.",
+        f"**448 mm² and 137 l/min (consistent).** 1.5 × 299 mm² = {1.5 * 299:.1f} mm². Eq 7's peak speed for "
+        f"{(half - full) * 1e3:.0f} mm at T_s 25 ms is A·ω_n/e = {(half - full) * 1e3:.0f} mm × {wn:.1f} rad/s / e = "
+        f"{v_peak:.3f} m/s; 2 × 448 mm² at that speed is {flow:.1f} l/min ({100 * (flow / 137 - 1):+.1f} % of 137).",
+        f"**10.5 % and 10.47 % (consistent).** (1859.6 − 1664.9) / 1859.6 = {(1859.6 - 1664.9) / 1859.6:.2%}.",
+        _sign_note(summaries, full, half, wn),
+    ]
+
+
+def _sign_note(summaries: dict, full: float, half: float, wn: float) -> str:
+    """What constant 100 % peak the §4 percentages imply under each sign of the holding force: the
+    25 ms peak adds the model's inertial lobe of the same sign to it, P·(1 + x) = P + lobe."""
+    parts = []
+    for dp, growth in ((33e6, 0.3333), (22e6, 0.471)):
+        run = summaries[Case(148.0, dp, full, half, 0.025)]
+        parts.append(f"+{growth:.2%} at {dp / 1e6:.0f} MPa: {run.max_inertial_extension_n / growth / 1e3:.1f} kN if extension, "
+                     f"{run.max_inertial_retraction_n / growth / 1e3:.2f} kN if retraction")
+    return ("**The sign of the holding force.** The paper prints 1859.6 N unsigned; its Fig 9 convention is extension "
+            "positive. At 148 rpm and T_s 25 ms the model's inertial force has an extension lobe and a retraction lobe; "
+            "a 150 → 25 ms increase x puts the constant peak at P = lobe / x: " + "; ".join(parts) +
+            f". Only the retraction reading is near 1.86 kN and inside the 2 × 328 mm² × 13.79 MPa = "
+            f"{2 * 328e-6 * SIZING_PRESSURE_PA / 1e3:.2f} kN of the cap sizing: the table takes it as a retraction. "
+            f"(Eq 7's acceleration at the start of a 25 ms step: {(half - full) * wn ** 2:.0f} m/s².)")
+
+
+def write_report(rows: list[Row], out: Path, meta: dict, notes: list[str]) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    data = {"meta": meta, "rows": [dict(asdict(r), model=r.model if math.isfinite(r.model) else None,
-                                        difference=r.difference, verdict=r.verdict) for r in rows]}
+    rows_json = [dict(asdict(r), model=r.model if math.isfinite(r.model) else None, difference=r.difference,
+                      tolerance=r.tolerance, verdict=r.verdict) for r in rows]
+    data = {"meta": meta, "sign_convention": SIGN_CONVENTION, "rows": rows_json, "inconsistencies": notes}
     (out / "paper.json").write_text(json.dumps(data, indent=2, allow_nan=False), encoding="utf-8")
+    predicted = [r for r in rows if r.status == "predicted" and r.paper is not None]
+    within = sum(1 for r in predicted if r.verdict.startswith("within"))
     lines = [
         "# The paper's results beside the model's",
         "",
         f"Model: {meta['parameters']}, vdlm-hil {meta['version']}, {meta['cases']} cases in {meta['wall_time_s']:.1f} s.",
         "",
-        "| result | paper | model | unit | difference | verdict | source | note |",
-        "|---|---:|---:|---|---:|---|---|---|",
+        f"Sign convention: {SIGN_CONVENTION}",
+        "",
+        f"Fitted rows are paper numbers the geometry was identified against (`vdlm-hil mechanism --choose-geometry`); "
+        f"predicted rows are the test: {within} of {len(predicted)} within {TOLERANCE['predicted']:.0%}.",
+        "",
+        "| result | paper | model | unit | difference | status | verdict | source | note |",
+        "|---|---:|---:|---|---:|---|---|---|---|",
     ]
     for r in rows:
         paper = "—" if r.paper is None else f"{r.paper:g}"
         diff = "—" if r.difference is None else f"{100 * r.difference:+.1f} %"
         model = f"{r.model:.4g}" if math.isfinite(r.model) else "—"
-        lines.append(f"| {r.result} | {paper} | {model} | {r.unit} | {diff} | {r.verdict} | {r.source} | {r.note} |")
+        lines.append(f"| {r.result} | {paper} | {model} | {r.unit} | {diff} | {r.status} | {r.verdict} | {r.source} | {r.note} |")
+    lines += ["", "## Where the paper's numbers disagree with each other", ""] + [f"- {n}" for n in notes]
     (out / "paper.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+SIGN_CONVENTION = ("forces are the total of both actuators, positive = extension (the paper's Fig 9); percentages "
+                   "compare peak magnitudes |F|.")
 
 
 def run_paper(out: Path, executor: cf.Executor | None = None, parameter_file=DEFAULT_PARAMETER_FILE,
               progress: bool = True) -> list[Row]:
-    """The whole `vdlm-hil paper`: sweep, rows, report and figures."""
+    """The whole `vdlm-hil paper`: sweep (the figures' series on the same executor), rows, report, figures."""
     from vdlm_hil.analysis.paper_figures import draw_figures
 
     start = time.perf_counter()
     model = MotorModel.load(parameter_file)
     cases = grid_cases(model)
-    summaries = dict(zip(cases, run_sweep(cases, executor, parameter_file, progress, "paper grid")))
-    full, half = model.proto.motor.l14_full_m, model.proto.motor.l14_half_m
-    series = {
-        "constant": analyse_case(model, Case(96.0, 33e6, full)),
-        "fig9": analyse_case(model, Case(96.0, 33e6, full, half, 0.3)),
-        **{f"dec{ts}": analyse_case(model, Case(96.0, 33e6, full, half, ts)) for ts in (0.019, 0.050, 0.150)},
-        **{f"inc{ts}": analyse_case(model, Case(96.0, 33e6, half, full, ts)) for ts in (0.019, 0.050, 0.150)},
-        "flow25": analyse_case(model, Case(96.0, 33e6, full, half, 0.025)),
-        "flow50": analyse_case(model, Case(96.0, 33e6, full, half, 0.050)),
-    }
+    named = series_cases(model)
+    summaries_list, analyses = run_sweep(cases, executor, parameter_file, progress, "paper grid", list(named.values()))
+    summaries = dict(zip(cases, summaries_list))
+    series = {name: analyses[case] for name, case in named.items()}
     rows = paper_rows(model, summaries, series["constant"], series["flow25"], series["flow50"])
     draw_figures(out, series, summaries, model)
     meta = {"parameters": str(model.proto.source), "version": __version__, "cases": len(cases),
             "wall_time_s": time.perf_counter() - start}
-    write_report(rows, out, meta)
+    write_report(rows, out, meta, inconsistencies(model, summaries))
     return rows

@@ -44,6 +44,8 @@ class Summary:
     max_retraction_force_n: float
     max_abs_force_no_inertia_n: float
     max_inertial_force_n: float
+    max_inertial_extension_n: float
+    max_inertial_retraction_n: float
     mean_force_n: float
     max_flow_m3_s: float
     friction_iterations: int
@@ -61,6 +63,12 @@ def run_case(case: Case, parameter_file: str = str(DEFAULT_PARAMETER_FILE)) -> S
         return summarise(case, analyse_case(_model(parameter_file), case))
 
 
+def analyse_remote(case: Case, parameter_file: str = str(DEFAULT_PARAMETER_FILE)) -> Analysis:
+    """Analyse one case in this process and return the whole time series (for figures)."""
+    with threadpool_limits(limits=1):
+        return analyse_case(_model(parameter_file), case)
+
+
 def analyse_case(model: MotorModel, case: Case) -> Analysis:
     return analyse(model, case.speed_rpm, case.delta_p_pa, case.l14_start_m, case.l14_end_m, case.settling_time_s)
 
@@ -70,13 +78,16 @@ def summarise(case: Case, a: Analysis) -> Summary:
     lobe = a.t_step_s / 2
     w = a.window(lobe)
     f = a.actuator_force_n[w]
+    inertial = f - a.actuator_force_no_inertia_n[w]
     return Summary(
         case=case,
         max_abs_force_n=float(np.max(np.abs(f))),
         max_extension_force_n=float(np.max(f)),
         max_retraction_force_n=float(-np.min(f)),
         max_abs_force_no_inertia_n=float(np.max(np.abs(a.actuator_force_no_inertia_n[w]))),
-        max_inertial_force_n=float(np.max(np.abs(a.actuator_force_n[w] - a.actuator_force_no_inertia_n[w]))),
+        max_inertial_force_n=float(np.max(np.abs(inertial))),
+        max_inertial_extension_n=float(np.max(inertial)),
+        max_inertial_retraction_n=float(-np.min(inertial)),
         mean_force_n=float(np.mean(f)),
         max_flow_m3_s=float(np.max(a.actuator_flow_m3_s[w])),
         friction_iterations=a.friction_iterations,
@@ -121,18 +132,31 @@ def run_sweep(
     parameter_file: str | Path = DEFAULT_PARAMETER_FILE,
     progress: bool = True,
     description: str = "cases",
-) -> list[Summary]:
-    """Run every case on the executor (a fresh process pool if None); results in the order of `cases`."""
+    series: list[Case] = (),
+) -> list[Summary] | tuple[list[Summary], dict[Case, Analysis]]:
+    """Run every case on the executor (a fresh process pool if None); summaries in the order of `cases`.
+
+    With `series`, those cases' whole time series come back too, as a dict, from the same executor
+    (their summaries are computed from them, so no case runs twice); the result is then a pair.
+    """
     own = executor is None
     executor = executor or default_executor()
     try:
-        futures = {executor.submit(run_case, case, str(parameter_file)): i for i, case in enumerate(cases)}
-        results: list[Summary | None] = [None] * len(cases)
-        with tqdm(total=len(cases), desc=description, unit="case", disable=not progress) as bar:
+        wanted = list(dict.fromkeys(series))
+        futures = {executor.submit(analyse_remote, case, str(parameter_file)): case for case in wanted}
+        futures.update({executor.submit(run_case, case, str(parameter_file)): case for case in cases if case not in futures.values()})
+        done: dict[Case, Summary] = {}
+        analyses: dict[Case, Analysis] = {}
+        with tqdm(total=len(futures), desc=description, unit="case", disable=not progress) as bar:
             for future in cf.as_completed(futures):
-                results[futures[future]] = future.result()
+                case, value = futures[future], future.result()
+                if isinstance(value, Analysis):
+                    analyses[case] = value
+                    value = summarise(case, value)
+                done[case] = value
                 bar.update()
-        return results  # type: ignore[return-value]
+        summaries = [done[case] for case in cases]
+        return (summaries, analyses) if series else summaries
     finally:
         if own:
             executor.shutdown()
