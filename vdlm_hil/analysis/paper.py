@@ -220,16 +220,21 @@ def inconsistencies(model: MotorModel, summaries: dict) -> list[str]:
     rod_force = 2 * 299e-6 * SIZING_PRESSURE_PA
     inertial = summaries[Case(96.0, 33e6, half, full, 0.019)].max_inertial_force_n
     f50 = inertial / 0.126
+    d = model.proto.dynamics
+    rods_kg = d.n_actuators * (1.0 - d.barrel_mass_fraction) * model.proto.inertia.m14_kg
+    a0 = (half - full) * natural_frequency(0.019, model.proto.cam.tolerance_fraction) ** 2
     ratio = 1.558 / 1.756
     wn = natural_frequency(0.025, model.proto.cam.tolerance_fraction)
     v_peak = (half - full) * wn * math.exp(-1.0)
     flow = 2 * 448e-6 * v_peak * 60e3
     return [
-        f"**+12.6 % (50→100 % at 19 ms) against the cap sizing.** The peak of a 19 ms move from 50 % can exceed the "
-        f"constant 50 % peak only by the inertial force, {inertial / 1e3:.2f} kN in this model (96 rpm, 33 MPa). "
-        f"+12.6 % then needs a constant 50 % peak of {inertial / 1e3:.2f} / 0.126 = {f50 / 1e3:.1f} kN; the paper's own "
-        f"sizing at T_s 25 ms allows at most 2 × 328 mm² × 13.79 MPa = {cap_force / 1e3:.2f} kN of extension and "
-        f"2 × 299 mm² × 13.79 MPa = {rod_force / 1e3:.2f} kN of retraction over all its cases.",
+        f"**+12.6 % (50→100 % at 19 ms) against the cap sizing.** A 19 ms move from 50 % starts with Eq 7's "
+        f"acceleration A·ω_n² = {a0:.0f} m/s²; the actuators' rods alone ({rods_kg:.2f} kg) need {rods_kg * a0 / 1e3:.2f} kN "
+        f"for it (this model's whole inertial force: {inertial / 1e3:.2f} kN at 96 rpm, 33 MPa). If that adds to the "
+        f"holding force at the peak, as the paper's Fig 10 shows, +12.6 % needs a constant 50 % peak of "
+        f"{rods_kg * a0 / 1e3:.2f} / 0.126 = {rods_kg * a0 / 0.126 / 1e3:.1f} kN at least ({f50 / 1e3:.0f} kN with the "
+        f"model's inertia); the paper's own sizing at T_s 25 ms allows at most 2 × 328 mm² × 13.79 MPa = "
+        f"{cap_force / 1e3:.2f} kN of extension and 2 × 299 mm² × 13.79 MPa = {rod_force / 1e3:.2f} kN of retraction.",
         f"**+55.8 % against +75.6 %.** With P₀ the constant 100 % peak, the 19 ms peak is 1.558·P₀ (§3.2) and 1.756 × "
         f"the 50 ms peak (§5), so the 50 ms peak would be 1.558 / 1.756 = {ratio:.3f}·P₀, below P₀; but a 50 ms move "
         f"starts at constant 100 % and its peak is at least P₀.",
@@ -239,6 +244,26 @@ def inconsistencies(model: MotorModel, summaries: dict) -> list[str]:
         f"**10.5 % and 10.47 % (consistent).** (1859.6 − 1664.9) / 1859.6 = {(1859.6 - 1664.9) / 1859.6:.2%}.",
         _sign_note(summaries, full, half, wn),
     ]
+
+
+def miss_reasons(model: MotorModel, summaries: dict) -> list[str]:
+    """What sets the predicted rows' misses, in the model's own numbers: the holding force at 50 %."""
+    full, half = model.proto.motor.l14_full_m, model.proto.motor.l14_half_m
+    lines = []
+    for dp in PRESSURES_PA:
+        c100, c50 = summaries[Case(96.0, dp, full)], summaries[Case(96.0, dp, half)]
+        lines.append(f"At 96 rpm, {dp / 1e6:.0f} MPa the model holds 100 % with {_kn(c100.mean_force_n)} (peak |F| "
+                     f"{c100.max_abs_force_n / 1e3:.2f} kN) and 50 % with {_kn(c50.mean_force_n)} (peak |F| "
+                     f"{c50.max_abs_force_n / 1e3:.2f} kN): {c50.max_abs_force_n / c100.max_abs_force_n:.1f} × the 100 % peak.")
+    c100, c50 = summaries[Case(96.0, 33e6, full)], summaries[Case(96.0, 33e6, half)]
+    lines.append(f"A 100 → 50 % move ends at the 50 % force, so its peak is at least the 50 % peak: the model's percentages "
+                 f"against constant 100 % start from {_growth(c50, c100):+.0f} %, and those between two settling times from "
+                 f"about 0 %. The paper's +55.8 % bounds its own 50 % peak by 1.558 × the 100 % peak, "
+                 f"{1.558 * c100.max_abs_force_n / 1e3:.2f} kN at this model's 100 % peak: the paper's linkage holds 50 % "
+                 f"with far less force than this geometry, whose 100 % force is fitted but whose 50 % force is not.")
+    lines.append("The sizing rows take the largest forces of all T_s 25 ms cases, which are the 50 % holding forces at "
+                 "33 MPa here; the flow rows follow the rod-side area (1.5 × A_rod) and Eq 7's speed.")
+    return lines
 
 
 def _sign_note(summaries: dict, full: float, half: float, wn: float) -> str:
@@ -257,11 +282,12 @@ def _sign_note(summaries: dict, full: float, half: float, wn: float) -> str:
             f"(Eq 7's acceleration at the start of a 25 ms step: {(half - full) * wn ** 2:.0f} m/s².)")
 
 
-def write_report(rows: list[Row], out: Path, meta: dict, notes: list[str]) -> None:
+def write_report(rows: list[Row], out: Path, meta: dict, notes: list[str], reasons: list[str]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     rows_json = [dict(asdict(r), model=r.model if math.isfinite(r.model) else None, difference=r.difference,
                       tolerance=r.tolerance, verdict=r.verdict) for r in rows]
-    data = {"meta": meta, "sign_convention": SIGN_CONVENTION, "rows": rows_json, "inconsistencies": notes}
+    data = {"meta": meta, "sign_convention": SIGN_CONVENTION, "rows": rows_json, "inconsistencies": notes,
+            "miss_reasons": reasons}
     (out / "paper.json").write_text(json.dumps(data, indent=2, allow_nan=False), encoding="utf-8")
     predicted = [r for r in rows if r.status == "predicted" and r.paper is not None]
     within = sum(1 for r in predicted if r.verdict.startswith("within"))
@@ -284,6 +310,7 @@ def write_report(rows: list[Row], out: Path, meta: dict, notes: list[str]) -> No
         model = f"{r.model:.4g}" if math.isfinite(r.model) else "—"
         lines.append(f"| {r.result} | {paper} | {model} | {r.unit} | {diff} | {r.status} | {r.verdict} | {r.source} | {r.note} |")
     lines += ["", "## Where the paper's numbers disagree with each other", ""] + [f"- {n}" for n in notes]
+    lines += ["", "## What sets the misses", ""] + [f"- {n}" for n in reasons]
     (out / "paper.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
@@ -307,5 +334,5 @@ def run_paper(out: Path, executor: cf.Executor | None = None, parameter_file=DEF
     draw_figures(out, series, summaries, model)
     meta = {"parameters": str(model.proto.source), "version": __version__, "cases": len(cases),
             "wall_time_s": time.perf_counter() - start}
-    write_report(rows, out, meta, inconsistencies(model, summaries))
+    write_report(rows, out, meta, inconsistencies(model, summaries), miss_reasons(model, summaries))
     return rows
