@@ -164,11 +164,7 @@ def design_figures(proto: Prototype, phase_points: int = PHASE_POINTS, table_poi
     bottom, bottom_at = _refined(s, i_bottom, +1)
     to_phase = 2 * np.pi / phase_points
     shift = np.rad2deg(np.concatenate([_wrapped(top_at[:5] * to_phase), _wrapped(bottom_at[:5] * to_phase - np.pi)]))
-    # Holding force at 100 % (row 0), one module over one lobe: every module sees the same lobe.
-    p = proto.cylinder
-    local_phase = stroke_phase(phase, 1, m.n_lobes, -1)[0]  # clockwise, the paper's motoring direction
-    gauge = np.where(local_phase < np.pi, p.low_pressure_pa + target.delta_p_pa, p.low_pressure_pa) - proto.dynamics.case_pressure_pa
-    forces = -m.n_pistons * m.piston_area_m2 * np.mean(gauge * ds[:5], axis=1)
+    forces = _virtual_work_n(proto, phase, ds[:5], target.delta_p_pa)
     angles = transmission_angles(kin, points=transmission_points)
     return DesignFigures(
         stroke_half_m=float(bottom[4] - top[4]),
@@ -180,6 +176,24 @@ def design_figures(proto: Prototype, phase_points: int = PHASE_POINTS, table_poi
         tdc_slopes=(float(ds[5, i_top[5]]), float(ds[6, i_top[6]])),
         bdc_slopes=(float(ds[5, i_bottom[5]]), float(ds[6, i_bottom[6]])),
     )
+
+
+def _virtual_work_n(proto: Prototype, cam_angle: np.ndarray, ds_dl14: np.ndarray, delta_p_pa: float) -> np.ndarray:
+    """Frictionless mean holding force of all pistons, −n·A_p·mean((p − p_case)·∂s/∂l14), from one
+    module's ∂s/∂l14 over one lobe (rows: actuator lengths; every module sees the same lobe), the
+    ports' pressures idealised: p_high on the power stroke, p_low on the return, motoring clockwise."""
+    m, cyl = proto.motor, proto.cylinder
+    phase = stroke_phase(cam_angle, 1, m.n_lobes, -1)[0]
+    gauge = np.where(phase < np.pi, cyl.low_pressure_pa + delta_p_pa, cyl.low_pressure_pa) - proto.dynamics.case_pressure_pa
+    return -m.n_pistons * m.piston_area_m2 * np.mean(gauge * ds_dl14, axis=-1)
+
+
+def holding_forces_n(kin: MotorKinematics, l14_m, delta_p_pa: float, phase_points: int = PHASE_POINTS) -> np.ndarray:
+    """Frictionless mean holding force [N] at each actuator length (positive = extension), quasi-static."""
+    l14 = np.atleast_1d(np.asarray(l14_m, dtype=float))
+    cam = np.arange(phase_points) * (kin.lobe_period / phase_points)
+    ds = kin.solve(np.tile(cam, l14.size), np.repeat(l14, phase_points), 1.0).linkage.s_dot[0]
+    return _virtual_work_n(kin.proto, cam, ds.reshape(l14.size, phase_points), delta_p_pa)
 
 
 def _refined(samples: np.ndarray, i: np.ndarray, sign: int) -> tuple[np.ndarray, np.ndarray]:

@@ -14,6 +14,7 @@ from vdlm_hil.analysis import tune as tune_command
 
 
 def _mechanism(args: argparse.Namespace) -> int:
+    from plant.geometry_design import actuator_force_limits_n
     from plant.kinematics import MotorKinematics
     from vdlm_hil.analysis.mechanism import displacement_table, draw_mechanism, format_table
 
@@ -23,7 +24,7 @@ def _mechanism(args: argparse.Namespace) -> int:
     Path(args.out).mkdir(parents=True, exist_ok=True)  # an unwritable folder stops here, before any output
     kin = MotorKinematics(proto)
     print(f"parameters: {proto.source}")
-    print(format_table(displacement_table(kin)))
+    print(format_table(displacement_table(kin), actuator_force_limits_n(proto)))
     png = draw_mechanism(kin, Path(args.out) / "mechanism.png")
     print(f"drawing: {png}")
     return 0

@@ -7,8 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
-from plant.geometry_design import HOLDING_TARGET, PHASE_LIMIT_DEG, TRANSMISSION_BOUND_RAD, Identification
+from plant.geometry_design import (HOLDING_TARGET, PHASE_LIMIT_DEG, TRANSMISSION_BOUND_RAD, Identification,
+                                   actuator_force_limits_n, holding_forces_n)
 from plant.kinematics import MotorKinematics
+
+
+MARGIN_PRESSURES_PA = (5e6, 22e6)
+"""Δp of the campaigns' steps, where the table reports the holding force and the actuators' margin."""
 
 
 @dataclass(frozen=True)
@@ -17,6 +22,10 @@ class DisplacementRow:
     stroke_m: float
     fraction: float
     displacement_m3: float
+    holding_force_n: tuple[float, ...]
+    """Frictionless mean holding force at each of MARGIN_PRESSURES_PA, 40 rpm quasi-static [N]."""
+    margin: tuple[float, ...]
+    """Share of the actuators' force in that direction left over (1 − F/F_max; below 0: cannot hold)."""
 
 
 def displacement_table(kin: MotorKinematics, points: int = 11) -> list[DisplacementRow]:
@@ -25,13 +34,23 @@ def displacement_table(kin: MotorKinematics, points: int = 11) -> list[Displacem
     l14 = np.linspace(m.l14_full_m, m.l14_half_m, points)
     stroke = kin.stroke(l14)
     volume = m.n_pistons * m.n_lobes * m.piston_area_m2 * stroke
-    return [DisplacementRow(*row) for row in zip(l14, stroke, stroke / m.stroke_max_m, volume)]
+    retract, extend = actuator_force_limits_n(kin.proto)
+    forces = np.array([holding_forces_n(kin, l14, dp) for dp in MARGIN_PRESSURES_PA]).T
+    margins = 1.0 - np.where(forces >= 0, forces / extend, forces / retract)
+    return [DisplacementRow(*row[:4], tuple(map(float, row[4])), tuple(map(float, row[5])))
+            for row in zip(l14, stroke, stroke / m.stroke_max_m, volume, forces, margins)]
 
 
-def format_table(rows: list[DisplacementRow]) -> str:
-    lines = ["  l14 [mm]   stroke [mm]   displacement [%]   [cc/rev]"]
+def format_table(rows: list[DisplacementRow], limits_n: tuple[float, float] | None = None) -> str:
+    """The displacement table with the holding force and the actuators' margin at each campaign Δp."""
+    heads = "".join(f"   F {dp / 1e6:.0f} MPa [kN]  margin" for dp in MARGIN_PRESSURES_PA)
+    lines = [f"  l14 [mm]   stroke [mm]   displacement [%]   [cc/rev]{heads}"]
     for r in rows:
-        lines.append(f"  {r.l14_m * 1e3:8.2f}   {r.stroke_m * 1e3:11.4f}   {r.fraction * 100:16.2f}   {r.displacement_m3 * 1e6:8.1f}")
+        cells = "".join(f"   {f / 1e3:+13.2f}  {g:+6.0%}" for f, g in zip(r.holding_force_n, r.margin))
+        lines.append(f"  {r.l14_m * 1e3:8.2f}   {r.stroke_m * 1e3:11.4f}   {r.fraction * 100:16.2f}   {r.displacement_m3 * 1e6:8.1f}{cells}")
+    if limits_n is not None:
+        lines.append(f"  holding force: frictionless, quasi-static (positive = extension); margin: share of the "
+                     f"actuators' {limits_n[1] / 1e3:+.2f} / {limits_n[0] / 1e3:+.2f} kN left (10.34 MPa supply)")
     return "\n".join(lines)
 
 
