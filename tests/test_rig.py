@@ -116,12 +116,20 @@ def test_locked_dam_needs_the_inverse_models_force(proto, kin):
 
 
 def test_centred_valve_holds_a_balanced_load(rig_args):
-    """Shaft still and no pressure difference: the initial chambers balance the load and the
-    centred valve keeps them; the DAM does not move in 2 s."""
+    """Shaft still and no pressure difference: the initial chambers balance the load (the DAM is
+    stuck after the first step) and the centred valve lets it move no faster than its leakage
+    allows, v = 2·C_l·(p_m·(A_cap - A_rod) - F_h)/(A_cap² + A_rod²) with F_h the load (the creep test
+    below checks that rate within 5 %; here the chambers still relax, so 1.2× of it bounds the
+    mean over 2 s). With the identified geometry the pistons' 2 MPa load is +2.0 kN here."""
     rig = Rig(**dict(rig_args, speed_rpm=0.0, delta_p_pa=0.0), l14_m=0.135)
     start = rig.l14
+    rig.step(0.0, 1e-4)
+    tr, c = rig.truth(), rig.circuit
+    assert tr.stuck and tr.hydraulic_force_n == pytest.approx(tr.load_force_n, rel=1e-3, abs=5.0)
+    mid = 0.5 * (c.supply_pa + c.tank_pa)
+    bound = 2 * c.leakage * abs(mid * (c.cap_area_m2 - c.rod_area_m2) - tr.load_force_n) / (c.cap_area_m2**2 + c.rod_area_m2**2)
     rig.step(0.0, 2.0)
-    assert rig.l14 == start and rig.truth().stuck
+    assert abs(rig.l14 - start) <= 1.2 * bound * 2.0
 
 
 def test_centred_valve_creeps_at_the_leakage_rate(rig_args):
@@ -200,14 +208,15 @@ def test_substep_refinement_converges(rig_args):
 def test_rig_starts_with_its_load_balanced(rig_args, l14_m):
     """At 100 % and at 50 % (a load the cap side alone cannot take with the rod side mid-way) the
     chambers start within tank … supply and their force equals the mechanism's load after the first
-    substep (0.1 %: the cylinder pressures move in those 100 µs)."""
+    substep (0.1 %, or 5 N for the small 100 % load at 5 MPa, -0.47 kN: the cylinder pressures move in
+    those 100 µs)."""
     rig = Rig(**rig_args, l14_m=l14_m)
     c = rig.circuit
     cap, rod = rig.servo[2], rig.servo[3]
     assert c.tank_pa <= cap <= c.supply_pa and c.tank_pa <= rod <= c.supply_pa
     rig.step(0.0, 1e-4)
     tr = rig.truth()
-    assert tr.stuck and tr.hydraulic_force_n == pytest.approx(tr.load_force_n, rel=1e-3)
+    assert tr.stuck and tr.hydraulic_force_n == pytest.approx(tr.load_force_n, rel=1e-3, abs=5.0)
 
 
 def test_rig_config_as_built_reaches_the_rig_and_names_its_file(tmp_path, proto, kin):
