@@ -2,10 +2,12 @@
 `vdlm-hil mechanism --choose-geometry` under 60 s, `vdlm-hil paper` under 30 s).
 
 Each command runs as a fresh process (imports, numba cache, worker start-up included), `repeats`
-times; prints every time and the median. Usage: python bench/bench_commands.py [repeats] [which]
+times; prints every wall time, the median, and the median CPU time of the command and its workers
+(on a shared machine, CPU / cores is the wall time an idle 2-core machine would at best need). Usage: python bench/bench_commands.py [repeats] [which]
 with which = all | geometry | paper.
 """
 
+import resource
 import statistics
 import subprocess
 import sys
@@ -18,15 +20,22 @@ COMMANDS = {
 }
 
 
-def timed(argv: list[str], repeats: int) -> list[float]:
-    times = []
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def timed(argv: list[str], repeats: int) -> tuple[list[float], list[float]]:
+    """Wall and CPU seconds of each run."""
+    walls, cpus = [], []
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as out:
             full = argv + [out] if argv[-1] == "--out" else argv
-            t0 = time.perf_counter()
+            cpu0, t0 = _children_cpu_s(), time.perf_counter()
             subprocess.run(full, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            times.append(time.perf_counter() - t0)
-    return times
+            walls.append(time.perf_counter() - t0)
+            cpus.append(_children_cpu_s() - cpu0)
+    return walls, cpus
 
 
 def main() -> None:
@@ -34,8 +43,9 @@ def main() -> None:
     which = sys.argv[2] if len(sys.argv) > 2 else "all"
     for name, argv in COMMANDS.items():
         if which in ("all", name):
-            times = timed(argv, repeats)
-            print(f"{' '.join(argv[:3]):<34} runs {', '.join(f'{t:.1f}' for t in times)} s; median {statistics.median(times):.1f} s")
+            walls, cpus = timed(argv, repeats)
+            print(f"{' '.join(argv[:3]):<34} wall {', '.join(f'{t:.1f}' for t in walls)} s, median {statistics.median(walls):.1f} s; "
+                  f"CPU median {statistics.median(cpus):.1f} s")
 
 
 if __name__ == "__main__":
