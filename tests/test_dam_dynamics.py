@@ -34,7 +34,7 @@ def test_effective_mass_is_twice_the_kinetic_energy_at_unit_speed(kin, maps):
         l14 = np.full(angle.size, maps.l14_grid[row])
         energy = dyn.kinetic_energy_j(kin.solve(angle, l14, 1.0, 0.0, 0.0))
         assert np.max(np.abs(maps.mass[row] - 2 * energy)) < 1e-9 * maps.mass.max()
-    assert 4.0 < maps.mass.min() and maps.mass.max() < 8.0  # kg, a stated sanity band for the prototype (4.6-7.x here)
+    assert 4.0 < maps.mass.min() and maps.mass.max() < 8.0  # kg, a stated sanity band for the prototype (4.6-5.3 kg here)
 
 
 def test_velocity_term_is_half_the_mass_gradient(maps):

@@ -77,9 +77,9 @@ def test_pi_holds_100_percent_within_the_papers_band(rig_args):
 
 def test_pi_settles_100_to_50_percent(rig_args):
     """The same PI takes the DAM from 100 % to 50 % within 60 ms and then holds the measured
-    displacement within ±0.4 %: at 50 % the chosen geometry's trapped-oil force spikes (up to 14 kN
-    against a mean of 8 kN, see the README) push the DAM against its oil springs, three times the
-    ripple of 100 %."""
+    displacement within ±0.4 %: at 50 % the load's ripple (5.2–7.3 kN about a mean of 6.5 kN at
+    5 MPa) pushes the DAM against its oil springs, and a millimetre of l14 is 2 % of displacement
+    there (0.7 % at 100 %); measured ±0.33 %."""
     rig = Rig(**rig_args, l14_m=0.121)
     lo, hi = rig.kin.l14_range_m
     true, measured = run_pi(rig, rig.proto.motor.l14_half_m, 2000)
