@@ -43,3 +43,29 @@ def test_negative_worker_count_is_one_line(capsys):
     assert main(["paper", "--workers", "-3"]) == 2
     err = capsys.readouterr().err.strip()
     assert err == "vdlm-hil: --workers: must be >= 0 (0: one per core), got -3"
+
+
+def test_identified_geometry_prints_as_valid_toml(proto):
+    """--choose-geometry's output parses as TOML and gives back the geometry exactly (floats by repr)."""
+    import tomllib
+
+    from plant.geometry_design import Identification, design_figures
+    from vdlm_hil.analysis.mechanism import GEOMETRY_FIELDS, geometry_toml
+
+    ident = Identification(proto, design_figures(proto), -1859.6, 2451.0, -0.2, 3.9, 512)
+    parsed = tomllib.loads(geometry_toml(ident, 30.0))
+    assert parsed == {name: getattr(proto.geometry, name) for name in GEOMETRY_FIELDS}
+    assert "np.float64" not in geometry_toml(ident, 30.0)
+
+
+@pytest.mark.slow
+def test_choose_geometry_meets_its_targets(proto):
+    """The whole identification (in this process): stroke 6.000 mm at 0.150 m within 0.05 mm, the
+    full model's holding force within 0.5 % of −1859.6 N, phase and transmission goals met."""
+    from plant.geometry_design import HOLDING_TARGET, PHASE_LIMIT_DEG, TRANSMISSION_BOUND_RAD, choose_geometry
+
+    ident = choose_geometry(proto)
+    f = ident.figures
+    assert f.stroke_half_m == pytest.approx(0.006, abs=5e-5)
+    assert ident.holding_force_n == pytest.approx(HOLDING_TARGET.force_n, rel=5e-3)
+    assert f.max_phase_shift_deg <= PHASE_LIMIT_DEG and f.worst_transmission_deg > TRANSMISSION_BOUND_RAD * 57.29577951308232
