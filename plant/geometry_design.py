@@ -32,8 +32,10 @@ import numpy as np
 from scipy.optimize import least_squares
 from threadpoolctl import threadpool_limits
 
+from plant.analysis import MotorModel, analyse
 from plant.cylinder_pressure import stroke_phase
 from plant.dam import DamMechanism, dyad_solve
+from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
 from plant.parameters import Prototype
 from plant.reference_motion import FASTEST_FRACTION
@@ -283,7 +285,7 @@ def _score_batch(proto: Prototype, xs: list, branches: list, force_target_n: flo
         return [float(np.sum(_residuals_at(proto, x, b, force_target_n) ** 2)) for x, b in zip(xs, branches)]
 
 
-def _refine(proto: Prototype, x0, branches, force_target_n: float, max_evaluations: int) -> tuple[float, list, tuple]:
+def _least_squares(proto: Prototype, x0, branches, force_target_n: float, max_evaluations: int) -> tuple[float, list, tuple]:
     """Least squares (trust region) from one seed; a task for the executor."""
     with _one_blas_thread():
         res = least_squares(lambda x: _residuals_at(proto, x, branches, force_target_n), np.asarray(x0, dtype=float),
@@ -307,9 +309,6 @@ class Identification:
 def holding_force_n(proto: Prototype, target: HoldingTarget = HOLDING_TARGET) -> tuple[float, float]:
     """Mean and peak-magnitude actuator force at 100 %, the target's speed and Δp, by the full
     inverse dynamics (friction and inertia), after the pressures' start-up (one lobe)."""
-    from plant.analysis import MotorModel, analyse
-    from plant.dynamics import InverseDynamics
-
     kin = MotorKinematics(proto)
     model = MotorModel(proto, kin, InverseDynamics(kin))
     a = analyse(model, target.speed_rpm, target.delta_p_pa, proto.motor.l14_full_m)
@@ -353,7 +352,7 @@ def choose_geometry(proto: Prototype, executor: cf.Executor | None = None, seeds
         starts.append(_variables_of(with_geometry(proto, theta8_rad=theta8, theta12_full_rad=theta12, tdc_x_m=x, tdc_y_m=y,
                                                   fourbar_branch=b[0], rocker_branch=b[1], coupler_side=b[2])))
     starts += [(xs[i], bs[i]) for i in _best_per_branch(scores, bs, random_starts)]
-    jobs = [run(_refine, proto, x, b, target.force_n, max_evaluations) for x, b in starts]
+    jobs = [run(_least_squares, proto, x, b, target.force_n, max_evaluations) for x, b in starts]
     best = min((job.result() for job in jobs), key=lambda r: r[0])
     if not best[0] < FAILED**2:
         raise ValueError("no assemblable geometry found: widen the search or check Table 1's lengths")
@@ -361,7 +360,7 @@ def choose_geometry(proto: Prototype, executor: cf.Executor | None = None, seeds
     found = _geometry_from(proto, best[1], best[2])
     mean, _ = holding_force_n(found, target)
     offset = mean - design_figures(found, target=target).holding_force_proxy_n
-    best = _refine(proto, best[1], best[2], target.force_n - offset, max_evaluations // 2)
+    best = _least_squares(proto, best[1], best[2], target.force_n - offset, max_evaluations // 2)
     found = _geometry_from(proto, best[1], best[2])
     mean, peak = holding_force_n(found, target)
     return Identification(found, design_figures(found, target=target), mean, peak, offset, best[0], len(xs))
