@@ -237,3 +237,30 @@ def test_rig_config_as_built_reaches_the_rig_and_names_its_file(tmp_path, proto,
     good.write_text(text.replace("lobe_lift_errors = []", "lobe_lift_errors = [0, 0, 0.03, 0, 0, 0, 0]"))
     rig = Rig(proto, kin=kin, as_built=load_rig_config(good).as_built)
     assert rig.lift_factor[2] == pytest.approx(1.03) and rig.lift_factor[0] == 1.0
+
+
+def test_actuator_chambers_stay_physical_through_fast_moves(rig_args):
+    """Sampled every 1 ms: the valve centred at 100 %, 22 MPa (the campaigns' hold), then at 5 MPa
+    half open to 50 % and fully reversed to brake and return (harder than the campaigns' Eq 7
+    moves). Cap and rod pressure (all actuators as one) stay above 0 Pa absolute and below the
+    campaigns' 16 MPa alarm limit (supply 10.44 MPa: a chamber exceeds it only while the DAM's
+    inertia or load drives the actuator against a closing port)."""
+    rig = Rig(**dict(rig_args, delta_p_pa=22e6), l14_m=0.121)
+    pressures = []
+
+    def run(command, ms, until=lambda: False):
+        for _ in range(ms):
+            rig.step(command, 1e-3)
+            tr = rig.truth()
+            pressures.extend((tr.cap_pressure_pa, tr.rod_pressure_pa))
+            if until():
+                return
+
+    run(0.0, 300)
+    rig.set_operating_point(40.0, 5e6)
+    run(0.5, 400, lambda: rig.l14 >= 0.148)
+    assert rig.l14 >= 0.148
+    run(-1.0, 400, lambda: rig.l14 <= 0.125)
+    assert rig.l14 <= 0.125
+    p = np.array(pressures)
+    assert np.all(p > 0.0) and np.all(p < 16e6), (p.min(), p.max())
