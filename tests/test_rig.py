@@ -80,9 +80,9 @@ def test_pi_holds_100_percent_within_the_papers_band(rig_args):
 
 def test_pi_settles_100_to_50_percent(rig_args):
     """The same PI takes the DAM from 100 % to 50 % within 60 ms and then holds the measured
-    displacement within ±0.4 %: at 50 % the chosen geometry's trapped-oil force spikes (up to 14 kN
-    against a mean of 8 kN, see the README) push the DAM against its oil springs, three times the
-    ripple of 100 %."""
+    displacement within ±0.4 %: at 50 % the load's ripple (5.2–7.3 kN about a mean of 6.5 kN at
+    5 MPa) pushes the DAM against its oil springs, and a millimetre of l14 is 2 % of displacement
+    there (0.7 % at 100 %); measured ±0.33 %."""
     rig = Rig(**rig_args, l14_m=0.121)
     lo, hi = rig.kin.l14_range_m
     measured = run_pi(rig, rig.proto.motor.l14_half_m, 2000)
@@ -119,12 +119,20 @@ def test_locked_dam_needs_the_inverse_models_force(proto, kin):
 
 
 def test_centred_valve_holds_a_balanced_load(rig_args):
-    """Shaft still and no pressure difference: the initial chambers balance the load and the
-    centred valve keeps them; the DAM does not move in 2 s."""
+    """Shaft still and no pressure difference: the initial chambers balance the load (the DAM is
+    stuck after the first step) and the centred valve lets it move no faster than its leakage
+    allows, v = 2·C_l·(p_m·(A_cap - A_rod) - F_h)/(A_cap² + A_rod²) with F_h the load (the creep test
+    below checks that rate within 5 %; here the chambers still relax, so 1.2× of it bounds the
+    mean over 2 s). With the identified geometry the pistons' 2 MPa load is +2.0 kN here."""
     rig = Rig(**dict(rig_args, speed_rpm=0.0, delta_p_pa=0.0), l14_m=0.135)
     start = rig.l14
+    rig.step(0.0, 1e-4)
+    tr, c = rig.truth(), rig.circuit
+    assert tr.stuck and tr.hydraulic_force_n == pytest.approx(tr.load_force_n, rel=1e-3, abs=5.0)
+    mid = 0.5 * (c.supply_pa + c.tank_pa)
+    bound = 2 * c.leakage * abs(mid * (c.cap_area_m2 - c.rod_area_m2) - tr.load_force_n) / (c.cap_area_m2**2 + c.rod_area_m2**2)
     rig.step(0.0, 2.0)
-    assert rig.l14 == start and rig.truth().stuck
+    assert abs(rig.l14 - start) <= 1.2 * bound * 2.0
 
 
 def test_centred_valve_creeps_at_the_leakage_rate(rig_args):
@@ -203,14 +211,15 @@ def test_substep_refinement_converges(rig_args):
 def test_rig_starts_with_its_load_balanced(rig_args, l14_m):
     """At 100 % and at 50 % (a load the cap side alone cannot take with the rod side mid-way) the
     chambers start within tank … supply and their force equals the mechanism's load after the first
-    substep (0.1 %: the cylinder pressures move in those 100 µs)."""
+    substep (0.1 %, or 5 N for the small 100 % load at 5 MPa, -0.47 kN: the cylinder pressures move in
+    those 100 µs)."""
     rig = Rig(**rig_args, l14_m=l14_m)
     c = rig.circuit
     cap, rod = rig.servo[2], rig.servo[3]
     assert c.tank_pa <= cap <= c.supply_pa and c.tank_pa <= rod <= c.supply_pa
     rig.step(0.0, 1e-4)
     tr = rig.truth()
-    assert tr.stuck and tr.hydraulic_force_n == pytest.approx(tr.load_force_n, rel=1e-3)
+    assert tr.stuck and tr.hydraulic_force_n == pytest.approx(tr.load_force_n, rel=1e-3, abs=5.0)
 
 
 def test_rig_config_as_built_reaches_the_rig_and_names_its_file(tmp_path, proto, kin):
@@ -231,3 +240,30 @@ def test_rig_config_as_built_reaches_the_rig_and_names_its_file(tmp_path, proto,
     good.write_text(text.replace("lobe_lift_errors = []", "lobe_lift_errors = [0, 0, 0.03, 0, 0, 0, 0]"))
     rig = Rig(proto, kin=kin, as_built=load_rig_config(good).as_built)
     assert rig.lift_factor[2] == pytest.approx(1.03) and rig.lift_factor[0] == 1.0
+
+
+def test_actuator_chambers_stay_physical_through_fast_moves(rig_args):
+    """Sampled every 1 ms: the valve centred at 100 %, 22 MPa (the campaigns' hold), then at 5 MPa
+    half open to 50 % and fully reversed to brake and return (harder than the campaigns' Eq 7
+    moves). Cap and rod pressure (all actuators as one) stay above 0 Pa absolute and below the
+    campaigns' 16 MPa alarm limit (supply 10.44 MPa: a chamber exceeds it only while the DAM's
+    inertia or load drives the actuator against a closing port)."""
+    rig = Rig(**dict(rig_args, delta_p_pa=22e6), l14_m=0.121)
+    pressures = []
+
+    def run(command, ms, until=lambda: False):
+        for _ in range(ms):
+            rig.step(command, 1e-3)
+            tr = rig.truth()
+            pressures.extend((tr.cap_pressure_pa, tr.rod_pressure_pa))
+            if until():
+                return
+
+    run(0.0, 300)
+    rig.set_operating_point(40.0, 5e6)
+    run(0.5, 400, lambda: rig.l14 >= 0.148)
+    assert rig.l14 >= 0.148
+    run(-1.0, 400, lambda: rig.l14 <= 0.125)
+    assert rig.l14 <= 0.125
+    p = np.array(pressures)
+    assert np.all(p > 0.0) and np.all(p < 16e6), (p.min(), p.max())

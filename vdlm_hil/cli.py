@@ -18,7 +18,7 @@ import importlib
 import sys
 from pathlib import Path
 
-from plant.errors import OptionError, UserError, output_folder
+from plant.errors import UserError, output_folder
 
 EXIT_BAD_INPUT = 2
 EXIT_BUG = 4
@@ -40,63 +40,47 @@ COMMANDS = {
 
 
 def _mechanism(args: argparse.Namespace) -> int:
+    from plant.geometry_design import actuator_force_limits_n
     from plant.kinematics import MotorKinematics
     from plant.parameters import load_prototype
     from vdlm_hil.analysis.mechanism import displacement_table, draw_mechanism, format_table
 
     proto = load_prototype(args.params)
     if args.choose_geometry:
-        return _choose_geometry(proto)
+        return _choose_geometry(args, proto)
     out = output_folder(args.out)  # an unwritable folder stops here, before any output
     kin = MotorKinematics(proto)
     print(f"parameters: {proto.source}")
-    print(format_table(displacement_table(kin)))
+    print(format_table(displacement_table(kin), actuator_force_limits_n(proto)))
     png = draw_mechanism(kin, out / "mechanism.png")
     print(f"drawing: {png}")
     return 0
 
 
-def _choose_geometry(proto) -> int:
-    from plant.geometry_design import choose_geometry, transmission_angles
-    from plant.kinematics import MotorKinematics
+def _choose_geometry(args: argparse.Namespace, proto) -> int:
+    import time
 
-    print("searching the free angles (about two minutes)...", file=sys.stderr)
-    chosen = choose_geometry(proto)
-    kin = MotorKinematics(chosen)
-    g = chosen.geometry
-    print("# [geometry] values for the parameter file:")
-    for name in ("theta8_rad", "theta12_full_rad", "tdc_x_m", "tdc_y_m", "fourbar_branch", "rocker_branch", "coupler_side"):
-        print(f"{name} = {getattr(g, name)!r}")
-    stroke = kin.stroke([chosen.motor.l14_full_m, chosen.motor.l14_half_m])
-    print(f"# stroke at 100 % / 50 %: {stroke[0] * 1e3:.4f} / {stroke[1] * 1e3:.4f} mm")
-    worst = transmission_angles(kin).worst()
-    print(f"# worst transmission angle margin: {worst * 57.29577951308232:.1f} deg")
+    from plant.geometry_design import choose_geometry
+    from vdlm_hil.analysis.mechanism import geometry_toml
+    from vdlm_hil.analysis.sweep import open_executor
+
+    print("identifying the free angles (under a minute on 2 cores)...", file=sys.stderr)
+    start = time.perf_counter()
+    with open_executor(args.workers, args.scheduler) as executor:
+        ident = choose_geometry(proto, executor)
+    print(geometry_toml(ident, time.perf_counter() - start))
     return 0
 
 
 def _paper(args: argparse.Namespace) -> int:
-    import concurrent.futures as cf
-
     from plant.parameters import load_prototype
     from vdlm_hil.analysis.paper import run_paper
+    from vdlm_hil.analysis.sweep import open_executor
 
-    if args.workers < 0:
-        raise OptionError(f"--workers: must be >= 0 (0: one per core), got {args.workers}")
-    load_prototype(args.params)  # a bad file stops here with one line, before any worker starts
-    out = output_folder(args.out)  # an unwritable folder stops here, before the sweep
-    executor = None
-    if args.scheduler:
-        try:
-            from distributed import Client
-        except ImportError:
-            raise OptionError("--scheduler needs dask.distributed: pip install -e '.[dask]'") from None
-        try:
-            executor = Client(args.scheduler, timeout=10).get_executor()
-        except OSError as exc:
-            raise OptionError(f"--scheduler {args.scheduler}: cannot reach it: {exc}".splitlines()[0]) from None
-    elif args.workers:
-        executor = cf.ProcessPoolExecutor(max_workers=args.workers)
-    rows = run_paper(out, executor, args.params, progress=not args.quiet)
+    with open_executor(args.workers, args.scheduler) as executor:  # checks --workers first; workers start lazily
+        load_prototype(args.params)  # a bad file stops here with one line, before any worker starts
+        out = output_folder(args.out)  # an unwritable folder stops here, before the sweep
+        rows = run_paper(out, executor, args.params, progress=not args.quiet)
     width = max(len(r.result) for r in rows)
     for r in rows:
         paper = "—" if r.paper is None else f"{r.paper:g}"
@@ -114,7 +98,9 @@ def add_parser(sub) -> None:
     mech.add_argument("--params", default=str(DEFAULT_PARAMETER_FILE), help="parameter file (TOML)")
     mech.add_argument("--out", default="logs", help="folder for mechanism.png (default: logs)")
     mech.add_argument("--choose-geometry", action="store_true",
-                      help="search the angles the paper leaves open and print them for the parameter file")
+                      help="identify the angles the paper leaves open and print them for the parameter file")
+    mech.add_argument("--workers", type=int, default=0, help="worker processes for --choose-geometry (default: one per core)")
+    mech.add_argument("--scheduler", default="", help="dask.distributed scheduler address for --choose-geometry")
     mech.set_defaults(func=_mechanism)
     paper = sub.add_parser("paper", help=COMMANDS["paper"][1])
     paper.add_argument("--params", default=str(DEFAULT_PARAMETER_FILE), help="parameter file (TOML)")

@@ -7,7 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
+from plant.geometry_design import (HOLDING_TARGET, PHASE_LIMIT_DEG, TRANSMISSION_BOUND_RAD, Identification,
+                                   actuator_force_limits_n, holding_forces_n)
 from plant.kinematics import MotorKinematics
+
+
+MARGIN_PRESSURES_PA = (5e6, 22e6)
+"""Δp of the campaigns' steps, where the table reports the holding force and the actuators' margin."""
 
 
 @dataclass(frozen=True)
@@ -16,6 +22,10 @@ class DisplacementRow:
     stroke_m: float
     fraction: float
     displacement_m3: float
+    holding_force_n: tuple[float, ...]
+    """Frictionless mean holding force at each of MARGIN_PRESSURES_PA, 40 rpm quasi-static [N]."""
+    margin: tuple[float, ...]
+    """Share of the actuators' force in that direction left over (1 − F/F_max; below 0: cannot hold)."""
 
 
 def displacement_table(kin: MotorKinematics, points: int = 11) -> list[DisplacementRow]:
@@ -24,13 +34,49 @@ def displacement_table(kin: MotorKinematics, points: int = 11) -> list[Displacem
     l14 = np.linspace(m.l14_full_m, m.l14_half_m, points)
     stroke = kin.stroke(l14)
     volume = m.n_pistons * m.n_lobes * m.piston_area_m2 * stroke
-    return [DisplacementRow(*row) for row in zip(l14, stroke, stroke / m.stroke_max_m, volume)]
+    retract, extend = actuator_force_limits_n(kin.proto)
+    forces = np.array([holding_forces_n(kin, l14, dp) for dp in MARGIN_PRESSURES_PA]).T
+    margins = 1.0 - np.where(forces >= 0, forces / extend, forces / retract)
+    return [DisplacementRow(*row[:4], tuple(map(float, row[4])), tuple(map(float, row[5])))
+            for row in zip(l14, stroke, stroke / m.stroke_max_m, volume, forces, margins)]
 
 
-def format_table(rows: list[DisplacementRow]) -> str:
-    lines = ["  l14 [mm]   stroke [mm]   displacement [%]   [cc/rev]"]
+def format_table(rows: list[DisplacementRow], limits_n: tuple[float, float] | None = None) -> str:
+    """The displacement table with the holding force and the actuators' margin at each campaign Δp."""
+    heads = "".join(f"   F {dp / 1e6:.0f} MPa [kN]  margin" for dp in MARGIN_PRESSURES_PA)
+    lines = [f"  l14 [mm]   stroke [mm]   displacement [%]   [cc/rev]{heads}"]
     for r in rows:
-        lines.append(f"  {r.l14_m * 1e3:8.2f}   {r.stroke_m * 1e3:11.4f}   {r.fraction * 100:16.2f}   {r.displacement_m3 * 1e6:8.1f}")
+        cells = "".join(f"   {f / 1e3:+13.2f}  {g:+6.0%}" for f, g in zip(r.holding_force_n, r.margin))
+        lines.append(f"  {r.l14_m * 1e3:8.2f}   {r.stroke_m * 1e3:11.4f}   {r.fraction * 100:16.2f}   {r.displacement_m3 * 1e6:8.1f}{cells}")
+    if limits_n is not None:
+        lines.append(f"  holding force: frictionless, quasi-static (positive = extension); margin: share of the "
+                     f"actuators' {limits_n[1] / 1e3:+.2f} / {limits_n[0] / 1e3:+.2f} kN left (10.34 MPa supply)")
+    return "\n".join(lines)
+
+
+GEOMETRY_FIELDS = ("theta8_rad", "theta12_full_rad", "tdc_x_m", "tdc_y_m", "fourbar_branch", "rocker_branch", "coupler_side")
+
+
+def geometry_toml(ident: Identification, seconds: float) -> str:
+    """The identified [geometry] values as lines of valid TOML (floats by repr(float)), with the
+    targets they meet as comments."""
+    g, f, m = ident.proto.geometry, ident.figures, ident.proto.motor
+    t = HOLDING_TARGET
+    lines = [f"# [geometry] values for {Path(str(ident.proto.source)).name}, identified from {ident.candidates} seeds in {seconds:.1f} s:"]
+    for name in GEOMETRY_FIELDS:
+        value = getattr(g, name)
+        lines.append(f"{name} = {repr(float(value)) if isinstance(value, float) else int(value)}")
+    lines += [
+        f"# stroke at l14 = {m.l14_half_m * 1e3:.1f} mm: {f.stroke_half_m * 1e3:.4f} mm (target {m.stroke_max_m / 2 * 1e3:.3f} mm, Table 1)",
+        f"# holding force at 100 %, {t.speed_rpm:.0f} rpm, {t.delta_p_pa / 1e6:.0f} MPa: {ident.holding_force_n:.1f} N mean, "
+        f"{ident.holding_force_peak_n:.1f} N peak magnitude (target {t.force_n:.1f} N, §3.1; "
+        f"virtual-work proxy {f.holding_force_proxy_n:.1f} N, offset {ident.proxy_offset_n:.1f} N)",
+        f"# largest dead-centre phase shift: {f.max_phase_shift_deg:.2f} deg (limit {PHASE_LIMIT_DEG:.0f} deg)",
+        f"# worst transmission angle: {f.worst_transmission_deg:.2f} deg (bound {TRANSMISSION_BOUND_RAD * 180 / np.pi:.0f} deg)",
+        f"# dead-centre slopes ds/dl14 where the actuator is fastest (100->50 %, 50->100 %): "
+        f"TDC {f.tdc_slopes[0]:+.3f}, {f.tdc_slopes[1]:+.3f}; BDC {f.bdc_slopes[0]:+.3f}, {f.bdc_slopes[1]:+.3f}",
+        f"# TDC drift 100 -> 50 %: {f.tdc_drift_rms_m * 1e3:.2f} mm rms; objective {ident.objective:.4g}",
+    ]
     return "\n".join(lines)
 
 

@@ -8,15 +8,19 @@ model once and returns a compact summary of each case (the full time series stay
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from plant.analysis import Analysis, MotorModel, analyse
+from plant.errors import OptionError
 from plant.parameters import DEFAULT_PARAMETER_FILE
 
 
@@ -41,6 +45,8 @@ class Summary:
     max_retraction_force_n: float
     max_abs_force_no_inertia_n: float
     max_inertial_force_n: float
+    max_inertial_extension_n: float
+    max_inertial_retraction_n: float
     mean_force_n: float
     max_flow_m3_s: float
     friction_iterations: int
@@ -52,8 +58,16 @@ def _model(path: str) -> MotorModel:
 
 
 def run_case(case: Case, parameter_file: str = str(DEFAULT_PARAMETER_FILE)) -> Summary:
-    """Analyse one case in this process (the model is built once per process and file)."""
-    return summarise(case, analyse_case(_model(parameter_file), case))
+    """Analyse one case in this process (the model is built once per process and file), with one
+    BLAS thread: the workers share the cores, and threaded BLAS on small matrices only contends."""
+    with threadpool_limits(limits=1):
+        return summarise(case, analyse_case(_model(parameter_file), case))
+
+
+def analyse_remote(case: Case, parameter_file: str = str(DEFAULT_PARAMETER_FILE)) -> Analysis:
+    """Analyse one case in this process and return the whole time series (for figures)."""
+    with threadpool_limits(limits=1):
+        return analyse_case(_model(parameter_file), case)
 
 
 def analyse_case(model: MotorModel, case: Case) -> Analysis:
@@ -65,22 +79,56 @@ def summarise(case: Case, a: Analysis) -> Summary:
     lobe = a.t_step_s / 2
     w = a.window(lobe)
     f = a.actuator_force_n[w]
+    inertial = f - a.actuator_force_no_inertia_n[w]
     return Summary(
         case=case,
         max_abs_force_n=float(np.max(np.abs(f))),
         max_extension_force_n=float(np.max(f)),
         max_retraction_force_n=float(-np.min(f)),
         max_abs_force_no_inertia_n=float(np.max(np.abs(a.actuator_force_no_inertia_n[w]))),
-        max_inertial_force_n=float(np.max(np.abs(a.actuator_force_n[w] - a.actuator_force_no_inertia_n[w]))),
+        max_inertial_force_n=float(np.max(np.abs(inertial))),
+        max_inertial_extension_n=float(np.max(inertial)),
+        max_inertial_retraction_n=float(-np.min(inertial)),
         mean_force_n=float(np.mean(f)),
         max_flow_m3_s=float(np.max(a.actuator_flow_m3_s[w])),
         friction_iterations=a.friction_iterations,
     )
 
 
+def _one_blas_thread() -> None:
+    """Worker initialiser: one BLAS thread per worker process (a least-squares fit in a search loop
+    is 25× slower with threaded BLAS on 2 cores)."""
+    threadpool_limits(limits=1)
+
+
 def default_executor(max_workers: int | None = None) -> cf.Executor:
-    """A process pool with one worker per core (2 on the development machine)."""
-    return cf.ProcessPoolExecutor(max_workers=max_workers or os.cpu_count() or 1)
+    """A process pool with one worker per core (2 on the development machine), one BLAS thread each."""
+    return cf.ProcessPoolExecutor(max_workers=max_workers or os.cpu_count() or 1, initializer=_one_blas_thread)
+
+
+@contextlib.contextmanager
+def open_executor(workers: int = 0, scheduler: str = "") -> Iterator[cf.Executor]:
+    """The executor of a command's `--workers` / `--scheduler`: a dask.distributed cluster's if a
+    scheduler address is given, else a process pool (0 workers: one per core); shut down on exit."""
+    if workers < 0:
+        raise OptionError(f"--workers: must be >= 0 (0: one per core), got {workers}")
+    if scheduler:
+        try:
+            from distributed import Client
+        except ImportError:
+            raise OptionError("--scheduler needs dask.distributed: pip install -e '.[dask]'") from None
+        try:
+            client = Client(scheduler, timeout=10)
+        except OSError as exc:
+            raise OptionError(f"--scheduler {scheduler}: cannot reach it: {exc}".splitlines()[0]) from None
+        with client:
+            yield client.get_executor()
+        return
+    executor = default_executor(workers or None)
+    try:
+        yield executor
+    finally:
+        executor.shutdown()
 
 
 def run_sweep(
@@ -89,18 +137,31 @@ def run_sweep(
     parameter_file: str | Path = DEFAULT_PARAMETER_FILE,
     progress: bool = True,
     description: str = "cases",
-) -> list[Summary]:
-    """Run every case on the executor (a fresh process pool if None); results in the order of `cases`."""
+    series: list[Case] = (),
+) -> list[Summary] | tuple[list[Summary], dict[Case, Analysis]]:
+    """Run every case on the executor (a fresh process pool if None); summaries in the order of `cases`.
+
+    With `series`, those cases' whole time series come back too, as a dict, from the same executor
+    (their summaries are computed from them, so no case runs twice); the result is then a pair.
+    """
     own = executor is None
     executor = executor or default_executor()
     try:
-        futures = {executor.submit(run_case, case, str(parameter_file)): i for i, case in enumerate(cases)}
-        results: list[Summary | None] = [None] * len(cases)
-        with tqdm(total=len(cases), desc=description, unit="case", disable=not progress) as bar:
+        wanted = list(dict.fromkeys(series))
+        futures = {executor.submit(analyse_remote, case, str(parameter_file)): case for case in wanted}
+        futures.update({executor.submit(run_case, case, str(parameter_file)): case for case in cases if case not in futures.values()})
+        done: dict[Case, Summary] = {}
+        analyses: dict[Case, Analysis] = {}
+        with tqdm(total=len(futures), desc=description, unit="case", disable=not progress) as bar:
             for future in cf.as_completed(futures):
-                results[futures[future]] = future.result()
+                case, value = futures[future], future.result()
+                if isinstance(value, Analysis):
+                    analyses[case] = value
+                    value = summarise(case, value)
+                done[case] = value
                 bar.update()
-        return results  # type: ignore[return-value]
+        summaries = [done[case] for case in cases]
+        return (summaries, analyses) if series else summaries
     finally:
         if own:
             executor.shutdown()
