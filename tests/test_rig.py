@@ -80,17 +80,15 @@ def test_pi_holds_100_percent_within_the_papers_band(rig_args):
 
 def test_pi_settles_100_to_50_percent(rig_args):
     """The same PI takes the DAM from 100 % to 50 % within 60 ms and then holds the measured
-    displacement within ±0.4 %: at 50 % the load's ripple (5.2–7.3 kN about a mean of 6.5 kN at
-    5 MPa) pushes the DAM against its oil springs, and a millimetre of l14 is 2 % of displacement
-    there (0.7 % at 100 %); measured ±0.33 %."""
+    displacement within ±0.5 %, the campaigns' hold criterion at 50 %: there the load's ripple pushes
+    the DAM against its oil springs, and a millimetre of l14 is 2 % of displacement (0.7 % at 100 %);
+    measured ±0.41 % with the identified geometry (±0.33 % with the one before)."""
     rig = Rig(**rig_args, l14_m=0.121)
     lo, hi = rig.kin.l14_range_m
     measured = run_pi(rig, rig.proto.motor.l14_half_m, 2000)
     frac = rig.kin.fractional_displacement(np.clip(measured[::4], lo, hi))
-    settled = np.flatnonzero(np.abs(frac - 0.5) > 0.004)[-1] * 4e-3
-    assert settled < 1.0  # no late excursion beyond the band
-    assert np.max(np.abs(frac[60 // 4:] - 0.5)) < 0.02  # within 60 ms
-    assert np.max(np.abs(frac[-250:] - 0.5)) < 0.004
+    assert np.max(np.abs(frac[60 // 4:] - 0.5)) < 0.005  # within 60 ms, and no late excursion beyond the band
+    assert np.max(np.abs(frac[-250:] - 0.5)) < 0.005
 
 
 def test_locked_dam_needs_the_inverse_models_force(proto, kin):

@@ -133,7 +133,9 @@ def test_too_little_free_space_is_refused_before_the_run(tmp_path, monkeypatch):
 def test_a_sink_failing_mid_run_stops_the_run_safely(tmp_path, monkeypatch):
     """The disk filling up during a run with the sinks in the recorder's thread (simulated pacing; the
     logger process's case is in tests/test_realtime.py): the MCAP sink's write raises ENOSPC; the run
-    stops with the valve safe and says why, and the other file is finished."""
+    stops with the valve safe and says why, and the other file is finished. The first batch fails: in
+    simulated time the loop holds the interpreter lock for most of the recorder's thread's time, so a
+    later batch may come only after the run's end."""
     import errno
 
     from vdlm_hil.recording import mcap_log
@@ -145,7 +147,7 @@ def test_a_sink_failing_mid_run_stops_the_run_safely(tmp_path, monkeypatch):
 
     def failing(self, samples, events):
         calls[0] += 1
-        if calls[0] > 3:
+        if calls[0] > 0:
             raise OSError(errno.ENOSPC, "No space left on device")
         original(self, samples, events)
 

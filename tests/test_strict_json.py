@@ -27,10 +27,11 @@ def test_not_finite_numbers_are_null_and_the_reader_refuses_them():
 
 
 def test_a_runs_summary_and_mcap_metadata_are_strict(default_run):
-    """summary.json (its stop event has no value: NaN in memory) and every metadata record and event
-    message of run.mcap (the alarms' open limits are ±inf in memory)."""
+    """summary.json and every metadata record and event message of run.mcap (the phase events have no
+    value, NaN in memory; the alarms' open limits are ±inf in memory)."""
     summary = strict((default_run / "summary.json").read_text())
-    assert summary["status"] == "passed" and summary["events"][-1]["value"] is None
+    stop = summary["events"][-1]
+    assert summary["status"] == "passed" and stop["kind"] == "stop" and stop["value"] == 0.0  # the safe command out
     with open(default_run / "run.mcap", "rb") as f:
         reader = make_reader(f)
         records = list(reader.iter_metadata())
