@@ -144,6 +144,36 @@ def test_socket_folder_must_be_private(tmp_path):
         send("nothing-running", "pause", folder=tmp_path / "new")
 
 
+def test_two_runs_of_one_id_get_two_sockets_and_a_stale_one_is_replaced(tmp_path):
+    """Two runs of the same id (the same second and campaign, from two log folders) each get a socket
+    of their own, both answering; a socket file left by a killed run is taken over, not refused."""
+    import socket as socketlib
+    from types import SimpleNamespace
+
+    from vdlm_hil.operator.channel import ControlServer, running_runs
+    from vdlm_hil.operator.control import OperatorControl
+    from vdlm_hil.run.samples import EventLog
+
+    folder = private_folder(tmp_path / "sockets")
+    stale = socketlib.socket(socketlib.AF_UNIX, socketlib.SOCK_STREAM)
+    stale.bind(str(folder / "run-x.sock"))
+    stale.close()  # the file stays, nobody listens: a killed run's
+    logs = [EventLog(), EventLog()]
+    controls = [OperatorControl(log, 1e-3) for log in logs]
+    for control in controls:
+        control.attach(SimpleNamespace(k=0, interrupt="", stop_requested=""))
+    first, second = (ControlServer(control, "run-x", folder) for control in controls)
+    try:
+        assert (first.path.name, second.path.name) == ("run-x.sock", "run-x-2.sock")
+        assert running_runs(folder) == ["run-x", "run-x-2"]
+        for run, log in zip(("run-x", "run-x-2"), logs):
+            assert send(run, "note", f"to {run}", folder=folder).ok, run
+            assert [e.cause for e in log.all()] == [f"note: to {run}"]
+    finally:
+        first.close()
+        second.close()
+
+
 def test_keys_in_the_runs_terminal(tmp_path):
     """On a terminal (a pty here) the progress line shows the keys; p pauses, r resumes, a aborts."""
     import fcntl

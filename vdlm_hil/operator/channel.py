@@ -13,6 +13,7 @@ back, `{"ok": true|false, "message": …}`.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import socket
@@ -72,15 +73,10 @@ class ControlServer:
     def __init__(self, control: OperatorControl, run_id: str, folder: Path | None = None):
         self.control = control
         self.folder = private_folder(folder)
-        self.path = self.folder / f"{run_id}.sock"
-        if len(str(self.path).encode()) > 107:
-            raise ChannelError(f"control socket {self.path}: path longer than a Unix socket allows (107 bytes)")
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         old = os.umask(0o177)  # the socket is born 0600: no window in which others may connect
         try:
-            self._sock.bind(str(self.path))
-        except OSError as exc:
-            raise ChannelError(f"control socket {self.path}: {exc.strerror or exc}") from None
+            self.path = self._bind(run_id)
         finally:
             os.umask(old)
         os.chmod(self.path, 0o600)
@@ -89,6 +85,32 @@ class ControlServer:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="vdlm-hil control", daemon=True)
         self._thread.start()
+
+    def _bind(self, run_id: str) -> Path:
+        """Bind `<run_id>.sock`; a socket file nobody answers on (a run that was killed) is replaced,
+        one a live run holds (a run of the same id from another log folder) gives `<run_id>-2.sock`, …"""
+        for k in range(1, 100):
+            path = self.folder / (f"{run_id}.sock" if k == 1 else f"{run_id}-{k}.sock")
+            if len(str(path).encode()) > 107:
+                raise ChannelError(f"control socket {path}: path longer than a Unix socket allows (107 bytes)")
+            try:
+                self._sock.bind(str(path))
+                return path
+            except OSError as exc:
+                if exc.errno != errno.EADDRINUSE:
+                    raise ChannelError(f"control socket {path}: {exc.strerror or exc}") from None
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as probe:
+                try:
+                    probe.connect(str(path))
+                    continue  # a live run's: the next name
+                except OSError:
+                    path.unlink(missing_ok=True)  # stale: nobody listens
+            try:
+                self._sock.bind(str(path))
+                return path
+            except OSError as exc:
+                raise ChannelError(f"control socket {path}: {exc.strerror or exc}") from None
+        raise ChannelError(f"control socket {self.folder / run_id}: 99 runs of this id hold sockets")
 
     def _serve(self) -> None:
         while not self._stop.is_set():

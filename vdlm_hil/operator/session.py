@@ -29,6 +29,8 @@ class OperatorSession:
         self.server = None
         try:
             self.server = ControlServer(self.control, run_id, socket_folder)
+            if self.server.path.stem != run_id:  # another log folder's run of the same id holds run_id.sock
+                _write(f"vdlm-hil: control this run with `vdlm-hil ctl {self.server.path.stem} …`")
         except ChannelError as exc:
             _write(f"vdlm-hil: {exc}; no `vdlm-hil ctl` for this run")
         self.keys = KeyReader(self.control, notify=_write) if console else None
