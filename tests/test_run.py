@@ -121,6 +121,7 @@ def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path, fifo_granted):
 
 
 @pytest.mark.slow
+@pytest.mark.long_realtime
 def test_default_campaign_passes_on_can_with_the_rig_node_in_another_process(tmp_path, fifo_granted):
     """The whole default campaign over the cross-process bus: the rig emulator node serves socketcand
     on 127.0.0.1 in a child process, the application runs in real time (SCHED_FIFO, both) with the
