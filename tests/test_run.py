@@ -146,7 +146,7 @@ kp_per_m = 49.29
 ki_per_m_s = 1446.0
 [safety]
 stale_periods = 20          # as campaigns/default.toml: the rig node's command timeout
-overrun_budget = 50         # as campaigns/default.toml
+overrun_budget = 200        # as campaigns/default.toml
 [[step]]
 name = "hold 100 %"
 speed_rpm = 40.0

@@ -13,18 +13,18 @@ and clears when the signal is back inside by the hysteresis. Actions:
 - `abort`: safe state, and the run stops after this period.
 
 Every trip and clear goes into the `EventLog` with time, channel, value, cause and action; an alarm
-built from a setting names it in its cause (e.g. "… above 50.5 ([safety] overrun_budget = 50 …)").
+built from a setting names it in its cause (e.g. "… above 200.5 ([safety] overrun_budget = 200 …)").
 
 Overrun budget: an overrun is a period whose work ended after the next period's deadline (one per
 such period, however many deadlines it skipped: `vdlm_hil.run.loop`). The `loop_overruns` alarm
 watches how many fell within the last `overrun_window_s` of loop time and aborts when that exceeds
 `overrun_budget`. A window, not a count over the whole run: a short stall of the OS must not end a
-campaign after its first few, however long the campaign. The default, 50 within 1 s, from
-`bench/bench_loop.py --load` (60 s per line, SCHED_FIFO, 2 × cores busy processes; the stalls
-are this virtual machine's, a bare sleep-and-spin loop sees them too): 70–115 overruns a minute,
-bursts of up to 27 within one second for the bare loop, 14 for the sim backend's; 50 leaves
-about 2× the worst second seen. A loop that cannot keep up overruns every period or two and is
-stopped within ~0.1 s.
+campaign after its first few, however long the campaign. The default, 200 within 1 s: a bare
+sleep-and-spin loop under SCHED_FIFO here overruns 70–115 times a minute with bursts of up to 27
+within one second (`bench/bench_loop.py --load`: the stalls are this virtual machine's), and the
+default campaign across processes with its logs (the README's recipe) saw up to 100 within one
+second with every step passing; 200 leaves 2× that. A loop that cannot keep up overruns at least
+every other period (an overrun skips the deadlines behind it) and is stopped within 0.4 s.
 
 A channel's age counts from its last update, or, before its first one, from the first period
 checked: a channel that never comes is stale after `stale_periods` like one that stopped, while a
@@ -101,7 +101,7 @@ class SafetyConfig:
     stale_periods: int = 5  # a channel not updated for more than this many periods is stale
     max_actuator_pressure_pa: float = 16.0e6  # absolute; the supply is 10.44 MPa, braking raises the cap side above it
     position_margin_m: float = 1.5e-3  # the Hall reading beyond an end stop by more than this is wrong
-    overrun_budget: int = 50  # abort once more periods than this overran within overrun_window_s (module docstring)
+    overrun_budget: int = 200  # abort once more periods than this overran within overrun_window_s (module docstring)
     overrun_window_s: float = 1.0
     # A control channel reading exactly the same value this many periods in a row is frozen: the
     # simulated transducers' noise (2 kPa, 0.8 Hall steps rms) changes the reading nearly every period,
