@@ -176,3 +176,23 @@ def test_a_given_tolerance_replaces_the_default(model, nominal, capsys):
     assert main(["compare", "nowhere", "--tol", "force:abs=1"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--tol 'force:abs=1'" in err
+
+
+def test_a_skipped_deadline_is_not_compared_and_a_late_sample_counts_at_its_read_time(model, nominal):
+    """Real time on a stalled machine: period k read 2.5 ms after its deadline (its values are the
+    rig's then), its work ending past the next two deadlines, which are skipped (no records). The
+    late sample is placed at its read time (deadline + lateness), so the record stays on the rig's
+    clock; the base times of the gap that no sample is within half a period of (k and k + 1) are not
+    compared, being interpolated rather than measured; the run still passes."""
+    samples, metadata = nominal
+    k, late_s = 2500, 2.5e-3
+    stalled = np.delete(samples.copy(), np.s_[k + 1:k + 3])
+    stalled["lateness_s"][k] = late_s
+    read_at = samples["t_s"][k] + late_s
+    for name in ("piston_travel_m", "cylinder_pa", "shaft_angle_rad", "actuator1_cap_pa", "actuator1_rod_pa",
+                 "actuator2_cap_pa", "actuator2_rod_pa", "actuator_stroke_m", "force_n"):
+        stalled[name][k] = np.interp(read_at, samples["t_s"], samples[name])
+    result = compare(record_from_samples(stalled, metadata, "stalled"), model)
+    gap = np.isin(np.round(result.t_s, 9), np.round(samples["t_s"][k:k + 2], 9))
+    assert np.count_nonzero(gap) == 2 and not np.any(result.compared[gap])
+    assert result.passed, result.failed_signals

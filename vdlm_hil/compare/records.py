@@ -40,7 +40,9 @@ class Record:
 def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_p_pa: float | None = None,
                         speed_rpm: float | None = None) -> Record:
     """A run's samples as a record; Δp and speed per sample from the campaign's steps in the metadata
-    (`campaign_steps`: each with `delta_p_pa`, `speed_rpm`), or the given overrides."""
+    (`campaign_steps`: each with `delta_p_pa`, `speed_rpm`), or the given overrides. Each sample's time
+    is when the loop read it (its deadline + its lateness): in real time a stalled period reads the
+    rig milliseconds after its deadline, and that is when its values were measured."""
     from drivers.daq import CHANNELS
 
     if samples.size < 2:
@@ -50,7 +52,8 @@ def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_
     clockwise = bool(metadata.get("clockwise", True))
     dp = _per_step(metadata, step, "delta_p_pa", delta_p_pa)
     rpm = _per_step(metadata, step, "speed_rpm", speed_rpm)
-    return Record(source, samples["t_s"].astype(float), channels, dp, rpm_to_rad_s(rpm, clockwise), step, metadata)
+    t_s = samples["t_s"].astype(float) + np.nan_to_num(samples["lateness_s"].astype(float))
+    return Record(source, t_s, channels, dp, rpm_to_rad_s(rpm, clockwise), step, metadata)
 
 
 def campaign_steps(metadata: dict) -> list[dict]:

@@ -203,7 +203,7 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
 
     `tolerances` replaces a signal's default band (a `Tolerance`) or some of its fields (a dict of
     abs, rel, time_s)."""
-    t, ch = _common_base(record)
+    t, ch, sampled = _common_base(record)
     dt = float(t[1] - t[0])
     dp = _hold(record.t_s, record.delta_p_pa, t)
     if not np.all(np.isfinite(dp)):
@@ -241,7 +241,7 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
     lag = alignment.lag_s if alignment.aligned else 0.0
     shifted = t + lag
     # The smoothing fits the last window one-sidedly: its derivatives, hence the model, are rough there.
-    inside = (t >= start) & (t <= t[-1] - SMOOTHING_WINDOW_S) & (shifted >= t[0]) & (shifted <= t[-1])
+    inside = (t >= start) & (t <= t[-1] - SMOOTHING_WINDOW_S) & (shifted >= t[0]) & (shifted <= t[-1]) & sampled
     measured = {k: np.interp(shifted, t, v) for k, v in ch.items()}
     tol = default_tolerances(model, pred)
     for name, given in (tolerances or {}).items():
@@ -266,13 +266,17 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
                       lows, highs, failing, measured, model_sig, pred.shaft_angle_rad, inside)
 
 
-def _common_base(record: Record) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def _common_base(record: Record) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """The uniform base at the record's median period, the channels on it, and the mask of the base
+    times within half a period of a real sample (not interpolated across a gap: a skipped deadline)."""
     t0 = np.asarray(record.t_s, dtype=float)
     if t0.size < 2 or not np.all(np.diff(t0) > 0):
         raise CompareError(f"{record.source}: time must increase from sample to sample")
     dt = float(np.median(np.diff(t0)))
     uniform = np.allclose(np.diff(t0), dt, rtol=1e-6, atol=1e-9)
     t = t0 if uniform else t0[0] + dt * np.arange(int(math.floor((t0[-1] - t0[0]) / dt)) + 1)
+    after = np.clip(np.searchsorted(t0, t), 1, t0.size - 1)
+    sampled = np.minimum(t - t0[after - 1], t0[after] - t) <= 0.5 * dt + 1e-12
     channels = {}
     for name, x in record.channels.items():
         x = np.asarray(x, dtype=float)
@@ -280,7 +284,7 @@ def _common_base(record: Record) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         if np.count_nonzero(good) < 2:
             continue
         channels[name] = x if uniform and good.all() else np.interp(t, t0[good], x[good])
-    return t, channels
+    return t, channels, sampled
 
 
 def _hold(t0, x, t) -> np.ndarray:
