@@ -107,6 +107,16 @@ def refuse_fifo(monkeypatch):
     monkeypatch.setattr(os, "sched_setscheduler", setscheduler)
 
 
+def test_a_priority_out_of_range_is_one_line_and_exit_2(tmp_path, capsys):
+    """`--rt-priority 500` is the user's mistake, named in one line before anything runs."""
+    from vdlm_hil.cli import main
+
+    assert main(["run", "--pacing", "realtime", "--rt-priority", "500", "--out", str(tmp_path / "logs"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["vdlm-hil: --rt-priority: must lie in 1 ... 99 (SCHED_FIFO), got 500"]
+    assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir())
+
+
 def test_required_real_time_refused_stops_before_anything_runs(tmp_path, monkeypatch):
     refuse_fifo(monkeypatch)
     out = tmp_path / "logs"

@@ -46,7 +46,7 @@ import time
 from dataclasses import asdict, dataclass, field
 
 from drivers.calibration import SIM_RIG, RealtimeSettings, load_rig_config
-from plant.errors import UserError
+from plant.errors import OptionError, UserError
 
 DEFAULT_PRIORITY = RealtimeSettings.priority
 """SCHED_FIFO priority of the loop and the rig node unless the rig config's [realtime] says otherwise."""
@@ -68,7 +68,7 @@ class RealtimeRequest:
 
     def __post_init__(self):
         if not 1 <= self.priority <= 99:
-            raise ValueError(f"real-time priority must lie in 1 ... 99 (SCHED_FIFO), got {self.priority!r}")
+            raise OptionError(f"--rt-priority: must lie in 1 ... 99 (SCHED_FIFO), got {self.priority!r}")
         if self.required and not self.enabled:
             raise ValueError("--require-rt and --no-rt contradict each other")
 
