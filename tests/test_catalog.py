@@ -8,23 +8,9 @@ import pytest
 
 from vdlm_hil.cli import main
 from vdlm_hil.strict_json import loads
+from campaign_texts import campaign, step
 
-CAMPAIGN = """
-[campaign]
-name = "{name}"
-operator = "{operator}"
-[controller]
-kp_per_m = 49.29
-ki_per_m_s = 1446.0
-[[step]]
-name = "hold"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 1.0
-duration_s = 0.3
-[step.criteria]
-hold_within = {hold}
-"""
+CAMPAIGN = campaign("{name}", step(criteria="hold_within = {hold}\n"), header='operator = "{operator}"\n')
 
 
 def strict(text: str):

@@ -6,6 +6,7 @@ import pytest
 
 from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
 from vdlm_hil.run.runner import execute
+from campaign_texts import can_steps
 
 def alarms(result):
     return [e for e in result.events if e.kind == "alarm"]
@@ -19,24 +20,7 @@ def test_default_campaign_raises_no_alarm(tmp_path, backend):
     assert "alarm" not in (result.run_dir / "summary.md").read_text()
 
 
-CAN = DEFAULT_CAMPAIGN.read_text().split("[[step]]")[0] + """
-[[step]]
-name = "hold 100 %"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 1.0
-duration_s = 1.5
-[step.criteria]
-hold_after_s = 0.5
-hold_within = 0.002
-[[step]]
-name = "100 -> 50 %"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 0.5
-settling_time_s = 0.15
-duration_s = 1.0
-"""
+CAN = DEFAULT_CAMPAIGN.read_text().split("[[step]]")[0] + "".join(can_steps())
 
 
 def test_cross_process_bus_raises_no_alarm(tmp_path, fifo_granted):

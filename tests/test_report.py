@@ -14,31 +14,10 @@ from vdlm_hil.run.campaign import load_campaign
 from vdlm_hil.run.runner import execute
 from vdlm_hil.run.summary import fmt
 from vdlm_hil.strict_json import loads
+from campaign_texts import campaign, step as campaign_step
 
-SHORT = """
-[campaign]
-name = "short"
-operator = "a. tester"
-rig = "simulated prototype"
-[controller]
-kp_per_m = 49.29
-ki_per_m_s = 1446.0
-{safety}
-[[step]]
-name = "hold"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 1.0
-duration_s = 0.3
-[step.criteria]
-hold_within = {hold}
-[[step]]
-name = "later"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 1.0
-duration_s = 0.2
-"""
+SHORT = campaign("short", campaign_step(criteria="hold_within = {hold}\n"), campaign_step("later", 0.2),
+                 header='operator = "a. tester"\nrig = "simulated prototype"\n', tables="{safety}\n")
 ABORT = '[[safety.alarm]]\nname = "always"\nsignal = "shaft_angle_rad"\nhigh = -1e9\naction = "abort"\n'
 
 

@@ -13,29 +13,10 @@ import pytest
 from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
 from vdlm_hil.recording.mcap_log import read_run
 from vdlm_hil.run.runner import execute
+from campaign_texts import campaign, can_steps, step as campaign_step
 
-SHORT = """
-[campaign]
-name = "short"
-[controller]
-kp_per_m = 49.29
-ki_per_m_s = 1446.0
-{safety}
-[[step]]
-name = "hold"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 1.0
-duration_s = 0.3
-[step.criteria]
-hold_within = {hold}
-[[step]]
-name = "later"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 1.0
-duration_s = 0.2
-"""
+
+SHORT = campaign("short", campaign_step(criteria="hold_within = {hold}\n"), campaign_step("later", 0.2), tables="{safety}\n")
 
 
 def short(tmp_path, hold=0.002, safety=""):
@@ -138,34 +119,10 @@ def test_default_campaign_passes_on_can_with_the_rig_node_in_another_process(tmp
     assert (result.run_dir / "bus.blf").stat().st_size > 0  # python-can's own trace of the bus
 
 
-CAN_SHORT = """
-[campaign]
-name = "can-short"
-[controller]
-kp_per_m = 49.29
-ki_per_m_s = 1446.0
-[safety]
-stale_periods = 20          # as campaigns/default.toml: the rig node's command timeout
-overrun_budget = 200        # as campaigns/default.toml
-[[step]]
-name = "hold 100 %"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 1.0
-duration_s = 1.5
-[step.criteria]
-hold_after_s = 0.5
-hold_within = 0.002
-[[step]]
-name = "100 -> 50 %"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 0.5
-settling_time_s = 0.15
-duration_s = 1.0
-[step.criteria]
-settle_within_s = 0.3
-"""
+CAN_SHORT = campaign("can-short", *can_steps(settle_within_s=0.3), tables=(
+    "[safety]\n"
+    "stale_periods = 20          # as campaigns/default.toml: the rig node's command timeout\n"
+    "overrun_budget = 200        # as campaigns/default.toml\n"))
 
 
 def test_campaign_over_can_with_the_rig_node_in_another_process(tmp_path, fifo_granted):

@@ -8,22 +8,9 @@ from datetime import datetime, timezone
 
 from vdlm_hil.recording.recover import rerun_cli
 from vdlm_hil.run.folders import make_run_dir
+from campaign_texts import campaign, step
 
-SHORT = """
-[campaign]
-name = "twin"
-[controller]
-kp_per_m = 49.29
-ki_per_m_s = 1446.0
-[[step]]
-name = "hold"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 1.0
-duration_s = 0.2
-[step.criteria]
-hold_within = 0.002
-"""
+SHORT = campaign("twin", step(duration_s=0.2, criteria="hold_within = 0.002\n"))
 
 
 def test_runs_in_the_same_second_race_for_folders_and_each_gets_its_own(tmp_path):

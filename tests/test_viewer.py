@@ -10,20 +10,9 @@ import pytest
 
 from vdlm_hil.recording.recover import rerun_cli
 from vdlm_hil.recording.rerun_log import VIEWER_CLOSE_TIMEOUT_S
+from campaign_texts import campaign, step
 
-CAMPAIGN = """
-[campaign]
-name = "viewer"
-[controller]
-kp_per_m = 49.29
-ki_per_m_s = 1446.0
-[[step]]
-name = "hold"
-speed_rpm = 40.0
-delta_p_pa = 5e6
-displacement = 1.0
-duration_s = 1.0
-"""
+CAMPAIGN = campaign("viewer", step(duration_s=1.0))
 MARGIN_S = VIEWER_CLOSE_TIMEOUT_S + 6.0
 """What a viewer may add to a run: the close's bounded wait, plus the shared machine's variation
 between two runs of the same command (seen up to ~3 s when neighbours start their suites)."""

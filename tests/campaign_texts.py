@@ -1,0 +1,29 @@
+"""Campaign files the tests write, built from one header and one step form (the format of
+`vdlm_hil.run.campaign`), so that each test names only what it changes. The texts may keep
+`str.format` fields ("{hold}") for the test to fill."""
+
+GAINS = "[controller]\nkp_per_m = 49.29\nki_per_m_s = 1446.0\n"
+"""campaigns/default.toml's PI gains."""
+
+
+def step(name: str = "hold", duration_s: float = 0.3, displacement: float = 1.0, *,
+         settling_time_s: float | None = None, criteria: str = "") -> str:
+    """One `[[step]]` at 40 rpm and 5 MPa; `criteria` the lines of its `[step.criteria]`."""
+    text = f'[[step]]\nname = "{name}"\nspeed_rpm = 40.0\ndelta_p_pa = 5e6\ndisplacement = {displacement}\n'
+    if settling_time_s is not None:
+        text += f"settling_time_s = {settling_time_s}\n"
+    text += f"duration_s = {duration_s}\n"
+    return text + (f"[step.criteria]\n{criteria}" if criteria else "")
+
+
+def campaign(name: str, *steps: str, header: str = "", tables: str = "") -> str:
+    """A campaign file: `[campaign]` with its name and `header` lines, the gains, `tables` (a
+    `[safety]` table, alarms), then the steps."""
+    return f'[campaign]\nname = "{name}"\n{header}{GAINS}{tables}' + "".join(steps)
+
+
+def can_steps(settle_within_s: float | None = None) -> tuple[str, str]:
+    """The cross-process tests' steps: hold 100 % for 1.5 s (±0.2 % after 0.5 s), then Eq 7 to 50 %."""
+    return (step("hold 100 %", 1.5, criteria="hold_after_s = 0.5\nhold_within = 0.002\n"),
+            step("100 -> 50 %", 1.0, 0.5, settling_time_s=0.15,
+                 criteria="" if settle_within_s is None else f"settle_within_s = {settle_within_s}\n"))
