@@ -224,15 +224,23 @@ def _wrapped(angle):
 
 FAILED = 1e3
 """Residual of each entry for a geometry that cannot be assembled."""
-RESIDUALS = 7
+RESIDUALS = 8
+HALF_FORCE_SCALE_N = 100.0
+"""The optional 50 % holding-force target's miss is weighed in units of this (0.1 kN)."""
 
 
-def residuals(proto: Prototype, force_target_n: float = HOLDING_TARGET.force_n) -> np.ndarray:
-    """The identification's misses as a vector whose squares sum to the objective (dimensionless)."""
+def residuals(proto: Prototype, force_target_n: float = HOLDING_TARGET.force_n,
+              half_force_n: float | None = None) -> np.ndarray:
+    """The identification's misses as a vector whose squares sum to the objective (dimensionless).
+
+    `half_force_n`: an optional third target, the virtual-work holding force at 50 % (same speed and
+    Δp as the 100 % target); without it that entry is 0.
+    """
     try:
         f = design_figures(proto)
     except (ValueError, FloatingPointError, ZeroDivisionError):
         return np.full(RESIDUALS, FAILED)
+    half_miss = 0.0 if half_force_n is None else (f.holding_forces_proxy_n[-1] - half_force_n) / HALF_FORCE_SCALE_N
     half = proto.motor.stroke_max_m / 2
     shortfall = max(0.0, np.rad2deg(TRANSMISSION_BOUND_RAD) + 2.0 - f.worst_transmission_deg)
     return np.array([
@@ -243,6 +251,7 @@ def residuals(proto: Prototype, force_target_n: float = HOLDING_TARGET.force_n) 
         np.hypot(np.hypot(*f.tdc_slopes), np.hypot(*f.bdc_slopes)) / TRAPPED_OIL_SCALE,
         shortfall,                                                   # 1° below bound + 2° margin = 1
         10.0 * max(0.0, f.max_phase_shift_deg - PHASE_LIMIT_DEG),    # 0.1° over the limit = 1
+        half_miss,
     ])
 
 
@@ -266,28 +275,28 @@ def _variables_of(proto: Prototype) -> tuple[list[float], tuple[int, int, int]]:
     return [float(v) for v in x], (g.fourbar_branch, g.rocker_branch, g.coupler_side)
 
 
-def _residuals_at(proto, x, branches, force_target_n) -> np.ndarray:
+def _residuals_at(proto, x, branches, force_target_n, half_force_n) -> np.ndarray:
     try:
         trial = _geometry_from(proto, x, branches)
     except ValueError:
         return np.full(RESIDUALS, FAILED)
-    return residuals(trial, force_target_n)
+    return residuals(trial, force_target_n, half_force_n)
 
 
 def _one_blas_thread() -> threadpool_limits:
     return threadpool_limits(limits=1)
 
 
-def _score_batch(proto: Prototype, xs: list, branches: list, force_target_n: float) -> list[float]:
+def _score_batch(proto: Prototype, xs: list, branches: list, force_target_n: float, half_force_n) -> list[float]:
     """Objective (sum of squared residuals) of each seed; a task for the executor."""
     with _one_blas_thread():
-        return [float(np.sum(_residuals_at(proto, x, b, force_target_n) ** 2)) for x, b in zip(xs, branches)]
+        return [float(np.sum(_residuals_at(proto, x, b, force_target_n, half_force_n) ** 2)) for x, b in zip(xs, branches)]
 
 
-def _least_squares(proto: Prototype, x0, branches, force_target_n: float, max_evaluations: int) -> tuple[float, list, tuple]:
+def _least_squares(proto: Prototype, x0, branches, force_target_n: float, half_force_n, max_evaluations: int) -> tuple[float, list, tuple]:
     """Least squares (trust region) from one seed; a task for the executor."""
     with _one_blas_thread():
-        res = least_squares(lambda x: _residuals_at(proto, x, branches, force_target_n), np.asarray(x0, dtype=float),
+        res = least_squares(lambda x: _residuals_at(proto, x, branches, force_target_n, half_force_n), np.asarray(x0, dtype=float),
                             method="trf", x_scale=[0.1, 0.1, 0.002, 0.1], diff_step=1e-6, max_nfev=max_evaluations)
         return float(2.0 * res.cost), [float(v) for v in res.x], tuple(branches)
 
@@ -303,14 +312,17 @@ class Identification:
     proxy_offset_n: float
     objective: float
     candidates: int
+    half_holding_force_n: float
+    """Mean actuator force at 50 % by the full inverse dynamics, at the target's speed and Δp [N]."""
+    half_force_target_n: float | None = None
 
 
-def holding_force_n(proto: Prototype, target: HoldingTarget = HOLDING_TARGET) -> tuple[float, float]:
-    """Mean and peak-magnitude actuator force at 100 %, the target's speed and Δp, by the full
-    inverse dynamics (friction and inertia), after the pressures' start-up (one lobe)."""
+def holding_force_n(proto: Prototype, target: HoldingTarget = HOLDING_TARGET, l14_m: float | None = None) -> tuple[float, float]:
+    """Mean and peak-magnitude actuator force at 100 % (or at `l14_m`), the target's speed and Δp,
+    by the full inverse dynamics (friction and inertia), after the pressures' start-up (one lobe)."""
     kin = MotorKinematics(proto)
     model = MotorModel(proto, kin, InverseDynamics(kin))
-    a = analyse(model, target.speed_rpm, target.delta_p_pa, proto.motor.l14_full_m)
+    a = analyse(model, target.speed_rpm, target.delta_p_pa, proto.motor.l14_full_m if l14_m is None else l14_m)
     f = a.actuator_force_n[a.window(a.t_step_s / 2)]
     return float(np.mean(f)), float(np.max(np.abs(f)))
 
@@ -327,12 +339,14 @@ STUDY_STARTS = (
 
 def choose_geometry(proto: Prototype, executor: cf.Executor | None = None, seeds: int = 512, random_starts: int = 2,
                     rng_seed: int = 11, target: HoldingTarget = HOLDING_TARGET,
-                    max_evaluations: int = 40) -> Identification:
+                    max_evaluations: int = 40, half_force_n: float | None = None) -> Identification:
     """Least squares from the parameter file's geometry, the study's candidates and the best random
     seed of each of the `random_starts` best branch combinations; then one correction of the force
     target by the full inverse dynamics and a last refinement of the best result.
 
     `executor`: where the seeds and refinements run (None: in this process, one BLAS thread).
+    `half_force_n`: an optional third target, the frictionless holding force at 50 % (not a paper
+    number: the paper gives none; a study of what the linkage can reach, see `residuals`).
     """
     run = executor.submit if executor is not None else _inline
     rng = np.random.default_rng(rng_seed)
@@ -344,14 +358,15 @@ def choose_geometry(proto: Prototype, executor: cf.Executor | None = None, seeds
             xs.append([rng.uniform(-np.pi, np.pi), rng.uniform(-np.pi, np.pi), rng.uniform(*reach), rng.uniform(-np.pi, np.pi)])
             bs.append(branches)
     batch = max(1, math.ceil(len(xs) / 16))
-    jobs = [run(_score_batch, proto, xs[i:i + batch], bs[i:i + batch], target.force_n) for i in range(0, len(xs), batch)]
+    jobs = [run(_score_batch, proto, xs[i:i + batch], bs[i:i + batch], target.force_n, half_force_n)
+            for i in range(0, len(xs), batch)]
     scores = [v for job in jobs for v in job.result()]
     starts = [_variables_of(proto)]
     for theta8, theta12, x, y, b in STUDY_STARTS:
         starts.append(_variables_of(with_geometry(proto, theta8_rad=theta8, theta12_full_rad=theta12, tdc_x_m=x, tdc_y_m=y,
                                                   fourbar_branch=b[0], rocker_branch=b[1], coupler_side=b[2])))
     starts += [(xs[i], bs[i]) for i in _best_per_branch(scores, bs, random_starts)]
-    jobs = [run(_least_squares, proto, x, b, target.force_n, max_evaluations) for x, b in starts]
+    jobs = [run(_least_squares, proto, x, b, target.force_n, half_force_n, max_evaluations) for x, b in starts]
     best = min((job.result() for job in jobs), key=lambda r: r[0])
     if not best[0] < FAILED**2:
         raise ValueError("no assemblable geometry found: widen the search or check Table 1's lengths")
@@ -359,10 +374,12 @@ def choose_geometry(proto: Prototype, executor: cf.Executor | None = None, seeds
     found = _geometry_from(proto, best[1], best[2])
     mean, _ = holding_force_n(found, target)
     offset = mean - design_figures(found, target=target).holding_force_proxy_n
-    best = _least_squares(proto, best[1], best[2], target.force_n - offset, max_evaluations // 2)
+    best = _least_squares(proto, best[1], best[2], target.force_n - offset, half_force_n, max_evaluations // 2)
     found = _geometry_from(proto, best[1], best[2])
     mean, peak = holding_force_n(found, target)
-    return Identification(found, design_figures(found, target=target), mean, peak, offset, best[0], len(xs))
+    half_mean, _ = holding_force_n(found, target, proto.motor.l14_half_m)
+    return Identification(found, design_figures(found, target=target), mean, peak, offset, best[0], len(xs),
+                          half_mean, half_force_n)
 
 
 def _best_per_branch(scores: list[float], branches: list, count: int) -> list[int]:

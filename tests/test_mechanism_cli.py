@@ -51,7 +51,7 @@ def test_identified_geometry_prints_as_valid_toml(proto):
     from plant.geometry_design import Identification, design_figures
     from vdlm_hil.analysis.mechanism import GEOMETRY_FIELDS, geometry_toml
 
-    ident = Identification(proto, design_figures(proto), -1859.6, 2451.0, -0.2, 3.9, 512)
+    ident = Identification(proto, design_figures(proto), -1859.6, 2451.0, -0.2, 3.9, 512, 19700.0)
     parsed = tomllib.loads(geometry_toml(ident, 30.0))
     assert parsed == {name: getattr(proto.geometry, name) for name in GEOMETRY_FIELDS}
     assert "np.float64" not in geometry_toml(ident, 30.0)
@@ -68,3 +68,21 @@ def test_choose_geometry_meets_its_targets(proto):
     assert f.stroke_half_m == pytest.approx(0.006, abs=5e-5)
     assert ident.holding_force_n == pytest.approx(HOLDING_TARGET.force_n, rel=5e-3)
     assert f.max_phase_shift_deg <= PHASE_LIMIT_DEG and f.worst_transmission_deg > TRANSMISSION_BOUND_RAD * 57.29577951308232
+
+
+@pytest.mark.slow
+def test_half_force_target_steers_the_identification(proto):
+    """--half-force-n adds a third target: a short search aimed at −3 kN at 50 % ends far nearer to it
+    than the file's geometry (+19 kN at 22 MPa); the printed TOML states the 50 % force and its target."""
+    import tomllib
+
+    from plant.geometry_design import choose_geometry, design_figures
+    from vdlm_hil.analysis.mechanism import geometry_toml
+
+    before = design_figures(proto).holding_forces_proxy_n[-1]
+    ident = choose_geometry(proto, seeds=16, random_starts=1, max_evaluations=16, half_force_n=-3000.0)
+    after = ident.figures.holding_forces_proxy_n[-1]
+    assert abs(after + 3000.0) < 0.5 * abs(before + 3000.0)
+    text = geometry_toml(ident, 1.0)
+    assert "study target -3000.0 N" in text
+    tomllib.loads(text)

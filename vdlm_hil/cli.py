@@ -58,16 +58,20 @@ def _mechanism(args: argparse.Namespace) -> int:
 
 
 def _choose_geometry(args: argparse.Namespace, proto) -> int:
+    import math
     import time
 
+    from plant.errors import OptionError
     from plant.geometry_design import choose_geometry
     from vdlm_hil.analysis.mechanism import geometry_toml
     from vdlm_hil.analysis.sweep import open_executor
 
+    if args.half_force_n is not None and not math.isfinite(args.half_force_n):
+        raise OptionError(f"--half-force-n: must be a finite force in newtons, got {args.half_force_n}")
     print("identifying the free angles (under a minute on 2 cores)...", file=sys.stderr)
     start = time.perf_counter()
     with open_executor(args.workers, args.scheduler) as executor:
-        ident = choose_geometry(proto, executor)
+        ident = choose_geometry(proto, executor, half_force_n=args.half_force_n)
     print(geometry_toml(ident, time.perf_counter() - start))
     return 0
 
@@ -99,6 +103,9 @@ def add_parser(sub) -> None:
     mech.add_argument("--out", default="logs", help="folder for mechanism.png (default: logs)")
     mech.add_argument("--choose-geometry", action="store_true",
                       help="identify the angles the paper leaves open and print them for the parameter file")
+    mech.add_argument("--half-force-n", type=float, default=None, metavar="N",
+                      help="with --choose-geometry: also aim the frictionless holding force at 50 %% (40 rpm, 22 MPa) "
+                           "at N newtons (a study target, not a paper number)")
     mech.add_argument("--workers", type=int, default=0, help="worker processes for --choose-geometry (default: one per core)")
     mech.add_argument("--scheduler", default="", help="dask.distributed scheduler address for --choose-geometry")
     mech.set_defaults(func=_mechanism)

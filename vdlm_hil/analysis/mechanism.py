@@ -71,6 +71,9 @@ def geometry_toml(ident: Identification, seconds: float) -> str:
         f"# holding force at 100 %, {t.speed_rpm:.0f} rpm, {t.delta_p_pa / 1e6:.0f} MPa: {ident.holding_force_n:.1f} N mean, "
         f"{ident.holding_force_peak_n:.1f} N peak magnitude (target {t.force_n:.1f} N, §3.1; "
         f"virtual-work proxy {f.holding_force_proxy_n:.1f} N, offset {ident.proxy_offset_n:.1f} N)",
+        f"# holding force at 50 %, same speed and Δp: {ident.half_holding_force_n:.1f} N mean (virtual-work proxy "
+        f"{f.holding_forces_proxy_n[-1]:.1f} N; " + ("no target)" if ident.half_force_target_n is None else
+                                                     f"study target {ident.half_force_target_n:.1f} N, not a paper number)"),
         f"# largest dead-centre phase shift: {f.max_phase_shift_deg:.2f} deg (limit {PHASE_LIMIT_DEG:.0f} deg)",
         f"# worst transmission angle: {f.worst_transmission_deg:.2f} deg (bound {TRANSMISSION_BOUND_RAD * 180 / np.pi:.0f} deg)",
         f"# dead-centre slopes ds/dl14 where the actuator is fastest (100->50 %, 50->100 %): "

@@ -216,7 +216,7 @@ def inconsistencies(model: MotorModel, summaries: dict) -> list[str]:
     m = model.proto.motor
     full, half = m.l14_full_m, m.l14_half_m
     cap_force = 2 * 328e-6 * SIZING_PRESSURE_PA
-    rod_force = 2 * 299e-6 * SIZING_PRESSURE_PA
+    cap_force, rod_force = 2 * 328e-6 * SIZING_PRESSURE_PA, 2 * 299e-6 * SIZING_PRESSURE_PA
     inertial = summaries[Case(96.0, 33e6, half, full, 0.019)].max_inertial_force_n
     f50 = inertial / 0.126
     d = model.proto.dynamics
@@ -262,6 +262,14 @@ def miss_reasons(model: MotorModel, summaries: dict) -> list[str]:
                  f"with far less force than this geometry, whose 100 % force is fitted but whose 50 % force is not.")
     lines.append("The sizing rows take the largest forces of all T_s 25 ms cases, which are the 50 % holding forces at "
                  "33 MPa here; the flow rows follow the rod-side area (1.5 × A_rod) and Eq 7's speed.")
+    cap_force, rod_force = 2 * 328e-6 * SIZING_PRESSURE_PA, 2 * 299e-6 * SIZING_PRESSURE_PA
+    dec, inc = summaries[Case(96.0, 33e6, full, half, 0.019)], summaries[Case(96.0, 33e6, half, full, 0.019)]
+    lines.append(f"The paper's sizing bounds every force at T_s 25 ms by 2 × 328 mm² × 13.79 MPa = {cap_force / 1e3:.2f} kN of "
+                 f"extension and 2 × 299 mm² × 13.79 MPa = {rod_force / 1e3:.2f} kN of retraction; the model's constant 50 % "
+                 f"force at 148 rpm, 33 MPa alone peaks at "
+                 f"{summaries[Case(148.0, 33e6, half)].max_abs_force_n / 1e3:.2f} kN. The paper finds the dynamic forces larger "
+                 f"when the displacement is decreased; the model's inertial force at T_s 19 ms (96 rpm, 33 MPa) is "
+                 f"{dec.max_inertial_force_n / 1e3:.2f} kN decreasing and {inc.max_inertial_force_n / 1e3:.2f} kN increasing.")
     return lines
 
 
