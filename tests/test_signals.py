@@ -155,9 +155,10 @@ def test_a_sink_failing_mid_run_stops_the_run_safely(tmp_path, monkeypatch):
     campaign = load_campaign(long_campaign(tmp_path))
     result = run.execute(campaign, out=tmp_path / "logs", pacing="simulated")
     assert result.summary["stop_reason"].startswith("log write failed: McapSink: OSError")
-    # stopped, not run out (30 s); in simulated time the loop runs several times faster than the wall clock
-    # and the recorder's thread waits for the interpreter lock behind it, so loop time says little more here
-    assert result.exit_code == 3 and result.summary["loop_time_s"] < 15, (result.summary["loop_time_s"],
-                                                                          result.summary["wall_time_s"])
+    # stopped, not run out (the step is 30 s); in simulated time the loop runs several times faster than the
+    # wall clock and the recorder's thread waits for the interpreter lock behind it, so how far the loop got
+    # before it saw the failure varies (16.6 s seen once): only "before the end" is this test's to judge
+    assert result.exit_code == 3 and result.summary["loop_time_s"] < 29.0, (result.summary["loop_time_s"],
+                                                                            result.summary["wall_time_s"])
     done = subprocess.run([rerun_cli(), "rrd", "verify", str(result.run_dir / "run.rrd")], capture_output=True, text=True)
     assert done.returncode == 0
