@@ -79,3 +79,24 @@ def test_a_spike_the_time_widening_hides_fails(recorded, model, nominal):
     assert not c.spike_passed and not r.passed  # ... but a spike
     assert summary_line(r).startswith("FAIL: cylinder_pa: ") and "spike" in summary_line(r)
     assert r.failed_signals == ["cylinder_pa"]
+
+
+def test_force_ringing_after_a_load_step_passes_within_the_oil_spring_bound(recorded, model, nominal):
+    """The measured force follows a step of the load through the actuators' oil springs and the DAM's
+    mass; a run across processes rang 53 % of a 1.95 kN step below the model. Ringing of 70 % of the
+    model's steepest one-sample step, decaying, put after it: inside the band that admits an overshoot
+    of up to the step (the undamped bound), outside the band without that allowance; the 10 % error
+    still fails (test above)."""
+    samples, metadata = recorded
+    t = nominal.t_s
+    drop = np.where(nominal.compared[1:], -np.diff(nominal.model["force_n"]), -np.inf)
+    k = int(np.argmax(drop)) + 1
+    step = drop[k - 1]
+    assert 0.7 * step > nominal.signals["force_n"].tolerance.abs  # the ringing exceeds the plain tolerance
+    i = int(np.argmin(np.abs(samples["t_s"] - t[k])))
+    rung = samples.copy()
+    rung["force_n"][i:i + 6] -= 0.7 * step * (-0.6) ** np.arange(6)
+    record = record_from_samples(rung, metadata, "ringing")
+    assert compare(record, model).signals["force_n"].passed
+    plain = compare(record, model, {"force_n": {"overshoot": 0.0}}).signals["force_n"]
+    assert not plain.passed and plain.n_outside >= 1

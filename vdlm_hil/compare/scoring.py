@@ -18,7 +18,8 @@ the model under the measured conditions (`vdlm_hil.compare.model`), aligns, resa
   model's range), max error, correlation; per revolution and per cam lobe (the lobe facing the
   instrumented cylinder, module 0); a tolerance band in the Simulink Data Inspector's sense:
   tolerance = max(abs, rel·|model|), widened in time by ±time (the band's upper edge is the
-  largest model + tolerance within ±time of a sample, the lower the smallest); and a spike check:
+  largest model + tolerance within ±time of a sample, the lower the smallest; for the force also
+  the model's range within ±time, `Tolerance.overshoot`); and a spike check:
   a measured sample is a spike when it steps away from the previous sample and back at the next
   (the two steps of opposite sign), each step larger than `SPIKE_FACTOR` times the model's largest
   step from one sample to the next within ±time, plus twice the tolerance (the error of two
@@ -78,6 +79,10 @@ class Tolerance:
     rel: float = 0.0
     time_s: float = 0.0
     why: str = ""
+    overshoot: float = 0.0
+    """Share of the model's own range within ±time added to both edges: a measurement that follows
+    the model through a second-order element may overshoot a step by up to this share of it (1:
+    undamped). 0 where the measurement follows without one."""
 
 
 @dataclass(frozen=True)
@@ -194,7 +199,10 @@ def default_tolerances(model: CompareModel, pred: Prediction) -> dict[str, Toler
         "force_n": Tolerance(force_sensor + 2 * band, 0.0, max(time_s, FORCE_RESPONSE_S),
                              f"4 transducers ±{act_pa / 1e3:.4g} kPa on the areas: ±{force_sensor:.4g} N, + the model's "
                              f"friction band, whole width 2×{band:.4g} N (the model gives its middle; a DAM in a limit "
-                             f"cycle sticks on either side); time: the chambers' response"),
+                             f"cycle sticks on either side); time: the chambers' response; + the model's range within "
+                             f"±time: the chambers follow a step of the load through the oil springs and the DAM's mass, "
+                             f"a second-order response that overshoots by at most the step",
+                             overshoot=1.0),
     }
 
 
@@ -356,8 +364,12 @@ def band(model_sig: np.ndarray, tol: Tolerance, dt_s: float) -> tuple[np.ndarray
     width = np.maximum(tol.abs, tol.rel * np.abs(model_sig))
     half = int(round(tol.time_s / dt_s))
     size = 2 * half + 1
-    return (minimum_filter1d(model_sig - width, size, mode="nearest"),
-            maximum_filter1d(model_sig + width, size, mode="nearest"))
+    low = minimum_filter1d(model_sig - width, size, mode="nearest")
+    high = maximum_filter1d(model_sig + width, size, mode="nearest")
+    if tol.overshoot:
+        swing = tol.overshoot * (maximum_filter1d(model_sig, size, mode="nearest") - minimum_filter1d(model_sig, size, mode="nearest"))
+        low, high = low - swing, high + swing
+    return low, high
 
 
 def spike_excess(meas: np.ndarray, model_sig: np.ndarray, tol: Tolerance, dt_s: float) -> np.ndarray:
