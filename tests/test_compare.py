@@ -196,3 +196,18 @@ def test_a_skipped_deadline_is_not_compared_and_a_late_sample_counts_at_its_read
     gap = np.isin(np.round(result.t_s, 9), np.round(samples["t_s"][k:k + 2], 9))
     assert np.count_nonzero(gap) == 2 and not np.any(result.compared[gap])
     assert result.passed, result.failed_signals
+
+
+def test_periods_outside_a_step_take_the_operating_point_of_the_step_that_follows():
+    """A safe state's re-approach (step -1) runs after the sequencer has set the next step's speed and
+    Δp; a run with one compares (it was refused: "Δp unknown"), at the next step's Δp; periods after
+    the last step keep the last step's."""
+    from vdlm_hil.run.samples import SAMPLE_DTYPE
+
+    samples = np.zeros(9, SAMPLE_DTYPE)
+    samples["t_s"] = np.arange(9) * 1e-3
+    samples["step"] = [0, 0, 0, -1, -1, 1, 1, -1, -1]
+    metadata = {"campaign": {"steps": [{"delta_p_pa": 5e6, "speed_rpm": 40.0}, {"delta_p_pa": 22e6, "speed_rpm": 96.0}]}}
+    record = record_from_samples(samples, metadata, "re-approach")
+    assert record.delta_p_pa.tolist() == [5e6] * 3 + [22e6] * 6
+    assert np.allclose(np.abs(record.speed_rad_s), [40 * np.pi / 30] * 3 + [96 * np.pi / 30] * 6)

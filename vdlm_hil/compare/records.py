@@ -70,6 +70,11 @@ def _per_step(metadata: dict, step: np.ndarray, key: str, override: float | None
     for i, st in enumerate(steps):
         if key in st:
             out[step == i] = float(st[key])
-    if len(steps) == 1:  # samples outside the one step (-1) held the same
-        out[np.isnan(out)] = float(steps[0].get(key, np.nan))
+    # Periods outside a step's clock (-1: a pause, a safe state's re-approach) ran at the operating point
+    # of the step that follows them (the sequencer sets it before the re-approach; a pause lies inside one
+    # step); the last ones, after every step, at the last step's.
+    known = np.flatnonzero(np.isfinite(out))
+    if known.size:
+        after = np.clip(np.searchsorted(known, np.arange(step.size)), 0, known.size - 1)
+        out = out[known[after]]
     return out
