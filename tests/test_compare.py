@@ -211,3 +211,25 @@ def test_periods_outside_a_step_take_the_operating_point_of_the_step_that_follow
     record = record_from_samples(samples, metadata, "re-approach")
     assert record.delta_p_pa.tolist() == [5e6] * 3 + [22e6] * 6
     assert np.allclose(np.abs(record.speed_rad_s), [40 * np.pi / 30] * 3 + [96 * np.pi / 30] * 6)
+
+
+def test_a_period_that_read_no_new_frame_is_not_compared(model, nominal):
+    """A rig node that stalls leaves the loop reading its last frames again: those periods hold older
+    measurements (fresh_mask bits clear). Seven such periods holding the piston travel while the
+    piston moves fail the band when counted at their read time; marked stale, they are left out and
+    the record passes, with seven fewer samples compared."""
+    samples, metadata = nominal
+    base = compare(record_from_samples(samples, metadata, "nominal"), model)
+    travel = base.model["piston_travel_m"]
+    speed = np.where(base.compared, np.abs(np.gradient(travel)), -np.inf)
+    k = int(np.argmax(speed))  # the piston's fastest stretch: a held value drifts furthest from the model
+    i = int(np.argmin(np.abs(samples["t_s"] - base.t_s[k])))
+    held = samples.copy()
+    held["piston_travel_m"][i:i + 7] = samples["piston_travel_m"][i - 1]
+    counted = held.copy()
+    counted["fresh_mask"][i:i + 7] = counted["fresh_mask"][i - 1]  # claims the held values are new
+    assert not compare(record_from_samples(counted, metadata, "held, counted"), model).signals["piston_travel_m"].passed
+    held["fresh_mask"][i:i + 7] = 0
+    r = compare(record_from_samples(held, metadata, "held, stale"), model)
+    assert r.signals["piston_travel_m"].passed
+    assert r.signals["piston_travel_m"].n == base.signals["piston_travel_m"].n - 7

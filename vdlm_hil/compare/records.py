@@ -20,7 +20,8 @@ class Record:
     """Measured signals on their own (increasing) time base, SI units, pressures absolute.
 
     `channels` holds any of drivers.daq.CHANNELS plus displacement, setpoint, force_n; `delta_p_pa`
-    and `speed_rad_s` are what the load drive held, per sample (NaN where unknown).
+    and `speed_rad_s` are what the load drive held, per sample (NaN where unknown). `fresh`: per
+    sample, whether every channel was measured anew (None: all were, e.g. a CSV).
     """
 
     source: str
@@ -30,6 +31,7 @@ class Record:
     speed_rad_s: np.ndarray
     step: np.ndarray | None = None
     metadata: dict = field(default_factory=dict)
+    fresh: np.ndarray | None = None
 
     def has(self, name: str) -> bool:
         x = self.channels.get(name)
@@ -42,7 +44,9 @@ def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_
     """A run's samples as a record; Δp and speed per sample from the campaign's steps in the metadata
     (`campaign_steps`: each with `delta_p_pa`, `speed_rpm`), or the given overrides. Each sample's time
     is when the loop read it (its deadline + its lateness): in real time a stalled period reads the
-    rig milliseconds after its deadline, and that is when its values were measured."""
+    rig milliseconds after its deadline, and that is when its values were measured. A sample in
+    whose period a channel got no new reading (its `fresh_mask` bit clear, of the channels the run
+    ever updated) holds an older measurement at this time: it is marked not fresh, and not compared."""
     from drivers.daq import CHANNELS
 
     if samples.size < 2:
@@ -53,7 +57,10 @@ def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_
     dp = _per_step(metadata, step, "delta_p_pa", delta_p_pa)
     rpm = _per_step(metadata, step, "speed_rpm", speed_rpm)
     t_s = samples["t_s"].astype(float) + np.nan_to_num(samples["lateness_s"].astype(float))
-    return Record(source, t_s, channels, dp, rpm_to_rad_s(rpm, clockwise), step, metadata)
+    mask = samples["fresh_mask"].astype(np.int64)
+    updated = int(np.bitwise_or.reduce(mask)) if mask.size else 0
+    fresh = (mask & updated) == updated
+    return Record(source, t_s, channels, dp, rpm_to_rad_s(rpm, clockwise), step, metadata, fresh)
 
 
 def campaign_steps(metadata: dict) -> list[dict]:

@@ -276,19 +276,22 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
 
 def _common_base(record: Record) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
     """The uniform base at the record's median period, the channels on it, and the mask of the base
-    times within half a period of a real sample (not interpolated across a gap: a skipped deadline)."""
+    times within half a period of a real, fresh sample (not interpolated across a gap: a skipped
+    deadline, or periods that read no new frame and hold an older measurement)."""
     t0 = np.asarray(record.t_s, dtype=float)
     if t0.size < 2 or not np.all(np.diff(t0) > 0):
         raise CompareError(f"{record.source}: time must increase from sample to sample")
+    fresh = np.ones(t0.size, dtype=bool) if record.fresh is None else np.asarray(record.fresh, dtype=bool)
     dt = float(np.median(np.diff(t0)))
     uniform = np.allclose(np.diff(t0), dt, rtol=1e-6, atol=1e-9)
     t = t0 if uniform else t0[0] + dt * np.arange(int(math.floor((t0[-1] - t0[0]) / dt)) + 1)
     after = np.clip(np.searchsorted(t0, t), 1, t0.size - 1)
-    sampled = np.minimum(t - t0[after - 1], t0[after] - t) <= 0.5 * dt + 1e-12
+    nearest = np.where(t - t0[after - 1] <= t0[after] - t, after - 1, after)
+    sampled = (np.abs(t - t0[nearest]) <= 0.5 * dt + 1e-12) & fresh[nearest]
     channels = {}
     for name, x in record.channels.items():
         x = np.asarray(x, dtype=float)
-        good = np.isfinite(x)
+        good = np.isfinite(x) & fresh
         if np.count_nonzero(good) < 2:
             continue
         channels[name] = x if uniform and good.all() else np.interp(t, t0[good], x[good])
