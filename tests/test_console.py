@@ -3,6 +3,7 @@ counted and said), recoveries and operator actions always; what failed a step.""
 
 from vdlm_hil.operator.console import Console, failed_by
 from vdlm_hil.operator.control import OperatorControl
+from vdlm_hil.run.loop import Outcome, StepResult
 from vdlm_hil.run.samples import Event, EventLog
 
 
@@ -24,11 +25,12 @@ def test_alarm_lines_are_rate_limited_but_operator_lines_are_not():
 
 def test_failed_by_names_the_outcome_or_the_criteria():
     over = [{"criterion": "hold within ±", "passed": False}, {"criterion": "mean force within", "passed": True}]
-    assert failed_by("completed", over, False) == "over its limit: hold within ±"
-    assert failed_by("stopped: SIGINT", over, False) == "SIGINT"  # not the criteria: the run was cut
-    assert failed_by("stopped: operator abort: leak", [], False) == "operator abort: leak"
-    assert failed_by("safe state: stale:x", [], True) == "safe state: stale:x"
-    assert failed_by("completed", [{"criterion": "c", "passed": True}], False) is None
+    done = StepResult(Outcome.COMPLETED)
+    assert failed_by(done, over, False) == "over its limit: hold within ±"
+    assert failed_by(StepResult(Outcome.STOPPED, "SIGINT"), over, False) == "SIGINT"  # not the criteria: the run was cut
+    assert failed_by(StepResult(Outcome.STOPPED, "operator abort: leak"), [], False) == "operator abort: leak"
+    assert failed_by(StepResult(Outcome.SAFE_STATE, "stale:x"), [], True) == "safe state: stale:x"
+    assert failed_by(done, [{"criterion": "c", "passed": True}], False) is None
 
 
 class FakeLoop:

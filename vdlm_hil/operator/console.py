@@ -14,6 +14,7 @@ import math
 import sys
 import time
 
+from vdlm_hil.run.loop import Outcome, StepResult
 from vdlm_hil.run.samples import Event, EventLog
 
 MAX_LINES_PER_S = 5
@@ -78,14 +79,14 @@ def _write(line: str) -> None:
     tqdm.write(line, file=sys.stderr)
 
 
-def failed_by(outcome: str, criteria: list[dict], safe_state: bool) -> str | None:
+def failed_by(outcome: StepResult, criteria: list[dict], safe_state: bool) -> str | None:
     """What failed a step, for its line and its summary row: how it ended if it did not complete
     (safe state and its cause, operator abort and the reason, SIGINT, an abort alarm), else each
     criterion over its limit; None for a step that passed."""
-    if outcome.startswith("stopped: "):
-        return outcome.removeprefix("stopped: ")
-    if outcome != "completed":
-        return outcome
+    if outcome.outcome is Outcome.STOPPED:
+        return outcome.reason
+    if outcome.outcome is not Outcome.COMPLETED:
+        return str(outcome)
     over = [r["criterion"] for r in criteria if not r["passed"]]
     if over:
         return "over its limit: " + ", ".join(over)

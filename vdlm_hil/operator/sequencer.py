@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from vdlm_hil.run.controller import hold_reference, reapproach_reference, resume_reference
+from vdlm_hil.run.loop import Outcome, StepResult
 from vdlm_hil.run.samples import Event, EventKind, EventLog
 
 if TYPE_CHECKING:
@@ -56,7 +57,7 @@ class Attempt:
     step: Step
     first: int
     last: int
-    outcome: str  # "completed", "skipped: …", "safe state: …", "aborted: …", "stopped: …"
+    outcome: StepResult  # completed, skipped, safe state, aborted or stopped, with its cause
     attempt: int = 1
 
 
@@ -105,14 +106,14 @@ class Sequencer:
     def _percent(self, l14_m: float) -> str:
         return f"{100 * self.loop.est.map.fraction_at(l14_m):.1f} %"
 
-    def _hold_chunk(self, l14_m: float, step, paced: bool = False) -> str:
+    def _hold_chunk(self, l14_m: float, step, paced: bool = False) -> StepResult:
         """One piece of a hold outside the step's clock (`paced`: at the wall clock's rate also in
-        simulated pacing, for a pause); "aborted: …" once `MAX_HELD_S` is spent."""
+        simulated pacing, for a pause); aborted once `MAX_HELD_S` is spent."""
         if self.held_periods * self.period_s >= MAX_HELD_S:
-            return f"aborted: held (paused or recovering) for {MAX_HELD_S:g} s, the most one run may"
+            return StepResult(Outcome.ABORTED, f"held (paused or recovering) for {MAX_HELD_S:g} s, the most one run may")
         self.held_periods += HOLD_CHUNK_PERIODS
         t0 = time.perf_counter()
-        outcome = str(self.loop.run_step(hold_reference(l14_m, HOLD_CHUNK_PERIODS), step.index, record_step=-1))
+        outcome = self.loop.run_step(hold_reference(l14_m, HOLD_CHUNK_PERIODS), step.index, record_step=-1)
         if paced and not self.loop.config.realtime:  # a person's pause in wall time, also on the simulated clock
             time.sleep(max(0.0, HOLD_CHUNK_PERIODS * self.period_s - (time.perf_counter() - t0)))
         return outcome
@@ -142,7 +143,7 @@ class Sequencer:
             if recover:
                 outcome = self._recover(step, float(ref[0]))
                 recover = False
-                if outcome != "completed":
+                if outcome.outcome is not Outcome.COMPLETED:
                     return attempts, _stop_reason(outcome)
             n = retried[i] + 1
             self.events.append(Event(self._now(), EventKind.PHASE, f"step {step.index + 1}: {step.name}"
@@ -150,10 +151,10 @@ class Sequencer:
             first = loop.ring.count
             outcome = self._skipped() if self._pending_skip else self._run_step(step, ref)
             attempts.append(Attempt(step, first, loop.ring.count, outcome, n))
-            if outcome == "completed" or outcome.startswith("skipped"):
+            if outcome.outcome in (Outcome.COMPLETED, Outcome.SKIPPED):
                 i += 1
                 continue
-            if not outcome.startswith("safe state: "):
+            if outcome.outcome is not Outcome.SAFE_STATE:
                 return attempts, _stop_reason(outcome)
             where = f"step {step.index + 1} ({step.name!r})"
             if policy.policy == "abort":
@@ -175,12 +176,12 @@ class Sequencer:
             recover = True
         return attempts, "completed"
 
-    def _skipped(self) -> str:
+    def _skipped(self) -> StepResult:
         self._pending_skip = False
-        return f"skipped: {self.control.skip_text}"
+        return StepResult(Outcome.SKIPPED, self.control.skip_text)
 
     # ------------------------------------------------------------------ one step
-    def _run_step(self, step, ref: np.ndarray) -> str:
+    def _run_step(self, step, ref: np.ndarray) -> StepResult:
         """The step's periods, with the operator's pauses and skips (see the module docstring)."""
         loop = self.loop
         reference, j = ref, 0
@@ -188,26 +189,26 @@ class Sequencer:
             loop.interrupt = "pause"
         while True:
             k0 = loop.k
-            outcome = str(loop.run_step(reference[j:], step.index))
+            outcome = loop.run_step(reference[j:], step.index)
             j = min(len(reference), j + loop.k - k0)
-            if not outcome.startswith("interrupted: "):
+            if outcome.outcome is not Outcome.INTERRUPTED:
                 return outcome
             what = self._take_interrupt()
             if what == "skip":
                 return self._skipped()
             outcome = self._pause(step)
-            if outcome != "resumed":
+            if outcome.outcome is not Outcome.RESUMED:
                 return outcome
             if j >= len(reference):
-                return "completed"
+                return StepResult(Outcome.COMPLETED)
             settle = step.settling_time_s or self.campaign.safe_state.reapproach_settling_time_s
             rest = resume_reference(loop.est.l14_m, reference[j:], settle, self.period_s, self.tolerance)
             reference, j = np.concatenate([reference[:j], rest]), j
             self._event(f"resumed: the rest of step {step.index + 1} from {self._percent(loop.est.l14_m)} "
                         f"to {self._percent(float(rest[-1]))} along Eq 7 (T_s {settle:g} s)", "resume", step.index)
 
-    def _pause(self, step) -> str:
-        """Hold until resume ("resumed"), skip ("skipped: …") or what else ends the run or the step."""
+    def _pause(self, step) -> StepResult:
+        """Hold until resume (RESUMED), skip (SKIPPED) or what else ends the run or the step."""
         loop, safety, control = self.loop, self.loop.safety, self.control
         held = loop.est.l14_m
         safe = self.campaign.safe_state.on_pause == "safe_state"
@@ -218,29 +219,29 @@ class Sequencer:
         try:
             while control.paused:
                 outcome = self._hold_chunk(held, step, paced=True)
-                if outcome.startswith("interrupted: "):
+                if outcome.outcome is Outcome.INTERRUPTED:
                     if self._take_interrupt() == "skip":
                         return self._skipped()
                     continue
-                if outcome != "completed":
+                if outcome.outcome is not Outcome.COMPLETED:
                     return outcome
                 if not safe and safety.safe_state:  # an alarm took the safe state while paused
-                    return f"safe state: {safety.safe_cause}"
+                    return StepResult(Outcome.SAFE_STATE, safety.safe_cause)
         finally:
             loop.end_on_safe_state = True
             self.on_step(step, "")
         if loop.stop_requested:
-            return f"stopped: {loop.stop_requested}"
+            return StepResult(Outcome.STOPPED, loop.stop_requested)
         if loop.interrupt == "skip":
             self._take_interrupt()
             return self._skipped()
         if safe and not safety.release():
-            return f"safe state: {', '.join(safety.active_safe_alarms())} active at the resume"
+            return StepResult(Outcome.SAFE_STATE, f"{', '.join(safety.active_safe_alarms())} active at the resume")
         loop.request_reset()  # bumpless: the PI takes over from the command held
-        return "resumed"
+        return StepResult(Outcome.RESUMED)
 
     # ------------------------------------------------------------------ recovery
-    def _recover(self, step, target_m: float) -> str:
+    def _recover(self, step, target_m: float) -> StepResult:
         """After a safe state: wait for the alarms to clear, then re-approach target_m along Eq 7."""
         loop, safety = self.loop, self.loop.safety
         policy = self.campaign.safe_state
@@ -255,12 +256,12 @@ class Sequencer:
                 if now - start > policy.recovery_timeout_s:
                     loop.end_on_safe_state = True
                     what = f"{', '.join(active)} active" if active else f"not clear for {policy.clear_for_s:g} s"
-                    return f"aborted: safe state did not clear within {policy.recovery_timeout_s:g} s ({what})"
+                    return StepResult(Outcome.ABORTED, f"safe state did not clear within {policy.recovery_timeout_s:g} s ({what})")
                 outcome = self._hold_chunk(loop.est.l14_m, step)
-                if outcome.startswith("interrupted: "):
+                if outcome.outcome is Outcome.INTERRUPTED:
                     self._pending_skip |= self._take_interrupt() == "skip"
                     continue
-                if outcome != "completed":
+                if outcome.outcome is not Outcome.COMPLETED:
                     loop.end_on_safe_state = True
                     return outcome
             loop.end_on_safe_state = True
@@ -270,21 +271,21 @@ class Sequencer:
             self._event(f"safe state left after {self._now() - start:.3f} s: re-approach from "
                         f"{self._percent(loop.est.l14_m)} to {self._percent(target_m)} along Eq 7 (T_s {ts:g} s) "
                         f"before step {step.index + 1}", "reapproach", step.index)
-            outcome = str(loop.run_step(ref, step.index, record_step=-1))
-            if outcome.startswith("interrupted: "):  # the re-approach starts again from where it stands
+            outcome = loop.run_step(ref, step.index, record_step=-1)
+            if outcome.outcome is Outcome.INTERRUPTED:  # the re-approach starts again from where it stands
                 if self._take_interrupt() == "skip":
                     self._pending_skip = True
                     continue
                 outcome = self._pause(step)
-                if outcome.startswith("skipped"):  # the step to come is skipped after the re-approach
+                if outcome.outcome is Outcome.SKIPPED:  # the step to come is skipped after the re-approach
                     self._pending_skip = True
-                if outcome == "resumed" or outcome.startswith("skipped"):
+                if outcome.outcome in (Outcome.RESUMED, Outcome.SKIPPED):
                     continue
-            if not outcome.startswith("safe state: "):
+            if outcome.outcome is not Outcome.SAFE_STATE:
                 return outcome
             self._event(f"{outcome} during the re-approach; recovering again", "recover", step.index)
 
 
-def _stop_reason(outcome: str) -> str:
-    """The run's stop reason from the outcome that ended it ("stopped: SIGINT" → "SIGINT")."""
-    return outcome.split(": ", 1)[1] if outcome.startswith("stopped: ") else outcome
+def _stop_reason(outcome: StepResult) -> str:
+    """The run's stop reason from the outcome that ended it (stopped by SIGINT → "SIGINT")."""
+    return outcome.reason if outcome.outcome is Outcome.STOPPED else str(outcome)

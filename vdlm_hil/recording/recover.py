@@ -238,6 +238,7 @@ def _judge_steps(meta: dict, samples: np.ndarray, events: list) -> list[dict] | 
     from vdlm_hil.run.campaign import CampaignError, load_campaign
     from vdlm_hil.run.estimator import DisplacementMap
     from vdlm_hil.run.plan import plan_campaign
+    from vdlm_hil.run.loop import Outcome, StepResult
     from vdlm_hil.run.runner import _judge
 
     camp = meta.get("campaign") or {}
@@ -260,7 +261,8 @@ def _judge_steps(meta: dict, samples: np.ndarray, events: list) -> list[dict] | 
         if not len(mine):
             rows.append({"index": step.index + 1, "name": step.name, "status": "not run"})
             continue
-        outcome = "completed" if len(mine) >= len(ref) else "stopped: the run did not close (recovered)"
+        outcome = (StepResult(Outcome.COMPLETED) if len(mine) >= len(ref)
+                   else StepResult(Outcome.STOPPED, "the run did not close (recovered)"))
         rows.append(_judge(campaign, step, mine, log, plan, proto, outcome))
     return rows
 

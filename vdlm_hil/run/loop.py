@@ -90,13 +90,15 @@ class Outcome(StrEnum):
     STOPPED = "stopped"  # `stop_requested` (a signal, a failed log write, an operator's abort)
     INTERRUPTED = "interrupted"  # `interrupt`: the operator's pause or skip
     SAFE_STATE = "safe state"  # with `end_on_safe_state`: the period a safe state began
+    SKIPPED = "skipped"  # the operator skipped the step (the sequencer's, not the loop's)
+    RESUMED = "resumed"  # a pause ended by resume (the sequencer's, inside a step)
 
 
 @dataclass(frozen=True)
 class StepResult:
     """A step's outcome and its cause ("" when completed); `str()` gives "completed",
-    "aborted: <cause>", "stopped: <reason>", "interrupted: <what>" or "safe state: <cause>", the
-    form in the summary."""
+    "aborted: <cause>", "stopped: <reason>", "interrupted: <what>", "safe state: <cause>" or
+    "skipped: <why>", the form in the summary."""
 
     outcome: Outcome
     reason: str = ""

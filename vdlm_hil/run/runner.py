@@ -386,6 +386,7 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
     from vdlm_hil.operator.console import failed_by
     from vdlm_hil.operator.sequencer import step_clock
     from vdlm_hil.run.controller import settling_time
+    from vdlm_hil.run.loop import Outcome
 
     k = step.index
     records, t = step_clock(records, k)  # a pause is outside the step's clock
@@ -396,7 +397,7 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
     measured_settle = None
     if step.moves and len(records):
         measured_settle = settling_time(t, l14, plan.start_l14_m[k], plan.target_l14_m[k], proto.cam.tolerance_fraction)
-    complete = outcome == "completed"
+    complete = outcome.outcome is Outcome.COMPLETED
     if c.settle_within_s is not None:
         ok = complete and measured_settle is not None and measured_settle <= c.settle_within_s
         rows.append({"criterion": "settle within", "measured": measured_settle, "limit": c.settle_within_s,
@@ -416,8 +417,8 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
     passed = complete and not safe and all(r["passed"] for r in rows)
     step_events = [e for e in events.all() if e.step == k and e.kind in ("alarm", "overrun")]
     return {
-        "index": k + 1, "name": step.name, "status": "pass" if passed else "skipped" if outcome.startswith("skipped")
-        else "fail", "outcome": outcome, "failed_by": None if passed else failed_by(outcome, rows, safe),
+        "index": k + 1, "name": step.name, "status": "pass" if passed else "skipped" if outcome.outcome is Outcome.SKIPPED
+        else "fail", "outcome": str(outcome), "failed_by": None if passed else failed_by(outcome, rows, safe),
         "speed_rpm": step.speed_rpm, "delta_p_pa": step.delta_p_pa, "displacement": step.displacement,
         "settling_time_s": step.settling_time_s, "duration_s": step.duration_s,
         "criteria": rows, "safe_state": safe,
