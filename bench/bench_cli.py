@@ -8,19 +8,14 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import statistics
 import subprocess
 import sys
-import time
+
+from timing import timed
 
 
 def median_s(cmd: list[str], repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        subprocess.run(cmd, stdout=subprocess.DEVNULL, check=True)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return timed(lambda: subprocess.run(cmd, stdout=subprocess.DEVNULL, check=True), repeat)[0]
 
 
 def main() -> None:

@@ -5,35 +5,24 @@ building the model (cam synthesis, load tables; once per command, timed once), t
 (model re-run, alignment, scores) and writing the outputs (md, json, png, rrd), each the median of 3.
 """
 
-import statistics
 import tempfile
-import time
 
 from plant.parameters import load_prototype
 from vdlm_hil.compare.records import record_from_samples
 from vdlm_hil.compare.scoring import compare
 from vdlm_hil.compare.model import CompareModel, SimStep, simulated_record
+from timing import timed
 from vdlm_hil.compare.report import write_outputs
-
-
-def timed(fn, repeats=3):
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
 
 
 def main():
     proto = load_prototype()
-    build_s, model = timed(lambda: CompareModel(proto), repeats=1)
+    build_s, model = timed(lambda: CompareModel(proto), 1)
     samples, _, metadata = simulated_record(model, [SimStep(40.0, 5e6, 1.0, 30.0), SimStep(40.0, 5e6, 0.75, 30.0)])
     record = record_from_samples(samples, metadata, "bench")
-    compare(record, model)  # compile and warm the caches once
-    compare_s, result = timed(lambda: compare(record, model))
+    compare_s, result = timed(lambda: compare(record, model), 3, warmup=True)  # the warm-up compiles and fills caches
     with tempfile.TemporaryDirectory() as out:
-        write_s, _ = timed(lambda: write_outputs(result, out))
+        write_s, _ = timed(lambda: write_outputs(result, out), 3)
     print(f"run: {samples.size} samples ({samples.size / 1000:.0f} s at 1 kHz), {result.passed=}")
     print(f"model build (once per command): {build_s:6.2f} s")
     print(f"compare (median of 3):          {compare_s:6.2f} s")

@@ -5,19 +5,10 @@ Run: python bench/bench_report.py (the catalog goes to a temporary folder, never
 """
 
 import os
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
-
-def timed(fn, repeats=5):
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+from timing import timed
 
 
 def main():
@@ -30,8 +21,8 @@ def main():
 
         result = execute(load_campaign(DEFAULT_CAMPAIGN), out=Path(tmp) / "logs")
         records = result.records
-        render_s = timed(lambda: render(result.summary, records))
-        all_s = timed(lambda: write_summary(result.run_dir, result.summary, records))
+        render_s, _ = timed(lambda: render(result.summary, records), 5)
+        all_s, _ = timed(lambda: write_summary(result.run_dir, result.summary, records), 5)
         size = (result.run_dir / "report.html").stat().st_size
     print(f"default campaign: {records.size} samples, report.html {size / 1e3:.0f} kB")
     print(f"report.html render (median of 5):                        {render_s * 1e3:6.0f} ms")
