@@ -317,11 +317,14 @@ class Identification:
     half_force_target_n: float | None = None
 
 
-def holding_force_n(proto: Prototype, target: HoldingTarget = HOLDING_TARGET, l14_m: float | None = None) -> tuple[float, float]:
+def holding_force_n(proto: Prototype, target: HoldingTarget = HOLDING_TARGET, l14_m: float | None = None,
+                    model: MotorModel | None = None) -> tuple[float, float]:
     """Mean and peak-magnitude actuator force at 100 % (or at `l14_m`), the target's speed and Δp,
-    by the full inverse dynamics (friction and inertia), after the pressures' start-up (one lobe)."""
-    kin = MotorKinematics(proto)
-    model = MotorModel(proto, kin, InverseDynamics(kin))
+    by the full inverse dynamics (friction and inertia), after the pressures' start-up (one lobe).
+    `model`: the prototype's, if already built (the cam synthesis is most of the cost)."""
+    if model is None:
+        kin = MotorKinematics(proto)
+        model = MotorModel(proto, kin, InverseDynamics(kin))
     a = analyse(model, target.speed_rpm, target.delta_p_pa, proto.motor.l14_full_m if l14_m is None else l14_m)
     f = a.actuator_force_n[a.window(a.t_step_s / 2)]
     return float(np.mean(f)), float(np.max(np.abs(f)))
@@ -376,8 +379,10 @@ def choose_geometry(proto: Prototype, executor: cf.Executor | None = None, seeds
     offset = mean - design_figures(found, target=target).holding_force_proxy_n
     best = _least_squares(proto, best[1], best[2], target.force_n - offset, half_force_n, max_evaluations // 2)
     found = _geometry_from(proto, best[1], best[2])
-    mean, peak = holding_force_n(found, target)
-    half_mean, _ = holding_force_n(found, target, proto.motor.l14_half_m)
+    kin = MotorKinematics(found)
+    model = MotorModel(found, kin, InverseDynamics(kin))
+    mean, peak = holding_force_n(found, target, model=model)
+    half_mean, _ = holding_force_n(found, target, proto.motor.l14_half_m, model=model)
     return Identification(found, design_figures(found, target=target), mean, peak, offset, best[0], len(xs),
                           half_mean, half_force_n)
 

@@ -29,6 +29,10 @@ SPEEDS_RPM = (40.0, 96.0, 148.0)
 PRESSURES_PA = (22e6, 33e6)
 SETTLING_TIMES_S = (0.019, 0.025, 0.050, 0.075, 0.100, 0.150)
 SIZING_PRESSURE_PA = 13.79e6  # paper §3.2: 2000 psi
+SIZED_EXTENSION_N = 2 * 328e-6 * SIZING_PRESSURE_PA
+"""What the paper's sizing (§3.2) lets the two actuators push: 2 × 328 mm² × 13.79 MPa."""
+SIZED_RETRACTION_N = 2 * 299e-6 * SIZING_PRESSURE_PA
+"""And pull: 2 × 299 mm² × 13.79 MPa."""
 CONSTANT_CASE_DP_PA = HOLDING_TARGET.delta_p_pa
 """Δp of the constant-displacement row (40 rpm, 100 %): the paper does not state Fig 8's; 22 MPa is
 assumed, for the reasons `plant.geometry_design.HoldingTarget` gives."""
@@ -215,8 +219,6 @@ def inconsistencies(model: MotorModel, summaries: dict) -> list[str]:
     model supplies only the inertial force it takes for a 19 ms move."""
     m = model.proto.motor
     full, half = m.l14_full_m, m.l14_half_m
-    cap_force = 2 * 328e-6 * SIZING_PRESSURE_PA
-    cap_force, rod_force = 2 * 328e-6 * SIZING_PRESSURE_PA, 2 * 299e-6 * SIZING_PRESSURE_PA
     inertial = summaries[Case(96.0, 33e6, half, full, 0.019)].max_inertial_force_n
     f50 = inertial / 0.126
     d = model.proto.dynamics
@@ -233,7 +235,7 @@ def inconsistencies(model: MotorModel, summaries: dict) -> list[str]:
         f"holding force at the peak, as the paper's Fig 10 shows, +12.6 % needs a constant 50 % peak of "
         f"{rods_kg * a0 / 1e3:.2f} / 0.126 = {rods_kg * a0 / 0.126 / 1e3:.1f} kN at least ({f50 / 1e3:.0f} kN with the "
         f"model's inertia); the paper's own sizing at T_s 25 ms allows at most 2 × 328 mm² × 13.79 MPa = "
-        f"{cap_force / 1e3:.2f} kN of extension and 2 × 299 mm² × 13.79 MPa = {rod_force / 1e3:.2f} kN of retraction.",
+        f"{SIZED_EXTENSION_N / 1e3:.2f} kN of extension and 2 × 299 mm² × 13.79 MPa = {SIZED_RETRACTION_N / 1e3:.2f} kN of retraction.",
         f"**+55.8 % against +75.6 %.** With P₀ the constant 100 % peak, the 19 ms peak is 1.558·P₀ (§3.2) and 1.756 × "
         f"the 50 ms peak (§5), so the 50 ms peak would be 1.558 / 1.756 = {ratio:.3f}·P₀, below P₀; but a 50 ms move "
         f"starts at constant 100 % and its peak is at least P₀.",
@@ -262,10 +264,9 @@ def miss_reasons(model: MotorModel, summaries: dict) -> list[str]:
                  f"with far less force than this geometry, whose 100 % force is fitted but whose 50 % force is not.")
     lines.append("The sizing rows take the largest forces of all T_s 25 ms cases, which are the 50 % holding forces at "
                  "33 MPa here; the flow rows follow the rod-side area (1.5 × A_rod) and Eq 7's speed.")
-    cap_force, rod_force = 2 * 328e-6 * SIZING_PRESSURE_PA, 2 * 299e-6 * SIZING_PRESSURE_PA
     dec, inc = summaries[Case(96.0, 33e6, full, half, 0.019)], summaries[Case(96.0, 33e6, half, full, 0.019)]
-    lines.append(f"The paper's sizing bounds every force at T_s 25 ms by 2 × 328 mm² × 13.79 MPa = {cap_force / 1e3:.2f} kN of "
-                 f"extension and 2 × 299 mm² × 13.79 MPa = {rod_force / 1e3:.2f} kN of retraction; the model's constant 50 % "
+    lines.append(f"The paper's sizing bounds every force at T_s 25 ms by 2 × 328 mm² × 13.79 MPa = {SIZED_EXTENSION_N / 1e3:.2f} kN of "
+                 f"extension and 2 × 299 mm² × 13.79 MPa = {SIZED_RETRACTION_N / 1e3:.2f} kN of retraction; the model's constant 50 % "
                  f"force at 148 rpm, 33 MPa alone peaks at "
                  f"{summaries[Case(148.0, 33e6, half)].max_abs_force_n / 1e3:.2f} kN. The paper finds the dynamic forces larger "
                  f"when the displacement is decreased; the model's inertial force at T_s 19 ms (96 rpm, 33 MPa) is "
@@ -285,7 +286,7 @@ def _sign_note(summaries: dict, full: float, half: float, wn: float) -> str:
             "positive. At 148 rpm and T_s 25 ms the model's inertial force has an extension lobe and a retraction lobe; "
             "a 150 → 25 ms increase x puts the constant peak at P = lobe / x: " + "; ".join(parts) +
             f". Only the retraction reading is near 1.86 kN and inside the 2 × 328 mm² × 13.79 MPa = "
-            f"{2 * 328e-6 * SIZING_PRESSURE_PA / 1e3:.2f} kN of the cap sizing: the table takes it as a retraction. "
+            f"{SIZED_EXTENSION_N / 1e3:.2f} kN of the cap sizing: the table takes it as a retraction. "
             f"(Eq 7's acceleration at the start of a 25 ms step: {(half - full) * wn ** 2:.0f} m/s².)")
 
 
