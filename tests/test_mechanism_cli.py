@@ -44,6 +44,13 @@ def test_negative_worker_count_is_one_line(capsys):
     assert err == "vdlm-hil: --workers: must be >= 0 (0: one per core), got -3"
 
 
+def test_a_half_force_target_without_an_identification_or_not_finite_is_one_line(capsys):
+    assert main(["mechanism", "--half-force-n", "-3000"]) == 2
+    assert capsys.readouterr().err.strip() == "vdlm-hil: --half-force-n: a target of --choose-geometry; give both, or neither"
+    assert main(["mechanism", "--choose-geometry", "--half-force-n", "nan"]) == 2
+    assert capsys.readouterr().err.strip() == "vdlm-hil: --half-force-n: must be a finite force in newtons, got nan"
+
+
 def test_identified_geometry_prints_as_valid_toml(proto):
     """--choose-geometry's output parses as TOML and gives back the geometry exactly (floats by repr)."""
     import tomllib

@@ -48,6 +48,10 @@ def _mechanism(args: argparse.Namespace) -> int:
     proto = load_prototype(args.params)
     if args.choose_geometry:
         return _choose_geometry(args, proto)
+    if args.half_force_n is not None:
+        from plant.errors import OptionError
+
+        raise OptionError("--half-force-n: a target of --choose-geometry; give both, or neither")
     out = output_folder(args.out)  # an unwritable folder stops here, before any output
     kin = MotorKinematics(proto)
     print(f"parameters: {proto.source}")
