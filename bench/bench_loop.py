@@ -11,7 +11,7 @@ Each real-time line is a whole `vdlm-hil run` (the logger process writing run.mc
 Goal (issue 14): with --load, p99 lateness within 2× of the bare real-time loop's and no overruns
 in steady state. The bench campaign opens the overrun budget and the staleness limit (it counts,
 it does not stop); "max/1 s" is the most overruns within any 1 s window, what the shipped
-`[safety] overrun_budget` (10 per `overrun_window_s` = 1 s) is measured against.
+`[safety] overrun_budget` (200 per `overrun_window_s` = 1 s) is measured against.
 """
 
 from __future__ import annotations
