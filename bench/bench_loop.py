@@ -5,6 +5,9 @@ real-time scheduling side by side; and the default campaign's real-time factor i
 Run: python bench/bench_loop.py [--load] [--seconds 60] [--no-can] [--no-logs] [--only rt|normal]
 Each real-time line is a whole `vdlm-hil run` (the logger process writing run.mcap and run.rrd unless
 --no-logs) of a campaign holding 100 % at 40 rpm: one warm-up second, then the measured steady state.
+The bare lines are `vdlm_hil.run.loop.bare_loop_ns`: the loop's wait and overrun policy with no work,
+and beside the rig node once more with the fixed job of `vdlm_hil.run.realtime.machine_job` (the
+machine's measurement the real-time tests are judged against, `measure_machine`).
 `rt` lines: the loop (and the bare loop, and the rig node) under SCHED_FIFO, pinned, memory locked
 (vdlm_hil.run.realtime); `normal`: --no-rt. `--load`: the load generator (vdlm_hil.run.loadgen,
 2 × cores busy processes at normal priority) runs through every line.
@@ -26,8 +29,8 @@ import numpy as np
 
 from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
 from vdlm_hil.run.loadgen import Load
-from vdlm_hil.run.loop import bare_lateness_ns
-from vdlm_hil.run.realtime import RealtimeRequest, RealtimeSession
+from vdlm_hil.run.loop import bare_loop_ns
+from vdlm_hil.run.realtime import RealtimeRequest, RealtimeSession, machine_job, max_per_window
 from vdlm_hil.run.runner import execute
 
 HOLD = """
@@ -55,24 +58,18 @@ duration_s = {seconds}
 PERIOD_NS = 1_000_000
 
 
-def max_per_window(times_s: np.ndarray, window_s: float = 1.0) -> int:
-    """The most of `times_s` (sorted) within any window of `window_s`."""
-    if len(times_s) == 0:
-        return 0
-    return int(np.max(np.searchsorted(times_s, times_s + window_s, side="left") - np.arange(len(times_s))))
-
-
-def bare_loop(seconds: float, realtime: bool, spin_ns: int = 200_000) -> dict:
-    """Lateness statistics [µs] and overruns of `bare_lateness_ns` over `seconds`, under SCHED_FIFO
-    (the loop's session) if `realtime`."""
+def bare_loop(seconds: float, realtime: bool, job=None, spin_ns: int = 200_000) -> dict:
+    """Lateness statistics [µs] and overruns of `bare_loop_ns` (with `job` each period) over `seconds`,
+    under SCHED_FIFO (the loop's session) if `realtime`."""
     session = RealtimeSession(RealtimeRequest(enabled=realtime), say=lambda line: print(f"  ({line})"))
     with session:
-        late, overruns = bare_lateness_ns(int(seconds * 1e9 / PERIOD_NS), PERIOD_NS, spin_ns)
-    skips = np.where(late > PERIOD_NS, late // PERIOD_NS, 0)  # as bare_lateness_ns skips: the schedule's period k
-    k = np.arange(len(late)) + np.concatenate(([0], np.cumsum(skips)[:-1]))
+        rows = bare_loop_ns(int(seconds * 1e9 / PERIOD_NS), PERIOD_NS, spin_ns, job)
+    k, late, work = rows.T
+    overran = late + work > PERIOD_NS
     q = np.percentile(late, [50, 99, 99.9]) / 1e3
-    return {"periods": len(late), "p50": q[0], "p99": q[1], "p99.9": q[2], "max": late.max() / 1e3,
-            "overruns": overruns, "max_per_s": max_per_window(k[late > PERIOD_NS] * PERIOD_NS * 1e-9)}
+    return {"periods": len(rows), "p50": q[0], "p99": q[1], "p99.9": q[2], "max": late.max() / 1e3,
+            "overruns": int(overran.sum()), "max_per_s": max_per_window(k[overran] * PERIOD_NS * 1e-9, 1.0),
+            "work_p50": np.median(work) / 1e3}
 
 
 def row(name: str, s: dict, bare: dict | None = None) -> str:
@@ -89,7 +86,7 @@ def loop_stats(result) -> dict:
     t = step["timing"]
     times = np.array(sorted(e.t_s for e in result.events if e.kind == "overrun" and e.step == 1))
     return {"periods": t["periods"], **{k: t["lateness_us"][k] for k in ("p50", "p99", "p99.9", "max")},
-            "overruns": t["overruns"], "max_per_s": max_per_window(times), "work_p50": t["work_us"]["p50"],
+            "overruns": t["overruns"], "max_per_s": max_per_window(times, 1.0), "work_p50": t["work_us"]["p50"],
             "work_p99": t["work_us"]["p99"], "status": result.summary["stop_reason"]}
 
 
@@ -132,6 +129,8 @@ def main() -> None:
                 with start_rig_process(*(() if realtime else ("--no-rt",))) as node:
                     bare = bare_loop(args.seconds, realtime)
                     print(row(f"bare sleep+spin (rig node), {label}", bare))
+                    job = bare_loop(args.seconds, realtime, machine_job)  # what the real-time tests measure
+                    print(row(f"bare + {job['work_p50']:.0f} µs job (rig node), {label}", job))
                     try:
                         can = loop_stats(execute(hold, backend="can", out=out, bus_options=node.daq_options,
                                                  logs=logs, realtime=request))

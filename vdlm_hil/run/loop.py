@@ -66,20 +66,27 @@ def wait_until(deadline_ns: int, spin_ns: int) -> int:
     return now
 
 
-def bare_lateness_ns(periods: int, period_ns: int, spin_ns: int) -> tuple[np.ndarray, int]:
-    """A loop that only waits for its deadlines (the control loop's wait and overrun policy, no work):
-    each wake-up's lateness [ns] and the overrun count — what the machine alone gives the loop's pacing."""
-    late, overruns, k = [], 0, 0
+def bare_loop_ns(periods: int, period_ns: int, spin_ns: int, work=None) -> np.ndarray:
+    """A loop that only waits for its deadlines and calls `work()` (the control loop's wait and
+    overrun policy, a fixed job instead of its period) for `periods` of schedule: per period run,
+    its number on the schedule (an overrun skips the deadlines it missed, as the loop does), its
+    lateness and its work [ns] — what the machine alone gives the loop's pacing
+    (`vdlm_hil.run.realtime.measure_machine`)."""
+    out = np.zeros((periods, 3), np.int64)  # k, lateness, work; filled in place
+    i = k = 0
     start = time.perf_counter_ns() + period_ns
     while k < periods:
         deadline = start + k * period_ns
         wake = wait_until(deadline, spin_ns)
-        late.append(wake - deadline)
-        if wake > deadline + period_ns:  # as the loop: one overrun, the deadlines it missed skipped
-            overruns += 1
-            k += (wake - deadline) // period_ns
+        if work is not None:
+            work()
+        end = time.perf_counter_ns()
+        out[i] = k, wake - deadline, end - wake
+        i += 1
         k += 1
-    return np.array(late), overruns
+        if end > deadline + period_ns:  # an overrun: the deadlines already behind us are skipped
+            k += (end - deadline) // period_ns
+    return out[:i]
 
 
 class Outcome(StrEnum):

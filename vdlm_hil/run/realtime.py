@@ -25,6 +25,10 @@ interpreter lock when the loop wakes then runs at once and hands the lock over w
 interval, instead of waiting behind the machine's other work for the CPU (the priority inversion
 that stalls a FIFO loop whose helper threads run at normal priority).
 
+`measure_machine` is what the machine itself gives a 1 kHz loop under this scheduling: a bare loop
+(the control loop's wait and overrun policy) with a fixed job as long as the loop's work
+(`MachineTiming`), the reference the real-time tests judge the control loop against and skip on.
+
 Where the OS refuses (no CAP_SYS_NICE or rtprio limit, a memlock limit, a CPU not allowed), one line
 on stderr says what was refused and why and the run goes on at normal priority, unless the request
 is `required` (`--require-rt`): then the check done when the session is made raises
@@ -106,6 +110,7 @@ class RealtimeGrant:
     helper_threads: int = 0  # other threads moved onto the loop's CPUs at priority - 1
     gc_between_steps_max_us: float = 0.0
     refused: list[str] = field(default_factory=list)
+    shared_with: list[str] = field(default_factory=list)  # other processes' real-time tasks on these CPUs
 
     @property
     def fifo(self) -> bool:
@@ -122,7 +127,8 @@ class RealtimeGrant:
                  f"CPU {','.join(map(str, self.cpus))}" if self.cpus else "not pinned",
                  "memory locked" if self.memory_locked else "memory not locked",
                  "collector frozen" if self.gc_frozen_objects is not None else "collector as usual"]
-        return "real time: " + ", ".join(parts) + (f"; refused: {'; '.join(self.refused)}" if self.refused else "")
+        return ("real time: " + ", ".join(parts) + (f"; refused: {'; '.join(self.refused)}" if self.refused else "")
+                + (f"; CPU shared with {', '.join(self.shared_with)}" if self.shared_with else ""))
 
 
 def _errno_text(exc: OSError) -> str:
@@ -143,6 +149,35 @@ def probe_fifo(priority: int) -> str | None:
         return f"SCHED_FIFO priority {priority}: {_errno_text(exc)}"
     os.sched_setscheduler(0, policy, param)
     return None
+
+
+def realtime_neighbours(cpus, priority: int) -> list[str]:
+    """Other processes' tasks under SCHED_FIFO or SCHED_RR at `priority` or above that may run on
+    one of `cpus`, one line per process at its highest priority ("pid 1234 (python) SCHED_FIFO 80").
+    Each takes the CPU from a loop there (one at the loop's own priority until it sleeps), and one at
+    or above the loop's helpers preempts a helper holding the interpreter lock the loop then waits
+    for. Kernel threads are left out. On this 2-core machine other sessions' real-time runs and
+    tests put their loops on the same last CPU, where two loops overrun each other by the hundred."""
+    cpus, own, top = set(cpus), os.getpid(), {}
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == own:
+            continue
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                if not f.read(1):  # a kernel thread
+                    continue
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                prio, policy = int(fields[37]), int(fields[38])  # rt_priority, policy: proc(5)
+                if policy not in (os.SCHED_FIFO, os.SCHED_RR) or prio < priority:
+                    continue
+                if os.sched_getaffinity(int(tid)) & cpus and prio > top.get(int(pid), (-1,))[0]:
+                    with open(f"/proc/{pid}/comm") as f:
+                        top[int(pid)] = (prio, f.read().strip(), "FIFO" if policy == os.SCHED_FIFO else "RR")
+        except (OSError, ValueError, IndexError):  # ended meanwhile
+            continue
+    return [f"pid {pid} ({comm}) SCHED_{policy} {prio}" for pid, (prio, comm, policy) in sorted(top.items())]
 
 
 def _libc():
@@ -231,6 +266,7 @@ class RealtimeSession:
             self._refused(refusal)
         else:
             g.memory_locked = True
+        self._note_neighbours()
         gc.collect()
         gc.freeze()
         if self.role == "loop":  # the rig node runs without steps: its collector stays on, over young objects only
@@ -273,10 +309,18 @@ class RealtimeSession:
         gc.collect(1)
         self.grant.gc_between_steps_max_us = max(self.grant.gc_between_steps_max_us, (time.perf_counter() - t0) * 1e6)
 
+    def _note_neighbours(self) -> None:
+        """Other processes' real-time tasks on this session's CPUs now (`realtime_neighbours`), into
+        the grant: at `enter` and again at `leave`, so that one started during the run is named too."""
+        if self.grant.fifo:
+            seen = realtime_neighbours(self.grant.cpus or self.cpus, self.grant.priority - 1)
+            self.grant.shared_with = sorted(set(self.grant.shared_with) | set(seen))
+
     def leave(self) -> None:
         """Undo what `enter` and `adopt_threads` did (idempotent)."""
         if self._saved is None:
             return
+        self._note_neighbours()
         policy, param, cpus = self._saved
         self._saved = None
         for tid, (p, prm, c) in self._helpers.items():
@@ -302,6 +346,83 @@ class RealtimeSession:
 
     def __exit__(self, *exc) -> None:
         self.leave()
+
+
+
+MACHINE_JOB_ITERATIONS = 4000
+"""The bare loop's job per period (`machine_job`): as much interpreted Python as the control loop's
+period on the can backend (~200 µs on this project's 2-core machine at its best, where the loop's
+work is 208 µs); a fixed amount of work, so that a slow machine makes it slow as it does the loop."""
+
+
+def machine_job(iterations: int = MACHINE_JOB_ITERATIONS) -> int:
+    """A fixed amount of interpreted arithmetic (the bare loop's work per period)."""
+    total = 0
+    for i in range(iterations):
+        total += i * i
+    return total
+
+
+@dataclass(frozen=True)
+class MachineTiming:
+    """What a bare 1 kHz loop got from this machine (`measure_machine`): the same wait (sleep, then
+    spin) and overrun policy as the control loop, a fixed job instead of its period, under the
+    loop's real-time scheduling. The figure a real-time run is judged against, and the reason given
+    where the machine itself cannot keep time."""
+
+    seconds: float
+    periods: int
+    overruns: int
+    max_per_window: int  # the most overruns within any `window_s`
+    window_s: float
+    lateness_p99_us: float
+    lateness_max_us: float
+    job_p50_us: float  # the fixed job's median duration: the machine's speed while it was measured
+    scheduler: str  # what the bare loop ran under (SCHED_FIFO where granted)
+    shared_with: tuple[str, ...] = ()  # other processes' real-time tasks on the loop's CPU meanwhile
+
+    @property
+    def overruns_per_s(self) -> float:
+        return self.overruns / self.seconds
+
+    def describe(self) -> str:
+        """One line: the bare loop's figures."""
+        return (f"a bare {self.scheduler} 1 kHz loop with a {self.job_p50_us:.0f} µs job (median) overran "
+                f"{self.overruns} times in {self.seconds:g} s (at most {self.max_per_window} within "
+                f"{self.window_s:g} s), lateness p99 {self.lateness_p99_us:.0f} µs, max {self.lateness_max_us:.0f} µs"
+                + (f", its CPU shared with {', '.join(self.shared_with)}" if self.shared_with else ""))
+
+
+def max_per_window(times_s, window_s: float) -> int:
+    """The most of `times_s` (sorted) within any window of `window_s`."""
+    import numpy as np
+
+    times_s = np.asarray(times_s, dtype=float)
+    if len(times_s) == 0:
+        return 0
+    return int(np.max(np.searchsorted(times_s, times_s + window_s, side="left") - np.arange(len(times_s))))
+
+
+def measure_machine(seconds: float = 3.0, request: RealtimeRequest = RealtimeRequest(), period_s: float = 1e-3,
+                    spin_s: float = 200e-6, window_s: float = 1.0, job=machine_job) -> MachineTiming:
+    """Run the bare loop (`vdlm_hil.run.loop.bare_loop_ns`, `job` each period) for `seconds` in a
+    `RealtimeSession` of `request` entered from the calling thread (SCHED_FIFO on the loop's CPU
+    where granted, as a real-time run's loop), and return what it got."""
+    import numpy as np
+
+    from vdlm_hil.run.loop import bare_loop_ns
+
+    period_ns = int(round(period_s * 1e9))
+    with RealtimeSession(request, say=lambda line: None) as grant:
+        rows = bare_loop_ns(int(round(seconds / period_s)), period_ns, int(round(spin_s * 1e9)), job)
+    k, late, work = rows.T
+    overran = late + work > period_ns
+    late_us = late / 1e3
+    return MachineTiming(seconds=seconds, periods=len(rows), overruns=int(overran.sum()),
+                         max_per_window=max_per_window(k[overran] * period_s, window_s), window_s=window_s,
+                         lateness_p99_us=float(np.percentile(late_us, 99)), lateness_max_us=float(late_us.max()),
+                         job_p50_us=float(np.median(work) / 1e3), scheduler=grant.scheduler,
+                         shared_with=tuple(grant.shared_with))
 
 
 
