@@ -9,8 +9,8 @@ timebase works. `write()` sends the valve command; it also sends the application
 repeats the last operating point at their DBC cycle times (no thread of its own).
 
 With `trace_path` (or `start_trace(folder)`: `folder/bus.blf`) every frame received and sent is
-recorded by python-can's own writer for the suffix (`.blf`, `.asc`, `.log`, …), on a background
-thread so that file I/O stays off the loop.
+recorded by python-can's own writer for the suffix (`.blf`, `.asc`, `.log`, …), in a child process
+(`drivers.bus_trace`) so that neither the file's I/O nor its encoding holds the loop's interpreter lock.
 
 Lifecycle (`drivers.daq`): `configure` opens the bus (a bus that cannot be opened: FAILURE, one line
 naming interface, channel and what the OS said); `activate` is the readiness handshake on the wall
@@ -25,14 +25,13 @@ from __future__ import annotations
 
 import logging
 import math
-import queue
 import socket
-import threading
 import time
 from pathlib import Path
 
 import can
 
+from drivers.bus_trace import TraceRecorder
 from drivers.codec import HEARTBEAT_TIMEOUT_S, HIL_STATES, MeasurementDecoder
 from drivers.daq import BEFORE_RUN_S, DaqBackend, DaqError, Measurement, Pacing, Readiness, RunSetup
 from drivers.faults import FRAME_KINDS, FaultyBus
@@ -67,34 +66,6 @@ def open_bus(interface: str, channel: str, **options) -> can.BusABC:
     except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as exc:
         text = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
         raise DaqError(f"{where}: {text}".splitlines()[0]) from None
-
-
-class TraceRecorder:
-    """Frames to a python-can log file (writer chosen by the suffix) from a background thread."""
-
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = can.Logger(str(self.path))
-        except (OSError, ValueError) as exc:
-            raise DaqError(f"cannot record the CAN trace to {self.path}: {getattr(exc, 'strerror', None) or exc}") from None
-        self._queue: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._drain, name="can-trace", daemon=True)
-        self._thread.start()
-
-    def put(self, msg: can.Message) -> None:
-        self._queue.put(msg)
-
-    def _drain(self) -> None:
-        while (msg := self._queue.get()) is not None:
-            self._writer.on_message_received(msg)
-
-    def close(self) -> None:
-        """Write what is queued and close the file (complete, readable by `can.LogReader`)."""
-        self._queue.put(None)
-        self._thread.join()
-        self._writer.stop()
 
 
 def bus_settings(config, options: dict) -> tuple[str, str, dict]:
@@ -171,7 +142,7 @@ class CanDaq(DaqBackend):
         self._faults, self._on_fault = tuple(faults), on_event
 
     def start_trace(self, folder: Path) -> Path:
-        self.recorder = TraceRecorder(Path(folder) / "bus.blf")
+        self.recorder = TraceRecorder(Path(folder) / "bus.blf", self.channel)
         return self.recorder.path
 
     # ------------------------------------------------------------------ the lifecycle
@@ -181,7 +152,7 @@ class CanDaq(DaqBackend):
             if self._faults else bus
         if self.trace_path is not None:
             try:
-                self.recorder = TraceRecorder(self.trace_path)
+                self.recorder = TraceRecorder(self.trace_path, self.channel)
             except DaqError:
                 self.bus.shutdown()
                 raise
@@ -214,9 +185,11 @@ class CanDaq(DaqBackend):
     def _on_close(self) -> None:
         """Tell the rig the application stops, finish the trace, release the bus."""
         self._send("HilHeartbeat", {"HilState": HIL_STATES["Stopping"]}, self.clock())
-        if self.recorder is not None:
-            self.recorder.close()
-        self.bus.shutdown()
+        try:
+            if self.recorder is not None:
+                self.recorder.close()
+        finally:
+            self.bus.shutdown()
 
     # ------------------------------------------------------------------ the period
     def _read(self, t_s: float, period_s: float) -> Measurement:
