@@ -129,10 +129,12 @@ class _KeepRigLink:
     few seconds, far more on a loaded machine), a thread reads the bus and sends the safe command once
     a period, before the run's clock (no fault window open), so that the rig node neither drops the
     application for not reading (its backlog limit) nor sees the commands stop. `daq=None`: nothing
-    to keep."""
+    to keep. `rt` (the run's RealtimeSession): the thread joins the loop's CPU just below the loop at
+    once; at normal priority on a loaded machine it fell behind, the rig node dropped the link at its
+    backlog limit and the handshake then found no data ("rig heartbeat missing")."""
 
-    def __init__(self, daq, safe_command: float, period_s: float):
-        self.daq, self.safe, self.period_s = daq, safe_command, period_s
+    def __init__(self, daq, safe_command: float, period_s: float, rt=None):
+        self.daq, self.safe, self.period_s, self.rt = daq, safe_command, period_s, rt
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="vdlm-hil rig link", daemon=True)
 
@@ -146,6 +148,8 @@ class _KeepRigLink:
     def __enter__(self):
         if self.daq is not None:
             self._thread.start()
+            if self.rt is not None:
+                self.rt.adopt_threads()
         return self
 
     def __exit__(self, *exc):
@@ -299,7 +303,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                                                              connect=viewer_url)])
             meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name) \
                 | {"operator": operator or campaign.operator}
-            with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command, campaign.period_s):
+            with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command, campaign.period_s,
+                              rt):
                 recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
             loop.stop_flag = recorder.failed  # a sink that failed (disk full, folder gone) stops the run, the valve safe
         # activate: just before the steps (a bus's backlog drained, its code paths warm)
