@@ -29,7 +29,6 @@ kp_per_m = 49.29
 ki_per_m_s = 1446.0
 [safety]
 stale_periods = 250         # a shared machine stalls processes for up to ~120 ms: not what this test is about
-overrun_budget = 1000000
 [[step]]
 name = "long hold"
 speed_rpm = 40.0
@@ -68,7 +67,10 @@ def ctl(env, *args):
 
 
 @pytest.mark.parametrize("pacing", ["simulated", "realtime"])
-def test_pause_resume_abort_through_ctl(tmp_path, pacing):
+def test_pause_resume_abort_through_ctl(tmp_path, pacing, request):
+    """(In real time: the shipped overrun budget, the run skipped where the machine cannot keep 1 kHz
+    and its overruns judged against the machine's, tests/conftest.py.)"""
+    beside = request.getfixturevalue("beside") if pacing == "realtime" else None
     runtime = Path(tempfile.mkdtemp(prefix="vh-", dir="/tmp"))  # a Unix socket's path has 107 bytes at most
     request_cleanup(runtime)
     env = {**os.environ, "XDG_RUNTIME_DIR": str(runtime)}
@@ -79,6 +81,8 @@ def test_pause_resume_abort_through_ctl(tmp_path, pacing):
                              "--pacing", pacing, "--operator", "tester"], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
+        if beside is not None:
+            beside.start()
         folder = runtime / "vdlm-hil"
         deadline = time.monotonic() + 120
         while not list(folder.glob("*.sock")) and time.monotonic() < deadline and proc.poll() is None:
@@ -100,10 +104,14 @@ def test_pause_resume_abort_through_ctl(tmp_path, pacing):
         stdout, stderr = proc.communicate(timeout=120)
     finally:
         proc.kill()
-    assert proc.returncode == 3, stderr
+        if beside is not None:
+            beside.stop()
     assert not list(folder.glob("*.sock"))  # the socket goes with the run
     run_dir = next(out.iterdir())
     s = json.loads((run_dir / "summary.json").read_text())
+    if beside is not None:
+        beside.judge_overruns(s)
+    assert proc.returncode == 3, stderr
     assert s["status"] == "aborted" and s["stop_reason"] == "operator abort: test: typed reason"
     assert s["operator"] == "tester"
     assert s["steps"][0]["failed_by"] == "operator abort: test: typed reason"

@@ -2,7 +2,9 @@
 a real-time campaign on the sim backend and one across processes on the socketcand bus complete
 beside the load generator (2 × cores busy processes) with the shipped overrun budget and the
 campaigns' staleness limits, their step criteria passing; where it is refused, they skip with the
-OS's reason. A sink that fails in the logger process stops the run with the valve safe, exit 3.
+OS's reason, and where this machine cannot keep 1 kHz by itself, with its measured figure (the
+`machine` fixture of tests/conftest.py: a bare SCHED_FIFO loop beside the runs, against which their
+overruns are judged). A sink that fails in the logger process stops the run with the valve safe, exit 3.
 
 The campaign is campaigns/default.toml's header, controller and [safety] as shipped, with its first
 two steps (the hold at 100 % judged on ±0.2 % and the model's force, the Eq 7 move to 50 % judged on
@@ -95,6 +97,28 @@ def test_a_session_grants_fifo_and_leaves_the_thread_as_it_found_it(fifo_granted
     assert gc.get_freeze_count() == 0
 
 
+def test_a_session_names_the_other_real_time_tasks_on_its_cpu(fifo_granted):
+    """Another process's SCHED_FIFO task that may run on the loop's CPU is named in the grant and its
+    line (two loops on one CPU overrun each other by the hundred): here a sleeping one, pinned there."""
+    import subprocess
+    import sys
+
+    cpu = cpu_plan().loop[0]
+    code = (f"import os, time\nos.sched_setaffinity(0, {{{cpu}}})\n"
+            "os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))\nprint(flush=True)\ntime.sleep(60)\n")
+    other = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        other.stdout.readline()  # pinned and under SCHED_FIFO from here
+        with RealtimeSession(RealtimeRequest(), say=lambda line: None) as grant:
+            pass
+    finally:
+        other.kill()
+        other.wait()
+    named = [t for t in grant.shared_with if t.startswith(f"pid {other.pid} (")]
+    assert named == [named[0]] and named[0].endswith("SCHED_FIFO 80"), grant.shared_with
+    assert "CPU shared with " in grant.describe() and named[0] in grant.describe()
+
+
 def refuse_fifo(monkeypatch):
     """The OS's answer to an unprivileged caller, EPERM, for every SCHED_FIFO request."""
     real = os.sched_setscheduler
@@ -146,26 +170,52 @@ def tmp_path_campaign(tmp_path):
     return path
 
 
-def test_real_time_campaign_on_sim_passes_under_load(tmp_path, fifo_granted):
+def test_real_time_campaign_on_sim_passes_under_load(tmp_path, beside):
     campaign = shipped_short(tmp_path)
-    with load_from_the_recorders_start(tmp_path / "logs"):
+    with beside, load_from_the_recorders_start(tmp_path / "logs"):
         result = execute(campaign, out=tmp_path / "logs", pacing="realtime")
+    beside.judge_overruns(result.summary, load=True)  # (the sim rig steps once a period: a stall fails nothing)
     assert_passed(result)
     assert result.summary["recorder"]["errors"] == {} and result.summary["recorder"]["lost"] == 0
     _, _, meta = read_run(result.run_dir / "run.mcap")  # the start document says what was granted
     assert meta["complete"] and meta["realtime"]["scheduler"] == "SCHED_FIFO" and meta["realtime"]["memory_locked"]
 
 
-def test_real_time_campaign_across_processes_on_socketcand_passes_under_load(tmp_path, fifo_granted):
+def test_real_time_campaign_across_processes_on_socketcand_passes_under_load(tmp_path, beside):
     from vdlm_hil.run.rig_command import start_rig_process
 
     campaign = shipped_short(tmp_path)
-    with start_rig_process() as node, load_from_the_recorders_start(tmp_path / "logs"):
+    with start_rig_process() as node, beside, load_from_the_recorders_start(tmp_path / "logs"):
         result = execute(campaign, backend="can", out=tmp_path / "logs", bus_options=node.daq_options)
+    beside.judge_overruns(result.summary, load=True)
+    beside.judge_stalls(result, campaign.safety.stale_periods * campaign.period_s)  # the rig's data go stale
     assert_passed(result)
     assert result.summary["bus"]["interface"] == "socketcand"
     rig_cpu = ",".join(map(str, cpu_plan().rig))
     assert f"real time: SCHED_FIFO priority 80, CPU {rig_cpu}, memory locked" in node.banner, node.banner
+
+
+def test_the_rig_link_runs_just_below_the_loop_while_the_logger_starts(fifo_granted):
+    """The thread that keeps the rig's link while the logger process starts runs on the loop's CPU
+    just below the loop from its first period (at normal priority, on a loaded machine, it fell
+    behind, the rig node dropped the link at its backlog limit and the handshake found no data)."""
+    from vdlm_hil.run.runner import _KeepRigLink
+
+    seen = []
+
+    class Link:  # the link's reads and writes record the thread's scheduling
+        def read(self, t_s, period_s):
+            seen.append((os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK, os.sched_getparam(0).sched_priority,
+                         frozenset(os.sched_getaffinity(0))))
+
+        def write(self, t_s, period_s, command):
+            pass
+
+    session = RealtimeSession(RealtimeRequest(), say=lambda line: None)
+    with session:
+        with _KeepRigLink(Link(), 0.0, 1e-3, session):
+            time.sleep(0.1)
+    assert len(seen) > 10 and set(seen[5:]) == {(os.SCHED_FIFO, session.request.priority - 1, frozenset(cpu_plan().loop))}
 
 
 class FullDiskMcap(McapSink):
@@ -238,11 +288,13 @@ def test_the_overrun_budget_counts_within_its_window(kin):
     assert "[safety] overrun_budget = 2 overruns within overrun_window_s = 1 s" in safety.abort_cause
 
 
-def test_a_loop_that_cannot_keep_up_stops_safely_at_the_shipped_budget(proto, kin, realtime_thread):
-    """Under SCHED_FIFO, a write that takes 2.5 ms from period 100 on (the loop cannot keep its 1 ms):
-    every such period overruns, and the shipped budget (within its 1 s window) aborts the run at the
-    first overrun past it, ~3 ms per overrun after the slowdown, with the safe valve command in that
-    same period and a cause naming the setting."""
+def test_a_loop_that_cannot_keep_up_stops_safely_at_the_shipped_budget(proto, kin, beside, realtime_thread):
+    """Under SCHED_FIFO, from period 100 on every write ends 2.5 ms after its period's deadline (the
+    loop cannot keep its 1 ms): each such period overruns and skips the two deadlines it missed, 3 ms
+    per overrun whatever the machine's speed, and the shipped budget (within its 1 s window) aborts
+    the run at the first check past it, with the safe valve command in that same period and a cause
+    naming the setting: 200 overruns after the slowdown (a few fewer where the machine overran by
+    itself before it), 3 ms each, plus what the hypervisor took of the loop's CPU meanwhile."""
     from drivers.daq import Status
     from drivers.sim import SimDaq
     from plant.rig import Rig
@@ -252,13 +304,16 @@ def test_a_loop_that_cannot_keep_up_stops_safely_at_the_shipped_budget(proto, ki
     from vdlm_hil.run.safety import Safety, SafetyConfig
     from vdlm_hil.run.samples import EventLog, SampleRing
 
+    late_ns = 2_500_000
+
     class SlowDaq(SimDaq):
         def _write(self, t_s, period_s, valve_command):
             super()._write(t_s, period_s, valve_command)
             self.k = getattr(self, "k", 0) + 1
             if self.k > 100:
-                end = time.perf_counter() + 2.5e-3
-                while time.perf_counter() < end:
+                self.slow_from_s = getattr(self, "slow_from_s", t_s)
+                end = self.loop.start_ns + round(t_s * 1e9) + late_ns  # the period's deadline + 2.5 ms
+                while time.perf_counter_ns() < end:
                     pass
 
     period = 1e-3
@@ -270,11 +325,15 @@ def test_a_loop_that_cannot_keep_up_stops_safely_at_the_shipped_budget(proto, ki
     est, events, ring = Estimator(kin, DisplacementMap(kin)), EventLog(), SampleRing(4096)
     loop = ControlLoop(daq, est, Safety(config, est, events, period), PiController(PiGains(49.29, 1446.0), period),
                        ring, events, LoopConfig(period, realtime=True))
+    daq.loop = loop
     assert daq.configure() is Status.SUCCESS
-    outcome = str(loop.run_step(hold_reference(proto.motor.l14_full_m, 3000), 0))
+    with beside:
+        outcome = str(loop.run_step(hold_reference(proto.motor.l14_full_m, 3000), 0))
     assert outcome.startswith(f"aborted: loop_overruns: {budget + 1} above {budget + 0.5:g} "
                               f"([safety] overrun_budget = {budget} "), outcome
     rec = ring.buffer[:ring.count]
     assert rec["safe_state"][-1] and rec["valve_command"][-1] == -0.05
-    # stopped after the budget's worth of 3 ms periods (a stall of the machine's own may add a few)
-    assert budget + 1 <= loop.overruns <= budget + 5 and rec["t_s"][-1] < 0.1 + 3e-3 * (budget + 1) + 0.2
+    assert loop.overruns == budget + 2  # within one window: the abort at the first check past the budget, whose
+    # own write (the safe command) was slow too
+    took_s, bound_s = rec["t_s"][-1] - daq.slow_from_s, (budget + 1) * 3 * period + beside.steal_s + period
+    assert took_s <= bound_s, (took_s, bound_s, beside.steal_s)

@@ -76,9 +76,9 @@ def test_abort_stops_the_run_and_exits_3(tmp_path):
     assert any(e.kind == "alarm" and e.action == "abort" for e in events)
 
 
-def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path, fifo_granted):
+def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path, beside):
     """The command in real time (SCHED_FIFO), the default safety limits, SIGTERM once it runs: exit 3,
-    the summary and a closed MCAP file."""
+    the summary and a closed MCAP file (the loop's overruns judged against the machine's)."""
     path = tmp_path / "long.toml"
     path.write_text(SHORT.format(hold=0.002, safety="").replace("duration_s = 0.3", "duration_s = 30.0"))
     out = tmp_path / "logs"
@@ -88,14 +88,16 @@ def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path, fifo_granted):
         deadline = time.monotonic() + 120
         while not list(out.glob("*/run.mcap")) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.1)
-        time.sleep(1.0)
-        proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=60)
+        with beside:
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGTERM)
+            stdout, stderr = proc.communicate(timeout=60)
     finally:
         proc.kill()
     assert proc.returncode == 3, stderr
     run_dir = next(out.iterdir())
     s = json.loads((run_dir / "summary.json").read_text())
+    beside.judge_overruns(s)
     assert s["status"] == "aborted" and s["stop_reason"] == "SIGTERM" and 0.5 < s["loop_time_s"] < 25
     _, _, meta = read_run(run_dir / "run.mcap")
     assert meta["complete"] and meta["stop"]["reason"] == "SIGTERM"
@@ -103,17 +105,20 @@ def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path, fifo_granted):
 
 @pytest.mark.slow
 @pytest.mark.long_realtime
-def test_default_campaign_passes_on_can_with_the_rig_node_in_another_process(tmp_path, fifo_granted):
+def test_default_campaign_passes_on_can_with_the_rig_node_in_another_process(tmp_path, beside):
     """The whole default campaign over the cross-process bus: the rig emulator node serves socketcand
     on 127.0.0.1 in a child process, the application runs in real time (SCHED_FIFO, both) with the
-    `can` backend and the campaign's own limits. `slow` for its length (6 s of loop, ~30 s in all);
-    its short form under load is in tests/test_realtime.py."""
+    `can` backend and the campaign's own limits, judged against the machine (tests/conftest.py).
+    `slow` for its length (6 s of loop, ~30 s in all); its short form under load is in
+    tests/test_realtime.py."""
     from vdlm_hil.run.rig_command import start_rig_process
 
-    with start_rig_process() as node:
-        result = execute(load_campaign(DEFAULT_CAMPAIGN), backend="can", out=tmp_path, bus_options=node.daq_options,
-                         logs=False)
+    campaign = load_campaign(DEFAULT_CAMPAIGN)
+    with start_rig_process() as node, beside:
+        result = execute(campaign, backend="can", out=tmp_path, bus_options=node.daq_options, logs=False)
     s = result.summary
+    beside.judge_overruns(s)
+    beside.judge_stalls(result, campaign.safety.stale_periods * campaign.period_s)
     assert s["pacing"] == "realtime" and s["backend"] == "can"
     assert result.exit_code == 0, [(st["name"], st.get("criteria"), st.get("alarms", [])[:3]) for st in s["steps"]]
     assert (result.run_dir / "bus.blf").stat().st_size > 0  # python-can's own trace of the bus
@@ -125,23 +130,25 @@ CAN_SHORT = campaign("can-short", *can_steps(settle_within_s=0.3), tables=(
     "overrun_budget = 200        # as campaigns/default.toml\n"))
 
 
-def test_campaign_over_can_with_the_rig_node_in_another_process(tmp_path, fifo_granted):
+def test_campaign_over_can_with_the_rig_node_in_another_process(tmp_path, beside):
     """The cross-process path: the loop over the `can` backend against the rig node's process, both
     under SCHED_FIFO, with the shipped campaigns' staleness and overrun limits, completes, settles the
     Eq 7 move to 50 % within 300 ms (measured 170-205 ms) and holds 100 % within ±0.2 % (measured
-    0.09-0.15 %). SCHED_FIFO does not stop this virtual machine's own stalls (its hypervisor's: up to
-    ~40 ms, bench/bench_loop.py): a step is held to its criteria only if none of its periods stalled
-    for the rig node's command timeout (20 ms), which leaves the last valve command applied that long
-    (0.39 % off seen here once); such a step must still complete without alarms other than staleness.
-    The must-show form under load, strict, is in tests/test_realtime.py."""
+    0.09-0.15 %); its overruns are judged against the machine's (tests/conftest.py). SCHED_FIFO does
+    not stop this virtual machine's own stalls (its hypervisor's: up to ~250 ms, bench/bench_loop.py):
+    a step is held to its criteria only if none of its periods stalled for the rig node's command
+    timeout (20 ms), which leaves the last valve command applied that long (0.39 % off seen here
+    once); such a step must still complete without alarms other than staleness. The must-show form
+    under load, strict, is in tests/test_realtime.py."""
     from drivers.calibration import load_rig_config
     from vdlm_hil.run.rig_command import start_rig_process
 
     path = tmp_path / "can.toml"
     path.write_text(CAN_SHORT)
-    with start_rig_process() as node:
+    with start_rig_process() as node, beside:
         result = execute(load_campaign(path), backend="can", out=tmp_path, bus_options=node.daq_options, logs=False)
     s = result.summary
+    beside.judge_overruns(s)
     assert s["backend"] == "can" and s["pacing"] == "realtime" and s["bus"]["interface"] == "socketcand"
     assert s["stop_reason"] == "completed" and [st["outcome"] for st in s["steps"]] == ["completed"] * 2
     assert s["realtime"]["scheduler"] == "SCHED_FIFO"

@@ -24,7 +24,8 @@ LOSS_BOUND_S = 1.0
 
 def long_campaign(tmp_path: Path) -> Path:
     """campaigns/faults.toml held for 30 s, its shipped limits unchanged: the real-time runs below ask
-    for SCHED_FIFO (the `fifo_granted` fixture skips them where it is refused)."""
+    for SCHED_FIFO (the `beside` fixture skips them where it is refused, or where the machine cannot
+    keep 1 kHz by itself: tests/conftest.py)."""
     text = FAULTS_CAMPAIGN.read_text().replace("duration_s = 1.0", "duration_s = 30.0")
     path = tmp_path / "long.toml"
     path.write_text(text)
@@ -55,18 +56,20 @@ def rerun_checks(run_dir: Path) -> None:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signal_stops_the_run_with_finished_files(tmp_path, sig, fifo_granted):
+def test_signal_stops_the_run_with_finished_files(tmp_path, sig, beside):
     proc, run_dir, _ = start_run(tmp_path)
     try:
-        time.sleep(1.0)
-        sent = time.monotonic()
-        proc.send_signal(sig)
-        _, stderr = proc.communicate(timeout=60)
-        stopped_s = time.monotonic() - sent
+        with beside:
+            time.sleep(1.0)
+            sent = time.monotonic()
+            proc.send_signal(sig)
+            _, stderr = proc.communicate(timeout=60)
+            stopped_s = time.monotonic() - sent
     finally:
         proc.kill()
     assert proc.returncode == 3, stderr
     s = json.loads((run_dir / "summary.json").read_text())
+    beside.judge_overruns(s)  # a machine that cannot keep time aborts the run before the signal
     assert s["status"] == "aborted" and s["stop_reason"] == sig.name
     assert s["loop_time_s"] < 25 and stopped_s < 30  # stopped, not run out; closing both files takes a moment
     stop = [e for e in s["events"] if e["kind"] == "stop"]
@@ -77,7 +80,7 @@ def test_signal_stops_the_run_with_finished_files(tmp_path, sig, fifo_granted):
     rerun_checks(run_dir)
 
 
-def test_sigkill_mid_campaign_is_recovered_losing_at_most_a_second(tmp_path, fifo_granted):
+def test_sigkill_mid_campaign_is_recovered_losing_at_most_a_second(tmp_path, beside):
     """SIGKILL to the run and its logger process at once (as a power loss: a killed loop alone leaves
     the logger to finish the files, tests/test_recorder.py): `vdlm-hil recover` salvages them."""
     import os
