@@ -3,6 +3,9 @@
 `__version__` is the installed distribution's version; `build_info()` adds, when the package is
 imported from a git checkout (the source tree, editable install), the commit and whether tracked
 files differ from it. It runs git once, on first call, so importing stays cheap.
+
+`open_run(folder)` (`vdlm_hil.recording.run_data`): a run as pandas tables; imported on first use,
+so that `import vdlm_hil` (and `vdlm-hil --help`) does not load pandas and the run log readers.
 """
 
 from __future__ import annotations
@@ -35,3 +38,12 @@ def build_info() -> dict:
         if head is not None and head.returncode == 0 and status.returncode == 0:
             commit, dirty = head.stdout.strip(), bool(status.stdout.strip())
     return {"version": __version__, "commit": commit, "dirty": dirty}
+
+
+def __getattr__(name: str):
+    """`vdlm_hil.open_run`, imported when first asked for."""
+    if name == "open_run":
+        from vdlm_hil.recording.run_data import open_run
+
+        return open_run
+    raise AttributeError(f"module 'vdlm_hil' has no attribute {name!r}")
