@@ -30,6 +30,7 @@ COMMANDS = {
     "rig": ("vdlm_hil.run.rig_command", "run the simulated rig behind a CAN bus (the rig emulator node)"),
     "compare": ("vdlm_hil.compare.command", "compare a run (or a CSV) with the model: compare.md/.json/.png, model.rrd"),
     "recover": ("vdlm_hil.recording.recover", "finish the log files of a run that did not close (killed, power lost)"),
+    "export": ("vdlm_hil.recording.export", "write a run's samples as Parquet, CSV or MDF4, with their units"),
     "faults": ("vdlm_hil.analysis.fault_matrix", "run the fault matrix on the simulated rig and write its table"),
     "runs": ("vdlm_hil.catalog.command", "the catalog of runs: list, show, reindex, trend"),
     "ctl": ("vdlm_hil.operator.ctl", "control a running campaign: pause, resume, abort, skip, note"),
