@@ -31,6 +31,7 @@ COMMANDS = {
     "compare": ("vdlm_hil.compare.command", "compare a run (or a CSV) with the model: compare.md/.json/.png, model.rrd"),
     "recover": ("vdlm_hil.recording.recover", "finish the log files of a run that did not close (killed, power lost)"),
     "export": ("vdlm_hil.recording.export", "write a run's samples as Parquet, CSV or MDF4, with their units"),
+    "replay": ("vdlm_hil.run.replay", "re-run the estimator and the recorder on a recorded CAN trace (bus.blf) into a run folder"),
     "faults": ("vdlm_hil.analysis.fault_matrix", "run the fault matrix on the simulated rig and write its table"),
     "runs": ("vdlm_hil.catalog.command", "the catalog of runs: list, show, reindex, trend"),
     "ctl": ("vdlm_hil.operator.ctl", "control a running campaign: pause, resume, abort, skip, note"),
