@@ -149,30 +149,25 @@ def _outcome(text: str | None, complete: bool, cause: str):
     return StepResult(Outcome.COMPLETED) if complete else StepResult(Outcome.STOPPED, cause)
 
 
-def replay_trace(trace: str | Path, *, out: str | Path = "logs", campaign: str | Path | None = None,
-                 rig_config: str | Path | None = None, params: str | Path | None = None):
-    """Replay a CAN trace into a new run folder under `out` (see the module docstring); the
-    `runner.RunResult` of the replayed run. One-line errors (`UserError`) for a trace that cannot
-    be read, a campaign missing or given twice, a bad config or log folder."""
-    from drivers.calibration import SIM_RIG, load_rig_config
-    from drivers.daq import CHANNELS, DaqError, Status
-    from drivers.replay import ReplayDaq
-    from plant.kinematics import MotorKinematics
-    from plant.parameters import load_prototype
-    from vdlm_hil import build_info
-    from vdlm_hil.recording.mcap_log import RESERVED_START_KEYS, McapSink
-    from vdlm_hil.recording.recorder import Recorder
-    from vdlm_hil.recording.rerun_log import RerunSink
-    from vdlm_hil.run.campaign import load_campaign
-    from vdlm_hil.run.estimator import DisplacementMap, Estimator
-    from vdlm_hil.run.folders import check_log_folder, make_run_dir
-    from vdlm_hil.run.plan import plan_campaign
-    from vdlm_hil.run.runner import RunResult, RunStatus, _judge, metadata
-    from vdlm_hil.run.safety import Safety
-    from vdlm_hil.run.samples import SAMPLE_DTYPE, Event, EventKind, EventLog, SampleRing
-    from vdlm_hil.run.summary import build_summary, write_summary
+@dataclass(frozen=True)
+class _Inputs:
+    """What a replay applies: the campaign, parameters and calibration, and the run if there is one;
+    `config` the rig config given (None: the run's calibration)."""
 
-    trace = Path(trace)
+    trace: Path
+    run: _Run | None
+    campaign: object
+    proto: object
+    calibration: object
+    config: object | None
+
+
+def _inputs(trace: Path, campaign, rig_config, params) -> _Inputs:
+    from drivers.calibration import SIM_RIG, load_rig_config
+    from drivers.daq import DaqError
+    from plant.parameters import load_prototype
+    from vdlm_hil.run.campaign import load_campaign
+
     if not trace.is_file():
         raise DaqError(f"cannot replay {trace}: no such file")
     run = _recorded_run(trace)
@@ -182,96 +177,182 @@ def replay_trace(trace: str | Path, *, out: str | Path = "logs", campaign: str |
     if run is None and campaign is None:
         raise OptionError(f"{trace}: no run.mcap beside it: give the campaign it ran (--campaign)")
     source = trace.parent / "run.mcap"
-    camp = campaign_of(run.metadata, source) if run else load_campaign(campaign)
-    proto = load_prototype(params or (run.metadata.get("parameters") if run else None) or DEFAULT_PARAMETER_FILE)
+    meta = run.metadata if run else {}
+    camp = campaign_of(meta, source) if run else load_campaign(campaign)
+    proto = load_prototype(params or meta.get("parameters") or DEFAULT_PARAMETER_FILE)
     config = load_rig_config(rig_config or SIM_RIG) if rig_config or not run else None
-    calibration = config.calibration if config else calibration_of(run.metadata, source)
-    kin = MotorKinematics(proto)
-    dmap = DisplacementMap(kin)
-    plan = plan_campaign(camp, proto, kin, dmap)
-    period = camp.period_s
+    return _Inputs(trace, run, camp, proto, config.calibration if config else calibration_of(meta, source), config)
 
-    daq = ReplayDaq(trace, period_s=period, calibration=calibration)
-    if daq.configure() is not Status.SUCCESS or daq.activate() is not Status.SUCCESS:
-        daq.close()
-        raise DaqError(daq.reason)
-    if run is not None:
-        reads_s = np.fmax.accumulate(run.samples["daq_t_s"]) + STAMP_SLACK_S
-        placed = "as the run read them: each period the frames up to its newest one (daq_t_s)"
-        n = len(run.samples)
+
+def _start_document(inp: _Inputs, run_id: str, bus: dict, replay_info: dict, alarms) -> dict:
+    """The replay's run_start: the run's own (its campaign, operator, controller, alarms) or, for a
+    trace on its own, what `vdlm-hil run` would write; then this replay's software, host and time,
+    the backend, the calibration applied and `replay`."""
+    from drivers.daq import CHANNELS
+    from vdlm_hil import build_info
+    from vdlm_hil.recording.mcap_log import RESERVED_START_KEYS
+    from vdlm_hil.run.runner import metadata
+
+    cal = inp.calibration
+    if inp.run is None:
+        meta = metadata(inp.campaign, inp.proto, alarms, inp.config, "replay", bus, "replay", run_id) \
+            | {"operator": inp.campaign.operator}
     else:
-        first_op, command_t, commands = application_frames(trace)
-        if math.isnan(first_op):
-            daq.close()
-            raise DaqError(f"cannot replay {trace}: it holds no operating point from the application, "
-                           "so step 1's start is not known")
-        n = plan.periods
-        reads_s = first_op + period * np.arange(n)
-        placed = f"the campaign's plan from the first operating point (trace time {first_op:.6f} s)"
-        step_of = np.repeat(np.arange(len(plan.references_m)), [len(r) for r in plan.references_m])
-        reference = np.concatenate(plan.references_m)
-    check_log_folder(Path(out), n * period)
-    run_dir = make_run_dir(Path(out), f"{camp.name}-replay")
-    rig_info = {"path": config.source, "bus": config.bus} if config else (run.metadata.get("rig_config") or {})
-    replay_info = {"trace": str(trace.resolve()), "trace_bytes": trace.stat().st_size,
-                   "of_run": (run.metadata.get("run_id") or run.metadata.get("uid")) if run else None,
-                   "run_folder": str(run.folder.resolve()) if run else None, "placed": placed,
-                   "calibration_from": config.source if config else "the run's start document"}
-    bus = {"interface": "replay", "trace": replay_info["trace"]}
-    est = Estimator(kin, dmap)
-    events = EventLog()
-    safety = None if run else Safety(camp.safety, est, events, period)
-    if run:
         build = build_info()
-        meta = {k: v for k, v in run.metadata.items() if k not in (*RESERVED_START_KEYS, "stop", "complete", "recovered")}
-        meta |= {"run_id": run_dir.name, "start_time": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
-                 "host": socket.gethostname(), "software_version": build["version"], "software_commit": build["commit"], "software_dirty": build["dirty"],
-                 "parameters": str(proto.source), "rig_config": rig_info}
-    else:
-        meta = metadata(camp, proto, safety.specs, config, "replay", bus, "replay", run_dir.name) | {"operator": camp.operator}
-    meta |= {"backend": "replay", "bus": bus, "pacing": "replay", "realtime": None, "replay": replay_info,
-             "calibration": {c: {"coefficients": list(calibration.coefficients[k]), "certificate": calibration.certificates[k]}
-                             for k, c in enumerate(CHANNELS)}}
+        meta = {k: v for k, v in inp.run.metadata.items()
+                if k not in (*RESERVED_START_KEYS, "stop", "complete", "recovered")}
+        meta |= {"run_id": run_id, "start_time": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+                 "host": socket.gethostname(), "software_version": build["version"],
+                 "software_commit": build["commit"], "software_dirty": build["dirty"],
+                 "parameters": str(inp.proto.source)}
+        if inp.config is not None:
+            meta["rig_config"] = {"path": inp.config.source, "bus": inp.config.bus}
+    return meta | {"backend": "replay", "bus": bus, "pacing": "replay", "realtime": None, "replay": replay_info,
+                   "calibration": {c: {"coefficients": list(cal.coefficients[k]), "certificate": cal.certificates[k]}
+                                   for k, c in enumerate(CHANNELS)}}
 
+
+RUN_FIELDS = ("period", "t_s", "lateness_s", "work_s", "step", "setpoint", "valve_command", "pi_p", "pi_i",
+              "alarm_bits", "safe_state")
+"""The fields a replay from the run folder takes from the run's own record: what happened."""
+
+
+class _Placement:
+    """Which trace time each period reads at, and the fields of its record the trace does not give
+    (module docstring): from the run's records, or from the campaign's plan and the application's frames."""
+
+    def __init__(self, inp: _Inputs, plan, dmap, safety):
+        self.run, self.period = inp.run, inp.campaign.period_s
+        if inp.run is not None:
+            self.reads_s = np.fmax.accumulate(inp.run.samples["daq_t_s"]) + STAMP_SLACK_S
+            self.text = "as the run read them: each period the frames up to its newest one (daq_t_s)"
+            self.pending = list(inp.run.events)  # its events, handed on as the replay passes their time
+            return
+        first_op, self.command_t, self.commands = application_frames(inp.trace)
+        if math.isnan(first_op):
+            from drivers.daq import DaqError
+
+            raise DaqError(f"cannot replay {inp.trace}: it holds no operating point from the application, "
+                           "so step 1's start is not known")
+        self.reads_s = first_op + self.period * np.arange(plan.periods)
+        self.text = f"the campaign's plan from the first operating point (trace time {first_op:.6f} s)"
+        self.step_of = np.repeat(np.arange(len(plan.references_m)), [len(r) for r in plan.references_m])
+        self.setpoint = [dmap.fraction_at(float(x)) for x in np.concatenate(plan.references_m)]
+        self.names = [s.name for s in inp.campaign.steps]
+        self.safety, self.pending = safety, []
+
+    def fill(self, r: np.ndarray, k: int, m) -> None:
+        """The record's fields that are not the replay's own measurement and estimates."""
+        if self.run is not None:
+            src = self.run.samples[k]
+            for name in RUN_FIELDS:
+                r[name] = src[name]
+            return
+        from vdlm_hil.run.samples import Event, EventKind
+
+        t, step = k * self.period, int(self.step_of[k])
+        if k == 0 or step != self.step_of[k - 1]:
+            self.pending.append(Event(t, EventKind.PHASE, f"step {step + 1}: {self.names[step]}", step=step))
+        safe = self.safety.check(t, step, m)
+        j = int(np.searchsorted(self.command_t, self.reads_s[k], side="right")) - 1
+        r["period"], r["t_s"], r["lateness_s"], r["work_s"], r["step"] = k, t, 0.0, math.nan, step
+        r["setpoint"], r["valve_command"] = self.setpoint[k], self.commands[j] if j >= 0 else math.nan
+        r["pi_p"] = r["pi_i"] = math.nan
+        r["alarm_bits"], r["safe_state"] = self.safety.alarm_bits, safe is not None
+
+    def ended(self, daq, k: int, m) -> bool:
+        """A trace on its own ends before the plan: the period reads past its last rig frame."""
+        return self.run is None and daq.finished and self.reads_s[k] > m.t_s + self.period
+
+
+def _judge_steps(inp: _Inputs, plan, records: np.ndarray, events) -> list[dict]:
+    """A row per step that ran: its last attempt (from its last phase event) judged by the campaign's
+    criteria (`runner._judge`), ended as the run's summary says, else as far as the samples reach."""
+    from vdlm_hil.run.runner import _judge
+    from vdlm_hil.run.samples import EventKind
+
+    judged = {s["index"]: s for s in (inp.run.summary or {}).get("steps", [])} if inp.run else {}
+    rows = []
+    for step, ref in zip(inp.campaign.steps, plan.references_m):
+        starts = [e.t_s for e in events.all() if e.kind == EventKind.PHASE and e.step == step.index]
+        if not starts:
+            continue
+        first = int(np.searchsorted(records["t_s"], starts[-1]))
+        own = first + np.flatnonzero(records["step"][first:] == step.index)
+        if not len(own):
+            continue
+        outcome = _outcome(judged.get(step.index + 1, {}).get("outcome"), len(own) >= len(ref),
+                           "the run did not close" if inp.run else "the trace ends")
+        rows.append(_judge(inp.campaign, step, records[first:own[-1] + 1], events, plan, inp.proto, outcome)
+                    | {"attempts": []})
+    return rows
+
+
+def replay_trace(trace: str | Path, *, out: str | Path = "logs", campaign: str | Path | None = None,
+                 rig_config: str | Path | None = None, params: str | Path | None = None):
+    """Replay a CAN trace into a new run folder under `out` (see the module docstring); the
+    `runner.RunResult` of the replayed run. One-line errors (`UserError`) for a trace that cannot
+    be read, a campaign missing or given twice, a bad config or log folder."""
+    from drivers.daq import CHANNELS, DaqError, Status
+    from drivers.replay import ReplayDaq
+    from plant.kinematics import MotorKinematics
+    from vdlm_hil.recording.mcap_log import McapSink
+    from vdlm_hil.recording.recorder import Recorder
+    from vdlm_hil.recording.rerun_log import RerunSink
+    from vdlm_hil.run.estimator import DisplacementMap, Estimator
+    from vdlm_hil.run.folders import check_log_folder, make_run_dir
+    from vdlm_hil.run.plan import plan_campaign
+    from vdlm_hil.run.runner import RunResult, RunStatus
+    from vdlm_hil.run.safety import Safety
+    from vdlm_hil.run.samples import SAMPLE_DTYPE, Event, EventKind, EventLog, SampleRing
+    from vdlm_hil.run.summary import build_summary, write_summary
+
+    inp = _inputs(Path(trace), campaign, rig_config, params)
+    camp, period = inp.campaign, inp.campaign.period_s
+    kin = MotorKinematics(inp.proto)
+    dmap = DisplacementMap(kin)
+    plan = plan_campaign(camp, inp.proto, kin, dmap)
+    est, events = Estimator(kin, dmap), EventLog()
+    safety = Safety(camp.safety, est, events, period)  # re-judges a trace on its own; specs for its metadata
+    daq = ReplayDaq(inp.trace, period_s=period, calibration=inp.calibration)
+    try:
+        if daq.configure() is not Status.SUCCESS or daq.activate() is not Status.SUCCESS:
+            raise DaqError(daq.reason)
+        place = _Placement(inp, plan, dmap, safety)
+        n = len(place.reads_s)
+        check_log_folder(Path(out), n * period)
+        run_dir = make_run_dir(Path(out), f"{camp.name}-replay")
+    except BaseException:
+        daq.close()
+        raise
+    run = inp.run
+    replay_info = {"trace": str(inp.trace.resolve()), "trace_bytes": inp.trace.stat().st_size,
+                   "of_run": (run.metadata.get("run_id") or run.metadata.get("uid")) if run else None,
+                   "run_folder": str(run.folder.resolve()) if run else None, "placed": place.text,
+                   "calibration_from": inp.config.source if inp.config else "the run's start document"}
+    bus = {"interface": "replay", "trace": replay_info["trace"]}
     ring = SampleRing(n + 2)
     recorder = Recorder(ring, events, [McapSink(run_dir / "run.mcap"), RerunSink(run_dir / "run.rrd", kin)])
-    recorder.start(meta)
-    pending = list(run.events) if run else []
+    recorder.start(_start_document(inp, run_dir.name, bus, replay_info, safety.specs))
     wall0 = time.perf_counter()
     stop_reason = "completed"
     try:
         for k in range(n):
-            m = daq.seek(float(reads_s[k]))
+            m = daq.seek(float(place.reads_s[k]))
+            if place.ended(daq, k, m):
+                stop_reason = f"fail: the trace ends before the campaign does (at t = {k * period:.3f} s)"
+                break
             est.update(m)
             r = np.zeros((), SAMPLE_DTYPE)
-            if run:
-                src = run.samples[k]
-                for name in ("period", "t_s", "lateness_s", "work_s", "step", "setpoint", "valve_command", "pi_p",
-                             "pi_i", "alarm_bits", "safe_state"):
-                    r[name] = src[name]
-            else:
-                t = k * period
-                if daq.finished and reads_s[k] > m.t_s + period:
-                    stop_reason = f"fail: the trace ends before the campaign does (at t = {t:.3f} s)"
-                    break
-                step = int(step_of[k])
-                if k == 0 or step != step_of[k - 1]:
-                    pending.append(Event(t, EventKind.PHASE, f"step {step + 1}: {camp.steps[step].name}", step=step))
-                safe = safety.check(t, step, m)
-                j = np.searchsorted(command_t, reads_s[k], side="right") - 1
-                r["period"], r["t_s"], r["lateness_s"], r["work_s"], r["step"] = k, t, 0.0, math.nan, step
-                r["setpoint"] = dmap.fraction_at(float(reference[k]))
-                r["valve_command"] = commands[j] if j >= 0 else math.nan
-                r["pi_p"] = r["pi_i"] = math.nan
-                r["alarm_bits"], r["safe_state"] = safety.alarm_bits, safe is not None
+            place.fill(r, k, m)
             r["daq_t_s"] = m.t_s
             for c, name in enumerate(CHANNELS):
                 r[name] = m.values[c]
             r["fresh_mask"] = sum(1 << b for b, fresh in enumerate(m.fresh) if fresh)
             r["displacement"], r["force_n"], r["force1_n"], r["force2_n"] = (est.displacement, est.force_n,
                                                                            est.force1_n, est.force2_n)
-            while pending and pending[0].t_s <= r["t_s"]:
-                events.append(pending.pop(0))
+            while place.pending and place.pending[0].t_s <= r["t_s"]:
+                events.append(place.pending.pop(0))
             ring.buffer[ring.count % ring.capacity] = r
             ring.commit()
     finally:
@@ -279,34 +360,17 @@ def replay_trace(trace: str | Path, *, out: str | Path = "logs", campaign: str |
         wall_s = time.perf_counter() - wall0
         records = ring.buffer[:ring.count]
         if run:
-            stop_reason = ((run.metadata.get("stop") or {}).get("reason")
-                           or "fail: the run did not close (its cut run.mcap replayed)")
-        for e in pending:
+            stop_reason = (run.metadata.get("stop") or {}).get("reason") or "fail: the run did not close (its cut run.mcap replayed)"
+        for e in place.pending:
             events.append(e)
         if not run:
             events.append(Event(float(records["t_s"][-1]) + period if len(records) else 0.0, EventKind.STOP, stop_reason))
         report = recorder.stop(stop_reason)
-
-    results = []
-    judged = {s["index"]: s for s in (run.summary or {}).get("steps", [])} if run else {}
-    for step, ref in zip(camp.steps, plan.references_m):
-        starts = [e.t_s for e in events.all() if e.kind == EventKind.PHASE and e.step == step.index]
-        own = np.flatnonzero(records["step"] == step.index)
-        if not starts or not len(own):
-            continue
-        first = int(np.searchsorted(records["t_s"], starts[-1]))  # the step's last attempt
-        own = own[own >= first]
-        if not len(own):
-            continue
-        mine = records[first:own[-1] + 1]
-        outcome = _outcome(judged.get(step.index + 1, {}).get("outcome"), len(own) >= len(ref),
-                           "the run did not close" if run else "the trace ends")
-        results.append(_judge(camp, step, mine, events, plan, proto, outcome) | {"attempts": []})
     loop = SimpleNamespace(k=int(records["period"][-1]) + 1 if len(records) else 0,
-                           overruns=sum(1 for e in events.all() if e.kind == EventKind.OVERRUN), skipped=0)
-    loop.skipped = loop.k - len(records)
-    summary = build_summary(camp, run_dir, "replay", bus, "replay", results, ring, loop, events, wall_s, stop_reason, report)
-    summary |= {"realtime": None, "replay": replay_info}
+                           overruns=sum(1 for e in events.all() if e.kind == EventKind.OVERRUN))
+    loop.skipped = loop.k - len(records)  # the run's deadlines skipped after overruns
+    summary = build_summary(camp, run_dir, "replay", bus, "replay", _judge_steps(inp, plan, records, events), ring, loop,
+                            events, wall_s, stop_reason, report) | {"realtime": None, "replay": replay_info}
     write_summary(run_dir, summary, records)
     return RunResult(run_dir, RunStatus(summary["status"]), summary["exit_code"], summary, records, events.all())
 
