@@ -380,6 +380,7 @@ class FaultyDaq(DaqBackend):
         self.period_s = inner.period_s
         self.windows = FaultWindows(faults, VALUE_KINDS, on_event)
         self._held: dict[tuple[Fault, int], tuple[float, float, float]] = {}  # (fault, channel) → (start, value, age)
+        self._alive_taken: tuple[Measurement, bool] | None = None  # the inner's rig_alive that stop_rig overrode
         db = load_database()
         frames = _channel_frames()
         self._full_scale = {c: db.get_message_by_frame_id(i).get_signal_by_name(s).maximum for c, (i, s) in frames.items()}
@@ -409,6 +410,9 @@ class FaultyDaq(DaqBackend):
         return self.inner.start_trace(folder)
 
     def _read(self, t_s: float, period_s: float) -> Measurement:
+        if self._alive_taken is not None:  # given back before each read: the sim backend never sets it again itself
+            (taken, alive), self._alive_taken = self._alive_taken, None
+            taken.rig_alive = alive
         m = self.inner.read(t_s, period_s)
         t = t_s
         active = self.windows.update(t)
@@ -432,6 +436,8 @@ class FaultyDaq(DaqBackend):
                     m.fresh[k] = False
                     m.age_s[k] = age0 + (t - t0)
             if f.kind is K.STOP_RIG and t - self._held[(f, 0)][0] > HEARTBEAT_TIMEOUT_S:
+                if self._alive_taken is None:
+                    self._alive_taken = (m, m.rig_alive)
                 m.rig_alive = False
         return m
 

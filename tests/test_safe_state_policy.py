@@ -103,3 +103,15 @@ def test_reapproach_after_a_stop_mid_move_follows_eq7(tmp_path, settling_s):
         assert r.summary["steps"][2]["status"] == "pass"  # step 3 starts where its reference does
     else:
         assert np.max(np.abs(accel)) > bound, (np.max(np.abs(accel)), bound)
+
+
+def test_stop_rig_on_the_sim_backend_fails_only_step_1_as_on_virtual(tmp_path):
+    """The in-process rig after `stop_rig` (value layer: no data, then the heartbeat lost) is alive
+    again once the fault ends: the recovery leaves the safe state and steps 2-5 pass, as on virtual
+    (before: the heartbeat flag stayed false and the run aborted 10 s later)."""
+    r = execute(campaign(tmp_path), backend="sim", out=tmp_path, logs=False, faults=[parse_fault("stop_rig@1+0.5")])
+    s = r.summary
+    assert [st["status"] for st in s["steps"]] == ["fail", "pass", "pass", "pass", "pass"], s["stop_reason"]
+    assert s["steps"][0]["failed_by"].startswith("safe state: stale:") and r.exit_code == 1
+    left = recovery(r, "reapproach")  # the rig back at 1.5 s, then clear for [safe_state] clear_for_s (0.5 s)
+    assert len(left) == 1 and 2.0 <= left[0].t_s < 2.1
