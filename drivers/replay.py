@@ -9,9 +9,13 @@ clock back (they are stamped when sent, so a trace may hold them before frames r
 and they change no channel). `seek(t_s)` moves the clock to any time
 (forward only), e.g. to line the trace up with a model run. Ages are on the trace clock. `write()`
 and `set_operating_point()` cannot change a recording: they are kept (`last_command`) and ignored.
-A file that cannot be read gives one `DaqError` line (from the constructor, or `configure`'s
-FAILURE); a file corrupt part-way ends the replay there (counted as one `decode_error`), as the end
-of the file does (`finished`). Activation succeeds when the trace holds a frame.
+A file that cannot be read gives one `DaqError` line naming it and what is wrong (`configure`'s
+FAILURE, or `DaqError` from `with`): missing, empty (0 bytes: what a run that died as it started
+leaves as its bus.blf), not a trace of its suffix's format (garbage, a cut header), a format whose
+reader is not installed (.mf4 needs asammdf), whatever type of error the format's reader raised,
+or no frame at all. A file corrupt part-way ends the replay there (counted as one `decode_error`,
+`truncated`), as the end of the file does (`finished`); so does a .blf cut short, or never closed
+by its writer (its header's file size is not the file's).
 """
 
 from __future__ import annotations
@@ -46,19 +50,38 @@ class ReplayDaq(DaqBackend):
         self.start_s = math.nan
         """The first frame's time on the trace clock (after `configure`)."""
         self.clock_s = math.nan
+        self.truncated = False
+        """The trace ended before its end: corrupt part-way, cut short, or a .blf its writer never closed."""
 
     def _on_configure(self) -> None:
-        """Open the trace and take its first frame."""
+        """Open the trace and take its first frame; DaqError naming the file and what is wrong."""
+        where = f"cannot replay {self.path}"
+        try:
+            size = self.path.stat().st_size
+        except OSError as exc:
+            raise DaqError(f"{where}: {exc.strerror or exc}") from None
+        if size == 0:
+            raise DaqError(f"{where}: empty (0 bytes; a run that ended as it started leaves its trace so)")
         try:
             self._reader = can.LogReader(str(self.path))
+        except NotImplementedError as exc:  # python-can's readers whose optional package is missing (.mf4)
+            raise DaqError(f"{where}: {str(exc).splitlines()[0]}") from None
+        except Exception as exc:  # the readers raise what their parser meets (struct.error, BLFParseError, …)
+            raise DaqError(f"{where}: not a readable {self.path.suffix or 'trace'} file: {_why(exc)}") from None
+        try:
             self._frames = iter(self._reader)
             self._pending = next(self._frames, None)
-        except (OSError, ValueError, EOFError) as exc:
-            raise DaqError(f"cannot replay {self.path}: {getattr(exc, 'strerror', None) or exc}") from None
-        self.finished = self._pending is None
-        if self.finished:
+        except Exception as exc:  # the first frame's container already damaged (zlib.error, struct.error, …)
             self._reader.stop()
-        self.start_s = self._pending.timestamp if self._pending is not None else math.nan
+            raise DaqError(f"{where}: damaged before its first frame: {_why(exc)}") from None
+        self._declared_size = getattr(self._reader, "file_size", None)  # a .blf's header: its size once closed
+        self._actual_size = size
+        if self._pending is None:
+            self._reader.stop()
+            cut = self._declared_size is not None and self._declared_size != size
+            raise DaqError(f"{where}: no frames" + (" (cut, or never closed by its writer)" if cut else ""))
+        self.finished = False
+        self.start_s = self._pending.timestamp
         self.clock_s = self.start_s - self.period_s / 2
 
     @classmethod
@@ -73,8 +96,7 @@ class ReplayDaq(DaqBackend):
         return self.decoder.measurement
 
     def _on_activate(self, readiness: Readiness) -> None:
-        if self.finished:
-            raise DaqError(f"cannot replay {self.path}: no frames")
+        """Nothing to wait for: `configure` found the first frame."""
 
     def _read(self, t_s: float, period_s: float) -> Measurement:
         return self.seek(self.clock_s + period_s)
@@ -91,11 +113,15 @@ class ReplayDaq(DaqBackend):
             try:
                 self._pending = next(self._frames, None)
             except Exception:  # the readers raise various types on a truncated or corrupt file
-                d.codec.errors["decode_error"] += 1
+                self.truncated = True
                 self._pending = None
         if self._pending is None and not self.finished:
             self.finished = True
             self._reader.stop()
+            if self._declared_size is not None and self._declared_size != self._actual_size:
+                self.truncated = True  # a .blf whose reader stopped quietly at the cut
+            if self.truncated:
+                d.codec.errors["decode_error"] += 1
         return d.end_read(self.clock_s)
 
     def _write(self, t_s: float, period_s: float, valve_command: float) -> None:
@@ -108,3 +134,9 @@ class ReplayDaq(DaqBackend):
         if not self.finished:
             self._reader.stop()
             self.finished = True
+
+
+def _why(exc: Exception) -> str:
+    """An exception of a trace reader in one line: its type, and its text where it has one."""
+    text = (getattr(exc, "strerror", None) or str(exc)).splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text and text[0] else type(exc).__name__
