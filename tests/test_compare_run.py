@@ -100,3 +100,31 @@ def test_force_ringing_after_a_load_step_passes_within_the_oil_spring_bound(reco
     assert compare(record, model).signals["force_n"].passed
     plain = compare(record, model, {"force_n": {"overshoot": 0.0}}).signals["force_n"]
     assert not plain.passed and plain.n_outside >= 1
+
+
+def test_a_cut_run_is_not_compared_unless_allowed_and_says_so(default_run, tmp_path, capsys):
+    """A run.mcap cut at 60 % of its bytes (a run that did not close): the headline says INCOMPLETE
+    with what it holds of the plan, exit 1, nothing written; with --allow-incomplete it is compared
+    over what it holds and still says so, in the headline and compare.json (before: PASS, exit 0,
+    no word of the cut). Recovered by `vdlm-hil recover`, it is still a run that did not close."""
+    from vdlm_hil.cli import main
+
+    data = (default_run / "run.mcap").read_bytes()
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    (cut / "run.mcap").write_bytes(data[:int(0.6 * len(data))])
+    assert main(["compare", str(cut)]) == 1
+    out = capsys.readouterr().out.strip()
+    assert out.startswith("INCOMPLETE: run.mcap is cut short (no stop document): the run did not close; holds ")
+    assert "of 6000 planned periods" in out and out.endswith("not compared (--allow-incomplete compares what it holds)")
+    assert not (cut / "compare.json").exists()
+    assert main(["compare", str(cut), "--allow-incomplete"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("INCOMPLETE: run.mcap is cut short") and "; PASS: " in out
+    doc = loads((cut / "compare.json").read_text())
+    assert doc["headline"].startswith("INCOMPLETE: ") and doc["incomplete"].startswith("run.mcap is cut short")
+    assert (cut / "compare.md").read_text().startswith("# Measured against the model: INCOMPLETE, PASS")
+    main(["recover", str(cut)])
+    capsys.readouterr()
+    assert main(["compare", str(cut)]) == 1
+    assert capsys.readouterr().out.startswith("INCOMPLETE: run.mcap was recovered by `vdlm-hil recover`")

@@ -1,4 +1,8 @@
-"""`vdlm-hil compare`: a run or a CSV against the model; compare.md/.json/.png and model.rrd."""
+"""`vdlm-hil compare`: a run or a CSV against the model; compare.md/.json/.png and model.rrd.
+
+A run whose record is incomplete (`vdlm_hil.compare.inputs`: a cut run.mcap, a run that did not
+close, a recovered one) is not compared: one headline "INCOMPLETE: …", exit 1; with
+`--allow-incomplete` it is compared over what it holds, its headline still led by "INCOMPLETE: …"."""
 
 from __future__ import annotations
 
@@ -16,13 +20,15 @@ def add_parser(sub) -> None:
     p.add_argument("--speed-rpm", type=float, help="shaft speed [rpm] where the record has no angle or speed")
     p.add_argument("--tol", action="append", default=[], metavar="SIGNAL:abs=X,rel=Y,time=Z",
                    help="override a tolerance band (repeatable)")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="compare a run that did not close (a cut run.mcap, a recovered one) over what it holds")
     p.set_defaults(func=_run_cli)
 
 
 def _run_cli(args: argparse.Namespace) -> int:
     from plant.errors import output_folder
     from plant.parameters import DEFAULT_PARAMETER_FILE, load_prototype
-    from vdlm_hil.compare.inputs import load_record
+    from vdlm_hil.compare.inputs import headline, load_record
     from vdlm_hil.compare.model import CompareModel
     from vdlm_hil.compare.report import write_outputs
     from vdlm_hil.compare.scoring import compare, parse_tolerance, summary_line
@@ -32,10 +38,13 @@ def _run_cli(args: argparse.Namespace) -> int:
     out = args.out or (run if run.is_dir() else run.parent)
     output_folder(out)  # an unwritable folder stops here, before any work
     record = load_record(run, args.delta_p_pa, args.speed_rpm, args.columns)
+    if record.incomplete and not args.allow_incomplete:
+        print(f"INCOMPLETE: {record.incomplete}; not compared (--allow-incomplete compares what it holds)")
+        return 1
     params = args.params or record.metadata.get("parameters") or DEFAULT_PARAMETER_FILE
     model = CompareModel(load_prototype(params))
     result = compare(record, model, overrides)
-    paths = write_outputs(result, out, run if run.is_dir() else run.parent)
-    print(summary_line(result))
+    paths = write_outputs(result, out, run if run.is_dir() else run.parent, incomplete=record.incomplete)
+    print(headline(summary_line(result), record.incomplete))
     print("outputs: " + ", ".join(str(p) for p in paths))
     return 0 if result.passed else 1

@@ -21,7 +21,8 @@ class Record:
 
     `channels` holds any of drivers.daq.CHANNELS plus displacement, setpoint, force_n; `delta_p_pa`
     and `speed_rad_s` are what the load drive held, per sample (NaN where unknown). `fresh`: per
-    sample, whether every channel was measured anew (None: all were, e.g. a CSV).
+    sample, whether every channel was measured anew (None: all were, e.g. a CSV). `incomplete`: why a
+    run's record is not the whole run, one line ("" when it is; `vdlm_hil.compare.inputs`).
     """
 
     source: str
@@ -32,6 +33,7 @@ class Record:
     step: np.ndarray | None = None
     metadata: dict = field(default_factory=dict)
     fresh: np.ndarray | None = None
+    incomplete: str = ""
 
     def has(self, name: str) -> bool:
         x = self.channels.get(name)

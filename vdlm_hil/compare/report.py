@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vdlm_hil.compare.inputs import headline
 from vdlm_hil.compare.scoring import Comparison, SignalResult, failure_text, summary_line
 from vdlm_hil.strict_json import dumps
 
@@ -18,13 +19,16 @@ DISPLAY = {"piston_travel_m": ("piston travel", "mm", 1e3), "cylinder_pa": ("cyl
            "displacement": ("displacement", "%", 100.0), "force_n": ("actuator force", "N", 1.0)}
 
 
-def write_outputs(result: Comparison, out: Path, run_dir: Path | None = None) -> list[Path]:
-    """Write the five outputs into `out`; the .rrd joins the recording of the run in `run_dir` (default `out`)."""
+def write_outputs(result: Comparison, out: Path, run_dir: Path | None = None, incomplete: str = "") -> list[Path]:
+    """Write the five outputs into `out`; the .rrd joins the recording of the run in `run_dir` (default `out`).
+    `incomplete`: why the record is not the whole run (`Record.incomplete`), leading the headlines."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "compare.md", out / "compare.json", out / "compare.png", out / "compare_run.png", out / "model.rrd"]
-    paths[0].write_text(markdown(result), encoding="utf-8")
-    paths[1].write_text(dumps(result.to_dict(), indent=1) + "\n", encoding="utf-8")
+    paths[0].write_text(markdown(result, incomplete), encoding="utf-8")
+    doc = result.to_dict()
+    doc.update(headline=headline(doc["headline"], incomplete), incomplete=incomplete or None)
+    paths[1].write_text(dumps(doc, indent=1) + "\n", encoding="utf-8")
     figure(result, paths[2])
     run_figure(result, paths[3])
     model_rrd(result, paths[4], Path(run_dir or out))
@@ -41,12 +45,12 @@ def _pct(value: float) -> str:
     return "—" if not math.isfinite(value) else f"{value:+.2f} %"
 
 
-def markdown(result: Comparison) -> str:
+def markdown(result: Comparison, incomplete: str = "") -> str:
     """compare.md: the headline, a row per signal, the bands' reasons, per lobe and per revolution."""
     a = result.alignment
     lines = [
-        f"# Measured against the model: {'PASS' if result.passed else 'FAIL'}", "",
-        summary_line(result), "",
+        f"# Measured against the model: {'INCOMPLETE, ' if incomplete else ''}{'PASS' if result.passed else 'FAIL'}", "",
+        headline(summary_line(result), incomplete), "",
         f"- source: `{result.source}`, {result.duration_s:.3f} s at {1 / result.dt_s:.4g} Hz",
         f"- alignment: by {a.method}; reference {a.reference or '—'}; lag {a.lag_s * 1e3:.2f} ms"
         + (f" (modulo the lobe period, {a.modulo_s * 1e3:.1f} ms)" if a.modulo_s else "")
