@@ -3,9 +3,15 @@
 
 `read()` takes every frame that has arrived since the last call, without waiting, and returns the
 latest value of each channel. Ages are on the frames' clock: the offset between the local clock and
-the frames' timestamps is estimated as its smallest value seen (the fastest delivery), allowed to
-creep up by `CLOCK_DRIFT` so that a drifting interface clock is followed; so any interface's
-timebase works. `write()` sends the valve command; it also sends the application's heartbeat and
+the rig's frames' timestamps is estimated as its smallest value seen (the fastest delivery), allowed
+to creep up by `CLOCK_DRIFT` so that a drifting interface clock is followed; so any interface's
+timebase works. A rig frame out of step with that clock — stamped more than `CLOCK_STEP_S` after the
+frames' present, or before its own id's previous frame by as much — is held back: a lone one is an
+outlier, dropped and counted (`bad_timestamp`); `RESYNC_FRAMES` in a row that agree with each other
+are the peer's clock stepping (forward, or back), and the estimate follows them at once (counted
+`clock_jump`): the times already taken move onto the new clock, so ages go on unbroken and no
+channel goes stale for it. A frame stamped inf or NaN is dropped and counted (`bad_timestamp`).
+Frames of other ids (foreign nodes, a flood) take no part in the clock. `write()` sends the valve command; it also sends the application's heartbeat and
 repeats the last operating point at their DBC cycle times (no thread of its own).
 
 With `trace_path` (or `start_trace(folder)`: `folder/bus.blf`) every frame received and sent is
@@ -17,12 +23,21 @@ naming interface, channel and what the OS said); `activate` is the readiness han
 clock: the safe command once a period until the channels asked for have been fresh and the rig's
 heartbeat seen for `Readiness.steady_s` in a row (the bus's backlog drained, the code paths warm);
 `deactivate` sends the safe command; `close` tells the rig the application stops ("Stopping"
-heartbeat), finishes the trace and releases the bus. Frame faults (`drivers.faults.FRAME_KINDS`) are
-applied to the frames as received (`FaultyBus`, side "recv"), on the time passed to `read`.
+heartbeat), finishes the trace and releases the bus, also after the link or the trace failed. Frame
+faults (`drivers.faults.FRAME_KINDS`) are applied to the frames as received (`FaultyBus`, side
+"recv"), on the time passed to `read`.
+
+A receive or send that fails is a `bus_error`; one whose cause says the link is gone for good (the
+peer's socket closed or reset — the rig node killed —, the interface down or unplugged:
+`LINK_GONE_ERRNOS`) is also the backend's `failure`, "link lost: socketcand can0 (127.0.0.1:29536):
+send: Connection reset by peer". python-can's socketcand client reads a closed connection as no
+data; the next valve command, a period later, meets the reset. A bus trace that cannot be written
+(disk full) is the `failure` "log write failed: bus.blf: …"; the trace ends there.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import queue
@@ -40,6 +55,12 @@ from drivers.socketcand_server import DEFAULT_PORT
 
 CLOCK_DRIFT = 1e-4
 """How fast the clock-offset estimate may grow [s/s]: 100 ppm, beyond a crystal's drift."""
+CLOCK_STEP_S = 5e-3
+"""How far out of step with the frames' clock a rig frame may be before it is held back (5 periods:
+beyond the sub-millisecond delivery jitter, inside the stale limit of 20)."""
+RESYNC_FRAMES = 8
+"""Out-of-step rig frames in a row, agreeing within `CLOCK_STEP_S`, that make a clock step (two
+periods of the rig's four sensor frames); fewer are outliers."""
 
 
 class _QuietPartialReads(logging.Filter):
@@ -50,6 +71,32 @@ class _QuietPartialReads(logging.Filter):
 
 
 logging.getLogger("can.interfaces.socketcand.socketcand").addFilter(_QuietPartialReads())
+
+
+LINK_GONE_ERRNOS = frozenset((errno.EPIPE, errno.ECONNRESET, errno.ECONNABORTED, errno.ENOTCONN, errno.ESHUTDOWN,
+                              errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF))
+"""What the OS says of a link that is gone for good (the peer's socket closed, the interface down or
+unplugged), unlike a full transmit queue (ENOBUFS), which passes."""
+
+
+def link_gone(exc: BaseException | None) -> bool:
+    """Whether a bus error (python-can's, or the OS's beneath it) means the link is gone for good."""
+    while exc is not None:
+        if isinstance(exc, ConnectionError):
+            return True
+        code = getattr(exc, "errno", None) or getattr(exc, "error_code", None)
+        if code in LINK_GONE_ERRNOS:
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def _os_words(exc: BaseException) -> str:
+    """The OS's words for a bus error, one line."""
+    while exc.__cause__ is not None and not getattr(exc, "strerror", None):
+        exc = exc.__cause__
+    text = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+    return text.splitlines()[0]
 
 
 def open_bus(interface: str, channel: str, **options) -> can.BusABC:
@@ -70,7 +117,9 @@ def open_bus(interface: str, channel: str, **options) -> can.BusABC:
 
 
 class TraceRecorder:
-    """Frames to a python-can log file (writer chosen by the suffix) from a background thread."""
+    """Frames to a python-can log file (writer chosen by the suffix) from a background thread. A
+    write that fails (disk full) ends the trace: `error` says why in one line, later frames are
+    dropped, and `close` finishes the file as far as it can, never raising."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -79,22 +128,35 @@ class TraceRecorder:
             self._writer = can.Logger(str(self.path))
         except (OSError, ValueError) as exc:
             raise DaqError(f"cannot record the CAN trace to {self.path}: {getattr(exc, 'strerror', None) or exc}") from None
+        self.error = ""
         self._queue: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._drain, name="can-trace", daemon=True)
         self._thread.start()
 
     def put(self, msg: can.Message) -> None:
-        self._queue.put(msg)
+        if not self.error:
+            self._queue.put(msg)
 
     def _drain(self) -> None:
         while (msg := self._queue.get()) is not None:
-            self._writer.on_message_received(msg)
+            if self.error:
+                continue
+            try:
+                self._writer.on_message_received(msg)
+            except Exception as exc:  # the writers raise OSError, and their own types on a broken file
+                self._failed(exc)
+
+    def _failed(self, exc: Exception) -> None:
+        self.error = self.error or f"{self.path.name}: {type(exc).__name__}: {exc}"
 
     def close(self) -> None:
         """Write what is queued and close the file (complete, readable by `can.LogReader`)."""
         self._queue.put(None)
         self._thread.join()
-        self._writer.stop()
+        try:
+            self._writer.stop()
+        except Exception as exc:
+            self._failed(exc)
 
 
 def bus_settings(config, options: dict) -> tuple[str, str, dict]:
@@ -140,6 +202,8 @@ class CanDaq(DaqBackend):
         self._t_s = BEFORE_RUN_S  # the time of the current read, that the frame faults' windows are on
         self._offset_s = math.inf  # local clock minus the frames' clock
         self._local_s = clock()
+        self._last_stamp: dict[int, float] = {}  # per rig frame id: the stamp of its last frame taken
+        self._held: list[tuple[can.Message, float]] = []  # out-of-step rig frames: (frame, local - stamp)
         self._heartbeat_due_s = -math.inf
         self._operating_point: dict | None = None
         self._operating_point_due_s = math.inf
@@ -193,6 +257,8 @@ class CanDaq(DaqBackend):
         ready_since, longest = None, 0.0
         while True:
             why = readiness.unready(self._read(BEFORE_RUN_S, period), period)
+            if self.failure:
+                raise DaqError(self.failure)
             now = time.monotonic()
             if not why:
                 ready_since = ready_since or now
@@ -212,11 +278,15 @@ class CanDaq(DaqBackend):
         self._write(self._t_s, self.period_s, self.readiness.safe_command)
 
     def _on_close(self) -> None:
-        """Tell the rig the application stops, finish the trace, release the bus."""
-        self._send("HilHeartbeat", {"HilState": HIL_STATES["Stopping"]}, self.clock())
-        if self.recorder is not None:
-            self.recorder.close()
-        self.bus.shutdown()
+        """Tell the rig the application stops, finish the trace, release the bus (also when the
+        link or the trace failed)."""
+        try:
+            self._send("HilHeartbeat", {"HilState": HIL_STATES["Stopping"]}, self.clock())
+            if self.recorder is not None:
+                self.recorder.close()
+                self._check_trace()
+        finally:
+            self.bus.shutdown()
 
     # ------------------------------------------------------------------ the period
     def _read(self, t_s: float, period_s: float) -> Measurement:
@@ -225,23 +295,75 @@ class CanDaq(DaqBackend):
         d.begin_read()
         newest = -math.inf
         recorder = self.recorder
+        rig_ids = self.codec.receives
+        clock = self.clock
         while True:
             try:
                 msg = self.bus.recv(timeout=0.0)
-            except (can.CanError, OSError):
-                self.codec.errors["bus_error"] += 1
+            except (can.CanError, OSError) as exc:
+                self._bus_error("receive", exc)
                 break
             if msg is None:
                 break
-            newest = max(newest, msg.timestamp)
-            d.apply(msg)
             if recorder is not None:
                 recorder.put(msg)
+            if msg.arbitration_id in rig_ids and not msg.is_extended_id and math.isfinite(msg.timestamp):
+                newest = max(newest, self._take(msg, clock()))  # the clock when it was taken: it bounds the stamp
+            else:  # foreign frames, and stamps of inf or NaN (counted by the decoder): no part in the clock
+                d.apply(msg)
+        if recorder is not None and recorder.error:
+            self._check_trace()
         # Every frame taken was received by now: local - newest bounds the offset from above.
         local = self.clock()
         offset = min(self._offset_s + CLOCK_DRIFT * (local - self._local_s), local - newest)
         self._offset_s, self._local_s = offset, local
         return d.end_read(local - offset if math.isfinite(offset) else local)
+
+    def _take(self, msg: can.Message, local: float) -> float:
+        """Apply a rig frame in step with the frames' clock, or hold it back (module docstring); the
+        newest stamp applied (-inf: none). `local`: the local clock as the frame was taken."""
+        t, last = msg.timestamp, self._last_stamp.get(msg.arbitration_id, -math.inf)
+        offset = self._offset_s
+        if not math.isfinite(offset) or (t - (local - offset) <= CLOCK_STEP_S and t >= last - CLOCK_STEP_S):
+            if self._held:  # the frames held back were outliers: this one is in step with the clock
+                self.codec.errors["bad_timestamp"] += len(self._held)
+                self._held.clear()
+            return self._apply(msg)
+        held = self._held
+        held.append((msg, local - t))
+        if len(held) < RESYNC_FRAMES:
+            return -math.inf
+        delays = [delay for _, delay in held]
+        if max(delays) - min(delays) > CLOCK_STEP_S:  # they disagree: the oldest one was an outlier
+            held.pop(0)
+            self.codec.errors["bad_timestamp"] += 1
+            return -math.inf
+        shift = offset - min(delays)  # the frames' clock moved by this: what was taken moves with it
+        self._offset_s -= shift
+        self.decoder.shift_clock(shift)
+        for k in self._last_stamp:
+            self._last_stamp[k] += shift
+        self.codec.errors["clock_jump"] += 1
+        frames = [m for m, _ in held]
+        held.clear()
+        return max(self._apply(m) for m in frames)
+
+    def _bus_error(self, what: str, exc: BaseException) -> None:
+        """A receive or send failed: counted; a link gone for good (module docstring) is the failure."""
+        self.codec.errors["bus_error"] += 1
+        if not self.failure and link_gone(exc):
+            where = self.bus_options.get("host")
+            where = f" ({where}:{self.bus_options.get('port', DEFAULT_PORT)})" if where else ""
+            self.failure = f"link lost: {self.interface} {self.channel}{where}: {what}: {_os_words(exc)}"
+
+    def _check_trace(self) -> None:
+        if self.recorder.error and not self.failure:
+            self.failure = f"log write failed: {self.recorder.error}"
+
+    def _apply(self, msg: can.Message) -> float:
+        self._last_stamp[msg.arbitration_id] = msg.timestamp
+        self.decoder.apply(msg)
+        return msg.timestamp
 
     def _write(self, t_s: float, period_s: float, valve_command: float) -> None:
         command = float(valve_command)
@@ -272,8 +394,8 @@ class CanDaq(DaqBackend):
         msg.is_rx = False
         try:
             self.bus.send(msg)
-        except (can.CanError, OSError):
-            self.codec.errors["bus_error"] += 1
+        except (can.CanError, OSError) as exc:
+            self._bus_error("send", exc)
             return
         if self.recorder is not None:
             self.recorder.put(msg)

@@ -11,7 +11,8 @@ error frame, has an id the DBC does not know (`unknown_id`), a length other than
 (`bad_checksum`) or the same counter as the frame before (`counter_stale`: a repeated or stuck
 frame). A counter that skips (`counter_jump`: frames were lost) is counted and the frame kept; a
 signal outside its DBC range (`out_of_range`, half a raw step of slack) is counted and dropped, the
-frame's other signals kept. Frames the DBC knows but this node does not consume are ignored.
+frame's other signals kept. Frames the DBC knows but this node does not consume are ignored. The
+application's decoder drops a frame stamped inf or NaN (`bad_timestamp`).
 """
 
 from __future__ import annotations
@@ -215,7 +216,10 @@ class MeasurementDecoder:
         self.measurement.fresh[:] = False
 
     def apply(self, msg: can.Message) -> None:
-        """Take one received frame; bad ones are only counted."""
+        """Take one received frame; bad ones are only counted (a stamp of inf or NaN: `bad_timestamp`)."""
+        if not math.isfinite(msg.timestamp):
+            self.codec.errors["bad_timestamp"] += 1
+            return
         decoded = self.codec.decode(msg)
         if decoded is None:
             return
@@ -238,6 +242,13 @@ class MeasurementDecoder:
             m.values[k] = value if cal is None else cal.apply(k, value)
             self.stamp_s[k] = t
             m.fresh[k] = True
+
+    def shift_clock(self, delta_s: float) -> None:
+        """The frames' clock stepped by delta_s: the times already taken (each channel's, the newest
+        sample's, the heartbeat's) onto the new clock, so that ages go on as they were."""
+        self.stamp_s += delta_s
+        self._heartbeat_s += delta_s
+        self._newest_s += delta_s
 
     def end_read(self, now_s: float) -> Measurement:
         """Finish a `read()` at bus time now_s: the newest sample's time, ages and the heartbeat."""

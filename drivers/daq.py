@@ -24,6 +24,7 @@ configures it (`DaqError` with the reason on failure), and deactivates and close
 `read()` never raises for bad traffic: bad frames are counted by kind in `Measurement.errors`.
 To keep the loop free of per-sample allocation, a backend fills one `Measurement` in place and
 returns it: it is valid until the next `read()`; copy what must outlive it (`Measurement.copy`).
+A link that is gone for good (a reset connection) is not bad traffic: `failure` says so in one line.
 `write()` takes the servo valve command (-1 retract … 1 extend, clipped; NaN is the valve's null);
 `set_operating_point(...)` asks the stand's load drive for a shaft speed and a pressure difference.
 
@@ -65,9 +66,11 @@ CHANNELS = (
 CHANNEL_INDEX = {name: k for k, name in enumerate(CHANNELS)}
 
 ERROR_KINDS = ("unknown_id", "wrong_dlc", "bad_checksum", "counter_stale", "counter_jump", "out_of_range",
-               "error_frame", "decode_error", "bus_error")
+               "error_frame", "decode_error", "bus_error", "bad_timestamp", "clock_jump")
 """Kinds of bad traffic a backend counts (never raised out of `read()`); `bus_error`: the bus itself
-failed a receive or a send (a lost connection, a full transmit queue)."""
+failed a receive or a send (a lost connection, a full transmit queue); `bad_timestamp`: a frame
+stamped inf or NaN, or out of step with the frames' clock (dropped); `clock_jump`: the frames' clock
+stepped and the backend re-synchronised to it (`drivers.can_daq`)."""
 
 
 class DaqError(UserError):
@@ -187,6 +190,10 @@ class DaqBackend(abc.ABC):
     state: BackendState = BackendState.UNCONFIGURED
     reason: str = ""
     """The last failed transition's one-line reason."""
+    failure: str = ""
+    """Why the backend can no longer serve the run, one line ("" while it can): its link to the rig
+    lost ("link lost: …": a reset connection, an interface gone) or its bus trace unwritable ("log
+    write failed: …"). Set by `read`/`write`, which never raise; the run stops on it at once."""
     readiness: Readiness = Readiness()
 
     @classmethod

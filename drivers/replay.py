@@ -108,7 +108,8 @@ class ReplayDaq(DaqBackend):
         self.clock_s = max(self.clock_s, t_s)
         ignored = self._ignored_ids
         while self._pending is not None and (self._pending.timestamp <= self.clock_s
-                                             or self._pending.arbitration_id in ignored):
+                                             or self._pending.arbitration_id in ignored
+                                             or not math.isfinite(self._pending.timestamp)):  # counted, dropped
             d.apply(self._pending)
             try:
                 self._pending = next(self._frames, None)
