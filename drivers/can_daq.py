@@ -64,10 +64,13 @@ periods of the rig's four sensor frames); fewer are outliers."""
 
 
 class _QuietPartialReads(logging.Filter):
-    """python-can's socketcand client warns whenever a TCP read ends inside a frame, which is normal."""
+    """python-can's socketcand client warns whenever a TCP read ends inside a frame, which is normal,
+    and logs a traceback for a receive that failed, which the backend counts and, for a lost link,
+    reports in one line (`failure`)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return "incomplete message" not in record.getMessage()
+        text = record.getMessage()
+        return "incomplete message" not in text and not text.startswith("Failed to receive")
 
 
 logging.getLogger("can.interfaces.socketcand.socketcand").addFilter(_QuietPartialReads())

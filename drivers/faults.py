@@ -406,6 +406,10 @@ class FaultyDaq(DaqBackend):
     def bus_info(self) -> dict | None:
         return self.inner.bus_info
 
+    @property
+    def failure(self) -> str:
+        return self.inner.failure
+
     def start_trace(self, folder: Path) -> Path | None:
         return self.inner.start_trace(folder)
 

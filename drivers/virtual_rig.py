@@ -74,6 +74,10 @@ class VirtualRigDaq(DaqBackend):
     def bus_info(self) -> dict:
         return {"interface": self.interface, "channel": self.channel}
 
+    @property
+    def failure(self) -> str:
+        return self.daq.failure
+
     def apply_faults(self, faults, on_event) -> None:
         self._faults, self._on_fault = tuple(faults), on_event
 

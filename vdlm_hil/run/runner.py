@@ -32,14 +32,18 @@ runs). What was granted is in the metadata's and the summary's `realtime`.
 
 In real time the sinks run in the logger process (`Recorder(process=True)`), in simulated time in
 the recorder's thread. A sink that fails during the run (disk full, an exception) sets the
-recorder's `failed` flag, which the loop checks every period: the run stops within about 0.1 s, the
-valve safe, with the stop reason "log write failed: …".
+recorder's `failed` flag; a backend whose link is lost or whose bus trace fails sets its `failure`;
+the loop checks both every period (`vdlm_hil.run.stops.RunStop`): the run stops within about 0.1
+s, the valve safe, with the stop reason "log write failed: …" or "link lost: …". Logs that cannot
+start (disk full) stop the run before the rig is driven; logs that fail as they close make a
+completed run's stop reason "log write failed: …". The summary files go to a fallback folder the
+console names when the run folder cannot take them (`vdlm_hil.run.summary_files`).
 Operator (`vdlm_hil.operator`): the steps run through its `Sequencer` (the safe-state policy, pause,
 resume, skip, recovery along Eq 7), its `OperatorSession` gives the control socket of `vdlm-hil ctl`,
 the keys and the console lines, and `_command` runs its pre-run check before a real rig is driven.
 
 Exit codes: 0 every step passed; 1 a step failed; 3 the run aborted (alarm) or was stopped by a
-signal; 2 bad input or a rig that cannot be reached (nothing run).
+signal, a lost link or a failed log; 2 bad input or a rig that cannot be reached (nothing run).
 """
 
 from __future__ import annotations
@@ -226,6 +230,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from vdlm_hil.run.plan import campaign_faults, plan_campaign
     from vdlm_hil.run.safety import Safety
     from vdlm_hil.run.samples import Event, EventKind, EventLog, SampleRing
+    from vdlm_hil.recording.recorder import RecorderError
+    from vdlm_hil.run.stops import LOG_WRITE_FAILED, RunStop
     from vdlm_hil.operator.sequencer import Sequencer, ring_capacity
     from vdlm_hil.operator.session import OperatorSession
 
@@ -267,7 +273,6 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     grant = rt.enter() if rt else None
     try:
         run_dir = make_run_dir(Path(out), campaign.name)
-        daq.start_trace(run_dir)
         bus = daq.bus_info
         # The ring holds the whole run, so that the steps are judged after it, off the schedule
         # (np.zeros is lazy: memory is taken as records are written).
@@ -280,44 +285,42 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                            LoopConfig(campaign.period_s, realtime=pacing is Pacing.REALTIME))
         sequencer = Sequencer(campaign, plan, loop, daq, events, tolerance_fraction=proto.cam.tolerance_fraction)
         sequence.append(sequencer)
-        if logs:
-            from functools import partial
-
-            from vdlm_hil.recording.mcap_log import McapSink
-            from vdlm_hil.recording.recorder import LOGGER_NICE, LOGGER_NICE_BESIDE_FIFO, Recorder
-            from vdlm_hil.recording.rerun_log import RerunSink
-
-            if rt:  # the sinks in the logger process, off the loop's interpreter lock
-                recorder = Recorder(ring, events, [partial(McapSink, run_dir / "run.mcap"),
-                                                   partial(RerunSink.from_parameters, run_dir / "run.rrd", proto.source,
-                                                           spawn=viewer, port=viewer_port, connect=viewer_url)],
-                                    process=True, cpus=rt.logger_cpus,
-                                    nice=LOGGER_NICE_BESIDE_FIFO if grant.fifo else LOGGER_NICE)
-            else:
-                recorder = Recorder(ring, events, [McapSink(run_dir / "run.mcap"),
-                                                   RerunSink(run_dir / "run.rrd", kin, spawn=viewer, port=viewer_port,
-                                                             connect=viewer_url)])
-            meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name) \
-                | {"operator": operator or campaign.operator}
-            with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command, campaign.period_s):
-                recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
-            loop.stop_flag = recorder.failed  # a sink that failed (disk full, folder gone) stops the run, the valve safe
-        # activate: just before the steps (a bus's backlog drained, its code paths warm)
-        if daq.activate(run_readiness(campaign)) is not Status.SUCCESS:
-            if recorder is not None:
-                recorder.stop(f"fail: {daq.reason}")
-            daq.close()
-            shutil.rmtree(run_dir, ignore_errors=True)  # nothing ran: nothing is left behind
-            raise DaqError(daq.reason)
-        # steps
-        session = OperatorSession(events, campaign.period_s, run_dir.name, console=progress, socket_folder=socket_folder)
-        session.attach(loop)
-        sequencer.control = session.control
-        wall_s, stop_reason, recorder_report = _run_steps(sequencer, recorder, session, pacing, progress, rt)
+        log_failure = ""  # the logs could not start (disk full, the folder gone): the rig is not driven
+        try:
+            daq.start_trace(run_dir)
+            if logs:
+                recorder = _recorder(ring, events, run_dir, proto, kin, rt, grant, viewer, viewer_port, viewer_url)
+                meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name) \
+                    | {"operator": operator or campaign.operator}
+                with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command,
+                                  campaign.period_s):
+                    recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
+        except (OSError, RecorderError, DaqError) as exc:
+            recorder, log_failure = None, f"{LOG_WRITE_FAILED}: {exc}"
+        loop.stop_flag = RunStop(daq, recorder)  # a failed sink, a lost link: the run stops, the valve safe
+        if log_failure:
+            wall_s, stop_reason, recorder_report = 0.0, log_failure, None
+            events.append(Event(0.0, EventKind.STOP, log_failure, "valve_command", campaign.safety.safe_valve_command,
+                                "safe_valve"))
+        else:
+            # activate: just before the steps (a bus's backlog drained, its code paths warm)
+            if daq.activate(run_readiness(campaign)) is not Status.SUCCESS:
+                if recorder is not None:
+                    recorder.stop(f"fail: {daq.reason}")
+                daq.close()
+                shutil.rmtree(run_dir, ignore_errors=True)  # nothing ran: nothing is left behind
+                raise DaqError(daq.reason)
+            # steps
+            session = OperatorSession(events, campaign.period_s, run_dir.name, console=progress,
+                                      socket_folder=socket_folder)
+            session.attach(loop)
+            sequencer.control = session.control
+            wall_s, stop_reason, recorder_report = _run_steps(sequencer, recorder, session, pacing, progress, rt)
     finally:
         if rt:
             rt.leave()
-        daq.close()
+        daq.close()  # the bus released, also after a failed log or a lost link
+    stop_reason = loop.stop_flag.after_close(stop_reason)  # logs that failed as they closed: not a whole run
     # judge, summary
     results = _step_rows([(a, _judge(campaign, a.step, ring.buffer[a.first:a.last], events, plan, proto, a.outcome))
                           for a in sequencer.attempts])
@@ -327,6 +330,24 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     summary["operator"] = operator or campaign.operator
     write_summary(run_dir, summary, ring.buffer[:ring.count])
     return RunResult(run_dir, RunStatus(summary["status"]), summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
+
+
+def _recorder(ring, events, run_dir: Path, proto, kin, rt, grant, viewer: bool, viewer_port: int, viewer_url):
+    """The recorder of run.mcap and run.rrd: its sinks in the logger process in real time (`rt`),
+    off the loop's interpreter lock, else in its thread."""
+    from functools import partial
+
+    from vdlm_hil.recording.mcap_log import McapSink
+    from vdlm_hil.recording.recorder import LOGGER_NICE, LOGGER_NICE_BESIDE_FIFO, Recorder
+    from vdlm_hil.recording.rerun_log import RerunSink
+
+    if rt:
+        return Recorder(ring, events, [partial(McapSink, run_dir / "run.mcap"),
+                                       partial(RerunSink.from_parameters, run_dir / "run.rrd", proto.source,
+                                               spawn=viewer, port=viewer_port, connect=viewer_url)],
+                        process=True, cpus=rt.logger_cpus, nice=LOGGER_NICE_BESIDE_FIFO if grant.fifo else LOGGER_NICE)
+    return Recorder(ring, events, [McapSink(run_dir / "run.mcap"),
+                                   RerunSink(run_dir / "run.rrd", kin, spawn=viewer, port=viewer_port, connect=viewer_url)])
 
 
 def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None):
