@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vdlm_hil.run.samples import SAMPLE_DTYPE, Event, EventLog, SampleRing, SampleSink
+from vdlm_hil.run.stops import LOG_WRITE_FAILED
 
 DRAIN_PERIOD_S = 0.05
 SLICE_SAMPLES = 50
@@ -222,7 +223,7 @@ class Recorder:
         return self.report
 
     def _sink_failed(self, name: str, error: str) -> None:
-        self.failed.trip(f"log write failed: {name}: {error}")
+        self.failed.trip(f"{LOG_WRITE_FAILED}: {name}: {error}")
 
     # ------------------------------------------------------------------ the thread
     def _run(self, metadata: dict, opened: threading.Event, failure: list) -> None:

@@ -17,31 +17,33 @@ from pathlib import Path
 
 import numpy as np
 
-from vdlm_hil import build_info, strict_json
+from vdlm_hil import build_info
 
 EXIT_PASSED, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 3
 """Exit codes of `vdlm-hil run`: every step passed, a step failed, bad input (nothing run), aborted."""
 
 
-def write_summary(run_dir: Path, summary: dict, records: np.ndarray | None = None) -> None:
+def write_summary(run_dir: Path, summary: dict, records: np.ndarray | None = None) -> Path | None:
     """summary.json, summary.md and report.html (plots from `records`, the run's samples) in the run
-    folder; then the run's row in the catalog of runs (a catalog that cannot be written is a
-    warning: the folder is the record)."""
+    folder, else in a fallback folder the console names (`vdlm_hil.run.summary_files`: disk full);
+    then the run's row in the catalog of runs from the folder that holds them (a catalog that cannot
+    be written is a warning: the folder is the record). That folder, None if none could take them."""
     import sqlite3
     import sys
 
-    from vdlm_hil.report.html import write_report
+    from vdlm_hil.run.summary_files import save_summary
 
-    (run_dir / "summary.json").write_text(strict_json.dumps(summary) + "\n", encoding="utf-8")
-    (run_dir / "summary.md").write_text(summary_markdown(summary), encoding="utf-8")
-    write_report(run_dir / "report.html", summary, records)
+    folder = save_summary(run_dir, summary, records)
+    if folder is None:
+        return None
     try:
         from vdlm_hil.catalog.store import Catalog
 
         with Catalog.open() as catalog:
-            catalog.add_run(run_dir)
+            catalog.add_run(folder)
     except (OSError, ValueError, sqlite3.Error) as exc:  # CatalogError is a ValueError; a locked database
         print(f"vdlm-hil: warning: the catalog of runs was not updated: {exc}", file=sys.stderr)
+    return folder
 
 
 def run_info(start: dict | None, campaign=None, run_id: str = "", at_run_end: bool = True) -> dict:
