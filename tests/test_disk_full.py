@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from campaign_texts import campaign, can_steps
 from vdlm_hil.catalog.store import Catalog
 from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
 from vdlm_hil.run.runner import execute
@@ -179,8 +180,10 @@ def test_disk_full_in_the_middle_of_a_run_on_can(disk, monkeypatch, capsys, capl
     configure = CanDaq._on_configure
     monkeypatch.setattr(CanDaq, "_on_configure", lambda self: (backends.append(self), configure(self))[1])
     on_call(monkeypatch, CanDaq, "set_operating_point", 2, disk.fill)
+    path = disk.spare / "can.toml"  # two steps (2.5 s in real time: the less a loaded machine can stall it)
+    path.write_text(campaign("can-disk", *can_steps(), tables="[safety]\nstale_periods = 20\n"))
     with caplog.at_level(logging.WARNING, logger="can"), start_rig_process() as node:
-        result = execute(load_campaign(DEFAULT_CAMPAIGN), backend="can", out=disk.logs, bus_options=node.daq_options)
+        result = execute(load_campaign(path), backend="can", out=disk.logs, bus_options=node.daq_options)
         gc.collect()
     assert_log_write_failed(result, capsys)
     assert backends and backends[0].bus._is_shutdown
