@@ -6,8 +6,6 @@ clear")."""
 import threading
 import time
 
-import numpy as np
-
 from campaign_texts import campaign, can_steps
 from drivers.can_daq import link_gone
 from vdlm_hil.run.campaign import load_campaign
@@ -51,8 +49,7 @@ def test_killing_the_rig_node_stops_the_run_as_link_lost(tmp_path, fifo_granted,
     lost_s = records["t_s"][-1] - fresh["t_s"][-1]
     # before: 10 s of loop time more, then "safe state did not clear within 10 s (stale: …)"
     assert lost_s < LINK_LOST_WITHIN_S, f"the run went on {lost_s * 1e3:.0f} ms after the node died"
-    assert records["valve_command"][-1] == 0.0 or records["safe_state"][-1] or lost_s < 0.02
-    stop = [e for e in result.events if e.kind == "stop"]
+    stop = [e for e in result.events if e.kind == "stop"]  # the deactivation's safe valve command, after the loop
     assert stop and stop[-1].cause == s["stop_reason"] and stop[-1].action == "safe_valve"
     assert (result.run_dir / "summary.json").is_file() and (result.run_dir / "run.mcap").is_file()
 
@@ -70,4 +67,3 @@ def test_which_bus_errors_mean_a_link_gone_for_good():
     assert link_gone(wrapped)
     assert not link_gone(can.CanOperationError("Failed to transmit: No buffer space available", error_code=errno.ENOBUFS))
     assert not link_gone(can.CanError("Failed to receive: a bad line"))
-    assert np.isfinite(LINK_LOST_WITHIN_S)
