@@ -83,19 +83,29 @@ def test_a_spike_the_time_widening_hides_fails(recorded, model, nominal):
 
 def test_force_ringing_after_a_load_step_passes_within_the_oil_spring_bound(recorded, model, nominal):
     """The measured force follows a step of the load through the actuators' oil springs and the DAM's
-    mass; a run across processes rang 53 % of a 1.95 kN step below the model. Ringing of 70 % of the
-    model's steepest one-sample step, decaying, put after it: inside the band that admits an overshoot
-    of up to the step (the undamped bound), outside the band without that allowance; the 10 % error
-    still fails (test above)."""
+    mass; a run across processes rang 53 % of a 1.95 kN step below the model. Ringing, decaying, put
+    after one of the model's largest drops within the chambers' response time (the band's ±time),
+    deep enough to leave the band without the overshoot allowance and at most 80 % of the drop:
+    inside the band that admits an overshoot of up to the step (the undamped bound), outside the band
+    without it; the 10 % error still fails (test above)."""
+    from dataclasses import replace
+
+    from vdlm_hil.compare.scoring import band
+
     samples, metadata = recorded
-    t = nominal.t_s
-    drop = np.where(nominal.compared[1:], -np.diff(nominal.model["force_n"]), -np.inf)
-    k = int(np.argmax(drop)) + 1
-    step = drop[k - 1]
-    assert 0.7 * step > nominal.signals["force_n"].tolerance.abs  # the ringing exceeds the plain tolerance
+    t, force = nominal.t_s, nominal.model["force_n"]
+    tol = nominal.signals["force_n"].tolerance
+    plain_low, _ = band(force, replace(tol, overshoot=0.0), nominal.dt_s)
+    half = int(round(tol.time_s / nominal.dt_s))
+    drop = np.full(force.size, -np.inf)
+    drop[half:] = np.where(nominal.compared[half:], force[:-half] - force[half:], -np.inf)
+    room = nominal.measured["force_n"] - plain_low  # how deep a dip leaves the plain band
+    # 15 % of the drop beyond the plain band: the alignment's sub-sample lag blends the next sample in.
+    k = next(j for j in np.argsort(drop)[::-1][:50] if room[j] + 0.15 * drop[j] <= 0.8 * drop[j])
+    depth = room[k] + 0.15 * drop[k]
     i = int(np.argmin(np.abs(samples["t_s"] - t[k])))
     rung = samples.copy()
-    rung["force_n"][i:i + 6] -= 0.7 * step * (-0.6) ** np.arange(6)
+    rung["force_n"][i:i + 6] -= depth * (-0.6) ** np.arange(6)
     record = record_from_samples(rung, metadata, "ringing")
     assert compare(record, model).signals["force_n"].passed
     plain = compare(record, model, {"force_n": {"overshoot": 0.0}}).signals["force_n"]

@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import savgol_filter
+from scipy.signal import savgol_coeffs, savgol_filter
 
 from plant.cylinder_pressure import DEFAULT_MAX_STEP_S, integrate_pressures
 from plant.dam_dynamics import DamLoadMaps
@@ -33,6 +33,7 @@ from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
 from plant.parameters import AsBuilt, Prototype
 from vdlm_hil.compare.records import CompareError
+from vdlm_hil.model_uncertainty import friction_half_band_n
 from vdlm_hil.run.estimator import DisplacementMap
 
 SMOOTHING_WINDOW_S = 0.021
@@ -73,16 +74,37 @@ class Prediction:
     l14_m: np.ndarray  # smoothed
     l14_dot_m_s: np.ndarray
     l14_ddot_m_s2: np.ndarray
-    piston_travel_m: np.ndarray  # the instrumented cylinder (module 0)
-    piston_travel_per_l14: np.ndarray  # ∂s/∂l14 of module 0: how the Hall's error moves the prediction
-    cylinder_pa: np.ndarray  # module 0, absolute
+    piston_s_m: np.ndarray  # every module's piston travel (modules, samples); module 0 is instrumented
+    piston_per_l14: np.ndarray  # every module's ∂s/∂l14: how an error of the actuator's position moves it
+    pressure_pa: np.ndarray  # every module's cylinder pressure (modules, samples), absolute
+    mass_kg: np.ndarray  # the DAM's effective mass
     force_n: np.ndarray  # all actuators together, positive extending, mid-band
     friction_band_n: np.ndarray  # half-width of the friction band around force_n
+
+    @property
+    def piston_travel_m(self) -> np.ndarray:
+        """The instrumented cylinder's (module 0)."""
+        return self.piston_s_m[0]
+
+    @property
+    def cylinder_pa(self) -> np.ndarray:
+        """The instrumented cylinder's (module 0)."""
+        return self.pressure_pa[0]
+
+
+def _window(dt_s: float, window_s: float) -> int:
+    """The smoothing's window in samples: odd, at least 5."""
+    return max(5, int(round(window_s / dt_s)) | 1)
+
+
+def smoothing_coefficients(dt_s: float, window_s: float = SMOOTHING_WINDOW_S) -> np.ndarray:
+    """The smoothing's weights for its value (centred): what it leaves of the Hall's noise follows from them."""
+    return savgol_coeffs(_window(dt_s, window_s), 3)
 
 
 def smooth(x: np.ndarray, dt_s: float, window_s: float = SMOOTHING_WINDOW_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Value, first and second derivative of a sampled signal by a centred Savitzky–Golay fit (cubic)."""
-    n = max(5, int(round(window_s / dt_s)) | 1)
+    n = _window(dt_s, window_s)
     if x.size < n:
         raise CompareError(f"need at least {n} samples ({window_s:g} s) to compare, got {x.size}")
     return tuple(savgol_filter(x, n, 3, deriv=d, delta=dt_s, mode="interp") for d in (0, 1, 2))
@@ -121,11 +143,12 @@ class CompareModel:
         s, s_dot = state.linkage.s, state.linkage.s_dot
         pressure = self._pressures(inputs.t_s, s, s_dot, angle, omega, inputs.delta_p_pa)
         load = self.maps.load(l14, l14_dot, angle, omega, pressure)
-        force = load.force_n(l14_ddot)
+        band = friction_half_band_n(self.kin, self.dyn, state.cam_angle, state.l14, state.cam_speed, pressure,
+                                    FRICTION_SUBSAMPLE)
         return Prediction(
             t_s=inputs.t_s, shaft_angle_rad=angle, shaft_speed_rad_s=omega, l14_m=l14, l14_dot_m_s=l14_dot,
-            l14_ddot_m_s2=l14_ddot, piston_travel_m=s[0], piston_travel_per_l14=self._piston_sensitivity(angle, l14, s[0]),
-            cylinder_pa=pressure[0], force_n=force, friction_band_n=self._friction_band(state, pressure),
+            l14_ddot_m_s2=l14_ddot, piston_s_m=s, piston_per_l14=self._piston_sensitivity(angle, l14, s),
+            pressure_pa=pressure, mass_kg=load.mass_kg, force_n=load.force_n(l14_ddot), friction_band_n=band,
         )
 
     def _pressures(self, t, s, s_dot, angle, omega, delta_p):
@@ -153,19 +176,11 @@ class CompareModel:
             p_start = res.pressure_pa[:, -1]
         return out
 
-    def _piston_sensitivity(self, angle, l14, s0, dl_m: float = 2e-4):
-        """∂s/∂l14 of the instrumented piston by a one-sided difference (a 0.2 mm step: the kinematics are smooth)."""
+    def _piston_sensitivity(self, angle, l14, s, dl_m: float = 2e-4):
+        """Every piston's ∂s/∂l14 by a one-sided difference (a 0.2 mm step: the kinematics are smooth)."""
         lo, hi = self.kin.l14_range_m
         step = np.where(l14 + dl_m <= hi, dl_m, -dl_m)
-        return (self.kin.solve(angle, l14 + step).linkage.s[0] - s0) / step
-
-    def _friction_band(self, state, pressure):
-        """Half-width of the friction band [N] with the DAM still, on every `FRICTION_SUBSAMPLE`th sample."""
-        n = state.cam_angle.size
-        idx = np.unique(np.append(np.arange(0, n, FRICTION_SUBSAMPLE), n - 1))
-        still = self.kin.solve(state.cam_angle[idx], state.l14[idx], 0.0, 0.0, state.cam_speed[idx])
-        band = self.dyn.solve(still, pressure[:, idx]).actuator_band_n
-        return np.interp(np.arange(n), idx, band)
+        return (self.kin.solve(angle, l14 + step).linkage.s - s) / step
 
 
 # ---------------------------------------------------------------------------------- a simulated run

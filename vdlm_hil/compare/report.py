@@ -55,8 +55,9 @@ def markdown(result: Comparison) -> str:
         "",
         "Differences are measured − model; % of the model's RMS value. Peak difference: the largest |measured − model|",
         "at one time (no time widening). NRMSE is RMSE over the model's range. Band: Simulink Data Inspector tolerance",
-        "max(abs, rel·|model|), widened by ±time. Spikes: samples stepping away and back, each step larger than the model's",
-        "largest step within ±time plus twice the tolerance. Pass: every compared sample inside the band, no spike.",
+        "max(abs + the model's own uncertainty at each sample, rel·|model|), widened by ±time. Spikes: samples stepping",
+        "away and back, each step larger than the model's largest step within ±time plus twice the tolerance. Pass:",
+        "every compared sample inside the band, no spike.",
         "The displacement against its setpoint is the controller's tracking, judged by `vdlm-hil run`, not compared here.", "",
         "| signal | unit | mean meas. | mean model | mean diff | mean diff % | peak difference | RMSE | NRMSE | r | band abs / rel / time | outside the band | spikes | result |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -69,7 +70,8 @@ def markdown(result: Comparison) -> str:
             f"| {name} | {unit} | {_fmt(r.mean_measured, name)} | {_fmt(r.mean_model, name)} | {_fmt(r.mean_diff, name, 3)} "
             f"| {_pct(r.mean_diff_pct)} | {_fmt(r.max_error, name, 3)} at {r.max_error_t_s:.3f} s | {_fmt(r.rmse, name, 3)} | "
             f"{'—' if not math.isfinite(r.nrmse) else f'{r.nrmse:.3f}'} | "
-            f"{'—' if not math.isfinite(r.correlation) else f'{r.correlation:.4f}'} | {_fmt(t.abs, name, 3)} / {t.rel:g} / "
+            f"{'—' if not math.isfinite(r.correlation) else f'{r.correlation:.4f}'} | {_fmt(t.abs, name, 3)}"
+            f"{'' if t.model is None else ' + up to ' + _fmt(float(np.max(t.model)), name, 3)} / {t.rel:g} / "
             f"{t.time_s * 1e3:.2f} ms | {r.n_outside} of {r.n} | {spikes} | {'pass' if r.passed else '**FAIL**'} |")
     for name, why in result.skipped.items():
         lines.append(f"| {name} | | not compared: {why} | | | | | | | | | | | |")
@@ -202,6 +204,9 @@ def run_figure(result: Comparison, path: Path) -> Path:
                 label=f"failing ({np.count_nonzero(bad)} samples)")
         for a, b in _spans(~result.compared):
             ax.axvspan(t[a], t[b], color="0.85", lw=0)
+        for j, (a, b) in enumerate(_spans(~np.isfinite(result.band_high[name]) & result.compared)):
+            ax.axvspan(t[a], t[b], color="tab:purple", alpha=0.12, lw=0,
+                       label="not judged: the actuator may rest on an end stop" if j == 0 else None)
         ax.set_title(textwrap.fill(f"{label}: {'pass' if r.passed else 'FAIL — ' + failure_text(r)}", 120), fontsize=9,
                      loc="left")
         ax.set_ylabel(f"[{unit}]", fontsize=8)

@@ -17,9 +17,11 @@ the model under the measured conditions (`vdlm_hil.compare.model`), aligns, resa
   model's peak), RMSE, NRMSE (RMSE over the
   model's range), max error, correlation; per revolution and per cam lobe (the lobe facing the
   instrumented cylinder, module 0); a tolerance band in the Simulink Data Inspector's sense:
-  tolerance = max(abs, rel·|model|), widened in time by ±time (the band's upper edge is the
-  largest model + tolerance within ±time of a sample, the lower the smallest; for the force also
-  the model's range within ±time, `Tolerance.overshoot`); and a spike check:
+  tolerance = max(abs + the model's own uncertainty at that sample, rel·|model|), widened in time
+  by ±time (the band's upper edge is the largest model + tolerance within ±time of a sample, the
+  lower the smallest; for the force also the model's range within ±time, `Tolerance.overshoot`,
+  for as long as friction takes to damp it, `Tolerance.ring_s`); the default parts are those of
+  `vdlm_hil.model_uncertainty` for the parameter file in use (`default_tolerances`); and a spike check:
   a measured sample is a spike when it steps away from the previous sample and back at the next
   (the two steps of opposite sign), each step larger than `SPIKE_FACTOR` times the model's largest
   step from one sample to the next within ±time, plus twice the tolerance (the error of two
@@ -48,8 +50,11 @@ from scipy.ndimage import maximum_filter1d, minimum_filter1d
 from scipy.signal import correlate
 
 from plant.servo_hydraulics import actuator_force_n
-from vdlm_hil.compare.model import SMOOTHING_WINDOW_S, CompareModel, ModelInputs, Prediction, actuator_areas_m2
+from vdlm_hil.compare.model import (SMOOTHING_WINDOW_S, CompareModel, ModelInputs, Prediction, actuator_areas_m2,
+                                    smoothing_coefficients)
 from vdlm_hil.compare.records import CompareError, Record
+from vdlm_hil.model_uncertainty import (FRICTION_SWING, VALVE_EDGE_RAD, Transducers, local_range, prediction_uncertainty,
+                                        spread_max)
 
 SIGNALS = ("piston_travel_m", "cylinder_pa", "force_n")
 """Compared signals, in the rows of the paper's Fig 8 (the cap/rod pressures' row has no model of its
@@ -73,7 +78,9 @@ standard errors of the revolution-to-revolution scatter, and by more than a tent
 
 @dataclass(frozen=True)
 class Tolerance:
-    """A Simulink Data Inspector tolerance: absolute [signal unit], relative [1], time [s]; `why` says where it comes from."""
+    """A Simulink Data Inspector tolerance: absolute [signal unit], relative [1], time [s]; `why` says
+    where it comes from. The model's own uncertainty adds a width per sample (`model`), and an end
+    stop may open the band on one side (`stop`): see `vdlm_hil.model_uncertainty`."""
 
     abs: float
     rel: float = 0.0
@@ -83,6 +90,27 @@ class Tolerance:
     """Share of the model's own range within ±time added to both edges: a measurement that follows
     the model through a second-order element may overshoot a step by up to this share of it (1:
     undamped). 0 where the measurement follows without one."""
+    ring_s: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """Per sample, how long the overshoot of the model's change there may last (it reaches the samples
+    within ±ring_s of it); None: ±time."""
+    model: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """Width the model's own uncertainty adds to `abs` at each sample [signal unit], or None."""
+    stop: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """Per sample True where the actuator may rest on an end stop, which takes a force the model (a free
+    DAM) does not know, and releases it into the chambers' ringing when the DAM leaves: the band is open
+    there (both edges infinite), and the samples are counted as not judged. None: nowhere."""
+
+    def width(self, model_sig: np.ndarray) -> np.ndarray:
+        """Half-width of the band at each sample before the time widening: max(abs + model, rel·|model|)."""
+        plain = self.abs if self.model is None else self.abs + self.model
+        return np.maximum(plain, self.rel * np.abs(model_sig))
+
+    def to_dict(self) -> dict:
+        """For compare.json: the scalars, the model's width summarised (largest, median), the samples an end stop opens."""
+        model = self.model if self.model is not None else np.zeros(1)
+        return {"abs": self.abs, "rel": self.rel, "time_s": self.time_s, "why": self.why, "overshoot": self.overshoot,
+                "model_max": float(np.max(model)), "model_median": float(np.median(model)),
+                "stop_samples": 0 if self.stop is None else int(np.count_nonzero(self.stop))}  # before the time widening
 
 
 @dataclass(frozen=True)
@@ -159,50 +187,59 @@ class Comparison:
             "source": self.source, "duration_s": self.duration_s, "dt_s": self.dt_s, "passed": self.passed,
             "headline": summary_line(self), "failed_signals": self.failed_signals,
             "largest_difference": self.largest, "alignment": asdict(self.alignment),
-            "signals": {k: asdict(v) for k, v in self.signals.items()}, "skipped": self.skipped,
+            "signals": {k: asdict(v) | {"tolerance": v.tolerance.to_dict()} for k, v in self.signals.items()},
+            "skipped": self.skipped,
         }
 
 
 
 # ---------------------------------------------------------------------------------- comparison
-VALVE_TIMING_RAD = math.radians(1.0)
-"""Uncertainty of the cylinder's valve edges in shaft angle (the timing is assumed, `[cylinder]`):
-the cylinder pressure's steep rises and falls may come this much earlier or later."""
-FORCE_RESPONSE_S = 0.005
-"""Time the measured force (from the chamber pressures) takes to follow the mechanism's load: the
-actuators' oil spring with the DAM's mass (~3 ms period) and a sample."""
-
-
-def default_tolerances(model: CompareModel, pred: Prediction) -> dict[str, Tolerance]:
-    """Bands from the sensors' datasheet accuracy ([sensors]), what the model's inputs carry of it,
-    and the model's own stated uncertainty (friction band, valve timing); each says why."""
-    s = model.proto.sensors
-    hall_m = s.hall_accuracy_fs * s.hall_range_m
-    lvdt_m = s.lvdt_accuracy_fs * s.lvdt_range_m
-    speed = max(float(np.median(np.abs(pred.shaft_speed_rad_s))), 1e-3)
-    angle_rad = s.encoder_accuracy_rad + math.pi / s.encoder_counts_per_rev  # accuracy + half a count
+def default_tolerances(model: CompareModel, pred: Prediction, measured: dict[str, np.ndarray],
+                       delta_p_pa: np.ndarray) -> dict[str, Tolerance]:
+    """Bands from the model's own uncertainty for its parameters at each sample
+    (`vdlm_hil.model_uncertainty`): the transducers, what the Hall's error does to the model's
+    input, the friction band, trapped oil, the chambers' response, the valve edges, the end stops;
+    each says why, with its figures."""
+    proto = model.proto
+    tr = Transducers.from_prototype(proto)
     dt = float(pred.t_s[1] - pred.t_s[0])
-    time_s = dt + angle_rad / speed
-    sens = float(np.max(np.abs(pred.piston_travel_per_l14)))
-    cyl_pa = s.cylinder_pressure_accuracy_fs * s.cylinder_pressure_range_pa
-    act_pa = s.actuator_pressure_accuracy_fs * s.actuator_pressure_range_pa
-    a_cap, a_rod = actuator_areas_m2(model.proto)
-    force_sensor = model.proto.dynamics.n_actuators * act_pa * (a_cap + a_rod)
-    band = float(np.max(pred.friction_band_n))
+    speed = max(float(np.median(np.abs(pred.shaft_speed_rad_s))), 1e-3)
+    time_s = dt + tr.encoder_rad / speed
+    mid = 0.5 * (proto.servo.supply_pressure_pa + proto.servo.tank_pressure_pa)
+    cap, rod = (0.5 * (measured[f"actuator1_{side}_pa"] + measured[f"actuator2_{side}_pa"])
+                if f"actuator1_{side}_pa" in measured and f"actuator2_{side}_pa" in measured else mid
+                for side in ("cap", "rod"))
+    u = prediction_uncertainty(proto, pred, delta_p_pa, cap, rod, smoothing_coefficients(dt))
+    period = float(np.max(u.response.period_s))
+    shut = np.count_nonzero(u.sealed[0] > 0.5)
+
+    def kn(x):
+        return f"median {np.median(x):.4g}, up to {np.max(x):.4g} N"
+
     return {
-        "piston_travel_m": Tolerance(lvdt_m + hall_m * sens, 0.0, time_s,
-                                     f"LVDT ±{lvdt_m * 1e3:.3g} mm + Hall ±{hall_m * 1e3:.3g} mm × ∂s/∂l14 ≤ {sens:.3g}; "
-                                     f"time: one sample + encoder ±{math.degrees(angle_rad):.3g}°"),
-        "cylinder_pa": Tolerance(cyl_pa, 0.0, time_s + VALVE_TIMING_RAD / speed,
-                                 f"transducer ±{cyl_pa / 1e3:.4g} kPa; time: as piston travel + valve edges "
-                                 f"±{math.degrees(VALVE_TIMING_RAD):.3g}° of shaft angle"),
-        "force_n": Tolerance(force_sensor + 2 * band, 0.0, max(time_s, FORCE_RESPONSE_S),
-                             f"4 transducers ±{act_pa / 1e3:.4g} kPa on the areas: ±{force_sensor:.4g} N, + the model's "
-                             f"friction band, whole width 2×{band:.4g} N (the model gives its middle; a DAM in a limit "
-                             f"cycle sticks on either side); time: the chambers' response; + the model's range within "
-                             f"±time: the chambers follow a step of the load through the oil springs and the DAM's mass, "
-                             f"a second-order response that overshoots by at most the step",
-                             overshoot=1.0),
+        "piston_travel_m": Tolerance(
+            tr.lvdt_m, 0.0, time_s,
+            f"LVDT ±{tr.lvdt_m * 1e3:.3g} mm + |∂s/∂l14| (up to {np.max(np.abs(pred.piston_per_l14[0])):.3g}) × (Hall "
+            f"±{tr.hall_m * 1e3:.3g} mm + the DAM's position at the ms scale, up to ±{np.max(u.position_m) * 1e6:.3g} µm): "
+            f"up to {np.max(u.piston_travel_m) * 1e3:.3g} mm; time: one sample + encoder ±{math.degrees(tr.encoder_rad):.3g}°",
+            model=u.piston_travel_m),
+        "cylinder_pa": Tolerance(
+            tr.cylinder_pa, 0.0, time_s + VALVE_EDGE_RAD / speed,
+            f"transducer ±{tr.cylinder_pa / 1e3:.4g} kPa + trapped oil: while its ports are shut ({shut} samples) a "
+            f"change of the DAM's position the model cannot see moves the pressure by beta·A_p·|∂s/∂l14|/V per metre, "
+            f"up to {np.max(u.trapped_pa[0]) / 1e6:.3g} MPa; time: as piston travel + valve edges "
+            f"±{math.degrees(VALVE_EDGE_RAD):.3g}° of shaft angle", model=u.trapped_pa[0]),
+        "force_n": Tolerance(
+            tr.force_n, 0.0, max(time_s, period + dt),
+            f"4 transducers ±{tr.actuator_pa / 1e3:.4g} kPa on the areas: ±{tr.force_n:.4g} N; + friction: "
+            f"{FRICTION_SWING:g} × the model's band half-width at each sample ({kn(u.friction_n)}; the model gives its "
+            f"middle; a reversing DAM flips its friction across the whole band); + trapped oil: the shut "
+            f"cylinders' springs on the DAM's position ({kn(u.trapped_force_n)}); time: the chambers' response, the oil "
+            f"springs' period with the DAM's mass (up to {period * 1e3:.3g} ms) + a sample; + the model's range within "
+            f"±time (a second-order response overshoots by at most the step), for as long as friction takes to damp it, "
+            f"4 × the band per cycle (up to {np.max(u.ring_down_s) * 1e3:.3g} ms); open (not judged) "
+            f"where the Hall places the actuator within its accuracy of an end stop ({np.count_nonzero(u.stop)} samples)",
+            overshoot=1.0, model=u.friction_n + u.trapped_force_n, stop=u.stop, ring_s=u.ring_down_s),
     }
 
 
@@ -251,9 +288,11 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
     # The smoothing fits the last window one-sidedly: its derivatives, hence the model, are rough there.
     inside = (t >= start) & (t <= t[-1] - SMOOTHING_WINDOW_S) & (shifted >= t[0]) & (shifted <= t[-1]) & sampled
     measured = {k: np.interp(shifted, t, v) for k, v in ch.items()}
-    tol = default_tolerances(model, pred)
+    tol = default_tolerances(model, pred, measured, dp)
     for name, given in (tolerances or {}).items():
-        tol[name] = given if isinstance(given, Tolerance) else replace(tol[name], **given, why="given")
+        # A given abs is the whole absolute width: the model's own part goes with it (an end stop stays).
+        tol[name] = given if isinstance(given, Tolerance) else replace(
+            tol[name], **given, why="given", **({"model": None} if "abs" in given else {}))
 
     results, skipped, lows, highs, failing = {}, {}, {}, {}, {}
     for name in SIGNALS:
@@ -363,15 +402,21 @@ def _align(ch, model_sig, t, start, lobe_s, has_angle) -> Alignment:
 
 
 def band(model_sig: np.ndarray, tol: Tolerance, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper edge of the tolerance band around the model (see the module docstring)."""
-    width = np.maximum(tol.abs, tol.rel * np.abs(model_sig))
+    """Lower and upper edge of the tolerance band around the model (see the module docstring); an
+    end stop opens it (`Tolerance.stop`, widened by ±time too), both edges are infinite."""
+    width = tol.width(model_sig)
     half = int(round(tol.time_s / dt_s))
     size = 2 * half + 1
     low = minimum_filter1d(model_sig - width, size, mode="nearest")
     high = maximum_filter1d(model_sig + width, size, mode="nearest")
     if tol.overshoot:
-        swing = tol.overshoot * (maximum_filter1d(model_sig, size, mode="nearest") - minimum_filter1d(model_sig, size, mode="nearest"))
-        low, high = low - swing, high + swing
+        swing = local_range(model_sig, half)
+        if tol.ring_s is not None:
+            swing = spread_max(swing, np.maximum(np.rint(tol.ring_s / dt_s), half).astype(int))
+        low, high = low - tol.overshoot * swing, high + tol.overshoot * swing
+    if tol.stop is not None:
+        open_ = maximum_filter1d(tol.stop.astype(np.int8), size, mode="nearest") > 0
+        low, high = np.where(open_, -np.inf, low), np.where(open_, np.inf, high)
     return low, high
 
 
@@ -382,7 +427,7 @@ def spike_excess(meas: np.ndarray, model_sig: np.ndarray, tol: Tolerance, dt_s: 
     out = np.full(meas.size, -np.inf)
     if meas.size < 3:
         return out
-    width = np.maximum(tol.abs, tol.rel * np.abs(model_sig))
+    width = tol.width(model_sig)
     size = 2 * int(round(tol.time_s / dt_s)) + 1
     steepest = maximum_filter1d(np.abs(np.diff(model_sig)), size, mode="nearest")
     allowed = SPIKE_FACTOR * np.maximum(steepest[:-1], steepest[1:]) + 2 * width[1:-1]
