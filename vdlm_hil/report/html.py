@@ -141,9 +141,10 @@ def _step_plots(step: dict, records: np.ndarray) -> str:
     for r in step.get("criteria", []):
         model = r.get("model_force_n")
         if model is not None:
-            half = abs(model) * r["limit"]
-            bands.append(Band(f"model {model / 1e3:.3g} kN ± {100 * r['limit']:.3g} %", (model - half) / 1e3,
-                              (model + half) / 1e3))
+            newer = r.get("unit") == "N"  # the limit in N (relative + absolute), else a fraction of the model (older runs)
+            half = r["limit"] if newer else abs(model) * r["limit"]
+            what = f"{half / 1e3:.3g} kN" if newer else f"{100 * r['limit']:.3g} %"
+            bands.append(Band(f"model {model / 1e3:.3g} kN ± {what}", (model - half) / 1e3, (model + half) / 1e3))
     force = line_plot(t, [Trace("measured force", records["force_n"] / 1e3, COLORS[0])], bands=bands,
                       title="actuator force" + (" against the model's band (mean force criterion)" if bands else ""),
                       xlabel="run time [s]", ylabel="kN")

@@ -12,8 +12,11 @@
                     hold_within (|measured − setpoint| displacement, fraction of full: 0.002 = ±0.2 %),
                     hold_after_s (start of the hold window in the step; default settle_within_s,
                     else settling_time_s, else 0), settle_within_s (2 % settling of the measured l14
-                    after the step's start), mean_force_within (|mean force − model's| / |model's|
-                    over the hold window). [step.fault] (or [[step.fault]] for several): a fault
+                    after the step's start), mean_force_within (a fraction: |mean force − model's| over
+                    the hold window must stay within mean_force_within·|model's| + an absolute part that
+                    holds where the force is small: the model's friction band half-width at that
+                    operating point + the actuator transducers' accuracy;
+                    `vdlm_hil.model_uncertainty.mean_force_limit_n`). [step.fault] (or [[step.fault]] for several): a fault
                     injected during the step (`drivers.faults.Fault`: kind, channel, start_s and
                     duration_s from the step's start, delay_s, value, rate_hz, every_s).
     [safe_state]    what a safe state (an alarm with action `safe_state`) does to the campaign:

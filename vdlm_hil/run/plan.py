@@ -24,6 +24,7 @@ class Plan:
     start_l14_m: list[float]
     target_l14_m: list[float]
     model_force_n: list[float | None]
+    model_friction_band_n: list[float | None]  # the model's friction band half-width there (the force criterion's absolute part)
     predicted_settling_s: list[float | None]
 
     @property
@@ -33,14 +34,14 @@ class Plan:
 
 
 def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
-    """References per step (Eq 7 or a held setpoint, as l14 [m]), the model's mean actuator force for
-    steps judged on it, and the linear model's settling time for steps that move the setpoint (the
+    """References per step (Eq 7 or a held setpoint, as l14 [m]), the model's mean actuator force and
+    friction band for steps judged on it, and the linear model's settling time for steps that move the setpoint (the
     rig linearised half-way through the move, in its direction; at the target instead the 50 -> 100 %
     prediction was 40 % off, against 2 % here)."""
     from vdlm_hil.run.controller import eq7_reference, hold_reference, settling_time
 
     period = campaign.period_s
-    refs, starts, targets, forces, predicted = [], [], [], [], []
+    refs, starts, targets, forces, bands, predicted = [], [], [], [], [], []
     force_cache, gain_cache = {}, {}
     for step in campaign.steps:
         n = int(round(step.duration_s / period))
@@ -56,13 +57,14 @@ def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
         refs.append(ref)
         starts.append(start)
         targets.append(target)
-        force = None
+        force = band = None
         if step.criteria.mean_force_within is not None:
             key = (step.speed_rpm, step.delta_p_pa, step.displacement)
             if key not in force_cache:
                 force_cache[key] = model_mean_force(proto, kin, step.speed_rpm, step.delta_p_pa, target)
-            force = force_cache[key]
+            force, band = force_cache[key]
         forces.append(force)
+        bands.append(band)
         settle = None
         if step.moves:
             from vdlm_hil.analysis.tune import evaluate, linearise, plant_model, predict
@@ -77,20 +79,22 @@ def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
             t = np.arange(n) * period
             settle = settling_time(t, predict(model, ref, start), start, target, proto.cam.tolerance_fraction)
         predicted.append(settle)
-    return Plan(refs, starts, targets, forces, predicted)
+    return Plan(refs, starts, targets, forces, bands, predicted)
 
 
-def model_mean_force(proto, kin, speed_rpm: float, delta_p_pa: float, l14_m: float) -> float:
+def model_mean_force(proto, kin, speed_rpm: float, delta_p_pa: float, l14_m: float) -> tuple[float, float]:
     """The model's mean actuator force [N] at constant displacement (inverse dynamics with friction,
-    the paper's §3.1 mid-band force), over one lobe period (five force periods) after the pressures'
-    start-up, sampled at 4 kHz (within 0.05 % of the 20 kHz default, a tenth of the time)."""
+    the paper's §3.1 mid-band force) and the mean half-width of its friction band [N], over one lobe
+    period (five force periods) after the pressures' start-up, sampled at 4 kHz (within 0.05 % of the
+    20 kHz default, a tenth of the time)."""
     from plant.analysis import MotorModel, analyse
     from plant.dynamics import InverseDynamics
 
     model = MotorModel(proto, kin, InverseDynamics(kin))
     lobe_s = 2 * math.pi / proto.motor.n_lobes / (speed_rpm * 2 * math.pi / 60)
     a = analyse(model, speed_rpm, delta_p_pa, l14_m, duration_s=3 * lobe_s, dt_s=2.5e-4)
-    return float(np.mean(a.actuator_force_n[a.window(a.t_step_s)]))
+    window = a.window(a.t_step_s)
+    return float(np.mean(a.actuator_force_n[window])), float(np.mean(a.actuator_band_n[window]))
 
 
 def campaign_faults(campaign) -> list:

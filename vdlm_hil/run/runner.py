@@ -407,12 +407,18 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
         rows.append({"criterion": "hold within ±", "measured": err, "limit": c.hold_within, "unit": "fraction",
                      "passed": bool(complete and err is not None and err <= c.hold_within)})
     if c.mean_force_within is not None:
+        from vdlm_hil.model_uncertainty import Transducers, mean_force_limit_n
+
         model = plan.model_force_n[k]
         mean = float(np.mean(hold["force_n"])) if len(hold) else None
-        rel = abs(mean - model) / abs(model) if mean is not None else None
-        rows.append({"criterion": "mean force within", "measured": rel, "limit": c.mean_force_within,
-                     "unit": "fraction of model", "passed": bool(complete and rel is not None and rel <= c.mean_force_within),
-                     "measured_force_n": mean, "model_force_n": model})
+        diff = abs(mean - model) if mean is not None else None
+        limit = mean_force_limit_n(c.mean_force_within, model, plan.model_friction_band_n[k],
+                                   Transducers.from_prototype(proto))
+        rows.append({"criterion": "mean force within", "measured": diff, "limit": limit["limit_n"], "unit": "N",
+                     "passed": bool(complete and diff is not None and diff <= limit["limit_n"]),
+                     "measured_force_n": mean, "model_force_n": model, "relative_limit": limit["relative"],
+                     "absolute_limit_n": limit["absolute_n"], "friction_n": limit["friction_n"],
+                     "transducers_n": limit["transducers_n"]})
     safe = bool(np.any(records["safe_state"])) if len(records) else False
     passed = complete and not safe and all(r["passed"] for r in rows)
     step_events = [e for e in events.all() if e.step == k and e.kind in ("alarm", "overrun")]

@@ -153,8 +153,10 @@ def fmt(value, unit: str = "") -> str:
         return f"{1e3 * value:.1f} ms"
     if unit == "fraction":
         return f"{100 * value:.3f} %"
-    if unit == "fraction of model":
+    if unit == "fraction of model":  # the mean force criterion of runs before it had an absolute part
         return f"{100 * value:.1f} %"
+    if unit == "N":
+        return f"{value:.4g} N"
     return f"{value:.4g}"
 
 
