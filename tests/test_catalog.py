@@ -128,3 +128,27 @@ def test_trend_over_three_runs_gives_three_values(runs, monkeypatch, capsys, tmp
     assert code == 0 and out.count(" %") >= 6 and plot.stat().st_size > 10_000
     code, _, err = cli(catalog, monkeypatch, capsys, "trend", "1", "settle")
     assert code == 2 and "no run has step '1' with a criterion 'settle'" in err
+
+
+def test_a_catalog_of_the_first_schema_gains_the_parameter_columns(tmp_path):
+    """A catalog written before runs recorded their parameter file (schema 1) opens: its rows stay,
+    the two new columns are there (empty for the old rows), and it says schema 2."""
+    import sqlite3
+
+    from vdlm_hil.catalog.store import Catalog
+
+    path = tmp_path / "old.sqlite"
+    db = sqlite3.connect(path)
+    db.executescript("""
+        CREATE TABLE runs (folder TEXT PRIMARY KEY, run_id TEXT NOT NULL, campaign TEXT, status TEXT,
+            exit_code INTEGER, stop_reason TEXT, operator TEXT, rig TEXT, backend TEXT, host TEXT, start_utc TEXT,
+            software_version TEXT, software_commit TEXT, software_dirty INTEGER,
+            recovered INTEGER NOT NULL DEFAULT 0, steps_passed INTEGER, steps_total INTEGER);
+        INSERT INTO runs (folder, run_id, campaign, status) VALUES ('/old/run', 'run', 'default', 'passed');
+        PRAGMA user_version = 1;""")
+    db.close()
+    with Catalog.open(path) as catalog:
+        rows = catalog.runs()
+        version = catalog.db.execute("PRAGMA user_version").fetchone()[0]
+    assert version == 2 and len(rows) == 1
+    assert rows[0]["run_id"] == "run" and rows[0]["parameters"] is None and rows[0]["parameters_sha256"] is None

@@ -116,6 +116,7 @@ def _show(args) -> int:
     print(f"  started: {local_time(row['start_utc'])} (local)")
     print(f"  software: {row['software_version'] or '—'}, commit {row['software_commit'] or '—'}"
           f"{' (dirty)' if row['software_dirty'] else ''}")
+    print(f"  parameters: {row['parameters'] or '—'} (SHA-256 {row['parameters_sha256'] or '—'})")
     print(f"  folder: {folder}  (report: {folder / 'report.html'})")
     if criteria:
         print(_table(["step", "name", "criterion", "measured", "limit", "result"],

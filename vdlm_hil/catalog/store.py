@@ -25,7 +25,9 @@ from pathlib import Path
 from vdlm_hil import strict_json
 
 ENV = "VDLM_HIL_CATALOG"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+MIGRATIONS = {1: ("ALTER TABLE runs ADD COLUMN parameters TEXT", "ALTER TABLE runs ADD COLUMN parameters_sha256 TEXT")}
+"""Statements that bring a catalog of schema N to N + 1 (2: the parameter file each run used)."""
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
     folder TEXT PRIMARY KEY,          -- absolute path of the run folder
@@ -35,7 +37,8 @@ CREATE TABLE IF NOT EXISTS runs (
     start_utc TEXT,                   -- ISO 8601, UTC, microseconds: sorts as text
     software_version TEXT, software_commit TEXT, software_dirty INTEGER,
     recovered INTEGER NOT NULL DEFAULT 0,
-    steps_passed INTEGER, steps_total INTEGER
+    steps_passed INTEGER, steps_total INTEGER,
+    parameters TEXT, parameters_sha256 TEXT  -- the motor's parameter file and the SHA-256 of its bytes
 );
 CREATE INDEX IF NOT EXISTS runs_by_start ON runs (start_utc);
 CREATE TABLE IF NOT EXISTS criteria (
@@ -47,7 +50,7 @@ CREATE INDEX IF NOT EXISTS criteria_by_run ON criteria (folder);
 """
 COLUMNS = ("folder", "run_id", "campaign", "status", "exit_code", "stop_reason", "operator", "rig", "backend", "host",
            "start_utc", "software_version", "software_commit", "software_dirty", "recovered", "steps_passed",
-           "steps_total")
+           "steps_total", "parameters", "parameters_sha256")
 
 
 class CatalogError(ValueError):
@@ -114,9 +117,17 @@ class Catalog:
             db = sqlite3.connect(path, timeout=10.0)
             db.execute("PRAGMA foreign_keys = ON")
             version = db.execute("PRAGMA user_version").fetchone()[0]
-            if version not in (0, SCHEMA_VERSION):
+            if version not in (0, *MIGRATIONS, SCHEMA_VERSION):
                 raise CatalogError(f"{path}: catalog schema {version}, this software knows {SCHEMA_VERSION}: "
                                    f"move it away and run `vdlm-hil runs reindex`")
+            if 0 < version < SCHEMA_VERSION:
+                db.execute("BEGIN IMMEDIATE")  # one process migrates; another waits, then finds it done
+                version = db.execute("PRAGMA user_version").fetchone()[0]
+                for step in range(version, SCHEMA_VERSION):
+                    for statement in MIGRATIONS[step]:
+                        db.execute(statement)
+                db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+                db.commit()
             db.executescript(SCHEMA)
             db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
         except sqlite3.DatabaseError as exc:
@@ -163,6 +174,7 @@ class Catalog:
             "software_dirty": None if soft.get("dirty") is None else int(bool(soft.get("dirty"))),
             "recovered": int(bool(s.get("recovered"))),
             "steps_passed": sum(1 for st in steps if st.get("status") == "pass"), "steps_total": len(steps),
+            "parameters": s.get("parameters"), "parameters_sha256": s.get("parameters_sha256"),
         }
         with self.db:
             self.db.execute("DELETE FROM runs WHERE folder = ?", (row["folder"],))

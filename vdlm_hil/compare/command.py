@@ -24,8 +24,10 @@ def _run_cli(args: argparse.Namespace) -> int:
     from plant.parameters import DEFAULT_PARAMETER_FILE, load_prototype
     from vdlm_hil.compare.inputs import load_record
     from vdlm_hil.compare.model import CompareModel
+    from vdlm_hil.compare.records import CompareError
     from vdlm_hil.compare.report import write_outputs
     from vdlm_hil.compare.scoring import compare, parse_tolerance, summary_line
+    from vdlm_hil.parameter_file import sha256
 
     overrides = dict(parse_tolerance(t) for t in args.tol)
     run = Path(args.run)
@@ -33,6 +35,10 @@ def _run_cli(args: argparse.Namespace) -> int:
     output_folder(out)  # an unwritable folder stops here, before any work
     record = load_record(run, args.delta_p_pa, args.speed_rpm, args.columns)
     params = args.params or record.metadata.get("parameters") or DEFAULT_PARAMETER_FILE
+    ran, now = record.metadata.get("parameters_sha256"), sha256(params)
+    if not args.params and ran and now != ran:
+        raise CompareError(f"{params}: not the file the run used (SHA-256 {ran[:12]}… at the run, "
+                           f"{(now or 'unreadable')[:12]}… now): give --params FILE to compare against it anyway")
     model = CompareModel(load_prototype(params))
     result = compare(record, model, overrides)
     paths = write_outputs(result, out, run if run.is_dir() else run.parent)

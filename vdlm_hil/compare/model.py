@@ -207,6 +207,7 @@ def simulated_record(model: CompareModel, steps: list[SimStep], seed: int = 0, a
     from drivers.daq import Readiness, Status
     from drivers.sim import SimDaq
     from plant.rig import Rig
+    from vdlm_hil.parameter_file import sha256
     from vdlm_hil.run.controller import PiController, PiGains, hold_reference
     from vdlm_hil.run.estimator import Estimator
     from vdlm_hil.run.loop import ControlLoop, LoopConfig, Outcome
@@ -236,7 +237,8 @@ def simulated_record(model: CompareModel, steps: list[SimStep], seed: int = 0, a
                 break
     events.append(Event(loop.k * period_s, EventKind.STOP, str(result)))
     metadata = {
-        "backend": "sim", "seed": seed, "parameters": str(proto.source), "clockwise": clockwise,
+        "backend": "sim", "seed": seed, "parameters": str(proto.source), "parameters_sha256": sha256(proto.source),
+        "clockwise": clockwise,
         "as_built": None if as_built is None else {"lobe_lift_errors": list(as_built.lobe_lift_errors),
                                                     "stroke_lengthening": as_built.stroke_lengthening,
                                                     "friction_scale": as_built.friction_scale},

@@ -48,6 +48,7 @@ def markdown(result: Comparison) -> str:
         f"# Measured against the model: {'PASS' if result.passed else 'FAIL'}", "",
         summary_line(result), "",
         f"- source: `{result.source}`, {result.duration_s:.3f} s at {1 / result.dt_s:.4g} Hz",
+        _parameters_line(result.parameters),
         f"- alignment: by {a.method}; reference {a.reference or '—'}; lag {a.lag_s * 1e3:.2f} ms"
         + (f" (modulo the lobe period, {a.modulo_s * 1e3:.1f} ms)" if a.modulo_s else "")
         + f"; confidence {a.confidence:.3f} — {'aligned' if a.aligned else '**not aligned**'}: {a.note}",
@@ -94,6 +95,14 @@ def markdown(result: Comparison) -> str:
                   f"{_fmt(d['max_error'], name, 3)} | {_fmt(d['range_diff'], name, 3)} |" for d in r.per_revolution]
         lines.append("")
     return "\n".join(lines)
+
+
+def _parameters_line(p: dict) -> str:
+    """Which parameter file the model ran with, its SHA-256, and whether the run used the same bytes."""
+    ran = p.get("run") or {}
+    same = {True: "the file the run used", False: f"**not** the run's (`{ran.get('path')}`, SHA-256 {ran.get('sha256')})",
+            None: "the run recorded no SHA-256"}[p.get("same_as_run")]
+    return f"- parameters: `{p.get('path')}`, SHA-256 {p.get('sha256') or '—'}: {same}"
 
 
 def _lobe_table(name: str, r: SignalResult) -> list[str]:

@@ -55,6 +55,7 @@ from vdlm_hil.compare.model import (SMOOTHING_WINDOW_S, CompareModel, ModelInput
 from vdlm_hil.compare.records import CompareError, Record
 from vdlm_hil.model_uncertainty import (FRICTION_SWING, VALVE_EDGE_RAD, Transducers, local_range, prediction_uncertainty,
                                         spread_max)
+from vdlm_hil.parameter_file import identity
 
 SIGNALS = ("piston_travel_m", "cylinder_pa", "force_n")
 """Compared signals, in the rows of the paper's Fig 8 (the cap/rod pressures' row has no model of its
@@ -177,6 +178,7 @@ class Comparison:
     model: dict[str, np.ndarray] = field(repr=False)
     shaft_angle_rad: np.ndarray = field(repr=False)
     compared: np.ndarray = field(repr=False)  # mask of the samples scored
+    parameters: dict = field(default_factory=dict)  # the parameter file compared against, and the run's (path, SHA-256)
 
     @property
     def failed_signals(self) -> list[str]:
@@ -185,7 +187,7 @@ class Comparison:
     def to_dict(self) -> dict:
         return {
             "source": self.source, "duration_s": self.duration_s, "dt_s": self.dt_s, "passed": self.passed,
-            "headline": summary_line(self), "failed_signals": self.failed_signals,
+            "headline": summary_line(self), "failed_signals": self.failed_signals, "parameters": self.parameters,
             "largest_difference": self.largest, "alignment": asdict(self.alignment),
             "signals": {k: asdict(v) | {"tolerance": v.tolerance.to_dict()} for k, v in self.signals.items()},
             "skipped": self.skipped,
@@ -310,7 +312,17 @@ def compare(record: Record, model: CompareModel, tolerances: dict[str, Tolerance
     model_sig["actuator_cap_pa"] = _required_cap_pressure(pred.force_n, measured, model)
     step = _hold(record.t_s, record.step, t).astype(int) if record.step is not None else None
     return Comparison(record.source, float(t[-1] - t[0]), dt, alignment, results, skipped, passed, largest, t, step,
-                      lows, highs, failing, measured, model_sig, pred.shaft_angle_rad, inside)
+                      lows, highs, failing, measured, model_sig, pred.shaft_angle_rad, inside,
+                      parameters_used(model.proto.source, record.metadata))
+
+
+def parameters_used(path: str, metadata: dict) -> dict:
+    """The parameter file a comparison used (path, SHA-256) beside the one its run recorded, and
+    whether they are the same bytes (None where the run recorded no hash)."""
+    mine = identity(path)
+    ran = {"path": metadata.get("parameters"), "sha256": metadata.get("parameters_sha256")}
+    same = None if not ran["sha256"] or not mine["sha256"] else ran["sha256"] == mine["sha256"]
+    return {**mine, "run": ran, "same_as_run": same}
 
 
 def _common_base(record: Record) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:

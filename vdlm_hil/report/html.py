@@ -195,7 +195,8 @@ def render(summary: dict, records: np.ndarray | None = None) -> str:
         ("software", _software(summary)),
         ("backend, pacing", f"{_text(summary.get('backend'))}, {_text(summary.get('pacing'))}; period "
                             f"{1e3 * summary['period_s']:g} ms" if summary.get("period_s") else _text(summary.get("backend"))),
-        ("motor parameters", f"<code>{_text(summary.get('parameters'))}</code>"),
+        ("motor parameters", f"<code>{_text(summary.get('parameters'))}</code> (SHA-256 "
+                             f"<code>{_text(summary.get('parameters_sha256'))}</code>)"),
         ("rig config", f"<code>{_text(summary.get('rig_config'))}</code>"),
         ("stop reason, exit code", f"{_text(summary['stop_reason'])}; exit code {_text(summary.get('exit_code'))}"),
         ("loop time", f"{summary['loop_time_s']:.3f} s"

@@ -159,6 +159,7 @@ def metadata(campaign, proto, alarms, rig_config, backend: str, bus: dict | None
     `AlarmSpec`s the run checks (`Safety.specs`, in the order of their bits)."""
     from drivers.daq import CHANNELS
     from vdlm_hil import build_info
+    from vdlm_hil.parameter_file import sha256
 
     cal = rig_config.calibration
     build = build_info()
@@ -176,7 +177,7 @@ def metadata(campaign, proto, alarms, rig_config, backend: str, bus: dict | None
                      "text": campaign.text, "steps": [asdict(s) for s in campaign.steps]},
         "controller": asdict(campaign.gains),
         "alarms": [asdict(a) for a in alarms],
-        "parameters": str(proto.source),
+        "parameters": str(proto.source), "parameters_sha256": sha256(proto.source),
         "rig_config": {"path": rig_config.source, "bus": rig_config.bus, "node": asdict(rig_config.node)},
         "calibration": {c: {"coefficients": list(cal.coefficients[k]), "certificate": cal.certificates[k]}
                         for k, c in enumerate(CHANNELS)},

@@ -74,7 +74,7 @@ def run_info(start: dict | None, campaign=None, run_id: str = "", at_run_end: bo
                                      "not a git checkout" if recorded else
                                      "not in the run's metadata" if not at_run_end else
                                      "source tree at the run's end" if mine["commit"] else "not a git checkout")},
-        "parameters": start.get("parameters"),
+        "parameters": start.get("parameters"), "parameters_sha256": start.get("parameters_sha256"),
         "rig_config": (start.get("rig_config") or {}).get("path"),
         "calibration": ({channel: entry.get("certificate") for channel, entry in cal.items()} if cal else None),
     }
