@@ -30,8 +30,10 @@ def _run_cli(args: argparse.Namespace) -> int:
     from plant.parameters import DEFAULT_PARAMETER_FILE, load_prototype
     from vdlm_hil.compare.inputs import headline, load_record
     from vdlm_hil.compare.model import CompareModel
+    from vdlm_hil.compare.records import CompareError
     from vdlm_hil.compare.report import write_outputs
     from vdlm_hil.compare.scoring import compare, parse_tolerance, summary_line
+    from vdlm_hil.parameter_file import sha256
 
     overrides = dict(parse_tolerance(t) for t in args.tol)
     run = Path(args.run)
@@ -42,6 +44,10 @@ def _run_cli(args: argparse.Namespace) -> int:
         print(f"INCOMPLETE: {record.incomplete}; not compared (--allow-incomplete compares what it holds)")
         return 1
     params = args.params or record.metadata.get("parameters") or DEFAULT_PARAMETER_FILE
+    ran, now = record.metadata.get("parameters_sha256"), sha256(params)
+    if not args.params and ran and now != ran:
+        raise CompareError(f"{params}: not the file the run used (SHA-256 {ran[:12]}… at the run, "
+                           f"{(now or 'unreadable')[:12]}… now): give --params FILE to compare against it anyway")
     model = CompareModel(load_prototype(params))
     result = compare(record, model, overrides)
     paths = write_outputs(result, out, run if run.is_dir() else run.parent, incomplete=record.incomplete)

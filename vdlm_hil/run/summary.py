@@ -76,7 +76,7 @@ def run_info(start: dict | None, campaign=None, run_id: str = "", at_run_end: bo
                                      "not a git checkout" if recorded else
                                      "not in the run's metadata" if not at_run_end else
                                      "source tree at the run's end" if mine["commit"] else "not a git checkout")},
-        "parameters": start.get("parameters"),
+        "parameters": start.get("parameters"), "parameters_sha256": start.get("parameters_sha256"),
         "rig_config": (start.get("rig_config") or {}).get("path"),
         "calibration": ({channel: entry.get("certificate") for channel, entry in cal.items()} if cal else None),
     }
@@ -155,8 +155,10 @@ def fmt(value, unit: str = "") -> str:
         return f"{1e3 * value:.1f} ms"
     if unit == "fraction":
         return f"{100 * value:.3f} %"
-    if unit == "fraction of model":
+    if unit == "fraction of model":  # the mean force criterion of runs before it had an absolute part
         return f"{100 * value:.1f} %"
+    if unit == "N":
+        return f"{value:.4g} N"
     return f"{value:.4g}"
 
 
