@@ -203,7 +203,9 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser(argv).parse_args(argv)
         return args.func(args)
     except UserError as exc:
-        print(f"vdlm-hil: {exc}", file=sys.stderr)
+        from vdlm_hil.text import printable
+
+        print(f"vdlm-hil: {printable(exc)}", file=sys.stderr)  # a name or path from a file: no raw control characters
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("vdlm-hil: interrupted", file=sys.stderr)

@@ -37,9 +37,9 @@ def clean(value: Any) -> Any:
     return str(value)
 
 
-def dumps(value: Any, indent: int | None = 2, **kwargs) -> str:
-    """Strict JSON text of a value (see the module docstring)."""
-    return json.dumps(clean(value), indent=indent, allow_nan=False, ensure_ascii=False, **kwargs)
+def dumps(value: Any, indent: int | None = 2, ensure_ascii: bool = False, **kwargs) -> str:
+    """Strict JSON text of a value (see the module docstring); UTF-8 text unless `ensure_ascii`."""
+    return json.dumps(clean(value), indent=indent, allow_nan=False, ensure_ascii=ensure_ascii, **kwargs)
 
 
 def loads(text: str) -> Any:

@@ -18,6 +18,7 @@ from pathlib import Path
 from vdlm_hil import strict_json
 from vdlm_hil.catalog.store import Catalog, CatalogError, default_path, local_time
 from vdlm_hil.run.summary import fmt
+from vdlm_hil.text import printable
 
 
 def add_parser(sub) -> None:
@@ -69,6 +70,7 @@ def _print_json(value) -> None:
 
 
 def _table(header: list[str], rows: list[list[str]]) -> str:
+    rows = [[printable(c) for c in r] for r in rows]  # names and folders from files: no raw control characters
     widths = [max(len(h), *(len(r[k]) for r in rows)) if rows else len(h) for k, h in enumerate(header)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)), "  ".join("-" * w for w in widths)]
     lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
@@ -110,13 +112,13 @@ def _show(args) -> int:
         _print_json(row | {"criteria": criteria})
         return 0
     folder = Path(row["folder"])
-    print(f"run {row['run_id']}: {row['campaign']} — {row['status'].upper()}{' (recovered)' if row['recovered'] else ''}")
-    for key in ("operator", "rig", "backend", "host", "stop_reason"):
-        print(f"  {key.replace('_', ' ')}: {row[key] or '—'}")
-    print(f"  started: {local_time(row['start_utc'])} (local)")
-    print(f"  software: {row['software_version'] or '—'}, commit {row['software_commit'] or '—'}"
-          f"{' (dirty)' if row['software_dirty'] else ''}")
-    print(f"  folder: {folder}  (report: {folder / 'report.html'})")
+    lines = [f"run {row['run_id']}: {row['campaign']} — {row['status'].upper()}{' (recovered)' if row['recovered'] else ''}",
+             *(f"  {key.replace('_', ' ')}: {row[key] or '—'}" for key in ("operator", "rig", "backend", "host", "stop_reason")),
+             f"  started: {local_time(row['start_utc'])} (local)",
+             f"  software: {row['software_version'] or '—'}, commit {row['software_commit'] or '—'}"
+             f"{' (dirty)' if row['software_dirty'] else ''}",
+             f"  folder: {folder}  (report: {folder / 'report.html'})"]
+    print("\n".join(printable(line) for line in lines))
     if criteria:
         print(_table(["step", "name", "criterion", "measured", "limit", "result"],
                      [[str(c["step_index"]), c["step_name"], c["criterion"], fmt(c["measured"], c["unit"]),
@@ -133,9 +135,9 @@ def _reindex(args) -> int:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
         return 2
     for line in problems:
-        print(f"skipped: {line}")
-    print(f"{count} runs indexed from {len(roots)} folder{'s' if len(roots) != 1 else ''}: "
-          + (", ".join(str(r) for r in roots) or "none known (give one: vdlm-hil runs reindex ./logs)"))
+        print(printable(f"skipped: {line}"))
+    print(printable(f"{count} runs indexed from {len(roots)} folder{'s' if len(roots) != 1 else ''}: "
+          + (", ".join(str(r) for r in roots) or "none known (give one: vdlm-hil runs reindex ./logs)")))
     return 0
 
 
@@ -152,7 +154,7 @@ def _trend(args) -> int:
     if args.json:
         _print_json(rows)
         return 0
-    print(f"step {rows[0]['step_index']} ({rows[0]['step_name']}), {rows[0]['criterion']}: {len(rows)} runs")
+    print(printable(f"step {rows[0]['step_index']} ({rows[0]['step_name']}), {rows[0]['criterion']}: {len(rows)} runs"))
     print(_table(["run", "started (local)", "measured", "limit", "result"],
                  [[r["run_id"], local_time(r["start_utc"]), fmt(r["measured"], r["unit"]), fmt(r["limit_value"], r["unit"]),
                    "pass" if r["passed"] else "FAIL"] for r in rows]))

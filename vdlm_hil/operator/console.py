@@ -16,6 +16,7 @@ import time
 
 from vdlm_hil.run.loop import Outcome, StepResult
 from vdlm_hil.run.samples import Event, EventLog
+from vdlm_hil.text import printable
 
 MAX_LINES_PER_S = 5
 KINDS = ("alarm", "alarm_cleared", "recovery", "operator")
@@ -23,7 +24,12 @@ LIMITED = ("alarm", "alarm_cleared")
 
 
 def event_line(e: Event) -> str:
-    """One line for the terminal: loop time, what, and what was done."""
+    """One line for the terminal: loop time, what, and what was done (text from files and operators
+    with its control characters escaped)."""
+    return printable(_event_line(e))
+
+
+def _event_line(e: Event) -> str:
     t = f"t = {e.t_s:8.3f} s"
     step = f" (step {e.step + 1})" if e.step >= 0 else ""
     if e.kind == "alarm":

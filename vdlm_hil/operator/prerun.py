@@ -18,6 +18,7 @@ import sys
 
 from drivers.daq import CHANNELS
 from plant.errors import UserError
+from vdlm_hil.text import printable
 
 PLACEHOLDER = "to enter"
 
@@ -70,7 +71,7 @@ def prerun_summary(campaign, rig_config, bus: dict) -> str:
               f"{max(st.displacement for st in campaign.steps) * 100:g} %",
               f"safe state: policy {p.policy}" + (f" ({p.retries} retries)" if p.policy == "retry" else "")
               + f"; pause {p.on_pause}"]
-    return "\n".join(lines)
+    return "\n".join(printable(line) for line in lines)  # names and paths from files: no raw control characters
 
 
 def check_before_hardware(campaign, rig_config, bus: dict, *, yes: bool, allow_uncalibrated: bool,

@@ -308,6 +308,8 @@ def _command(args) -> int:
     except RunLogError as exc:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
         return 2
+    from vdlm_hil.text import printable
+
     for line in result.lines:
-        print(line)
+        print(printable(line))
     return 0

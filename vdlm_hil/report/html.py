@@ -15,7 +15,6 @@ their value in `data-value` so that a reader can check them against summary.json
 
 from __future__ import annotations
 
-from html import escape
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ import numpy as np
 from vdlm_hil import strict_json
 from vdlm_hil.report.svg import COLORS, Band, Marker, Trace, line_plot
 from vdlm_hil.run.summary import fmt
+from vdlm_hil.text import html_text as escape
 
 STYLE = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,Helvetica,Arial,sans-serif;margin:24px auto;max-width:1000px;
@@ -236,7 +236,8 @@ def render(summary: dict, records: np.ndarray | None = None) -> str:
                 body += _step_plots(s, mine)
         steps.append(body)
     words = "".join(f"<li>{escape(line)}</li>" for line in explain(summary))
-    data = strict_json.dumps(summary, indent=None).replace("</", "<\\/")
+    # data, not markup: no "</" to end the script element, no control or non-ASCII character raw in the page
+    data = strict_json.dumps(summary, indent=None, ensure_ascii=True).replace("</", "<\\/").replace("\x7f", "\\u007f")
     return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
             f"<title>Run {escape(summary['run_id'])}: {escape(summary['campaign'])} — {escape(status)}</title>"
             f"<style>{STYLE}</style></head><body>"

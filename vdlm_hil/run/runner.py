@@ -443,6 +443,7 @@ def _command(args: argparse.Namespace) -> int:
     from drivers.daq import DaqError
     from drivers.faults import parse_fault
     from vdlm_hil.run.campaign import load_campaign
+    from vdlm_hil.text import printable
 
     campaign = load_campaign(args.campaign)  # a bad file: CampaignError, one line, exit 2 (cli.main)
     faults = [parse_fault(spec) for spec in args.fault]  # FaultError: one line, exit 2
@@ -468,7 +469,7 @@ def _command(args: argparse.Namespace) -> int:
                          realtime=request_from_args(args, args.rig_config), viewer_url=args.viewer_url,
                          viewer_port=args.viewer_port, operator=args.operator)
     except (DaqError, LogFolderError) as exc:
-        print(f"vdlm-hil: {exc}", file=sys.stderr)
+        print(printable(f"vdlm-hil: {exc}"), file=sys.stderr)
         return EXIT_BAD_INPUT
     s = result.summary
     for step in s["steps"]:
@@ -478,11 +479,11 @@ def _command(args: argparse.Namespace) -> int:
         if settle:
             detail += f"; settling {_fmt(settle['measured_s'], 's')} measured, {_fmt(settle['predicted_s'], 's')} predicted"
         why = f" ({step['failed_by']})" if step.get("failed_by") else ""
-        print(f"step {step['index']} {step['name']}: {step['status']}{why}" + (f" — {detail.lstrip('; ')}" if detail else ""))
+        print(printable(f"step {step['index']} {step['name']}: {step['status']}{why}"
+                        + (f" — {detail.lstrip('; ')}" if detail else "")))
     t = s["timing"]
-    print(f"{s['status']}: {s['stop_reason'].removeprefix('aborted: ')}; {s['loop_time_s']:.2f} s of loop time in "
-          f"{s['wall_time_s']:.2f} s; "
-          f"lateness p99 {_fmt(t['lateness_us']['p99'])} µs, overruns {t['overruns']}")
+    print(printable(f"{s['status']}: {s['stop_reason'].removeprefix('aborted: ')}; {s['loop_time_s']:.2f} s of loop time "
+                    f"in {s['wall_time_s']:.2f} s; lateness p99 {_fmt(t['lateness_us']['p99'])} µs, overruns {t['overruns']}"))
     if s.get("realtime"):
         print(realtime_line(s["realtime"]))
     print(f"run folder: {result.run_dir}")

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from vdlm_hil import build_info, strict_json
+from vdlm_hil.text import printable
 
 EXIT_PASSED, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 3
 """Exit codes of `vdlm-hil run`: every step passed, a step failed, bad input (nothing run), aborted."""
@@ -165,6 +166,11 @@ def realtime_line(grant: dict | None) -> str:
     return RealtimeGrant(**grant).describe() if grant else "real time: simulated pacing"
 
 
+def _cell(text) -> str:
+    """Text in a cell of summary.md's table: a `|` in a step's name or a reason must not open a column."""
+    return str(text).replace("|", "\\|")
+
+
 def summary_markdown(summary: dict) -> str:
     """summary.md: the run in a few lines and a table of steps."""
     t = summary["timing"]
@@ -190,25 +196,25 @@ def summary_markdown(summary: dict) -> str:
              "|---|------|--------|-----------|----------|-------|------------------|-------------------------------|----------|----------|"]
     for s in summary["steps"]:
         if "timing" not in s:  # not run, or recovered without its records
-            lines.append(f"| {s['index']} | {s['name']} | {s['status']} | | | | | | | |")
+            lines.append(f"| {s['index']} | {_cell(s['name'])} | {s['status']} | | | | | | | |")
             continue
         settle = s.get("settling")
         settle_text = f"{fmt(settle['measured_s'], 's')} / {fmt(settle['predicted_s'], 's')}" if settle else ""
         rows = s["criteria"] or [None]
         for j, r in enumerate(rows):
-            head = (f"| {s['index']} | {s['name']} | {s['status']} |" if j == 0 else "| | | |")
+            head = (f"| {s['index']} | {_cell(s['name'])} | {s['status']} |" if j == 0 else "| | | |")
             crit = (f" {r['criterion']} | {fmt(r['measured'], r['unit'])} | {fmt(r['limit'], r['unit'])} | "
                     f"{'pass' if r['passed'] else '**fail**'} |" if r else " | | | |")
             tail = (f" {settle_text} | {fmt(s['timing']['work_us']['p99'])} µs | {s['timing']['overruns']} |"
                     if j == 0 else " | | |")
             lines.append(head + crit + tail)
         if s.get("failed_by"):
-            lines.append(f"| | | | failed by: {s['failed_by']} | | | | | | |")
+            lines.append(f"| | | | failed by: {_cell(s['failed_by'])} | | | | | | |")
         for cause in s["alarms"][:5]:
-            lines.append(f"| | | | alarm: {cause} | | | | | | |")
+            lines.append(f"| | | | alarm: {_cell(cause)} | | | | | | |")
     actions = [e for e in summary["events"] if e["kind"] in ("operator", "recovery")]
     if actions:
         lines += ["", "Operator actions and recoveries:", ""]
         lines += [f"- t = {e['t_s']:.3f} s: {e['cause']}" + (f" (from {e['channel']})" if e["channel"] else "")
                   for e in actions]
-    return "\n".join(line for line in lines) + "\n"
+    return "\n".join(printable(line) for line in lines) + "\n"  # text from files and operators: no raw controls
