@@ -2,6 +2,28 @@
 
 Every value of the file carries its source as a comment (`# paper: ...` or `# assumed: ...`).
 A wrong, missing or unknown key raises `ParameterError` with one line naming file, key and problem.
+
+Each number must also lie in its physical range: what a hydraulic motor of this kind, its
+servo circuit, its oil and its sensors can be, not the prototype's values give or take a little
+(the ranges are wide on purpose: another prototype, or a geometry identified anew, must load).
+A piston of 3 km, a density of 1 kg/m³ or a friction coefficient of 3 is a typing error, refused
+before the model is built from it. The ranges, and why each bound:
+
+    lengths of the motor's parts          (0, 1] m       a bench-sized LSHT motor is well under a metre
+    piston bore, pins, seals, journals    (0, 0.5] m     the largest radial-piston motors' bores are ~0.25 m
+    the DAM actuator's lengths            (0, 2] m
+    angles                                [-2π, 2π] rad  one turn either way (valve phases: [-2π, 4π])
+    masses                                (0, 1000] kg;  inertias (0, 100] kg·m²
+    pistons, lobes                        1 ... 24;     actuators 1 ... 8
+    friction coefficients                 (0, 1]         lubricated steel pins and O-rings: 0.001 ... 0.5
+    pressures (supply, ratings, ranges)   (0, 1e8] Pa    100 MPa: beyond the strongest hydraulics (70 MPa)
+    low pressures (tank, case, cracking)  [0, 1e7] Pa;  atmosphere [5e4, 1.1e5] Pa (sea level to 5500 m)
+    oil density                           [600, 1300] kg/m³ (mineral oils ~870, water glycol 1080, phosphate ester 1150)
+    oil bulk modulus                      [1e8, 5e9] Pa  (mineral oils 1.4 ... 1.8 GPa, water 2.2 GPa)
+    polytropic index of the air           [1, 1.67]      isothermal ... monatomic adiabatic
+    volumes                               (0, 0.01] m³;  port and valve areas (0, 0.01] m²
+    flows                                 (0, 0.1] m³/s  6000 l/min
+    a seal's Young's modulus              [1e5, 1e10] Pa (elastomers 1 ... 100 MPa, PTFE 0.5 GPa)
 """
 
 from __future__ import annotations
@@ -21,14 +43,6 @@ class ParameterError(UserError, ValueError):
     """A parameter file that cannot be used; the message is one line: file, key, problem."""
 
 
-def _positive(value: float) -> str | None:
-    return None if value > 0 else "must be > 0"
-
-
-def _non_negative(value: float) -> str | None:
-    return None if value >= 0 else "must be >= 0"
-
-
 def _sign(value: float) -> str | None:
     return None if value in (-1, 1) else "must be +1 or -1"
 
@@ -37,16 +51,43 @@ def _fraction(value: float) -> str | None:
     return None if 0 < value < 1 else "must lie strictly between 0 and 1"
 
 
-def _at_least_one(value: float) -> str | None:
-    return None if value >= 1 else "must be >= 1"
-
-
-def _not_positive(value: float) -> str | None:
-    return None if value <= 0 else "must be <= 0"
-
-
 def _bit_count(value: float) -> str | None:
     return None if 1 <= value <= 32 else "must lie between 1 and 32"
+
+
+def _upto(high: float, unit: str, low: float = 0.0, closed: bool = False):
+    """A check for a value in (low, high] (or [low, high] when `closed`), the module docstring's
+    physical ranges; the message of a value at or below `low` keeps the plain "must be > 0"."""
+    def check(value: float) -> str | None:
+        if value < low or (value == low and not closed):
+            return f"must be {'>=' if closed else '>'} {low:g}"
+        return None if value <= high else f"must be at most {high:g} {unit} (a physical range: plant/parameters.py)"
+    return check
+
+
+def _between(low: float, high: float, unit: str):
+    """A check for a value in [low, high] (see `_upto`)."""
+    def check(value: float) -> str | None:
+        return None if low <= value <= high else f"must lie in [{low:g}, {high:g}] {unit} (a physical range: plant/parameters.py)"
+    return check
+
+
+TURN = 2.0 * math.pi
+_LENGTH = _upto(1.0, "m")  # a part of the motor
+_SMALL_LENGTH = _upto(0.5, "m")  # a bore, a pin, a seal, a journal
+_ACTUATOR_LENGTH = _upto(2.0, "m")
+_ANGLE = _between(-TURN, TURN, "rad")
+_PHASE = _between(-TURN, 2.0 * TURN, "rad")  # a valve port's stroke phase
+_OFFSET = _between(-1.0, 1.0, "m")  # a point of the module frame
+_MASS = _upto(1000.0, "kg")
+_INERTIA = _upto(100.0, "kg·m²")
+_COUNT = _between(1, 24, "")
+_FRICTION = _upto(1.0, "")
+_PRESSURE = _upto(1e8, "Pa")
+_LOW_PRESSURE = _upto(1e7, "Pa", closed=True)
+_VOLUME = _upto(0.01, "m³")
+_AREA = _upto(0.01, "m²")
+_FLOW = _upto(0.1, "m³/s")
 
 
 def _check(check=None, integer: bool = False):
@@ -58,14 +99,14 @@ def _check(check=None, integer: bool = False):
 class Motor:
     """Motor-level data (paper Table 1, §2.6)."""
 
-    n_pistons: int = _check(_positive, integer=True)
-    n_lobes: int = _check(_positive, integer=True)
-    piston_diameter_m: float = _check(_positive)
-    stroke_max_m: float = _check(_positive)
-    l14_full_m: float = _check(_positive)
-    l14_half_m: float = _check(_positive)
-    l14_min_m: float = _check(_positive)
-    l14_max_m: float = _check(_positive)
+    n_pistons: int = _check(_COUNT, integer=True)
+    n_lobes: int = _check(_COUNT, integer=True)
+    piston_diameter_m: float = _check(_SMALL_LENGTH)
+    stroke_max_m: float = _check(_SMALL_LENGTH)
+    l14_full_m: float = _check(_ACTUATOR_LENGTH)
+    l14_half_m: float = _check(_ACTUATOR_LENGTH)
+    l14_min_m: float = _check(_ACTUATOR_LENGTH)
+    l14_max_m: float = _check(_ACTUATOR_LENGTH)
 
     @property
     def piston_area_m2(self) -> float:
@@ -81,37 +122,37 @@ class Motor:
 class Links:
     """Link lengths of the main linkage and the displacement adjustment mechanism (Table 1)."""
 
-    l3_m: float = _check(_positive)
-    l4_m: float = _check(_positive)
-    l5_m: float = _check(_positive)
-    l6_m: float = _check(_positive)
-    l7_m: float = _check(_positive)
-    l8_m: float = _check(_positive)
-    l9_m: float = _check(_positive)
-    l10_m: float = _check(_non_negative)
-    l11_m: float = _check(_positive)
-    l12_m: float = _check(_positive)
-    l13_m: float = _check(_positive)
-    l15_m: float = _check(_positive)
+    l3_m: float = _check(_LENGTH)
+    l4_m: float = _check(_LENGTH)
+    l5_m: float = _check(_LENGTH)
+    l6_m: float = _check(_LENGTH)
+    l7_m: float = _check(_LENGTH)
+    l8_m: float = _check(_LENGTH)
+    l9_m: float = _check(_LENGTH)
+    l10_m: float = _check(_upto(1.0, "m", closed=True))
+    l11_m: float = _check(_LENGTH)
+    l12_m: float = _check(_LENGTH)
+    l13_m: float = _check(_LENGTH)
+    l15_m: float = _check(_LENGTH)
 
 
 @dataclass(frozen=True)
 class Inertia:
     """Masses and centroidal inertias of the links (Table 1)."""
 
-    m2_kg: float = _check(_positive)
-    m3_kg: float = _check(_positive)
-    i3_kgm2: float = _check(_positive)
-    m4_kg: float = _check(_positive)
-    i4_kgm2: float = _check(_positive)
-    m9_kg: float = _check(_positive)
-    i9_kgm2: float = _check(_positive)
-    m11_kg: float = _check(_positive)
-    i11_kgm2: float = _check(_positive)
-    m13_kg: float = _check(_positive)
-    i13_kgm2: float = _check(_positive)
-    m14_kg: float = _check(_positive)
-    i14_kgm2: float = _check(_positive)
+    m2_kg: float = _check(_MASS)
+    m3_kg: float = _check(_MASS)
+    i3_kgm2: float = _check(_INERTIA)
+    m4_kg: float = _check(_MASS)
+    i4_kgm2: float = _check(_INERTIA)
+    m9_kg: float = _check(_MASS)
+    i9_kgm2: float = _check(_INERTIA)
+    m11_kg: float = _check(_MASS)
+    i11_kgm2: float = _check(_INERTIA)
+    m13_kg: float = _check(_MASS)
+    i13_kgm2: float = _check(_INERTIA)
+    m14_kg: float = _check(_MASS)
+    i14_kgm2: float = _check(_INERTIA)
 
 
 @dataclass(frozen=True)
@@ -122,11 +163,11 @@ class Geometry:
     this frame turned by 2·pi·j/n_pistons.
     """
 
-    theta8_rad: float = _check()
-    theta12_full_rad: float = _check()
-    ring_offset_rad: float = _check()
-    tdc_x_m: float = _check()
-    tdc_y_m: float = _check()
+    theta8_rad: float = _check(_ANGLE)
+    theta12_full_rad: float = _check(_ANGLE)
+    ring_offset_rad: float = _check(_ANGLE)
+    tdc_x_m: float = _check(_OFFSET)
+    tdc_y_m: float = _check(_OFFSET)
     fourbar_branch: int = _check(_sign, integer=True)
     rocker_branch: int = _check(_sign, integer=True)
     coupler_side: int = _check(_sign, integer=True)
@@ -137,8 +178,8 @@ class Cam:
     """The piston motion law at 100 % from which the cam's pitch curve is synthesised."""
 
     motion_law: str = _check()
-    harmonics: int = _check(_positive, integer=True)
-    synthesis_points: int = _check(_positive, integer=True)
+    harmonics: int = _check(_between(1, 1000, ""), integer=True)
+    synthesis_points: int = _check(_between(8, 100000, ""), integer=True)
     tolerance_fraction: float = _check(_fraction)
 
 
@@ -146,36 +187,36 @@ class Cam:
 class Dynamics:
     """What the force balances need beyond Table 1: friction, pin sizes, seals, centres of mass."""
 
-    mu_needle: float = _check(_positive)
-    mu_plain: float = _check(_positive)
-    mu_seal: float = _check(_positive)
-    wrist_pin_d_m: float = _check(_positive)
-    rocker_joint_d_m: float = _check(_positive)
-    roller_pin_d_m: float = _check(_positive)
-    rocker_pivot_d_m: float = _check(_positive)
-    main_bearing_d_m: float = _check(_positive)
-    dam_pin_d_m: float = _check(_positive)
-    ring_journal_d_m: float = _check(_positive)
-    roller_radius_m: float = _check(_positive)
+    mu_needle: float = _check(_FRICTION)
+    mu_plain: float = _check(_FRICTION)
+    mu_seal: float = _check(_FRICTION)
+    wrist_pin_d_m: float = _check(_SMALL_LENGTH)
+    rocker_joint_d_m: float = _check(_SMALL_LENGTH)
+    roller_pin_d_m: float = _check(_SMALL_LENGTH)
+    rocker_pivot_d_m: float = _check(_SMALL_LENGTH)
+    main_bearing_d_m: float = _check(_SMALL_LENGTH)
+    dam_pin_d_m: float = _check(_SMALL_LENGTH)
+    ring_journal_d_m: float = _check(_SMALL_LENGTH)
+    roller_radius_m: float = _check(_SMALL_LENGTH)
     coupler_cg_wrist_weight: float = _check(_fraction)
     coupler_cg_roller_weight: float = _check(_fraction)
     rocker_cg_fraction: float = _check(_fraction)
     link1_cg_fraction: float = _check(_fraction)
     link2_cg_fraction: float = _check(_fraction)
-    n_actuators: int = _check(_positive, integer=True)
+    n_actuators: int = _check(_between(1, 8, ""), integer=True)
     barrel_mass_fraction: float = _check(_fraction)
-    barrel_cg_from_pivot_m: float = _check(_positive)
-    rod_cg_from_joint_m: float = _check(_positive)
-    seal_youngs_modulus_pa: float = _check(_positive)
-    piston_seal_d1_m: float = _check(_positive)
-    piston_seal_d2_m: float = _check(_positive)
-    piston_seal_cs_m: float = _check(_positive)
-    actuator_bore_d_m: float = _check(_positive)
-    actuator_rod_d_m: float = _check(_positive)
-    actuator_piston_seal_d2_m: float = _check(_positive)
-    actuator_rod_seal_d2_m: float = _check(_positive)
-    actuator_seal_cs_m: float = _check(_positive)
-    case_pressure_pa: float = _check(_non_negative)
+    barrel_cg_from_pivot_m: float = _check(_ACTUATOR_LENGTH)
+    rod_cg_from_joint_m: float = _check(_ACTUATOR_LENGTH)
+    seal_youngs_modulus_pa: float = _check(_between(1e5, 1e10, "Pa"))
+    piston_seal_d1_m: float = _check(_SMALL_LENGTH)
+    piston_seal_d2_m: float = _check(_SMALL_LENGTH)
+    piston_seal_cs_m: float = _check(_SMALL_LENGTH)
+    actuator_bore_d_m: float = _check(_SMALL_LENGTH)
+    actuator_rod_d_m: float = _check(_SMALL_LENGTH)
+    actuator_piston_seal_d2_m: float = _check(_SMALL_LENGTH)
+    actuator_rod_seal_d2_m: float = _check(_SMALL_LENGTH)
+    actuator_seal_cs_m: float = _check(_SMALL_LENGTH)
+    case_pressure_pa: float = _check(_LOW_PRESSURE)
 
     @property
     def actuator_cap_area_m2(self) -> float:
@@ -192,18 +233,18 @@ class Dynamics:
 class Servo:
     """The DAM's servo-hydraulic circuit (paper Fig 6): supply, 4-way servo valve, actuator chambers."""
 
-    supply_pressure_pa: float = _check(_positive)
-    tank_pressure_pa: float = _check(_positive)
-    rated_flow_m3_s: float = _check(_positive)
-    rated_pressure_drop_pa: float = _check(_positive)
-    spool_natural_frequency_rad_s: float = _check(_positive)
-    spool_damping_ratio: float = _check(_positive)
-    leakage_m3_s_pa: float = _check(_non_negative)
-    actuator_retracted_l14_m: float = _check(_positive)
-    actuator_stroke_m: float = _check(_positive)
-    cap_dead_volume_m3: float = _check(_positive)
-    rod_dead_volume_m3: float = _check(_positive)
-    hose_volume_m3: float = _check(_positive)
+    supply_pressure_pa: float = _check(_PRESSURE)
+    tank_pressure_pa: float = _check(_LOW_PRESSURE)
+    rated_flow_m3_s: float = _check(_FLOW)
+    rated_pressure_drop_pa: float = _check(_PRESSURE)
+    spool_natural_frequency_rad_s: float = _check(_upto(1e5, "rad/s"))
+    spool_damping_ratio: float = _check(_upto(10.0, ""))
+    leakage_m3_s_pa: float = _check(_upto(1e-9, "m³/(s·Pa)", closed=True))
+    actuator_retracted_l14_m: float = _check(_ACTUATOR_LENGTH)
+    actuator_stroke_m: float = _check(_ACTUATOR_LENGTH)
+    cap_dead_volume_m3: float = _check(_VOLUME)
+    rod_dead_volume_m3: float = _check(_VOLUME)
+    hose_volume_m3: float = _check(_VOLUME)
 
 
 @dataclass(frozen=True)
@@ -216,23 +257,23 @@ class Cylinder:
     """
 
     discharge_coefficient: float = _check(_fraction)
-    density_kg_m3: float = _check(_positive)
-    oil_bulk_modulus_pa: float = _check(_positive)
+    density_kg_m3: float = _check(_between(600.0, 1300.0, "kg/m³"))
+    oil_bulk_modulus_pa: float = _check(_between(1e8, 5e9, "Pa"))
     air_fraction: float = _check(_fraction)
-    reference_pressure_pa: float = _check(_positive)
-    polytropic_index: float = _check(_at_least_one)
-    laminar_transition_pa: float = _check(_positive)
-    dead_volume_m3: float = _check(_positive)
-    low_pressure_pa: float = _check(_positive)
-    inlet_area_max_m2: float = _check(_positive)
-    outlet_area_max_m2: float = _check(_positive)
-    valve_ramp_rad: float = _check(_positive)
-    inlet_open_rad: float = _check()
-    inlet_close_rad: float = _check()
-    outlet_open_rad: float = _check()
-    outlet_close_rad: float = _check()
-    check_valve_area_m2: float = _check(_positive)
-    check_cracking_pa: float = _check(_non_negative)
+    reference_pressure_pa: float = _check(_PRESSURE)
+    polytropic_index: float = _check(_between(1.0, 1.67, ""))
+    laminar_transition_pa: float = _check(_PRESSURE)
+    dead_volume_m3: float = _check(_VOLUME)
+    low_pressure_pa: float = _check(_PRESSURE)
+    inlet_area_max_m2: float = _check(_AREA)
+    outlet_area_max_m2: float = _check(_AREA)
+    valve_ramp_rad: float = _check(_upto(math.pi, "rad"))
+    inlet_open_rad: float = _check(_PHASE)
+    inlet_close_rad: float = _check(_PHASE)
+    outlet_open_rad: float = _check(_PHASE)
+    outlet_close_rad: float = _check(_PHASE)
+    check_valve_area_m2: float = _check(_AREA)
+    check_cracking_pa: float = _check(_LOW_PRESSURE)
 
 
 @dataclass(frozen=True)
@@ -244,28 +285,28 @@ class Sensors:
     number. See `plant.sensors`.
     """
 
-    atmospheric_pressure_pa: float = _check(_positive)
+    atmospheric_pressure_pa: float = _check(_between(5e4, 1.1e5, "Pa"))
     adc_bits: int = _check(_bit_count, integer=True)
-    output_min_fs: float = _check(_not_positive)
-    output_max_fs: float = _check(_at_least_one)
-    noise_bound_sigmas: float = _check(_positive)
-    actuator_pressure_range_pa: float = _check(_positive)
+    output_min_fs: float = _check(_between(-1.0, 0.0, "of full scale"))
+    output_max_fs: float = _check(_between(1.0, 2.0, "of full scale"))
+    noise_bound_sigmas: float = _check(_upto(10.0, ""))
+    actuator_pressure_range_pa: float = _check(_PRESSURE)
     actuator_pressure_accuracy_fs: float = _check(_fraction)
-    actuator_pressure_noise_fs: float = _check(_non_negative)
-    cylinder_pressure_range_pa: float = _check(_positive)
+    actuator_pressure_noise_fs: float = _check(_upto(0.1, "of full scale", closed=True))
+    cylinder_pressure_range_pa: float = _check(_PRESSURE)
     cylinder_pressure_accuracy_fs: float = _check(_fraction)
-    cylinder_pressure_noise_fs: float = _check(_non_negative)
-    hall_range_m: float = _check(_positive)
-    hall_resolution_m: float = _check(_positive)
+    cylinder_pressure_noise_fs: float = _check(_upto(0.1, "of full scale", closed=True))
+    hall_range_m: float = _check(_ACTUATOR_LENGTH)
+    hall_resolution_m: float = _check(_upto(0.01, "m"))
     hall_accuracy_fs: float = _check(_fraction)
-    hall_noise_fs: float = _check(_non_negative)
-    lvdt_range_m: float = _check(_positive)
+    hall_noise_fs: float = _check(_upto(0.1, "of full scale", closed=True))
+    lvdt_range_m: float = _check(_ACTUATOR_LENGTH)
     lvdt_accuracy_fs: float = _check(_fraction)
-    lvdt_noise_fs: float = _check(_non_negative)
-    lvdt_zero_travel_m: float = _check()
-    encoder_counts_per_rev: int = _check(_positive, integer=True)
-    encoder_accuracy_rad: float = _check(_non_negative)
-    encoder_speed_window_s: float = _check(_positive)
+    lvdt_noise_fs: float = _check(_upto(0.1, "of full scale", closed=True))
+    lvdt_zero_travel_m: float = _check(_OFFSET)
+    encoder_counts_per_rev: int = _check(_between(1, 10**8, ""), integer=True)
+    encoder_accuracy_rad: float = _check(_upto(math.pi, "rad", closed=True))
+    encoder_speed_window_s: float = _check(_upto(10.0, "s"))
 
     @property
     def adc_count_fs(self) -> float:

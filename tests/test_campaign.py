@@ -107,3 +107,12 @@ def test_missing_file_through_the_console_script(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "nope.toml: cannot read" in proc.stderr
     assert not out.exists()
+
+
+def test_a_bad_viewer_port_exits_2_and_creates_nothing(tmp_path, capsys):
+    """It exited 2 naming --viewer-url, after the run folder was made."""
+    out = tmp_path / "logs"
+    assert main(["run", "--viewer", "--viewer-port", "99999", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["vdlm-hil: --viewer-port 99999: must be a port number in 1 ... 65535"]
+    assert not out.exists()

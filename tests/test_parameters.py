@@ -74,3 +74,55 @@ def test_cli_reports_one_line_without_traceback(tmp_path):
     assert run.stderr.strip().count("\n") == 0, run.stderr
     assert "l4_m: must be > 0" in run.stderr
     assert "Traceback" not in run.stderr
+
+
+@pytest.mark.parametrize(("old", "new", "expected"), [
+    ("piston_diameter_m = 0.030 ", "piston_diameter_m = 3e3 ", r"\[motor\] piston_diameter_m: must be at most 0.5 m"),
+    ("l4_m = 0.0429", "l4_m = 42.9", r"\[links\] l4_m: must be at most 1 m"),
+    ("m13_kg = 4.06", "m13_kg = 4.06e6", r"\[inertia\] m13_kg: must be at most 1000 kg"),
+    ("mu_seal = 0.4 ", "mu_seal = 3.0 ", r"\[dynamics\] mu_seal: must be at most 1 "),
+    ("supply_pressure_pa = 10.44e6", "supply_pressure_pa = 1e12", r"\[servo\] supply_pressure_pa: must be at most 1e\+08 Pa"),
+    ("density_kg_m3 = 870.0", "density_kg_m3 = 1.0", r"\[cylinder\] density_kg_m3: must lie in \[600, 1300\] kg/m³"),
+    ("polytropic_index = 1.4 ", "polytropic_index = 14.0 ", r"\[cylinder\] polytropic_index: must lie in \[1, 1.67\]"),
+    ("atmospheric_pressure_pa = 101325.0", "atmospheric_pressure_pa = 101325e3",
+     r"\[sensors\] atmospheric_pressure_pa: must lie in \[50000, 110000\] Pa"),
+    ("theta8_rad = -1.6465062971063444", "theta8_rad = -164.65", r"\[geometry\] theta8_rad: must lie in \[-6.28319, 6.28319\] rad"),
+])
+def test_values_outside_their_physical_range_are_refused(tmp_path, old, new, expected):
+    assert old in TEXT
+    with pytest.raises(ParameterError) as err:
+        load_prototype(_write(tmp_path, TEXT.replace(old, new, 1)))
+    assert re.search(expected, str(err.value)) and "(a physical range: plant/parameters.py)" in str(err.value), str(err.value)
+
+
+def test_the_ranges_are_physical_not_the_prototypes_values(tmp_path):
+    """Another motor of this kind loads: twice the bore and its seal, water glycol, a 21 MPa supply,
+    a dry seal, an 8-lobe cam, heavier links, a geometry identified anew."""
+    edits = {"piston_diameter_m = 0.030 ": "piston_diameter_m = 0.060 ", "piston_seal_d1_m = 0.030 ": "piston_seal_d1_m = 0.060 ",
+             "density_kg_m3 = 870.0": "density_kg_m3 = 1080.0", "supply_pressure_pa = 10.44e6": "supply_pressure_pa = 21e6",
+             "mu_seal = 0.4 ": "mu_seal = 0.9 ", "n_lobes = 7 ": "n_lobes = 8 ", "m13_kg = 4.06": "m13_kg = 40.6",
+             "theta8_rad = -1.6465062971063444": "theta8_rad = 4.6", "tdc_x_m = 0.09976601702571625": "tdc_x_m = 0.25"}
+    text = TEXT
+    for old, new in edits.items():
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    proto = load_prototype(_write(tmp_path, text))
+    assert proto.motor.piston_diameter_m == 0.06 and proto.cylinder.density_kg_m3 == 1080.0
+
+
+@pytest.mark.parametrize(("old", "new", "expected"), [
+    ("piston_diameter_m = 0.030 ", "piston_diameter_m = 3e3 ", "[motor] piston_diameter_m: must be at most 0.5 m"),
+    # in range, but the 100 % TDC moves 5.5 mm towards the head: a 60 mm bore needs more than 5.5 cm³ there
+    ("piston_diameter_m = 0.030 ", "piston_diameter_m = 0.060 ",
+     "[cylinder] dead_volume_m3: 5.5e-06 m³ leaves no volume at top dead centre: the piston comes 5.45 mm past"),
+])
+def test_run_with_parameters_out_of_range_is_one_line_exit_2(tmp_path, capsys, old, new, expected):
+    """`vdlm-hil run --params` (it crashed in planning, exit 4): one line naming file and key, no run folder."""
+    from vdlm_hil.cli import main
+
+    path = _write(tmp_path, TEXT.replace(old, new, 1))
+    out = tmp_path / "logs"
+    assert main(["run", "--params", str(path), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"vdlm-hil: {path}: ") and expected in err[0], err
+    assert not out.exists()

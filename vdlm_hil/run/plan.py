@@ -32,6 +32,23 @@ class Plan:
         return sum(len(r) for r in self.references_m)
 
 
+def check_cylinder_volume(proto, kin, points: int = 17) -> None:
+    """The parameter file against its own kinematics: the cylinder keeps some volume at top dead
+    centre at every actuator length between the end stops (the TDC moves towards the head as the
+    displacement falls); else `ParameterError` naming [cylinder] dead_volume_m3, before the model
+    integrates a negative volume."""
+    from plant.parameters import ParameterError
+
+    m = proto.motor
+    top, _ = kin.dead_centres(np.linspace(m.l14_min_m, m.l14_max_m, points))
+    least = float(np.min(top))
+    need = -m.piston_area_m2 * least
+    if not proto.cylinder.dead_volume_m3 > need:
+        raise ParameterError(f"{proto.source}: [cylinder] dead_volume_m3: {proto.cylinder.dead_volume_m3:g} m³ leaves no "
+                             f"volume at top dead centre: the piston comes {-1e3 * least:.3g} mm past the 100 % TDC "
+                             f"between the end stops, {need:.3g} m³ with its {m.piston_diameter_m:g} m bore")
+
+
 def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
     """References per step (Eq 7 or a held setpoint, as l14 [m]), the model's mean actuator force for
     steps judged on it, and the linear model's settling time for steps that move the setpoint (the
@@ -39,6 +56,7 @@ def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
     prediction was 40 % off, against 2 % here)."""
     from vdlm_hil.run.controller import eq7_reference, hold_reference, settling_time
 
+    check_cylinder_volume(proto, kin)
     period = campaign.period_s
     refs, starts, targets, forces, predicted = [], [], [], [], []
     force_cache, gain_cache = {}, {}

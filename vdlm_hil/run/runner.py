@@ -58,6 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plant.errors import OptionError
 from plant.parameters import DEFAULT_PARAMETER_FILE
 from vdlm_hil.run.folders import LogFolderError
 from vdlm_hil.run.summary import EXIT_ABORTED, EXIT_BAD_INPUT, EXIT_FAILED, EXIT_PASSED  # noqa: F401 (exit codes of `run`)
@@ -231,6 +232,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
 
     # plan: nothing touched yet (the backend built, not configured: a setup that does not fit it is one line now)
     pacing = run_pacing(backend, pacing)
+    if viewer and not 0 < viewer_port < 65536:
+        raise OptionError(f"--viewer-port {viewer_port}: must be a port number in 1 ... 65535")
     proto = load_prototype(params)
     rig_config = load_rig_config(rig_config_path or SIM_RIG)
     events = EventLog()
