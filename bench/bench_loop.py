@@ -9,8 +9,9 @@ Each real-time line is a whole `vdlm-hil run` (the logger process writing run.mc
 (vdlm_hil.run.realtime); `normal`: --no-rt. `--load`: the load generator (vdlm_hil.run.loadgen,
 2 × cores busy processes at normal priority) runs through every line.
 Goal (issue 14): with --load, p99 lateness within 2× of the bare real-time loop's and no overruns
-in steady state. The bench campaign opens the overrun budget and the staleness limit (it counts,
-it does not stop); "max/1 s" is the most overruns within any 1 s window, what the shipped
+in steady state. The bench campaign opens the overrun budget and the staleness limit as far as the
+bench's rig config allows (the simulated rig's with its limits widened: it counts, it does not
+stop); "max/1 s" is the most overruns within any 1 s window, what the shipped
 `[safety] overrun_budget` (200 per `overrun_window_s` = 1 s) is measured against.
 """
 
@@ -37,8 +38,9 @@ name = "bench-hold"
 kp_per_m = 49.29
 ki_per_m_s = 1446.0
 [safety]
-overrun_budget = 100000000   # the bench counts overruns, it does not stop on them
-stale_periods = 1000000
+overrun_window_s = 60.0      # the bench counts overruns: it stops only on a loop that cannot keep up for a minute,
+overrun_budget = 29999       # one below the 30000 overruns (every other period) such a loop reaches in 60 s
+stale_periods = 1000         # 1 s
 [[step]]
 name = "warm-up"
 speed_rpm = 40.0
@@ -53,6 +55,22 @@ displacement = 1.0
 duration_s = {seconds}
 """
 PERIOD_NS = 1_000_000
+BENCH_LIMITS = {"max_sensor_silence_s = 0.02": "max_sensor_silence_s = 1.0",
+                "max_overrun_fraction = 0.25": "max_overrun_fraction = 0.5",
+                "max_overrun_window_s = 2.0": "max_overrun_window_s = 60.0"}
+"""The bench's rig: the simulated one (rigs/sim.toml) with the limits that let HOLD count rather than stop."""
+
+
+def bench_rig(out: Path) -> Path:
+    """rigs/sim.toml with `BENCH_LIMITS`, written into the bench's folder."""
+    from drivers.calibration import SIM_RIG
+
+    text = SIM_RIG.read_text()
+    for old, new in BENCH_LIMITS.items():
+        text = text.replace(old, new, 1)
+    path = out / "bench-rig.toml"
+    path.write_text(text)
+    return path
 
 
 def max_per_window(times_s: np.ndarray, window_s: float = 1.0) -> int:
@@ -105,6 +123,7 @@ def main() -> None:
     campaign_file = out / "hold.toml"
     campaign_file.write_text(HOLD.format(seconds=args.seconds))
     hold = load_campaign(campaign_file)
+    rig = bench_rig(out)
     logs = not args.no_logs
     load = Load() if args.load else None
     print(f"1 kHz, {args.seconds:g} s steady state per line (after 1 s warm-up); lateness in µs; "
@@ -121,7 +140,7 @@ def main() -> None:
             label = "SCHED_FIFO" if realtime else "normal priority"
             bare = bare_loop(args.seconds, realtime)
             print(row(f"bare sleep+spin, {label}", bare))
-            sim = loop_stats(execute(hold, out=out, pacing="realtime", logs=logs, realtime=request))
+            sim = loop_stats(execute(hold, out=out, pacing="realtime", logs=logs, realtime=request, rig_config_path=rig))
             print(row(f"sim backend, {label}", sim, bare))
             works.append((f"sim, {label}", sim))
             if not args.no_can:
@@ -134,7 +153,7 @@ def main() -> None:
                     print(row(f"bare sleep+spin (rig node), {label}", bare))
                     try:
                         can = loop_stats(execute(hold, backend="can", out=out, bus_options=node.daq_options,
-                                                 logs=logs, realtime=request))
+                                                 logs=logs, realtime=request, rig_config_path=rig))
                     except DaqError as exc:  # the handshake itself cannot keep time at normal priority under load
                         print(f"{f'can, rig node in a process, {label}':<40} did not start: {exc}")
                         continue

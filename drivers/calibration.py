@@ -1,5 +1,11 @@
 """The rig config (`drivers/rigs/*.toml`, shipped with the package): the bus to open, the rig
-emulator node's settings, and each channel's calibration from its sensor's certificate.
+emulator node's settings, the rig's hard limits, and each channel's calibration from its sensor's
+certificate.
+
+`[limits]` (`RigLimits`): what the rig itself tolerates, each value with its source in the file
+(datasheet, the rig node's command timeout, ...). A campaign may tighten each one, never loosen it:
+`vdlm_hil.run.campaign.check_rig_limits` refuses a campaign beyond them before anything runs. A key
+the file leaves out takes the default below, the prototype stand's (rigs/prototype.toml).
 
 The calibration is applied on top of the DBC's conversion: the DBC turns counts into SI by the
 sensor type's nominal scale and offset; the certificate corrects one unit,
@@ -71,6 +77,49 @@ class NodeSettings:
     delta_p_pa: float = 5e6
 
 
+PSI_PA = 6894.757
+ATMOSPHERE_PA = 101325.0
+
+
+@dataclass(frozen=True)
+class RigLimits:
+    """[limits]: the rig's hard limits (see the module docstring; the sources are in rigs/*.toml).
+    Pressures are absolute, as the alarms see them."""
+
+    actuator_pressure_rating_pa: float = 3000 * PSI_PA + ATMOSPHERE_PA  # the DAM actuators' rating
+    transducer_range_pa: float = 3000 * PSI_PA + ATMOSPHERE_PA  # PX4201-3KGV full scale: beyond, it reads saturated
+    max_sensor_silence_s: float = 0.02  # the longest a control channel may be silent before the valve goes safe
+    max_frozen_s: float = 0.1  # the longest a control channel may read one value before it counts as stuck
+    max_position_margin_m: float = 3e-3  # the actuator's own travel beyond its end stops
+    max_overrun_fraction: float = 0.25  # of the loop's periods within the overrun window
+    max_overrun_window_s: float = 2.0
+    max_safe_valve_command: float = 0.05  # |command| the "safe" valve command may be: the valve's null bias
+    max_delta_p_pa: float = 33e6  # the motor's pressure difference
+    max_speed_rpm: float = 148.0  # the motor's speed
+    source: str = ""  # where they were read: "<file> [limits]", or the defaults
+
+    @property
+    def max_actuator_pressure_pa(self) -> tuple[float, str]:
+        """The lower of the actuators' rating and the transducers' range, and its key."""
+        if self.transducer_range_pa <= self.actuator_pressure_rating_pa:
+            return self.transducer_range_pa, "transducer_range_pa"
+        return self.actuator_pressure_rating_pa, "actuator_pressure_rating_pa"
+
+
+_LIMIT_CHECKS = {  # key: (low, high, unit, low allowed): what a [limits] value may be at all
+    "actuator_pressure_rating_pa": (0.0, 1e8, "Pa", False),
+    "transducer_range_pa": (0.0, 1e8, "Pa", False),
+    "max_sensor_silence_s": (0.0, 1.0, "s", False),
+    "max_frozen_s": (0.0, 10.0, "s", False),
+    "max_position_margin_m": (0.0, 0.1, "m", False),
+    "max_overrun_fraction": (0.0, 0.5, "", False),  # a loop behind on every period overruns on every other one: 0.5
+    "max_overrun_window_s": (0.0, 60.0, "s", False),
+    "max_safe_valve_command": (0.0, 1.0, "", True),  # 0: the safe command is the valve's null exactly
+    "max_delta_p_pa": (0.0, 4e7, "Pa", False),  # the DBC's range
+    "max_speed_rpm": (0.0, 300.0, "rpm", False),  # the DBC's range
+}
+
+
 @dataclass(frozen=True)
 class RealtimeSettings:
     """[realtime]: the SCHED_FIFO priority of the application's loop and of the rig emulator node
@@ -89,6 +138,7 @@ class RigConfig:
     calibration: Calibration = field(default_factory=Calibration)
     as_built: AsBuilt = field(default_factory=AsBuilt)  # the simulated rig's deviations from the model
     realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
+    limits: RigLimits = field(default_factory=lambda: RigLimits(source="the defaults (drivers/calibration.py RigLimits)"))
 
     @property
     def bus_options(self) -> dict:
@@ -114,12 +164,29 @@ def load_rig_config(path: str | Path = SIM_RIG) -> RigConfig:
     if not path.exists():
         raise ParameterError(f"{path}: no such file (shipped rig configs: {', '.join(shipped_names(RIGS_DIR))})")
     data = read_toml(path)
-    unknown = sorted(set(data) - {"bus", "node", "calibration", "as_built", "realtime"})
+    unknown = sorted(set(data) - {"bus", "node", "limits", "calibration", "as_built", "realtime"})
     if unknown:
-        raise ParameterError(f"{path}: [{unknown[0]}]: unknown section (expected bus, node, calibration, as_built, realtime)")
+        raise ParameterError(f"{path}: [{unknown[0]}]: unknown section (expected bus, node, limits, calibration, as_built, "
+                             "realtime)")
     return RigConfig(str(path), _bus(data.get("bus"), path), _node(data.get("node", {}), path),
                      _calibration(data.get("calibration"), path), AsBuilt.from_table(data.get("as_built", {}), str(path)),
-                     _realtime(data.get("realtime", {}), path))
+                     _realtime(data.get("realtime", {}), path), _limits(data.get("limits"), path))
+
+
+def _limits(table, path) -> RigLimits:
+    if table is None:
+        return RigLimits(source=f"the defaults (drivers/calibration.py RigLimits: {path} has no [limits])")
+    check_table(table, _LIMIT_CHECKS, "limits", path)
+    values = {}
+    for key, value in table.items():
+        low, high, unit, low_allowed = _LIMIT_CHECKS[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ParameterError(f"{path}: [limits] {key}: must be a number, got {value!r}")
+        if not (math.isfinite(value) and (low <= value if low_allowed else low < value) and value <= high):
+            span = f"{'[' if low_allowed else '('}{low:g}, {high:g}] {unit}".rstrip()
+            raise ParameterError(f"{path}: [limits] {key}: must lie in {span}, got {value!r}")
+        values[key] = float(value)
+    return RigLimits(**values, source=f"{path} [limits]")
 
 
 def _realtime(table, path) -> RealtimeSettings:

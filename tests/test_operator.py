@@ -28,8 +28,8 @@ operator = "campaign-operator"
 kp_per_m = 49.29
 ki_per_m_s = 1446.0
 [safety]
-stale_periods = 250         # a shared machine stalls processes for up to ~120 ms: not what this test is about
-overrun_budget = 1000000
+overrun_budget = 500        # the rig's largest (rigs/sim.toml [limits]: a quarter of the periods within 2 s):
+overrun_window_s = 2.0      # a shared machine's stalls are not what this test is about
 [[step]]
 name = "long hold"
 speed_rpm = 40.0

@@ -5,7 +5,7 @@ Hardware is any bus that is not a simulation: python-can's `virtual` interface, 
 everything else (a real adapter, socketcand on another host, any other interface) is taken as a
 real rig, since a wrong guess that way only costs a question. For hardware the command prints the
 pre-run summary (rig config, bus, each channel's calibration certificate, the limits the safety
-checks, the campaign and its safe-state policy) and asks to go on; `--yes` skips the question
+checks and the rig's own, the campaign and its safe-state policy) and asks to go on; `--yes` skips the question
 (also needed when stdin is not a terminal: no silent yes). A rig config whose certificates still
 read "to enter" (rigs/prototype.toml as shipped) refuses to drive hardware unless
 `--allow-uncalibrated`: its pressures and positions would be the sensors' nominal values.
@@ -53,6 +53,16 @@ def placeholder_channels(rig_config) -> list[str]:
     return [c for c, cert in zip(CHANNELS, rig_config.calibration.certificates) if cert.lower().startswith(PLACEHOLDER)]
 
 
+def _rig_limits_line(limits) -> str:
+    """The rig's own limits (rig config [limits]), which the campaign's above may only tighten."""
+    pressure, key = limits.max_actuator_pressure_pa
+    return (f"rig limits ({limits.source}): actuator pressure <= {pressure / 1e6:g} MPa ({key}); data silent <= "
+            f"{limits.max_sensor_silence_s * 1e3:g} ms; stuck <= {limits.max_frozen_s * 1e3:g} ms; margin <= "
+            f"{limits.max_position_margin_m * 1e3:g} mm; overruns <= {limits.max_overrun_fraction:g} of the periods "
+            f"within <= {limits.max_overrun_window_s:g} s; |safe command| <= {limits.max_safe_valve_command:g}; "
+            f"Δp <= {limits.max_delta_p_pa / 1e6:g} MPa; speed <= {limits.max_speed_rpm:g} rpm")
+
+
 def prerun_summary(campaign, rig_config, bus: dict) -> str:
     """What a run on hardware will do, for the operator to read before it starts."""
     s, g, p = campaign.safety, campaign.gains, campaign.safe_state
@@ -63,6 +73,7 @@ def prerun_summary(campaign, rig_config, bus: dict) -> str:
     lines += [f"limits: actuator pressure <= {s.max_actuator_pressure_pa / 1e6:g} MPa (absolute); stroke within "
               f"{s.position_margin_m * 1e3:g} mm of the end stops; data stale after {s.stale_periods} periods; "
               f"{s.overrun_budget} overruns; valve command {g.u_min:g} ... {g.u_max:g}, safe {s.safe_valve_command:g}",
+              _rig_limits_line(rig_config.limits),
               f"campaign: {campaign.name} ({campaign.path}), operator {campaign.operator or '(not given)'}; "
               f"{len(campaign.steps)} steps, {campaign.duration_s:g} s; speeds "
               f"{', '.join(sorted({f'{st.speed_rpm:g}' for st in campaign.steps}))} rpm; Δp up to "

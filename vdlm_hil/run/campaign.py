@@ -28,10 +28,20 @@
                     to where the next step starts along the paper's Eq 7 with this settling time,
                     never as a step; twice the default campaign's moves: a recovery is no time to be
                     fast); on_pause = "hold" (default: an operator's pause holds the displacement
-                    under control) or "safe_state" (the valve safe while paused).
+                    under control) or "safe_state" (the valve safe while paused); on_control_lost =
+                    "abort" (default: the control socket of `vdlm-hil ctl` stopped answering, so the
+                    operator's abort may no longer arrive: the run stops with the valve safe, exit 3)
+                    or "continue" (the run goes on with the keys and SIGINT; the console and the
+                    events say the socket is gone).
 
 `load_campaign` checks everything before a run starts; the first problem raises `CampaignError`
-with one line naming the file, the step and the key.
+with one line naming the file, the step and the key. Every number must lie in a sane finite range,
+and a criterion must be able to mean something: a settling time or a settle limit not shorter than
+its step, a hold band as wide as the displacement range (50 ... 100 %: no reading fails it), a
+force band of 100 % or more (a rig that pushes nothing passes it), an overrun budget no loop can
+exceed, an alarm that can never clear or never trip are refused. `check_rig_limits` then holds the
+campaign against the rig config's `[limits]` (`drivers.calibration.RigLimits`): a campaign may
+tighten the rig's limits, never loosen them (the runner calls it before anything runs).
 """
 
 from __future__ import annotations
@@ -61,6 +71,15 @@ class CampaignError(UserError, ValueError):
 
 SAFE_STATE_POLICIES = ("abort", "continue", "retry")
 PAUSE_ACTIONS = ("hold", "safe_state")
+CONTROL_LOST_ACTIONS = ("abort", "continue")
+MAX_KP_PER_M = 1e4
+"""Largest proportional gain: 0.1 mm of l14 error would open the valve fully (the shipped 49.3: 20 mm)."""
+MAX_KI_PER_M_S = 1e6
+"""Largest integral gain: 1 µm of error would open the valve fully within a second (the shipped 1446: 0.7 mm)."""
+HOLD_RANGE = 0.5
+"""Width of the displacement range (50 ... 100 %): a hold band this wide no reading can fail."""
+CAN_FRAMES_PER_S = 1e6 / 47
+"""The most frames a 1 Mbit/s CAN bus carries: 47 bits for a frame without data and its gap."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +92,7 @@ class SafeStatePolicy:
     recovery_timeout_s: float = 10.0
     reapproach_settling_time_s: float = 0.3
     on_pause: str = "hold"
+    on_control_lost: str = "abort"
 
 
 @dataclass(frozen=True)
@@ -218,16 +238,19 @@ def load_campaign(path: str | Path) -> Campaign:
 
     where = f"{path}: [controller]"
     ctl = _table(where, data, "controller", _CONTROLLER_KEYS, required=True)
-    values = [_number(where, ctl, "kp_per_m", _REQUIRED), _number(where, ctl, "ki_per_m_s", _REQUIRED),
+    values = [_number(where, ctl, "kp_per_m", _REQUIRED, check=lambda v: 0 <= v <= MAX_KP_PER_M,
+                      problem=f"must lie in [0, {MAX_KP_PER_M:g}] (1/m)"),
+              _number(where, ctl, "ki_per_m_s", _REQUIRED, check=lambda v: 0 <= v <= MAX_KI_PER_M_S,
+                      problem=f"must lie in [0, {MAX_KI_PER_M_S:g}] (1/(m·s))"),
               _number(where, ctl, "u_min", -1.0), _number(where, ctl, "u_max", 1.0)]
     try:
         gains = PiGains(*values)
     except ValueError as exc:
         raise CampaignError(f"{where}: {exc}") from None
 
-    safety = _safety(path, data)
     policy = _safe_state(path, data)
     steps = _steps(path, data, initial, period_s)
+    safety = _safety(path, data, period_s, sum(st.duration_s for st in steps))
     return Campaign(str(path), text, name, _string(f"{path}: [campaign]", meta, "operator", ""),
                     _string(f"{path}: [campaign]", meta, "rig", ""), _string(f"{path}: [campaign]", meta, "description", ""),
                     period_s, seed, initial, gains, safety, steps, policy)
@@ -244,7 +267,7 @@ def _safe_state(path: Path, data: dict) -> SafeStatePolicy:
     where = f"{path}: [safe_state]"
     table = _table(where, data, "safe_state", tuple(f.name for f in fields(SafeStatePolicy)))
     d = SafeStatePolicy()
-    return SafeStatePolicy(
+    policy = SafeStatePolicy(
         _choice(where, table, "policy", d.policy, SAFE_STATE_POLICIES),
         _number(where, table, "retries", d.retries, check=lambda v: 1 <= v <= 10, problem="must lie in [1, 10]",
                 integer=True),
@@ -253,17 +276,47 @@ def _safe_state(path: Path, data: dict) -> SafeStatePolicy:
                 problem="must lie in (0, 120]"),
         _number(where, table, "reapproach_settling_time_s", d.reapproach_settling_time_s,
                 check=lambda v: 0.02 <= v <= 10, problem="must lie in [0.02, 10]"),
-        _choice(where, table, "on_pause", d.on_pause, PAUSE_ACTIONS))
+        _choice(where, table, "on_pause", d.on_pause, PAUSE_ACTIONS),
+        _choice(where, table, "on_control_lost", d.on_control_lost, CONTROL_LOST_ACTIONS))
+    if not policy.clear_for_s < policy.recovery_timeout_s:
+        raise CampaignError(f"{where} clear_for_s: {policy.clear_for_s:g} s, not shorter than recovery_timeout_s "
+                            f"({policy.recovery_timeout_s:g} s): the alarms could never have been clear that long in time")
+    return policy
 
 
-def _safety(path: Path, data: dict) -> SafetyConfig:
+def _safety_ranges(period_s: float, campaign_s: float) -> dict:
+    """Per [safety] key: (check, problem) of a value that can mean something in this campaign."""
+    never = campaign_s / period_s  # periods in the campaign: a count beyond them never trips
+    return {
+        "safe_valve_command": (lambda v: -1 <= v <= 1, "must lie in [-1, 1]"),
+        "stale_periods": (lambda v: 1 <= v <= never, f"must lie in [1, {never:g}] (the campaign's periods)"),
+        "max_actuator_pressure_pa": (lambda v: 0 < v <= 1e8, "must lie in (0, 1e8] Pa"),
+        "position_margin_m": (lambda v: 0 <= v <= 0.1, "must lie in [0, 0.1] m"),
+        "overrun_budget": (lambda v: v >= 0, "must be >= 0"),
+        "overrun_window_s": (lambda v: period_s <= v <= MAX_CAMPAIGN_S, f"must lie in [period_s, {MAX_CAMPAIGN_S:g}] s"),
+        "frozen_periods": (lambda v: 2 <= v <= never, f"must lie in [2, {never:g}] (the campaign's periods)"),
+        "foreign_frames_per_period": (lambda v: 0 <= v < CAN_FRAMES_PER_S * period_s,
+                                      f"must lie in [0, {CAN_FRAMES_PER_S * period_s:.3g}) (more than a 1 Mbit/s CAN bus "
+                                      "carries in a period never trips)"),
+    }
+
+
+def _safety(path: Path, data: dict, period_s: float, campaign_s: float) -> SafetyConfig:
     where = f"{path}: [safety]"
     table = _table(where, data, "safety", _SAFETY_KEYS)
+    ranges = _safety_ranges(period_s, campaign_s)
     values = {}
     for f in _SAFETY_FIELDS:
-        value = _number(where, table, f.name, None, integer=f.type == "int")
+        check, problem = ranges[f.name]
+        value = _number(where, table, f.name, None, check=check, problem=problem, integer=f.type == "int")
         if value is not None:
             values[f.name] = value
+    window_s = values.get("overrun_window_s", SafetyConfig.overrun_window_s)
+    most = math.floor(window_s / period_s / 2)  # a loop behind on every period overruns every other one
+    if values.get("overrun_budget", SafetyConfig.overrun_budget) >= most:
+        raise CampaignError(f"{where} overrun_budget: {values.get('overrun_budget', SafetyConfig.overrun_budget)} "
+                            f"overruns within {window_s:g} s can never be exceeded (a loop that cannot keep up overruns "
+                            f"at most every other period: {most})")
     alarms = table.get("alarm", [])
     if not isinstance(alarms, list):
         raise CampaignError(f"{where} alarm: must be an array of tables ([[safety.alarm]])")
@@ -275,14 +328,22 @@ def _safety(path: Path, data: dict) -> SafetyConfig:
         _known_keys(at, entry, _ALARM_KEYS)
         spec = {"name": _string(at, entry, "name", _REQUIRED), "signal": _string(at, entry, "signal", _REQUIRED),
                 "action": _string(at, entry, "action", "indicate")}
-        for key in ("low", "high", "hysteresis", "persistence_s"):
+        for key in ("low", "high", "hysteresis"):
             value = _number(at, entry, key, None)
             if value is not None:
                 spec[key] = value
+        persistence = _number(at, entry, "persistence_s", None, check=lambda v: 0 <= v < campaign_s,
+                              problem=f"must lie in [0, {campaign_s:g}) s (the campaign's length: longer never trips)")
+        if persistence is not None:
+            spec["persistence_s"] = persistence
         try:
-            extra.append(AlarmSpec(**spec))
+            alarm = AlarmSpec(**spec)
         except ValueError as exc:
             raise CampaignError(f"{at}: {exc}") from None
+        if not 2 * alarm.hysteresis < alarm.high - alarm.low:
+            raise CampaignError(f"{at} hysteresis: {alarm.hysteresis:g}, not less than half of high - low "
+                                f"({alarm.high - alarm.low:g}): the alarm could never clear")
+        extra.append(alarm)
     try:
         return SafetyConfig(**values, extra=tuple(extra))
     except ValueError as exc:
@@ -327,19 +388,22 @@ def _steps(path: Path, data: dict, initial: float, period_s: float) -> tuple[Ste
         disp = _displacement(at, entry, "displacement")
         duration = _number(at, entry, "duration_s", _REQUIRED, check=lambda v: period_s <= v <= MAX_CAMPAIGN_S,
                            problem=f"must lie in [period_s, {MAX_CAMPAIGN_S:g}]")
-        settling = _number(at, entry, "settling_time_s", None, check=lambda v: v > 0, problem="must be > 0")
+        settling = _number(at, entry, "settling_time_s", None, check=lambda v: 0 < v < duration,
+                           problem=f"must lie in (0, duration_s = {duration:g} s) (the move settles within its step)")
         crit = entry.get("criteria", {})
         if not isinstance(crit, dict):
             raise CampaignError(f"{at} criteria: must be a table ([step.criteria])")
         _known_keys(at, crit, _CRITERIA_KEYS, prefix="criteria.")
-        positive = dict(check=lambda v: v > 0, problem="must be > 0")
         in_criteria = f"{at} criteria:"
         criteria = Criteria(
-            _number(in_criteria, crit, "hold_within", None, **positive),
+            _number(in_criteria, crit, "hold_within", None, check=lambda v: 0 < v < HOLD_RANGE,
+                    problem=f"must lie in (0, {HOLD_RANGE:g}) (a band as wide as the 50 ... 100 % range never fails)"),
             _number(in_criteria, crit, "hold_after_s", None, check=lambda v: 0 <= v < duration,
                     problem="must lie in [0, duration_s)"),
-            _number(in_criteria, crit, "settle_within_s", None, **positive),
-            _number(in_criteria, crit, "mean_force_within", None, **positive))
+            _number(in_criteria, crit, "settle_within_s", None, check=lambda v: 0 < v < duration,
+                    problem=f"must lie in (0, duration_s = {duration:g} s) (settling is measured within the step)"),
+            _number(in_criteria, crit, "mean_force_within", None, check=lambda v: 0 < v < 1,
+                    problem="must lie in (0, 1) (a band of 100 % or more passes a rig that pushes no force)"))
         step = Step(k, name, speed, dp, disp, duration, settling, criteria, previous, _faults(at, entry, duration))
         if criteria.settle_within_s is not None and not step.moves:
             raise CampaignError(f"{at} criteria.settle_within_s: the setpoint does not change in this step")
@@ -355,3 +419,44 @@ def _steps(path: Path, data: dict, initial: float, period_s: float) -> tuple[Ste
         raise CampaignError(f"{path}: [[step]]: the steps last {total:g} s, more than {MAX_CAMPAIGN_S:g} s "
                             "(split the campaign)")
     return tuple(steps)
+
+
+def check_rig_limits(campaign: Campaign, limits) -> None:
+    """The campaign against the rig's hard limits (`drivers.calibration.RigLimits`): it may tighten
+    them, never loosen them. The first value beyond one raises `CampaignError`: one line naming the
+    campaign's key, its value, the rig's limit and where that limit comes from."""
+    given = tomllib.loads(campaign.text).get("safety", {}) if campaign.text else {}
+    s, period = campaign.safety, campaign.period_s
+    rig = f"the rig's limit ({limits.source})"
+
+    def refuse(key: str, value: str, limit: str) -> None:
+        default = "" if key in given else " (the default: set it in the campaign)"
+        raise CampaignError(f"{campaign.path}: [safety] {key} = {value}{default}: beyond {limit}, {rig}")
+
+    pressure, pressure_key = limits.max_actuator_pressure_pa
+    if s.max_actuator_pressure_pa > pressure:
+        refuse("max_actuator_pressure_pa", f"{s.max_actuator_pressure_pa:g} Pa", f"{pressure_key} = {pressure:g} Pa")
+    if s.stale_periods * period > limits.max_sensor_silence_s + 1e-12:
+        refuse("stale_periods", f"{s.stale_periods} ({s.stale_periods * period:g} s at period_s = {period:g} s)",
+               f"max_sensor_silence_s = {limits.max_sensor_silence_s:g} s")
+    if s.frozen_periods * period > limits.max_frozen_s + 1e-12:
+        refuse("frozen_periods", f"{s.frozen_periods} ({s.frozen_periods * period:g} s at period_s = {period:g} s)",
+               f"max_frozen_s = {limits.max_frozen_s:g} s")
+    if s.position_margin_m > limits.max_position_margin_m:
+        refuse("position_margin_m", f"{s.position_margin_m:g} m", f"max_position_margin_m = {limits.max_position_margin_m:g} m")
+    if s.overrun_window_s > limits.max_overrun_window_s:
+        refuse("overrun_window_s", f"{s.overrun_window_s:g} s", f"max_overrun_window_s = {limits.max_overrun_window_s:g} s")
+    periods = s.overrun_window_s / period
+    if s.overrun_budget > limits.max_overrun_fraction * periods + 1e-9:
+        refuse("overrun_budget", f"{s.overrun_budget} (of {periods:g} periods within overrun_window_s = "
+               f"{s.overrun_window_s:g} s)", f"max_overrun_fraction = {limits.max_overrun_fraction:g} "
+               f"({math.floor(limits.max_overrun_fraction * periods + 1e-9)} periods)")
+    if abs(s.safe_valve_command) > limits.max_safe_valve_command:
+        refuse("safe_valve_command", f"{s.safe_valve_command:g}", f"±max_safe_valve_command = {limits.max_safe_valve_command:g}")
+    for step in campaign.steps:
+        at = f"{campaign.path}: [[step]] {step.index + 1} ({step.name!r})"
+        if step.delta_p_pa > limits.max_delta_p_pa:
+            raise CampaignError(f"{at} delta_p_pa = {step.delta_p_pa:g} Pa: beyond max_delta_p_pa = "
+                                f"{limits.max_delta_p_pa:g} Pa, {rig}")
+        if step.speed_rpm > limits.max_speed_rpm:
+            raise CampaignError(f"{at} speed_rpm = {step.speed_rpm:g}: beyond max_speed_rpm = {limits.max_speed_rpm:g}, {rig}")

@@ -220,6 +220,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from plant.parameters import load_prototype
     from plant.rig import Rig
     from vdlm_hil.run.backends import open_run_backend, run_pacing, run_readiness
+    from vdlm_hil.run.campaign import check_rig_limits
     from vdlm_hil.run.controller import PiController
     from vdlm_hil.run.estimator import DisplacementMap, Estimator
     from vdlm_hil.run.folders import check_log_folder, make_run_dir
@@ -236,6 +237,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         raise OptionError(f"--viewer-port {viewer_port}: must be a port number in 1 ... 65535")
     proto = load_prototype(params)
     rig_config = load_rig_config(rig_config_path or SIM_RIG)
+    check_rig_limits(campaign, rig_config.limits)  # a campaign tightens the rig's limits, never loosens them
     events = EventLog()
     sequence: list[Sequencer] = []
     model: dict = {}  # the kinematics and the displacement map, once planned
@@ -445,7 +447,7 @@ def _step_rows(judged: list) -> list[dict]:
 def _command(args: argparse.Namespace) -> int:
     from drivers.daq import DaqError
     from drivers.faults import parse_fault
-    from vdlm_hil.run.campaign import load_campaign
+    from vdlm_hil.run.campaign import check_rig_limits, load_campaign
     from vdlm_hil.text import printable
 
     campaign = load_campaign(args.campaign)  # a bad file: CampaignError, one line, exit 2 (cli.main)
@@ -461,6 +463,7 @@ def _command(args: argparse.Namespace) -> int:
         from vdlm_hil.operator.prerun import check_before_hardware
 
         rig_config = load_rig_config(args.rig_config or SIM_RIG)
+        check_rig_limits(campaign, rig_config.limits)  # before the operator is asked anything
         check_before_hardware(campaign, rig_config, {**rig_config.bus, **bus_options}, yes=args.yes,
                               allow_uncalibrated=args.allow_uncalibrated)  # PreRunRefused: one line, exit 2
     from vdlm_hil.run.realtime import request_from_args

@@ -95,7 +95,9 @@ class AlarmSpec:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """The standard alarms of the stand (built by `alarms()`) plus any extra ones."""
+    """The standard alarms of the stand (built by `alarms()`) plus any extra ones. A campaign's values
+    may only tighten the rig's own limits (the rig config's [limits], `drivers.calibration.RigLimits`;
+    held against them by `vdlm_hil.run.campaign.check_rig_limits` before a run)."""
 
     safe_valve_command: float = 0.0
     stale_periods: int = 5  # a channel not updated for more than this many periods is stale
