@@ -5,6 +5,7 @@ criterion; the abort leaves the valve at its safe command and exits 3 with the r
 
 import json
 import os
+import pwd
 import shutil
 import stat
 import subprocess
@@ -263,7 +264,7 @@ def test_pause_in_safe_state_then_skip(tmp_path):
         run = next(folder.glob("*.sock")).stem
         time.sleep(0.5)
         for action, wait in (("pause", 1.0), ("resume", 0.5), ("skip", 0.3), ("skip", 0.0)):
-            replies.append(send(run, action, source="test", folder=folder))
+            replies.append(send(run, action, folder=folder))
             time.sleep(wait)
 
     helper = threading.Thread(target=operate, daemon=True)
@@ -273,7 +274,8 @@ def test_pause_in_safe_state_then_skip(tmp_path):
     assert all(r.ok for r in replies), replies
     s = result.summary
     assert [st["status"] for st in s["steps"]] == ["skipped", "skipped", "pass"] and result.exit_code == 1
-    assert s["steps"][0]["failed_by"] == "skipped: skipped by test"
+    me = pwd.getpwuid(os.getuid()).pw_name  # the source: the peer's credentials, as the server reads them
+    assert s["steps"][0]["failed_by"] == f"skipped: skipped by ctl pid {os.getpid()} ({me})"
     ops = {e.action: e.t_s for e in result.events if e.kind == "operator"}
     r = result.records
     paused = r[(r["t_s"] > ops["pause"] + 0.01) & (r["t_s"] < ops["resume"])]

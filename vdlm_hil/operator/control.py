@@ -50,6 +50,14 @@ class OperatorControl:
         """The loop's time: the period about to run."""
         return (self.loop.k if self.loop is not None else 0) * self.period_s
 
+    def stop(self, reason: str) -> None:
+        """Stop the run after the current period, the valve safe, as an abort does (a pause ends);
+        the caller records why (the session, when the control socket is lost)."""
+        with self._lock:
+            if self.loop is not None:
+                self.loop.stop_requested = reason
+            self.paused = False
+
     def submit(self, action: str, text: str = "", source: str = "") -> Reply:
         """Apply one command (see the module docstring); thread-safe, never waits for the loop."""
         text = " ".join(text.split())  # one line in every log

@@ -2,15 +2,15 @@
 campaign from a second terminal, over its control socket (`vdlm_hil.operator.channel`).
 
 RUN is the run id (`20261215T092651Z-default`) or its folder (`logs/<run-id>`); without it the one
-run of this user that is running. Exit codes: 0 the run took the command, 1 it refused it (e.g.
-resume when not paused), 2 no such run, several running and none named, or bad input.
+run of this user that is running: a socket nobody answers on (a run that was killed) does not
+count. Exit codes: 0 the run took the command, 1 it refused it (e.g. resume when not paused), 2 no
+such run, several running and none named, or bad input. Who sent the command is the run's to say
+(the peer's credentials), not ctl's.
 """
 
 from __future__ import annotations
 
 import argparse
-import getpass
-import os
 import sys
 from pathlib import Path
 
@@ -30,7 +30,8 @@ def add_parser(sub) -> None:
 
 
 def command(args: argparse.Namespace) -> int:
-    from vdlm_hil.operator.channel import ChannelError, running_runs, send
+    from vdlm_hil.operator.channel import ChannelError, live_runs, send
+    from vdlm_hil.text import printable
 
     words = list(args.words)
     run = None
@@ -46,17 +47,20 @@ def command(args: argparse.Namespace) -> int:
         return 2
     try:
         if run is None:
-            runs = running_runs()
+            runs, stale = live_runs()
             if len(runs) != 1:
                 state = f"{len(runs)} runs of this user are running: {', '.join(runs)}; name one" if runs else \
                     "no run of this user is running"
-                print(f"vdlm-hil: ctl: {state}", file=sys.stderr)
+                if stale and not runs:
+                    state += (f" ({len(stale)} stale socket{'s' if len(stale) > 1 else ''} of runs that ended without "
+                              "removing it: the next run or `vdlm-hil recover` removes them)")
+                print(printable(f"vdlm-hil: ctl: {state}"), file=sys.stderr)
                 return 2
             run = runs[0]
-        reply = send(run, action, text, source=f"ctl pid {os.getpid()} ({getpass.getuser()})")
+        reply = send(run, action, text)
     except ChannelError as exc:
-        print(f"vdlm-hil: ctl: {exc}", file=sys.stderr)
+        print(printable(f"vdlm-hil: ctl: {exc}"), file=sys.stderr)
         return 2
-    print(f"{run}: {reply.message}" if reply.ok else f"vdlm-hil: ctl: {run}: refused: {reply.message}",
+    print(printable(f"{run}: {reply.message}" if reply.ok else f"vdlm-hil: ctl: {run}: refused: {reply.message}"),
           file=sys.stdout if reply.ok else sys.stderr)
     return 0 if reply.ok else 1

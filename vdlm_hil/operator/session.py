@@ -3,9 +3,17 @@
 the console lines (`Console`). The runner makes one when the run folder exists, polls it from its
 progress thread and closes it when the loop has stopped.
 
-A control socket that cannot be made (a socket folder that is not this user's alone) is one line
-and the run goes on without it: the keys and SIGINT still work, and refusing to run would only
-push operators to run without the check.
+The control socket is watched: each poll asks its `health()`. When it stops working during the
+run (its thread ended, its socket file removed), the operator's `vdlm-hil ctl abort` may no longer
+arrive: the run says so on the console (also a quiet one) and in its events (kind "operator",
+action "channel_lost"), then does what `[safe_state] on_control_lost` says: "abort" (the default)
+stops the run with the valve safe, stop reason "control channel lost: …", exit 3; "continue" goes
+on with the keys and SIGINT.
+
+A control socket that cannot be made at the start (its folder cannot be had, the path is too long
+for a Unix socket) is one line and an event, and the run goes on without it: the keys and SIGINT
+still work, and refusing to run would only push operators to run without the check. A socket folder
+that is not this user's alone is no such case: the run takes a private one beside it and names it.
 """
 
 from __future__ import annotations
@@ -16,24 +24,41 @@ from vdlm_hil.operator.channel import ChannelError, ControlServer
 from vdlm_hil.operator.console import Console, _write
 from vdlm_hil.operator.control import OperatorControl
 from vdlm_hil.operator.keys import HINT, KeyReader
-from vdlm_hil.run.samples import EventLog
+from vdlm_hil.run.samples import Event, EventKind, EventLog
+from vdlm_hil.text import printable
+
+CHANNEL = "control socket"
+"""The event channel of what the session says about the control socket."""
 
 
 class OperatorSession:
-    """See the module docstring; `console=False` (a quiet run) prints no event lines and reads no keys."""
+    """See the module docstring; `console=False` (a quiet run) prints no event lines and reads no keys;
+    `on_control_lost`: the campaign's `[safe_state] on_control_lost`."""
 
     def __init__(self, events: EventLog, period_s: float, run_id: str, *, console: bool = True,
-                 socket_folder: str | Path | None = None):
+                 socket_folder: str | Path | None = None, on_control_lost: str = "abort"):
         self.control = OperatorControl(events, period_s)
         self.console = Console(events) if console else None
+        self.on_control_lost = on_control_lost
         self.server = None
+        self.lost = ""  # why the control socket stopped working, once it has
         try:
             self.server = ControlServer(self.control, run_id, socket_folder)
+            if self.server.notice:
+                self._say(f"control socket: {self.server.notice}")
             if self.server.path.stem != run_id:  # another log folder's run of the same id holds run_id.sock
-                _write(f"vdlm-hil: control this run with `vdlm-hil ctl {self.server.path.stem} …`")
+                self._say(f"control this run with `vdlm-hil ctl {self.server.path.stem} …`", event=False)
         except ChannelError as exc:
-            _write(f"vdlm-hil: {exc}; no `vdlm-hil ctl` for this run")
+            self._say(f"{exc}; no `vdlm-hil ctl` for this run")
         self.keys = KeyReader(self.control, notify=_write) if console else None
+
+    def _say(self, line: str, event: bool = True, action: str = "channel") -> None:
+        """A line on the console (the console's own event line where there is one) and, with `event`, an event."""
+        if event:
+            self.control.events.append(Event(self.control.now_s(), EventKind.OPERATOR, line, CHANNEL, action=action,
+                                             step=self.control.step))
+        if not event or self.console is None:
+            _write(printable(f"vdlm-hil: {line}"))
 
     @property
     def hint(self) -> str:
@@ -45,8 +70,22 @@ class OperatorSession:
         self.control.attach(loop)
 
     def poll(self) -> None:
+        if self.server is not None and not self.lost:
+            why = self.server.health()
+            if why:
+                self._channel_lost(why)
         if self.console is not None:
             self.console.poll()
+
+    def _channel_lost(self, why: str) -> None:
+        self.lost = why
+        if self.on_control_lost == "continue":
+            then = "the run goes on ([safe_state] on_control_lost = \"continue\"): the keys and Ctrl-C still work"
+        else:
+            then = "the run stops with the valve safe ([safe_state] on_control_lost = \"abort\")"
+        self._say(f"control channel lost: {why}; `vdlm-hil ctl` cannot reach this run; {then}", action="channel_lost")
+        if self.on_control_lost != "continue":
+            self.control.stop(f"control channel lost: {why}")
 
     def close(self) -> None:
         if self.keys is not None:

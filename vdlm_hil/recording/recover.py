@@ -16,6 +16,9 @@ incomplete". A file that cannot be read is one line: an MCAP whose start cannot 
 damaged in the middle (its end is there, so it was not cut: rewriting it would drop what follows
 the damage), is left as it is.
 
+A control socket the run left (`<run-id>.sock`, nobody answering on it) is removed, so that the
+unnamed `vdlm-hil ctl` finds the run that is live.
+
 The summary (summary.json, summary.md, report.html, the catalog's row) is written when run.mcap
 was recovered, or when the folder has none: the steps the file holds whole are judged by their
 criteria as the run would have (the campaign re-planned from the start document's campaign text
@@ -267,6 +270,15 @@ def _judge_steps(meta: dict, samples: np.ndarray, events: list) -> list[dict] | 
     return rows
 
 
+def stale_socket_lines(run_id: str) -> list[str]:
+    """Remove the run's control sockets that nobody answers on (a killed run leaves `<run-id>.sock`,
+    which would keep the unnamed `vdlm-hil ctl` from finding the run that is live); a line each."""
+    from vdlm_hil.operator.channel import remove_stale
+
+    return [f"{path}: control socket of a run that is not running (nobody answers): removed"
+            for path in remove_stale(run_id=run_id, prune=True)]
+
+
 def recover_run(run_dir: str | Path) -> Recovery:
     """Finish run.mcap and run.rrd of a run folder where they did not close, and write the summary
     of what was completed; see the module docstring."""
@@ -284,6 +296,7 @@ def recover_run(run_dir: str | Path) -> Recovery:
         changed |= did
     if not lines:
         raise RunLogError(f"{run_dir}: no run.mcap or run.rrd")
+    lines += stale_socket_lines(run_dir.name)
     if read is not None and (read[2].get("recovered") or not (run_dir / "summary.json").exists()):
         from vdlm_hil.run.summary import write_summary
 
