@@ -59,9 +59,9 @@ BAD = [
     ("displacement = 0.5", "displacement = 0.3", "[[step]] 2 ('move') displacement: must lie in [0.5, 1.0]"),
     ("displacement = 0.5", 'displacement = "half"', "[[step]] 2 ('move') displacement: must be a number"),
     ("kp_per_m = 50.0\n", "", "[controller] kp_per_m: missing"),
-    ("ki_per_m_s = 1000.0", "ki_per_m_s = -1.0", "[controller]: PI gains must be >= 0"),
+    ("ki_per_m_s = 1000.0", "ki_per_m_s = -1.0", "[controller] ki_per_m_s: must lie in [0, 1e+06]"),
     ("hold_within = 0.005", "hold_within = 0.005\nhold_for = 1", "[[step]] 2 ('move') criteria.hold_for: unknown key"),
-    ("settle_within_s = 0.3", "settle_within_s = -0.3", "[[step]] 2 ('move') criteria: settle_within_s: must be > 0"),
+    ("settle_within_s = 0.3", "settle_within_s = -0.3", "[[step]] 2 ('move') criteria: settle_within_s: must lie in (0, "),
     ('name = "hold"\n', 'name = "hold"\nsettling_time_s = 0.1\n',
      "[[step]] 1 ('hold') settling_time_s: the setpoint does not change"),
     ("[controller]\n", '[[safety.alarm]]\nname = "a"\nsignal = "force_n"\naction = "panic"\n[controller]\n',
@@ -106,4 +106,13 @@ def test_missing_file_through_the_console_script(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "nope.toml: cannot read" in proc.stderr
+    assert not out.exists()
+
+
+def test_a_bad_viewer_port_exits_2_and_creates_nothing(tmp_path, capsys):
+    """It exited 2 naming --viewer-url, after the run folder was made."""
+    out = tmp_path / "logs"
+    assert main(["run", "--viewer", "--viewer-port", "99999", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["vdlm-hil: --viewer-port 99999: must be a port number in 1 ... 65535"]
     assert not out.exists()

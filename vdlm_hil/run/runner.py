@@ -62,6 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plant.errors import OptionError
 from plant.parameters import DEFAULT_PARAMETER_FILE
 from vdlm_hil.run.folders import LogFolderError
 from vdlm_hil.run.summary import EXIT_ABORTED, EXIT_BAD_INPUT, EXIT_FAILED, EXIT_PASSED  # noqa: F401 (exit codes of `run`)
@@ -224,6 +225,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from plant.parameters import load_prototype
     from plant.rig import Rig
     from vdlm_hil.run.backends import open_run_backend, run_pacing, run_readiness
+    from vdlm_hil.run.campaign import check_rig_limits
     from vdlm_hil.run.controller import PiController
     from vdlm_hil.run.estimator import DisplacementMap, Estimator
     from vdlm_hil.run.folders import check_log_folder, make_run_dir
@@ -238,8 +240,11 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
 
     # plan: nothing touched yet (the backend built, not configured: a setup that does not fit it is one line now)
     pacing = run_pacing(backend, pacing)
+    if viewer and not 0 < viewer_port < 65536:
+        raise OptionError(f"--viewer-port {viewer_port}: must be a port number in 1 ... 65535")
     proto = load_prototype(params)
     rig_config = load_rig_config(rig_config_path or SIM_RIG)
+    check_rig_limits(campaign, rig_config.limits)  # a campaign tightens the rig's limits, never loosens them
     events = EventLog()
     sequence: list[Sequencer] = []
     model: dict = {}  # the kinematics and the displacement map, once planned
@@ -313,7 +318,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                 raise DaqError(daq.reason)
             # steps
             session = OperatorSession(events, campaign.period_s, run_dir.name, console=progress,
-                                      socket_folder=socket_folder)
+                                      socket_folder=socket_folder, on_control_lost=campaign.safe_state.on_control_lost)
             session.attach(loop)
             sequencer.control = session.control
             wall_s, stop_reason, recorder_report = _run_steps(sequencer, recorder, session, pacing, progress, rt)
@@ -470,7 +475,8 @@ def _step_rows(judged: list) -> list[dict]:
 def _command(args: argparse.Namespace) -> int:
     from drivers.daq import DaqError
     from drivers.faults import parse_fault
-    from vdlm_hil.run.campaign import load_campaign
+    from vdlm_hil.run.campaign import check_rig_limits, load_campaign
+    from vdlm_hil.text import printable
 
     campaign = load_campaign(args.campaign)  # a bad file: CampaignError, one line, exit 2 (cli.main)
     faults = [parse_fault(spec) for spec in args.fault]  # FaultError: one line, exit 2
@@ -485,6 +491,7 @@ def _command(args: argparse.Namespace) -> int:
         from vdlm_hil.operator.prerun import check_before_hardware
 
         rig_config = load_rig_config(args.rig_config or SIM_RIG)
+        check_rig_limits(campaign, rig_config.limits)  # before the operator is asked anything
         check_before_hardware(campaign, rig_config, {**rig_config.bus, **bus_options}, yes=args.yes,
                               allow_uncalibrated=args.allow_uncalibrated)  # PreRunRefused: one line, exit 2
     from vdlm_hil.run.realtime import request_from_args
@@ -496,7 +503,7 @@ def _command(args: argparse.Namespace) -> int:
                          realtime=request_from_args(args, args.rig_config), viewer_url=args.viewer_url,
                          viewer_port=args.viewer_port, operator=args.operator)
     except (DaqError, LogFolderError) as exc:
-        print(f"vdlm-hil: {exc}", file=sys.stderr)
+        print(printable(f"vdlm-hil: {exc}"), file=sys.stderr)
         return EXIT_BAD_INPUT
     s = result.summary
     for step in s["steps"]:
@@ -506,11 +513,11 @@ def _command(args: argparse.Namespace) -> int:
         if settle:
             detail += f"; settling {_fmt(settle['measured_s'], 's')} measured, {_fmt(settle['predicted_s'], 's')} predicted"
         why = f" ({step['failed_by']})" if step.get("failed_by") else ""
-        print(f"step {step['index']} {step['name']}: {step['status']}{why}" + (f" — {detail.lstrip('; ')}" if detail else ""))
+        print(printable(f"step {step['index']} {step['name']}: {step['status']}{why}"
+                        + (f" — {detail.lstrip('; ')}" if detail else "")))
     t = s["timing"]
-    print(f"{s['status']}: {s['stop_reason'].removeprefix('aborted: ')}; {s['loop_time_s']:.2f} s of loop time in "
-          f"{s['wall_time_s']:.2f} s; "
-          f"lateness p99 {_fmt(t['lateness_us']['p99'])} µs, overruns {t['overruns']}")
+    print(printable(f"{s['status']}: {s['stop_reason'].removeprefix('aborted: ')}; {s['loop_time_s']:.2f} s of loop time "
+                    f"in {s['wall_time_s']:.2f} s; lateness p99 {_fmt(t['lateness_us']['p99'])} µs, overruns {t['overruns']}"))
     if s.get("realtime"):
         print(realtime_line(s["realtime"]))
     print(f"run folder: {result.run_dir}")
