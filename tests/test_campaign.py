@@ -107,3 +107,64 @@ def test_missing_file_through_the_console_script(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "nope.toml: cannot read" in proc.stderr
     assert not out.exists()
+
+
+DITHER = GOOD.replace('duration_s = 0.5\n[[step]]', 'duration_s = 0.5\ndither_amplitude_m = 5e-4\ndither_period_s = 0.25\n[[step]]', 1)
+
+
+def test_a_dithered_hold_loads_and_plans_a_triangle(tmp_path):
+    """The dither: a triangle of ±amplitude about the held l14, upwards first, at 4·amplitude/period both ways."""
+    import numpy as np
+
+    from plant.kinematics import MotorKinematics
+    from plant.parameters import load_prototype
+    from vdlm_hil.run.estimator import DisplacementMap
+    from vdlm_hil.run.plan import plan_campaign
+
+    path = tmp_path / "d.toml"
+    path.write_text(DITHER)
+    c = load_campaign(path)
+    assert c.steps[0].dither_amplitude_m == 5e-4 and c.steps[0].dither_period_s == 0.25 and c.steps[1].dither_amplitude_m is None
+    proto = load_prototype()
+    kin = MotorKinematics(proto)
+    ref = plan_campaign(c, proto, kin, DisplacementMap(kin)).references_m[0]
+    held = proto.motor.l14_full_m
+    speed = np.diff(ref) / c.period_s
+    assert np.isclose(ref.max() - held, 5e-4, atol=1e-5) and np.isclose(held - ref.min(), 5e-4, atol=1e-5)  # sampled at 1 ms
+    assert ref[1] > ref[0] == held  # from the held value, upwards first
+    assert np.allclose(np.abs(speed[np.abs(np.diff(np.sign(speed), prepend=np.sign(speed[0]))) == 0]), 4 * 5e-4 / 0.25)
+    assert np.isclose(ref.mean(), held, atol=2e-5)  # whole periods: as long up as down
+
+
+DITHER_BAD = [
+    ("dither_period_s = 0.25\n", "", "[[step]] 1 ('hold') dither_period_s: missing (a dither needs dither_amplitude_m and"),
+    ("dither_amplitude_m = 5e-4\n", "dither_amplitude_m = 0.01\n", "dither_amplitude_m: must lie in (0, 0.002] m"),
+    ("dither_period_s = 0.25\n", "dither_period_s = 0.005\n", "dither_period_s: must be >= 20 loop periods"),
+    ("settling_time_s = 0.15\n", "settling_time_s = 0.15\ndither_amplitude_m = 1e-4\ndither_period_s = 0.2\n",
+     "[[step]] 2 ('move') dither_amplitude_m: the setpoint changes in this step"),
+]
+
+
+@pytest.mark.parametrize("old, new, message", DITHER_BAD, ids=[b[2][:40] for b in DITHER_BAD])
+def test_a_bad_dither_is_one_line(tmp_path, old, new, message):
+    path = tmp_path / "bad.toml"
+    assert old in DITHER
+    path.write_text(DITHER.replace(old, new, 1))
+    with pytest.raises(CampaignError) as err:
+        load_campaign(path)
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_dither_past_an_end_stop_is_refused_by_the_plan(tmp_path):
+    """At 100 % the end stop is 2 mm away: a 2 mm dither would run into it (one line, before the run)."""
+    from plant.kinematics import MotorKinematics
+    from plant.parameters import load_prototype
+    from vdlm_hil.run.estimator import DisplacementMap
+    from vdlm_hil.run.plan import plan_campaign
+
+    path = tmp_path / "stop.toml"
+    path.write_text(DITHER.replace("dither_amplitude_m = 5e-4", "dither_amplitude_m = 0.002"))
+    proto = load_prototype()
+    kin = MotorKinematics(proto)
+    with pytest.raises(CampaignError, match=r"\[\[step\]\] 1 \('hold'\) dither_amplitude_m: l14 121.00 ± 2 mm reaches the end stops"):
+        plan_campaign(load_campaign(path), proto, kin, DisplacementMap(kin))

@@ -8,7 +8,13 @@
                     (name, signal, low, high, hysteresis, persistence_s, action)
     [[step]]        name, speed_rpm, delta_p_pa, displacement (fraction of full), duration_s,
                     settling_time_s (optional: the move from the previous setpoint follows the paper's
-                    Eq 7 and settles in this time; without it the setpoint steps), and [step.criteria]:
+                    Eq 7 and settles in this time; without it the setpoint steps), dither_amplitude_m
+                    and dither_period_s (optional, together, in a step that holds: the setpoint
+                    sweeps the actuator length at constant speed up to +amplitude, down to
+                    −amplitude and back, a triangle about the held value starting upwards, so that
+                    the DAM slides both ways and its friction band can be read: the paper's §3.1
+                    averages the forces of the two directions; at most `MAX_DITHER_M`, and the
+                    sweep must stay clear of the end stops), and [step.criteria]:
                     hold_within (|measured − setpoint| displacement, fraction of full: 0.002 = ±0.2 %),
                     hold_after_s (start of the hold window in the step; default settle_within_s,
                     else settling_time_s, else 0), settle_within_s (2 % settling of the measured l14
@@ -53,6 +59,10 @@ CAMPAIGNS_DIR = Path(files("vdlm_hil") / "campaigns")
 DEFAULT_CAMPAIGN = CAMPAIGNS_DIR / "default.toml"
 MAX_CAMPAIGN_S = 600.0
 """Longest campaign: the loop's ring holds the whole run, judged after it (600 s at 1 kHz: 117 MB)."""
+MAX_DITHER_M = 0.002
+"""Largest dither amplitude [m of l14]: a dither is a small motion, and the end stops lie 2 mm beyond 100 % and 50 %."""
+MIN_DITHER_PERIODS = 20
+"""A dither's period spans at least this many loop periods (a triangle needs samples on each sweep)."""
 
 
 class CampaignError(UserError, ValueError):
@@ -95,6 +105,8 @@ class Step:
     criteria: Criteria
     previous_displacement: float  # the setpoint before this step (the rig's start for the first one)
     faults: tuple[Fault, ...] = ()  # injected during the step, times from its start
+    dither_amplitude_m: float | None = None  # a triangle about the held l14 (see the module docstring)
+    dither_period_s: float | None = None
 
     @property
     def moves(self) -> bool:
@@ -177,7 +189,8 @@ _CONTROLLER_KEYS = tuple(f.name for f in fields(PiGains))
 _SAFETY_FIELDS = tuple(f for f in fields(SafetyConfig) if f.name != "extra")  # [[safety.alarm]] gives `extra`
 _SAFETY_KEYS = (*(f.name for f in _SAFETY_FIELDS), "alarm")
 _ALARM_KEYS = tuple(f.name for f in fields(AlarmSpec) if f.name != "setting")  # `setting`: for the standard alarms only
-_STEP_KEYS = ("name", "speed_rpm", "delta_p_pa", "displacement", "duration_s", "settling_time_s", "criteria", "fault")
+_STEP_KEYS = ("name", "speed_rpm", "delta_p_pa", "displacement", "duration_s", "settling_time_s", "dither_amplitude_m",
+              "dither_period_s", "criteria", "fault")
 _CRITERIA_KEYS = tuple(f.name for f in fields(Criteria))
 
 
@@ -340,7 +353,17 @@ def _steps(path: Path, data: dict, initial: float, period_s: float) -> tuple[Ste
                     problem="must lie in [0, duration_s)"),
             _number(in_criteria, crit, "settle_within_s", None, **positive),
             _number(in_criteria, crit, "mean_force_within", None, **positive))
-        step = Step(k, name, speed, dp, disp, duration, settling, criteria, previous, _faults(at, entry, duration))
+        amplitude = _number(at, entry, "dither_amplitude_m", None, check=lambda v: 0 < v <= MAX_DITHER_M,
+                            problem=f"must lie in (0, {MAX_DITHER_M:g}] m")
+        dither_period = _number(at, entry, "dither_period_s", None, check=lambda v: v >= MIN_DITHER_PERIODS * period_s,
+                                problem=f"must be >= {MIN_DITHER_PERIODS} loop periods ({MIN_DITHER_PERIODS * period_s:g} s)")
+        if (amplitude is None) != (dither_period is None):
+            given, missing = ("dither_amplitude_m", "dither_period_s")[::1 if amplitude is not None else -1]
+            raise CampaignError(f"{at} {missing}: missing (a dither needs {given} and {missing} together)")
+        step = Step(k, name, speed, dp, disp, duration, settling, criteria, previous, _faults(at, entry, duration),
+                    amplitude, dither_period)
+        if amplitude is not None and step.moves:
+            raise CampaignError(f"{at} dither_amplitude_m: the setpoint changes in this step (a dither needs a hold)")
         if criteria.settle_within_s is not None and not step.moves:
             raise CampaignError(f"{at} criteria.settle_within_s: the setpoint does not change in this step")
         if settling is not None and not step.moves:

@@ -79,6 +79,16 @@ def hold_reference(l14_m: float, n_periods: int) -> np.ndarray:
     return np.full(n_periods, float(l14_m))
 
 
+def dither_reference(l14_m: float, amplitude_m: float, dither_period_s: float, n_periods: int,
+                     period_s: float) -> np.ndarray:
+    """The actuator held at l14_m with a triangle of `amplitude_m` and `dither_period_s` about it, starting
+    upwards from l14_m: constant speed 4·amplitude/dither_period both ways, so the DAM slides in each
+    direction (the friction band: the paper's §3.1 averages the two forces)."""
+    phase = np.mod(np.arange(n_periods) * period_s / dither_period_s, 1.0)
+    triangle = np.where(phase < 0.25, 4.0 * phase, np.where(phase < 0.75, 2.0 - 4.0 * phase, 4.0 * phase - 4.0))
+    return float(l14_m) + amplitude_m * triangle
+
+
 def eq7_reference(start_m: float, end_m: float, settling_time_s: float, n_periods: int, period_s: float,
                   tolerance_fraction: float = 0.02) -> np.ndarray:
     """The paper's critically damped adjustment (Eq 7) from start_m to end_m, sampled at each period."""

@@ -1,6 +1,6 @@
 """A run's plan: what is computed from the campaign before any hardware is touched.
 
-Per step the reference (Eq 7 or a held setpoint, as actuator length l14 [m]), the model's mean
+Per step the reference (Eq 7, a held setpoint or a dither about it, as actuator length l14 [m]), the model's mean
 actuator force for steps judged on it, and the linear model's settling time for steps that move the
 setpoint; and the steps' faults on the run's clock. A Bluesky-like split: the plan says what to do,
 the runner how.
@@ -37,7 +37,7 @@ def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
     steps judged on it, and the linear model's settling time for steps that move the setpoint (the
     rig linearised half-way through the move, in its direction; at the target instead the 50 -> 100 %
     prediction was 40 % off, against 2 % here)."""
-    from vdlm_hil.run.controller import eq7_reference, hold_reference, settling_time
+    from vdlm_hil.run.controller import dither_reference, eq7_reference, hold_reference, settling_time
 
     period = campaign.period_s
     refs, starts, targets, forces, predicted = [], [], [], [], []
@@ -51,6 +51,13 @@ def plan_campaign(campaign, proto, kin, displacement_map) -> Plan:
             raise CampaignError(f"{campaign.path}: [[step]] {step.index + 1} ({step.name!r}) displacement: {exc}") from None
         if step.settling_time_s is not None:
             ref = eq7_reference(start, target, step.settling_time_s, n, period, proto.cam.tolerance_fraction)
+        elif step.dither_amplitude_m is not None:
+            lo, hi = kin.l14_range_m
+            if not (lo < target - step.dither_amplitude_m and target + step.dither_amplitude_m < hi):
+                raise CampaignError(f"{campaign.path}: [[step]] {step.index + 1} ({step.name!r}) dither_amplitude_m: "
+                                    f"l14 {target * 1e3:.2f} ± {step.dither_amplitude_m * 1e3:g} mm reaches the end stops "
+                                    f"[{lo * 1e3:g}, {hi * 1e3:g}] mm")
+            ref = dither_reference(target, step.dither_amplitude_m, step.dither_period_s, n, period)
         else:
             ref = hold_reference(target, n)
         refs.append(ref)
