@@ -119,7 +119,7 @@ class CompareModel:
         l14 = np.clip(l14, lo, hi)
         state = self.kin.solve(angle, l14, l14_dot, l14_ddot, omega, alpha)
         s, s_dot = state.linkage.s, state.linkage.s_dot
-        pressure = self._pressures(inputs.t_s, s, s_dot, angle, omega, inputs.delta_p_pa)
+        pressure = measured_pressures(self.proto, inputs.t_s, s, s_dot, angle, omega, inputs.delta_p_pa)
         load = self.maps.load(l14, l14_dot, angle, omega, pressure)
         force = load.force_n(l14_ddot)
         return Prediction(
@@ -127,31 +127,6 @@ class CompareModel:
             l14_ddot_m_s2=l14_ddot, piston_travel_m=s[0], piston_travel_per_l14=self._piston_sensitivity(angle, l14, s[0]),
             cylinder_pa=pressure[0], force_n=force, friction_band_n=self._friction_band(state, pressure),
         )
-
-    def _pressures(self, t, s, s_dot, angle, omega, delta_p):
-        """Eq 12 for the five cylinders, in chunks split where Δp or the direction changes."""
-        p_low = self.proto.cylinder.low_pressure_pa
-        rotation = np.where(omega >= 0, 1, -1)
-        change = np.flatnonzero((np.diff(delta_p) != 0) | (np.diff(rotation) != 0)) + 1
-        per_chunk = max(2, int(PRESSURE_CHUNK_S / (t[1] - t[0])))
-        bounds = sorted(set(change.tolist()) | set(range(0, t.size, per_chunk)) | {t.size})
-        out = np.empty_like(s)
-        p_start = None
-        for a, b in zip(bounds[:-1], bounds[1:]):
-            # Each chunk overlaps the next by one sample, so the pressures carry over.
-            end = min(b + 1, t.size)
-            if end - a < 2:
-                out[:, a:end] = out[:, a - 1:a] if p_start is None else p_start[:, None]
-                continue
-            if not delta_p[a] > 0:
-                raise CompareError(f"Δp must be > 0 at t = {t[a]:.3f} s, got {delta_p[a]!r} Pa")
-            speed = max(float(np.max(np.abs(omega[a:end]))), 1e-6)
-            res = integrate_pressures(self.proto, t[a:end], s[:, a:end], s_dot[:, a:end], angle[a:end], int(rotation[a]),
-                                      p_low + float(delta_p[a]), p_low, p_start_pa=p_start,
-                                      max_step_s=min(PRESSURE_MAX_STEP_S, PRESSURE_STEP_RAD / speed))
-            out[:, a:end] = res.pressure_pa
-            p_start = res.pressure_pa[:, -1]
-        return out
 
     def _piston_sensitivity(self, angle, l14, s0, dl_m: float = 2e-4):
         """∂s/∂l14 of the instrumented piston by a one-sided difference (a 0.2 mm step: the kinematics are smooth)."""
@@ -166,6 +141,34 @@ class CompareModel:
         still = self.kin.solve(state.cam_angle[idx], state.l14[idx], 0.0, 0.0, state.cam_speed[idx])
         band = self.dyn.solve(still, pressure[:, idx]).actuator_band_n
         return np.interp(np.arange(n), idx, band)
+
+
+def measured_pressures(proto: Prototype, t, s, s_dot, angle, omega, delta_p) -> np.ndarray:
+    """Eq 12 for the five cylinders along measured conditions (arrays on `t`; `omega` and `delta_p` per
+    sample), in chunks split where Δp or the direction changes, each chunk starting from the previous
+    one's end, so memory stays bounded and a Δp step of the load drive carries the pressures over."""
+    p_low = proto.cylinder.low_pressure_pa
+    rotation = np.where(omega >= 0, 1, -1)
+    change = np.flatnonzero((np.diff(delta_p) != 0) | (np.diff(rotation) != 0)) + 1
+    per_chunk = max(2, int(PRESSURE_CHUNK_S / (t[1] - t[0])))
+    bounds = sorted(set(change.tolist()) | set(range(0, t.size, per_chunk)) | {t.size})
+    out = np.empty_like(s)
+    p_start = None
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        # Each chunk overlaps the next by one sample, so the pressures carry over.
+        end = min(b + 1, t.size)
+        if end - a < 2:
+            out[:, a:end] = out[:, a - 1:a] if p_start is None else p_start[:, None]
+            continue
+        if not delta_p[a] > 0:
+            raise CompareError(f"Δp must be > 0 at t = {t[a]:.3f} s, got {delta_p[a]!r} Pa")
+        speed = max(float(np.max(np.abs(omega[a:end]))), 1e-6)
+        res = integrate_pressures(proto, t[a:end], s[:, a:end], s_dot[:, a:end], angle[a:end], int(rotation[a]),
+                                  p_low + float(delta_p[a]), p_low, p_start_pa=p_start,
+                                  max_step_s=min(PRESSURE_MAX_STEP_S, PRESSURE_STEP_RAD / speed))
+        out[:, a:end] = res.pressure_pa
+        p_start = res.pressure_pa[:, -1]
+    return out
 
 
 # ---------------------------------------------------------------------------------- a simulated run
