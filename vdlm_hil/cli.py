@@ -29,6 +29,7 @@ COMMANDS = {
     "tune": ("vdlm_hil.analysis.tune", "design the PI displacement controller on the linearised simulated rig"),
     "rig": ("vdlm_hil.run.rig_command", "run the simulated rig behind a CAN bus (the rig emulator node)"),
     "compare": ("vdlm_hil.compare.command", "compare a run (or a CSV) with the model: compare.md/.json/.png, model.rrd"),
+    "identify": ("vdlm_hil.identify.command", "fit the model's unknowns to a rig's identification runs; write the parameter file"),
     "recover": ("vdlm_hil.recording.recover", "finish the log files of a run that did not close (killed, power lost)"),
     "faults": ("vdlm_hil.analysis.fault_matrix", "run the fault matrix on the simulated rig and write its table"),
     "runs": ("vdlm_hil.catalog.command", "the catalog of runs: list, show, reindex, trend"),
