@@ -71,17 +71,6 @@ BAD = [
 ]
 
 
-@pytest.mark.parametrize("old, new, message", BAD, ids=[b[2][:40] for b in BAD])
-def test_bad_campaign_is_one_line(tmp_path, old, new, message):
-    path = tmp_path / "bad.toml"
-    assert old in GOOD
-    path.write_text(GOOD.replace(old, new, 1))
-    with pytest.raises(CampaignError) as err:
-        load_campaign(path)
-    text = str(err.value)
-    assert text.startswith(f"{path}: ") and message in text and "\n" not in text
-
-
 def test_missing_steps(tmp_path):
     path = tmp_path / "none.toml"
     path.write_text(GOOD.split("[[step]]")[0])
@@ -145,14 +134,18 @@ DITHER_BAD = [
 ]
 
 
-@pytest.mark.parametrize("old, new, message", DITHER_BAD, ids=[b[2][:40] for b in DITHER_BAD])
-def test_a_bad_dither_is_one_line(tmp_path, old, new, message):
+CASES = [(GOOD, *b) for b in BAD] + [(DITHER, *b) for b in DITHER_BAD]
+
+
+@pytest.mark.parametrize("text, old, new, message", CASES, ids=[c[3][:40] for c in CASES])
+def test_bad_campaign_is_one_line(tmp_path, text, old, new, message):
     path = tmp_path / "bad.toml"
-    assert old in DITHER
-    path.write_text(DITHER.replace(old, new, 1))
+    assert old in text
+    path.write_text(text.replace(old, new, 1))
     with pytest.raises(CampaignError) as err:
         load_campaign(path)
-    assert message in str(err.value) and "\n" not in str(err.value)
+    text = str(err.value)
+    assert text.startswith(f"{path}: ") and message in text and "\n" not in text
 
 
 def test_a_dither_past_an_end_stop_is_refused_by_the_plan(tmp_path):
