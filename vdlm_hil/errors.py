@@ -11,6 +11,7 @@ any other exception is a bug (exit code 4, vdlm_hil.cli).
     vdlm_hil.run.runner.LogFolderError    a log folder without write access or room
     vdlm_hil.recording.mcap_log.RunLogError   a run log that cannot be read or recovered
     vdlm_hil.compare.records.CompareError     input that cannot be compared (CSV, columns, --tol)
+    vdlm_hil.identify.targets.IdentifyError   input identify cannot use (a run without dithered holds, --free, --out)
 """
 
 from plant.errors import OptionError, OutputFolderError, UserError, output_folder

@@ -94,7 +94,7 @@ _CACHE: dict = {}
 """What an evaluation computes by stage (kinematics, pressures, forces), keyed by the parameters it
 depends on, a few dozen entries per process: the Jacobian's columns that leave a stage's parameters
 alone reuse it (a friction column needs only the balances, a transducer offset nothing at all)."""
-CACHE_ENTRIES = 48
+CACHE_ENTRIES = 24
 
 
 def _cached(key, make):

@@ -115,7 +115,3 @@ def with_values(proto: Prototype, values: dict[str, float]) -> Prototype:
             sections.setdefault(spec.section, {})[name] = float(value)
     return dataclasses.replace(proto, **{sec: dataclasses.replace(getattr(proto, sec), **changes)
                                          for sec, changes in sections.items()})
-
-
-KINEMATIC_SECTIONS = ("geometry",)
-"""Sections whose change needs new kinematics (a new cam); the others only reach the balances and pressures."""

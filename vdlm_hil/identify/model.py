@@ -87,9 +87,6 @@ class Trajectory:
     l14_ddot_m_s2: np.ndarray
     delta_p_pa: np.ndarray  # what the load drive held, per sample (a step between campaign steps)
 
-    def shifted(self, l14_offset_m: float) -> "Trajectory":
-        return dataclasses.replace(self, l14_m=self.l14_m + l14_offset_m)
-
 
 def kinematics(proto: Prototype) -> MotorKinematics:
     """The prototype's kinematics for the identification (a coarse starting-guess table)."""
