@@ -26,8 +26,8 @@ def _rms(x: np.ndarray) -> float:
 
 
 def _unit_scale(unit: str) -> tuple[float, str]:
-    """How the report shows a unit: lengths in mm, pressures in MPa, volumes in cm³."""
-    return {"m": (1e3, "mm"), "Pa": (1e-6, "MPa"), "m³": (1e6, "cm³")}.get(unit, (1.0, unit))
+    """How the report shows a unit: lengths in mm, pressures in MPa, volumes in cm³, fractions bare."""
+    return {"m": (1e3, "mm"), "Pa": (1e-6, "MPa"), "m³": (1e6, "cm³"), "1": (1.0, "")}.get(unit, (1.0, unit))
 
 
 def _fmt(value: float, unit: str) -> str:
