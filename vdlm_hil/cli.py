@@ -29,6 +29,7 @@ COMMANDS = {
     "tune": ("vdlm_hil.analysis.tune", "design the PI displacement controller on the linearised simulated rig"),
     "rig": ("vdlm_hil.run.rig_command", "run the simulated rig behind a CAN bus (the rig emulator node)"),
     "compare": ("vdlm_hil.compare.command", "compare a run (or a CSV) with the model: compare.md/.json/.png, model.rrd"),
+    "identify": ("vdlm_hil.identify.command", "fit the model's unknowns to a rig's identification runs; write the parameter file"),
     "recover": ("vdlm_hil.recording.recover", "finish the log files of a run that did not close (killed, power lost)"),
     "export": ("vdlm_hil.recording.export", "write a run's samples as Parquet, CSV or MDF4, with their units"),
     "replay": ("vdlm_hil.run.replay", "re-run the estimator and the recorder on a recorded CAN trace (bus.blf) into a run folder"),
