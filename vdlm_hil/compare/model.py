@@ -151,8 +151,8 @@ class CompareModel:
             pressure_pa=pressure, mass_kg=load.mass_kg, force_n=load.force_n(l14_ddot), friction_band_n=band,
         )
 
-    def _piston_sensitivity(self, angle, l14, s0, dl_m: float = 2e-4):
-        """∂s/∂l14 of the instrumented piston by a one-sided difference (a 0.2 mm step: the kinematics are smooth)."""
+    def _piston_sensitivity(self, angle, l14, s, dl_m: float = 2e-4):
+        """Every piston's ∂s/∂l14 by a one-sided difference (a 0.2 mm step: the kinematics are smooth)."""
         lo, hi = self.kin.l14_range_m
         step = np.where(l14 + dl_m <= hi, dl_m, -dl_m)
         return (self.kin.solve(angle, l14 + step).linkage.s - s) / step

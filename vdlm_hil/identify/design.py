@@ -197,7 +197,7 @@ def campaign_text(proto: Prototype, steps: list[StepDesign]) -> str:
         "# §3.1 averages the two directions), moves between them, and 100 <-> 55 % both ways at",
         f"# T_s {' and '.join(f'{t * 1e3:g}' for t in SETTLING_TIMES_S)} ms. The Δp are the model's: at each step a rig whose forces are",
         f"# {FORCE_MARGIN:g}× the model's (peak over a force period with the friction band, at l14 ± the dither ± the",
-        f"# Hall's ±1 mm; along a move with inertia and friction) stays within the actuators' capacity at the",
+        "# Hall's ±1 mm; along a move with inertia and friction) stays within the actuators' capacity at the",
         f"# 10.34 MPa supply: {extend / 1e3:.2f} kN extending, {-retract / 1e3:.2f} kN retracting. `margin` below is that",
         "# capacity over the model's largest force (at least 1.3). No criterion judges the model here (the rig",
         "# is the one to be measured): the holds are judged on tracking, the moves on settling.",
