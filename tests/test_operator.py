@@ -249,8 +249,8 @@ def test_pause_in_safe_state_then_skip(tmp_path):
     folder = Path(tempfile.mkdtemp(prefix="vh-", dir="/tmp"))
     request_cleanup(folder)
     head, hold, second = CAMPAIGN.split("[[step]]")
-    text = "[[step]]".join([head, hold.replace("duration_s = 300.0", "duration_s = 60.0"),
-                            second.replace('"never reached"', '"skipped"').replace("duration_s = 1.0", "duration_s = 60.0")])
+    # both steps far longer than the operator's commands take on any machine: the skips end them
+    text = "[[step]]".join([head, hold, second.replace('"never reached"', '"skipped"').replace("duration_s = 1.0", "duration_s = 290.0")])
     text += '[[step]]\nname = "last"\nspeed_rpm = 40.0\ndelta_p_pa = 5e6\ndisplacement = 1.0\nduration_s = 0.5\n'
     text += '[safe_state]\non_pause = "safe_state"\n'
     path = tmp_path / "safe_pause.toml"

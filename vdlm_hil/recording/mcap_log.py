@@ -166,6 +166,7 @@ class McapSink:
         self.counts: dict[str, int] = {}
         self._file = None
         self._writer: Writer | None = None
+        self._later_events: list[Event] = []  # ahead of the samples written so far: wait for theirs
 
     def open(self, metadata: dict) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -209,7 +210,7 @@ class McapSink:
         period = samples["period"].tolist()
         rows = [(cid, template, list(zip(*(_column(samples[name]) for name in (*JOIN_FIELDS, *g.names)))))
                 for cid, template, g in self._channels]
-        events = sorted(events, key=lambda e: e.t_s)
+        events = sorted([*self._later_events, *events], key=lambda e: e.t_s)
         e = 0
         for k in range(n):
             while e < len(events) and events[e].t_s <= t[k]:
@@ -219,8 +220,7 @@ class McapSink:
             seq = period[k] & 0xFFFFFFFF
             for cid, template, row in rows:
                 w.add_message(cid, stamp, (template % row[k]).encode(), stamp, seq)
-        for event in events[e:]:
-            self._write_event(event)
+        self._later_events = events[e:]  # written beside the samples of their time, so a cut file's events end where its samples do
         for cid, _, g in self._channels:
             self.counts[g.topic] += n
         if n:
@@ -247,6 +247,9 @@ class McapSink:
     def close(self, stop_reason: str) -> None:
         if self._writer is None:
             return
+        for event in self._later_events:
+            self._write_event(event)
+        self._later_events = []
         stop = {"uid": str(uuid.uuid4()), "run_start": self.uid, "time": time.time(), "exit_status": exit_status(stop_reason),
                 "reason": stop_reason, "num_events": self.counts}
         self._writer.flush()

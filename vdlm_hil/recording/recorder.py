@@ -188,6 +188,11 @@ class Recorder:
         self._thread: threading.Thread | None = None
 
     @property
+    def behind(self) -> int:
+        """Records committed to the ring that the recorder has not taken yet."""
+        return self.ring.count - self._cursor.position
+
+    @property
     def lost(self) -> int:
         """Records the recorder never saw (it fell more than the ring's capacity behind)."""
         return self._cursor.lost

@@ -3,7 +3,9 @@
 Pacing. Real time: period k's deadline is start + k·period on `time.perf_counter_ns`; the loop sleeps
 until `spin_s` before it and spins the rest (plain `sleep` here wakes ~90 µs late at the median).
 Simulated time: the deadline is k·period of simulated time and the loop does not wait (as fast as the
-computer allows). Both run the same period function; only the clock differs.
+computer allows), except for its logs: with `logs_behind` set it stays at most `SIMULATED_LEAD_PERIODS`
+ahead of the records the recorder has taken, so a fast computer neither outruns the ring (lost records)
+nor ends a run before a failed log can stop it. Both run the same period function; only the clock differs.
 
 Per period the record in the `SampleRing` holds lateness (wake-up − deadline) and work time
 (read → write). Overrun policy: a period overruns when its work ends after the next period's
@@ -38,6 +40,10 @@ from vdlm_hil.run.controller import PiController
 from vdlm_hil.run.estimator import Estimator
 from vdlm_hil.run.safety import Safety
 from vdlm_hil.run.samples import Event, EventKind, EventLog, SampleRing
+
+
+SIMULATED_LEAD_PERIODS = 500
+"""How far (0.5 s at 1 kHz) a loop in simulated time may run ahead of its recorder's drains (every 50 ms)."""
 
 
 @dataclass(frozen=True)
@@ -121,6 +127,7 @@ class ControlLoop:
         self.applied = 0.0  # the valve command written last
         self.overruns = 0
         self.skipped = 0
+        self.logs_behind = None  # in simulated time: records committed and not yet taken by the recorder
         self.stop_requested = ""  # set from a signal handler: the loop stops after the current period
         self.stop_flag = None  # an Event with a `reason` (the recorder's `failed`): checked every period, stops likewise
         self.interrupt = ""  # set by the operator's control (pause, skip): the step ends after the current period
@@ -167,6 +174,8 @@ class ControlLoop:
                 wake_ns = self.wait(deadline_ns)
                 t_s = (deadline_ns - self.start_ns) * 1e-9
             else:
+                if self.logs_behind is not None and k % 50 == 0:
+                    self._wait_for_logs(stop_flag)
                 wake_ns = deadline_ns = time.perf_counter_ns()  # simulated time is never late
                 t_s = k * period_s
             end_ns = self.run_period(k, t_s, wake_ns, deadline_ns, float(reference_m[k - k0]), step, record)
@@ -191,6 +200,11 @@ class ControlLoop:
             if self.end_on_safe_state and safety.safe_state:
                 return StepResult(Outcome.SAFE_STATE, safety.safe_cause)
         return StepResult(Outcome.COMPLETED)
+
+    def _wait_for_logs(self, stop_flag) -> None:
+        """Simulated time: sleep while the recorder is more than `SIMULATED_LEAD_PERIODS` behind."""
+        while self.logs_behind() > SIMULATED_LEAD_PERIODS and not (stop_flag is not None and stop_flag.is_set()):
+            time.sleep(1e-3)
 
     def run_period(self, k: int, t_s: float, wake_ns: int, deadline_ns: int, reference_m: float, step: int,
                    record_step: int | None = None) -> int:

@@ -304,6 +304,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         except (OSError, RecorderError, DaqError) as exc:
             recorder, log_failure = None, f"{LOG_WRITE_FAILED}: {exc}"
         loop.stop_flag = RunStop(daq, recorder)  # a failed sink, a lost link: the run stops, the valve safe
+        if recorder is not None and pacing is not Pacing.REALTIME:
+            loop.logs_behind = lambda: recorder.behind
         if log_failure:
             wall_s, stop_reason, recorder_report = 0.0, log_failure, None
             events.append(Event(0.0, EventKind.STOP, log_failure, "valve_command", campaign.safety.safe_valve_command,
