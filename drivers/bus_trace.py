@@ -12,9 +12,13 @@ waiting for the lock (bench/bench_cross.py).
 
 A child that falls behind fills the pipe; what it has not taken waits in the buffer up to
 `MAX_PENDING_BYTES` (about a minute of the rig's traffic), beyond that frames are dropped and
-counted (`lost`), so the loop never waits for the trace. When the reading process ends, killed or
-not, the child sees the pipe close, writes what it has and closes the file. SIGINT (a Ctrl-C in the
-terminal reaches the whole process group) is the run's to handle: the child ignores it.
+counted (`lost`), so the loop never waits for the trace. A trace that fails — the child could not
+write (disk full: it says why on its stderr and exits), or it fell that far behind — ends there:
+`error` says why in one line (the can backend's "log write failed: bus.blf: …", which stops the
+run), later frames are dropped, and `close` finishes the file as far as it can, never raising.
+When the reading process ends, killed or not, the child sees the pipe close, writes what it has
+and closes the file. SIGINT (a Ctrl-C in the terminal reaches the whole process group) is the
+run's to handle: the child ignores it.
 """
 
 from __future__ import annotations
@@ -87,13 +91,18 @@ class TraceRecorder:
         self._fd = self._proc.stdin.fileno()
         os.set_blocking(self._fd, False)
         self._buffer = bytearray()
-        self._pipe_broken = False
+        self.error = ""  # why the trace ended early ("" while it is whole)
+        self._gone = False  # the child ended before `close`
         self.lost = 0  # frames dropped: the child did not keep up, or it ended
 
     def put(self, msg: can.Message) -> None:
         """Queue one frame (no I/O but, every `FLUSH_BYTES`, one write that never blocks)."""
-        if len(self._buffer) > MAX_PENDING_BYTES or self._pipe_broken:
+        if self.error:
             self.lost += 1
+            return
+        if len(self._buffer) > MAX_PENDING_BYTES:
+            self.lost += 1
+            self.error = f"{self.path.name}: its writer fell {MAX_PENDING_BYTES / 2**20:.3g} MiB behind, frames dropped"
             return
         self._buffer += pack(msg)
         if len(self._buffer) >= FLUSH_BYTES:
@@ -104,35 +113,40 @@ class TraceRecorder:
             sent = os.write(self._fd, self._buffer)
         except BlockingIOError:
             return
-        except OSError:  # the child ended
-            self._pipe_broken = True
-            self.lost += 1
+        except OSError:  # the child ended: it says why
+            self._ended()
             return
         del self._buffer[:sent]
 
+    def _ended(self) -> None:
+        """The child ended early: `error` from what it said (its last line on stderr)."""
+        self._gone = True
+        code = self._proc.wait()
+        self._errors.seek(0)
+        lines = self._errors.read().strip().splitlines()
+        self.lost += len(unpack(self._buffer, None)[0])  # handed to no one
+        self._buffer.clear()
+        self.error = self.error or f"{self.path.name}: {lines[-1] if lines else f'its writer exited with {code}'}"
+
     def close(self) -> None:
-        """Hand over what is left, let the child finish the file (complete, readable by
-        `can.LogReader`); a DaqError naming the file if the child could not write it."""
+        """Hand over what is left and let the child finish the file (complete, readable by
+        `can.LogReader`); a child that could not write it leaves its reason in `error`. Never raises."""
         try:
-            if not self._pipe_broken:
+            if not self._gone:  # what it was handed before a trace that fell behind ended is written too
                 os.set_blocking(self._fd, True)
                 self._proc.stdin.write(self._buffer)
             self._proc.stdin.close()
         except OSError:
-            self._pipe_broken = True
+            pass
         self._buffer.clear()
         try:
             code = self._proc.wait(timeout=CLOSE_TIMEOUT_S)
         except subprocess.TimeoutExpired:
             self._proc.kill()
             code = self._proc.wait()
-        self._errors.seek(0)
-        lines = self._errors.read().strip().splitlines()
-        self._errors.close()
         if code != 0:
-            raise DaqError(f"the CAN trace {self.path}: {lines[-1] if lines else f'its writer exited with {code}'}")
-        if self.lost:
-            raise DaqError(f"the CAN trace {self.path}: {self.lost} frames lost (its writer did not keep up)")
+            self._ended()
+        self._errors.close()
 
 
 def main(argv: list[str]) -> int:
@@ -147,7 +161,7 @@ def main(argv: list[str]) -> int:
     try:
         writer = can.Logger(path)
     except (OSError, ValueError) as exc:
-        print(f"{getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
+        print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     code, buffer = 0, bytearray()
     try:
@@ -157,13 +171,14 @@ def main(argv: list[str]) -> int:
             del buffer[:used]
             for msg in frames:
                 writer.on_message_received(msg)
-    except OSError as exc:
-        print(f"{exc.strerror or exc}", file=sys.stderr)
+    except Exception as exc:  # the writers raise OSError, and their own types on a broken file
+        print(f"{type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
         code = 1
     try:
         writer.stop()
-    except OSError as exc:
-        print(f"{exc.strerror or exc}", file=sys.stderr)
+    except Exception as exc:
+        if not code:
+            print(f"{type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
         code = 1
     return code
 

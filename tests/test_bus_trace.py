@@ -97,9 +97,23 @@ def test_a_writer_that_does_not_keep_up_costs_counted_frames_not_a_wait(tmp_path
     finally:
         os.kill(trace._proc.pid, signal.SIGCONT)
     assert trace.lost > 0 and took < 5.0  # ~2 µs a frame here: nothing waited for the stopped writer
-    with pytest.raises(DaqError, match=rf"bus\.blf: {trace.lost} frames lost"):
-        trace.close()
+    assert trace.error == "bus.blf: its writer fell 0.0954 MiB behind, frames dropped"  # the run stops on it
+    trace.close()
     assert len(list(can.LogReader(str(tmp_path / "bus.blf")))) == 20_000 - trace.lost
+
+
+def test_a_writer_that_ends_early_ends_the_trace_with_its_reason(tmp_path):
+    """The child gone mid-run (as one that could not write: it exits): the next hand-over meets the
+    closed pipe, `error` names the file and why, later frames are counted lost, `close` does not raise."""
+    trace = TraceRecorder(tmp_path / "bus.blf", "can0")
+    trace._proc.kill()
+    trace._proc.wait()
+    msg = frames()[0]
+    for _ in range(1000):  # several hand-overs
+        trace.put(msg)
+    assert trace.error == "bus.blf: its writer exited with -9" and trace.lost > 0
+    trace.close()
+    assert trace.error == "bus.blf: its writer exited with -9"
 
 
 def test_a_trace_that_cannot_be_written_is_one_line(tmp_path):

@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import savgol_filter
+from scipy.signal import savgol_coeffs, savgol_filter
 
 from plant.cylinder_pressure import DEFAULT_MAX_STEP_S, integrate_pressures
 from plant.dam_dynamics import DamLoadMaps
@@ -33,6 +33,7 @@ from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
 from plant.parameters import AsBuilt, Prototype
 from vdlm_hil.compare.records import CompareError
+from vdlm_hil.model_uncertainty import friction_half_band_n
 from vdlm_hil.run.estimator import DisplacementMap
 
 SMOOTHING_WINDOW_S = 0.021
@@ -73,16 +74,37 @@ class Prediction:
     l14_m: np.ndarray  # smoothed
     l14_dot_m_s: np.ndarray
     l14_ddot_m_s2: np.ndarray
-    piston_travel_m: np.ndarray  # the instrumented cylinder (module 0)
-    piston_travel_per_l14: np.ndarray  # ∂s/∂l14 of module 0: how the Hall's error moves the prediction
-    cylinder_pa: np.ndarray  # module 0, absolute
+    piston_s_m: np.ndarray  # every module's piston travel (modules, samples); module 0 is instrumented
+    piston_per_l14: np.ndarray  # every module's ∂s/∂l14: how an error of the actuator's position moves it
+    pressure_pa: np.ndarray  # every module's cylinder pressure (modules, samples), absolute
+    mass_kg: np.ndarray  # the DAM's effective mass
     force_n: np.ndarray  # all actuators together, positive extending, mid-band
     friction_band_n: np.ndarray  # half-width of the friction band around force_n
+
+    @property
+    def piston_travel_m(self) -> np.ndarray:
+        """The instrumented cylinder's (module 0)."""
+        return self.piston_s_m[0]
+
+    @property
+    def cylinder_pa(self) -> np.ndarray:
+        """The instrumented cylinder's (module 0)."""
+        return self.pressure_pa[0]
+
+
+def _window(dt_s: float, window_s: float) -> int:
+    """The smoothing's window in samples: odd, at least 5."""
+    return max(5, int(round(window_s / dt_s)) | 1)
+
+
+def smoothing_coefficients(dt_s: float, window_s: float = SMOOTHING_WINDOW_S) -> np.ndarray:
+    """The smoothing's weights for its value (centred): what it leaves of the Hall's noise follows from them."""
+    return savgol_coeffs(_window(dt_s, window_s), 3)
 
 
 def smooth(x: np.ndarray, dt_s: float, window_s: float = SMOOTHING_WINDOW_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Value, first and second derivative of a sampled signal by a centred Savitzky–Golay fit (cubic)."""
-    n = max(5, int(round(window_s / dt_s)) | 1)
+    n = _window(dt_s, window_s)
     if x.size < n:
         raise CompareError(f"need at least {n} samples ({window_s:g} s) to compare, got {x.size}")
     return tuple(savgol_filter(x, n, 3, deriv=d, delta=dt_s, mode="interp") for d in (0, 1, 2))
@@ -119,53 +141,49 @@ class CompareModel:
         l14 = np.clip(l14, lo, hi)
         state = self.kin.solve(angle, l14, l14_dot, l14_ddot, omega, alpha)
         s, s_dot = state.linkage.s, state.linkage.s_dot
-        pressure = self._pressures(inputs.t_s, s, s_dot, angle, omega, inputs.delta_p_pa)
+        pressure = measured_pressures(self.proto, inputs.t_s, s, s_dot, angle, omega, inputs.delta_p_pa)
         load = self.maps.load(l14, l14_dot, angle, omega, pressure)
-        force = load.force_n(l14_ddot)
+        band = friction_half_band_n(self.kin, self.dyn, state.cam_angle, state.l14, state.cam_speed, pressure,
+                                    FRICTION_SUBSAMPLE)
         return Prediction(
             t_s=inputs.t_s, shaft_angle_rad=angle, shaft_speed_rad_s=omega, l14_m=l14, l14_dot_m_s=l14_dot,
-            l14_ddot_m_s2=l14_ddot, piston_travel_m=s[0], piston_travel_per_l14=self._piston_sensitivity(angle, l14, s[0]),
-            cylinder_pa=pressure[0], force_n=force, friction_band_n=self._friction_band(state, pressure),
+            l14_ddot_m_s2=l14_ddot, piston_s_m=s, piston_per_l14=self._piston_sensitivity(angle, l14, s),
+            pressure_pa=pressure, mass_kg=load.mass_kg, force_n=load.force_n(l14_ddot), friction_band_n=band,
         )
 
-    def _pressures(self, t, s, s_dot, angle, omega, delta_p):
-        """Eq 12 for the five cylinders, in chunks split where Δp or the direction changes."""
-        p_low = self.proto.cylinder.low_pressure_pa
-        rotation = np.where(omega >= 0, 1, -1)
-        change = np.flatnonzero((np.diff(delta_p) != 0) | (np.diff(rotation) != 0)) + 1
-        per_chunk = max(2, int(PRESSURE_CHUNK_S / (t[1] - t[0])))
-        bounds = sorted(set(change.tolist()) | set(range(0, t.size, per_chunk)) | {t.size})
-        out = np.empty_like(s)
-        p_start = None
-        for a, b in zip(bounds[:-1], bounds[1:]):
-            # Each chunk overlaps the next by one sample, so the pressures carry over.
-            end = min(b + 1, t.size)
-            if end - a < 2:
-                out[:, a:end] = out[:, a - 1:a] if p_start is None else p_start[:, None]
-                continue
-            if not delta_p[a] > 0:
-                raise CompareError(f"Δp must be > 0 at t = {t[a]:.3f} s, got {delta_p[a]!r} Pa")
-            speed = max(float(np.max(np.abs(omega[a:end]))), 1e-6)
-            res = integrate_pressures(self.proto, t[a:end], s[:, a:end], s_dot[:, a:end], angle[a:end], int(rotation[a]),
-                                      p_low + float(delta_p[a]), p_low, p_start_pa=p_start,
-                                      max_step_s=min(PRESSURE_MAX_STEP_S, PRESSURE_STEP_RAD / speed))
-            out[:, a:end] = res.pressure_pa
-            p_start = res.pressure_pa[:, -1]
-        return out
-
-    def _piston_sensitivity(self, angle, l14, s0, dl_m: float = 2e-4):
-        """∂s/∂l14 of the instrumented piston by a one-sided difference (a 0.2 mm step: the kinematics are smooth)."""
+    def _piston_sensitivity(self, angle, l14, s, dl_m: float = 2e-4):
+        """Every piston's ∂s/∂l14 by a one-sided difference (a 0.2 mm step: the kinematics are smooth)."""
         lo, hi = self.kin.l14_range_m
         step = np.where(l14 + dl_m <= hi, dl_m, -dl_m)
-        return (self.kin.solve(angle, l14 + step).linkage.s[0] - s0) / step
+        return (self.kin.solve(angle, l14 + step).linkage.s - s) / step
 
-    def _friction_band(self, state, pressure):
-        """Half-width of the friction band [N] with the DAM still, on every `FRICTION_SUBSAMPLE`th sample."""
-        n = state.cam_angle.size
-        idx = np.unique(np.append(np.arange(0, n, FRICTION_SUBSAMPLE), n - 1))
-        still = self.kin.solve(state.cam_angle[idx], state.l14[idx], 0.0, 0.0, state.cam_speed[idx])
-        band = self.dyn.solve(still, pressure[:, idx]).actuator_band_n
-        return np.interp(np.arange(n), idx, band)
+
+def measured_pressures(proto: Prototype, t, s, s_dot, angle, omega, delta_p) -> np.ndarray:
+    """Eq 12 for the five cylinders along measured conditions (arrays on `t`; `omega` and `delta_p` per
+    sample), in chunks split where Δp or the direction changes, each chunk starting from the previous
+    one's end, so memory stays bounded and a Δp step of the load drive carries the pressures over."""
+    p_low = proto.cylinder.low_pressure_pa
+    rotation = np.where(omega >= 0, 1, -1)
+    change = np.flatnonzero((np.diff(delta_p) != 0) | (np.diff(rotation) != 0)) + 1
+    per_chunk = max(2, int(PRESSURE_CHUNK_S / (t[1] - t[0])))
+    bounds = sorted(set(change.tolist()) | set(range(0, t.size, per_chunk)) | {t.size})
+    out = np.empty_like(s)
+    p_start = None
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        # Each chunk overlaps the next by one sample, so the pressures carry over.
+        end = min(b + 1, t.size)
+        if end - a < 2:
+            out[:, a:end] = out[:, a - 1:a] if p_start is None else p_start[:, None]
+            continue
+        if not delta_p[a] > 0:
+            raise CompareError(f"Δp must be > 0 at t = {t[a]:.3f} s, got {delta_p[a]!r} Pa")
+        speed = max(float(np.max(np.abs(omega[a:end]))), 1e-6)
+        res = integrate_pressures(proto, t[a:end], s[:, a:end], s_dot[:, a:end], angle[a:end], int(rotation[a]),
+                                  p_low + float(delta_p[a]), p_low, p_start_pa=p_start,
+                                  max_step_s=min(PRESSURE_MAX_STEP_S, PRESSURE_STEP_RAD / speed))
+        out[:, a:end] = res.pressure_pa
+        p_start = res.pressure_pa[:, -1]
+    return out
 
 
 # ---------------------------------------------------------------------------------- a simulated run
@@ -192,6 +210,7 @@ def simulated_record(model: CompareModel, steps: list[SimStep], seed: int = 0, a
     from drivers.daq import Readiness, Status
     from drivers.sim import SimDaq
     from plant.rig import Rig
+    from vdlm_hil.parameter_file import sha256
     from vdlm_hil.run.controller import PiController, PiGains, hold_reference
     from vdlm_hil.run.estimator import Estimator
     from vdlm_hil.run.loop import ControlLoop, LoopConfig, Outcome
@@ -221,7 +240,8 @@ def simulated_record(model: CompareModel, steps: list[SimStep], seed: int = 0, a
                 break
     events.append(Event(loop.k * period_s, EventKind.STOP, str(result)))
     metadata = {
-        "backend": "sim", "seed": seed, "parameters": str(proto.source), "clockwise": clockwise,
+        "backend": "sim", "seed": seed, "parameters": str(proto.source), "parameters_sha256": sha256(proto.source),
+        "clockwise": clockwise,
         "as_built": None if as_built is None else {"lobe_lift_errors": list(as_built.lobe_lift_errors),
                                                     "stroke_lengthening": as_built.stroke_lengthening,
                                                     "friction_scale": as_built.friction_scale},
