@@ -20,8 +20,10 @@ The machine is shared: read the ratios within a pair and the medians, not one ru
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -53,6 +55,7 @@ while True:
 
 def worker(args) -> None:
     """One run of the tree on PYTHONPATH (both revisions share this API); its figures as one JSON line."""
+    from bench_loop import bench_rig  # this tree's bench folder, beside this file
     from vdlm_hil.run import loop
     from vdlm_hil.run.campaign import load_campaign
     from vdlm_hil.run.realtime import cpu_plan
@@ -84,9 +87,11 @@ def worker(args) -> None:
     loop.ControlLoop.start = start
     out = Path(tempfile.mkdtemp(prefix="bench-cross-"))
     try:
+        # a tree with the rig's [limits] runs the hold on bench_loop's rig, whose limits let it count
+        rig = {"rig_config_path": bench_rig(out)} if "rig_config_path" in inspect.signature(execute).parameters else {}
         with start_rig_process(timeout_s=300.0) as node:
             result = execute(load_campaign(args.campaign), backend="can", out=out, bus_options=node.daq_options,
-                             logs=args.logs)
+                             logs=args.logs, **rig)
     except (DaqError, RuntimeError) as exc:
         print(json.dumps({"failed": str(exc).splitlines()[0][:120]}))
         return
@@ -94,6 +99,7 @@ def worker(args) -> None:
         for p in co_runner:
             p.kill()
             p.wait()
+        shutil.rmtree(out, ignore_errors=True)
     step = result.summary["steps"][1]
     if "timing" not in step:
         print(json.dumps({"failed": result.summary["stop_reason"]}))
@@ -137,8 +143,6 @@ def main() -> None:
         return
     from bench_loop import HOLD  # bench_loop's steady hold, in this tree only: the worker gets the file
 
-    from vdlm_hil.run.realtime import measure_machine
-
     args.campaign = Path(tempfile.mkdtemp(prefix="bench-cross-")) / "hold.toml"
     args.campaign.write_text(HOLD.format(seconds=args.seconds).replace("bench-hold", "bench-cross"))
 
@@ -150,6 +154,17 @@ def main() -> None:
     print(f"before: {args.before} ({rev}) exported to {before}; after: {here} (this tree); {args.seconds:g} s steady per run, "
           f"logs {'on' if args.logs else 'off'}, co-runner {args.corun_us} µs, load generator {'on' if args.load else 'off'}; "
           f"load average {os.getloadavg()[0]:.1f}")
+    try:
+        pairs(args, before, here)
+    finally:
+        shutil.rmtree(before, ignore_errors=True)
+        shutil.rmtree(args.campaign.parent, ignore_errors=True)
+
+
+def pairs(args, before: Path, here: Path) -> None:
+    """`args.reps` pairs of runs, each beside a fresh measurement of the machine, then the medians."""
+    from vdlm_hil.run.realtime import measure_machine
+
     keys = ("overruns_per_s", "lateness_p99", "wake_p99", "work_p50")
     rows = {"machine": [], "before": [], "after": []}
     for rep in range(args.reps):

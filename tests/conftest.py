@@ -82,8 +82,9 @@ class Machine:
     - `run.judge_overruns(summary)`: the run's overruns per second of loop time within `K` × the bare
       loop's + `MARGIN_PER_S`, and no abort for overruns; else skip where the run's grant names other
       processes' real-time tasks on the loop's CPU (other sessions' runs on this shared machine), or
-      the machine is measured again: skip with that figure where it can no longer keep time, fail
-      with both figures where it can;
+      where the hypervisor's steal on the loop's CPU during the run covers every overrun (each
+      needs a stall of the period less the work's median), or the machine is measured again: skip
+      with that figure where it can no longer keep time, fail with both figures where it can;
     - `run.judge_stalls(result, limit_s)`: where a step did not pass and the loop stalled for at
       least `limit_s` (a channel's staleness limit: no loop holds its criteria through that), skip
       if the hypervisor took at least as much of the loop's CPU during the run as the loop spent
@@ -191,6 +192,11 @@ class Beside:
         if shared:
             pytest.skip(f"other real-time tasks shared the loop's CPU during the run ({', '.join(shared)}): the loop "
                         f"overran {overruns} times in {loop_s:.2f} s ({summary['stop_reason']})")
+        stall_s = overruns * (summary["period_s"] - summary["timing"]["work_us"]["p50"] * 1e-6)
+        if self.steal_s >= stall_s:
+            pytest.skip(f"the hypervisor took {self.steal_s * 1e3:.0f} ms of the loop's CPU during the run, enough to "
+                        f"stall each of its {overruns} overruns in {loop_s:.2f} s past its period "
+                        f"({stall_s * 1e3:.0f} ms in all; {summary['stop_reason']})")
         after = m.measure(load)
         reason = m.cannot_keep_time(after)
         if reason:
@@ -225,3 +231,42 @@ def beside(machine, fifo_granted):
     """A run judged against the machine (`Machine.beside`): skips first where it cannot keep time.
     Asked for before `realtime_thread`, so that the machine is measured outside the test's session."""
     return machine.beside()
+
+
+class Started:
+    """A `vdlm-hil run` child's own control-socket folder (`env`: XDG_RUNTIME_DIR, short enough for
+    a Unix socket's 107 bytes), and `wait`, until the run's steps are under way."""
+
+    def __init__(self, runtime):
+        self.runtime = runtime
+        import os
+
+        self.env = {**os.environ, "XDG_RUNTIME_DIR": str(runtime)}
+
+    def wait(self, proc, out, timeout_s: float = 120.0):
+        """Until the run's control socket listens (made just before its steps, whose signal handlers
+        go in at once): its run folder and the monotonic time the socket appeared. run.mcap alone
+        appears seconds earlier on a loaded machine, when a SIGTERM still ends the process unhandled."""
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and proc.poll() is None:
+            if list((self.runtime / "vdlm-hil").glob("*.sock")):
+                return next(out.iterdir()), time.monotonic()
+            time.sleep(0.02)
+        proc.kill()
+        raise AssertionError(f"the run did not start: {proc.communicate()[1][-500:]}")
+
+
+@pytest.fixture
+def started():
+    """`Started` in a private folder under /tmp, removed after the test."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    runtime = Path(tempfile.mkdtemp(prefix="vh-", dir="/tmp"))
+    try:
+        yield Started(runtime)
+    finally:
+        shutil.rmtree(runtime, ignore_errors=True)

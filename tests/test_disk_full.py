@@ -169,9 +169,9 @@ def test_disk_full_at_the_summary_on_sim(disk, monkeypatch, capsys):
     assert catalog_row(result)["status"] == "aborted"
 
 
-def test_disk_full_in_the_middle_of_a_run_on_can(disk, monkeypatch, capsys, caplog, fifo_granted):
+def test_disk_full_in_the_middle_of_a_run_on_can(disk, monkeypatch, capsys, caplog, beside):
     """Over socketcand to the rig node's process, in real time (the sinks in the logger process, the
-    bus trace in its thread): the same, and the bus shut down (no "SocketCanDaemonBus was not
+    bus trace in its child process): the same, and the bus shut down (no "SocketCanDaemonBus was not
     properly shut down")."""
     from drivers.can_daq import CanDaq
     from vdlm_hil.run.rig_command import start_rig_process
@@ -182,9 +182,10 @@ def test_disk_full_in_the_middle_of_a_run_on_can(disk, monkeypatch, capsys, capl
     on_call(monkeypatch, CanDaq, "set_operating_point", 2, disk.fill)
     path = disk.spare / "can.toml"  # two steps (2.5 s in real time: the less a loaded machine can stall it)
     path.write_text(campaign("can-disk", *can_steps(), tables="[safety]\nstale_periods = 20\n"))
-    with caplog.at_level(logging.WARNING, logger="can"), start_rig_process() as node:
+    with caplog.at_level(logging.WARNING, logger="can"), start_rig_process() as node, beside:
         result = execute(load_campaign(path), backend="can", out=disk.logs, bus_options=node.daq_options)
         gc.collect()
+    beside.judge_overruns(result.summary)  # a machine that cannot keep time aborts it before the disk fills
     assert_log_write_failed(result, capsys)
     assert backends and backends[0].bus._is_shutdown
     assert "not properly shut down" not in caplog.text

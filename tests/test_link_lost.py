@@ -17,7 +17,7 @@ LINK_LOST_WITHIN_S = 0.1
 KILL_AFTER_S = 0.8
 
 
-def test_killing_the_rig_node_stops_the_run_as_link_lost(tmp_path, fifo_granted, monkeypatch):
+def test_killing_the_rig_node_stops_the_run_as_link_lost(tmp_path, beside, monkeypatch):
     from vdlm_hil.run.rig_command import start_rig_process
 
     path = tmp_path / "can.toml"
@@ -36,9 +36,10 @@ def test_killing_the_rig_node_stops_the_run_as_link_lost(tmp_path, fifo_granted,
         threading.Timer(KILL_AFTER_S, kill).start()
 
     monkeypatch.setattr(ControlLoop, "start", start_then_kill)
-    with start_rig_process() as node:
+    with start_rig_process() as node, beside:
         result = execute(load_campaign(path), backend="can", out=tmp_path, bus_options=node.daq_options)
     s = result.summary
+    beside.judge_overruns(s)  # a machine that cannot keep time aborts it before the node dies
     assert result.exit_code == 3 and s["status"] == "aborted"
     assert s["stop_reason"].startswith("link lost: socketcand can0 (127.0.0.1:"), s["stop_reason"]
     assert "\n" not in s["stop_reason"]

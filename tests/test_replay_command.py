@@ -23,9 +23,10 @@ REPLAYED = (*CHANNELS, "daq_t_s", "fresh_mask", "displacement", "force_n", "forc
 
 
 @pytest.fixture(scope="module")
-def can_run(tmp_path_factory):
+def can_run(tmp_path_factory, machine):
     """A run on the can backend against the rig node in another process, real time under SCHED_FIFO
-    (skipped where it is refused, as every cross-process test), with its logs and bus.blf."""
+    (skipped where it is refused, or where the machine cannot keep 1 kHz, as every cross-process
+    test: tests/conftest.py), with its logs and bus.blf."""
     from vdlm_hil.run.campaign import load_campaign
     from vdlm_hil.run.realtime import DEFAULT_PRIORITY, probe_fifo
     from vdlm_hil.run.rig_command import start_rig_process
@@ -37,8 +38,10 @@ def can_run(tmp_path_factory):
     folder = tmp_path_factory.mktemp("can")
     path = folder / "can.toml"
     path.write_text(CAN_SHORT)
-    with start_rig_process() as node:
+    beside = machine.beside()
+    with start_rig_process() as node, beside:
         result = execute(load_campaign(path), backend="can", out=folder / "logs", bus_options=node.daq_options)
+    beside.judge_overruns(result.summary)
     assert result.summary["stop_reason"] == "completed" and (result.run_dir / "bus.blf").stat().st_size > 0
     return result.run_dir
 

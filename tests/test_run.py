@@ -76,18 +76,17 @@ def test_abort_stops_the_run_and_exits_3(tmp_path):
     assert any(e.kind == "alarm" and e.action == "abort" for e in events)
 
 
-def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path, beside):
-    """The command in real time (SCHED_FIFO), the default safety limits, SIGTERM once it runs: exit 3,
-    the summary and a closed MCAP file (the loop's overruns judged against the machine's)."""
+def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path, beside, started):
+    """The command in real time (SCHED_FIFO), the default safety limits, SIGTERM once its steps run:
+    exit 3, the summary and a closed MCAP file (the loop's overruns judged against the machine's)."""
     path = tmp_path / "long.toml"
     path.write_text(SHORT.format(hold=0.002, safety="").replace("duration_s = 0.3", "duration_s = 30.0"))
     out = tmp_path / "logs"
     proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "run", str(path), "--pacing", "realtime",
-                             "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=started.env)
     try:
-        deadline = time.monotonic() + 120
-        while not list(out.glob("*/run.mcap")) and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.1)
+        started.wait(proc, out)
         with beside:
             time.sleep(1.0)
             proc.send_signal(signal.SIGTERM)

@@ -32,21 +32,16 @@ def long_campaign(tmp_path: Path) -> Path:
     return path
 
 
-def start_run(tmp_path: Path) -> tuple[subprocess.Popen, Path, float]:
-    """`vdlm-hil run` in real time on the sim backend; returns once its run.mcap exists, with the
-    monotonic time it appeared (the loop starts just after)."""
+def start_run(tmp_path: Path, started) -> tuple[subprocess.Popen, Path, float]:
+    """`vdlm-hil run` in real time on the sim backend; returns once its steps are under way
+    (`started`, tests/conftest.py), with the monotonic time they were seen to start."""
     out = tmp_path / "logs"
     proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "run", str(long_campaign(tmp_path)), "--pacing",
                              "realtime", "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)  # its own group: the logger process can be killed with it
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        found = list(out.glob("*/run.mcap"))
-        if found:
-            return proc, found[0].parent, time.monotonic()
-        time.sleep(0.02)
-    proc.kill()
-    raise AssertionError(f"the run did not start: {proc.communicate()[1][-500:]}")
+                            text=True, start_new_session=True,  # its own group: the logger process can be killed with it
+                            env=started.env)
+    run_dir, seen = started.wait(proc, out)
+    return proc, run_dir, seen
 
 
 def rerun_checks(run_dir: Path) -> None:
@@ -56,8 +51,8 @@ def rerun_checks(run_dir: Path) -> None:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signal_stops_the_run_with_finished_files(tmp_path, sig, beside):
-    proc, run_dir, _ = start_run(tmp_path)
+def test_signal_stops_the_run_with_finished_files(tmp_path, sig, beside, started):
+    proc, run_dir, _ = start_run(tmp_path, started)
     try:
         with beside:
             time.sleep(1.0)
@@ -80,12 +75,12 @@ def test_signal_stops_the_run_with_finished_files(tmp_path, sig, beside):
     rerun_checks(run_dir)
 
 
-def test_sigkill_mid_campaign_is_recovered_losing_at_most_a_second(tmp_path, beside):
+def test_sigkill_mid_campaign_is_recovered_losing_at_most_a_second(tmp_path, beside, started):
     """SIGKILL to the run and its logger process at once (as a power loss: a killed loop alone leaves
     the logger to finish the files, tests/test_recorder.py): `vdlm-hil recover` salvages them."""
     import os
 
-    proc, run_dir, appeared = start_run(tmp_path)
+    proc, run_dir, appeared = start_run(tmp_path, started)
     try:
         time.sleep(2.5)
         os.killpg(proc.pid, signal.SIGKILL)
@@ -93,7 +88,7 @@ def test_sigkill_mid_campaign_is_recovered_losing_at_most_a_second(tmp_path, bes
         proc.communicate(timeout=30)
     finally:
         proc.kill()
-    ran_s = killed - appeared  # the loop started after the file appeared: this over-states what ran
+    ran_s = killed - appeared  # the loop started after its socket appeared: this over-states what ran
     _, _, before = read_run(run_dir / "run.mcap")
     assert not before["complete"]
     done = subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "recover", str(run_dir)], capture_output=True, text=True,
