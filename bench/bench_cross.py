@@ -55,7 +55,6 @@ while True:
 
 def worker(args) -> None:
     """One run of the tree on PYTHONPATH (both revisions share this API); its figures as one JSON line."""
-    from bench_loop import bench_rig  # this tree's bench folder, beside this file
     from vdlm_hil.run import loop
     from vdlm_hil.run.campaign import load_campaign
     from vdlm_hil.run.realtime import cpu_plan
@@ -88,7 +87,7 @@ def worker(args) -> None:
     out = Path(tempfile.mkdtemp(prefix="bench-cross-"))
     try:
         # a tree with the rig's [limits] runs the hold on bench_loop's rig, whose limits let it count
-        rig = {"rig_config_path": bench_rig(out)} if "rig_config_path" in inspect.signature(execute).parameters else {}
+        rig = {"rig_config_path": args.rig} if "rig_config_path" in inspect.signature(execute).parameters else {}
         with start_rig_process(timeout_s=300.0) as node:
             result = execute(load_campaign(args.campaign), backend="can", out=out, bus_options=node.daq_options,
                              logs=args.logs, **rig)
@@ -110,7 +109,7 @@ def worker(args) -> None:
 
 
 def run_tree(tree: Path, args) -> dict:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--campaign", str(args.campaign),
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--campaign", str(args.campaign), "--rig", str(args.rig),
            "--seconds", str(args.seconds), "--corun-us", str(args.corun_us)] + (["--logs"] if args.logs else [])
     env = {**os.environ, "PYTHONPATH": str(tree), "VDLM_HIL_CATALOG": str(Path(tempfile.gettempdir()) / "bench-cross.sqlite")}
     load = None
@@ -137,14 +136,16 @@ def main() -> None:
     parser.add_argument("--load", action="store_true", help="the load generator through each run")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--campaign", help=argparse.SUPPRESS)
+    parser.add_argument("--rig", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         worker(args)
         return
-    from bench_loop import HOLD  # bench_loop's steady hold, in this tree only: the worker gets the file
+    from bench_loop import HOLD, bench_rig  # bench_loop's hold and rig, from this tree: the worker gets the files
 
     args.campaign = Path(tempfile.mkdtemp(prefix="bench-cross-")) / "hold.toml"
     args.campaign.write_text(HOLD.format(seconds=args.seconds).replace("bench-hold", "bench-cross"))
+    args.rig = bench_rig(args.campaign.parent)
 
     here = Path(__file__).resolve().parents[1]
     before = Path(tempfile.mkdtemp(prefix="bench-cross-before-"))
