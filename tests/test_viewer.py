@@ -47,11 +47,32 @@ def verified(proc):
     return run_dir
 
 
+class Baseline:
+    """The same run without a viewer: the wall time a viewer run is judged against. Measured once
+    per module, and again (the baseline, never the viewer's run) where a viewer run took longer
+    than the first figure allows: the shared machine's pace changes within minutes (the same
+    command 14 s, then 25 s under other suites' load)."""
+
+    def __init__(self, factory):
+        self.factory, self.walls = factory, []
+        self.measure()
+
+    def measure(self) -> float:
+        proc, wall = run(self.factory.mktemp("baseline"))
+        assert proc.returncode == 0, proc.stderr
+        self.walls.append(wall)
+        return wall
+
+    def ends_in_time(self, wall: float) -> None:
+        """`wall` within `MARGIN_S` of the baseline as it was then, or as it is now."""
+        if wall < self.walls[0] + MARGIN_S or wall < self.measure() + MARGIN_S:
+            return
+        raise AssertionError(f"the run took {wall:.1f} s, the same run without a viewer {self.walls} s")
+
+
 @pytest.fixture(scope="module")
 def baseline_s(tmp_path_factory):
-    proc, wall = run(tmp_path_factory.mktemp("baseline"))
-    assert proc.returncode == 0, proc.stderr
-    return wall
+    return Baseline(tmp_path_factory)
 
 
 def test_unreachable_viewer_is_one_line_and_the_run_ends_in_time(tmp_path, baseline_s):
@@ -60,7 +81,7 @@ def test_unreachable_viewer_is_one_line_and_the_run_ends_in_time(tmp_path, basel
     assert proc.returncode == 0, proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if "viewer" in ln]
     assert len(lines) == 1 and "records to its files only" in lines[0], proc.stderr
-    assert wall < baseline_s + MARGIN_S, (wall, baseline_s)
+    baseline_s.ends_in_time(wall)
     verified(proc)
 
 
@@ -70,7 +91,7 @@ def test_spawned_viewer_that_cannot_start_is_one_line(tmp_path, baseline_s):
     proc, wall = run(tmp_path, "--viewer", "--viewer-port", str(free_port()))
     assert proc.returncode == 0, proc.stderr
     assert len([ln for ln in proc.stderr.splitlines() if "viewer" in ln]) <= 1, proc.stderr
-    assert wall < baseline_s + MARGIN_S, (wall, baseline_s)
+    baseline_s.ends_in_time(wall)
     verified(proc)
 
 
@@ -95,5 +116,5 @@ def test_served_viewer_gets_the_run_and_the_run_ends_in_time(tmp_path, baseline_
         server.wait(timeout=30)
     assert proc.returncode == 0, proc.stderr
     assert "viewer" not in proc.stderr, proc.stderr
-    assert wall < baseline_s + MARGIN_S, (wall, baseline_s)
+    baseline_s.ends_in_time(wall)
     verified(proc)
