@@ -1,9 +1,11 @@
 """Batched Newton–Euler balance solve with friction: module-steps per second (median).
 
-Run: python bench/bench_dynamics.py [--repeats N]
+Run: python bench/bench_dynamics.py [--repeats N] [--steps N]
 Goal (issue 3): at least 200 000 module-steps/s on the 2-core development machine. Two cases:
-an adjustment (the DAM moves: one friction iteration loop) and constant displacement (the DAM is
-still: the mid-point of the extending/retracting band needs two more loops).
+an adjustment (the DAM moves: one friction iteration loop per step) and constant displacement (the
+DAM is still: the mid-point of the extending/retracting band needs two more loops), each with the
+joint forces and with the actuator force alone (`joints=False`, what a sweep's summary needs), and
+frictionless. Wall and CPU time (the process's own: steadier on a shared machine) are both printed.
 """
 
 from __future__ import annotations
@@ -38,19 +40,23 @@ def main() -> None:
         "adjusting 100->50 %, T_s 50 ms": step_motion(t, 0.121, 0.150, 0.05, t_step_s=-0.001),
         "constant 100 %": constant_motion(t, 0.121),
     }
+    variants = {"friction, joint forces": {}, "friction, actuator force only": {"joints": False},
+                "frictionless": {"friction": False}}
     for name, mo in cases.items():
         st = kin.solve(speed * t, mo.l14_m, mo.l14_dot_m_s, mo.l14_ddot_m_s2, speed)
         p = _pressure(kin, speed * t)
-        dyn.solve(st, p)
-        times, iterations = [], 0
-        for _ in range(args.repeats):
-            start = time.perf_counter()
-            iterations = dyn.solve(st, p).friction_iterations
-            times.append(time.perf_counter() - start)
-        med = statistics.median(times)
-        rate = kin.n_modules * args.steps / med
-        print(f"{name}: {kin.n_modules} x {args.steps} module-steps, friction on ({iterations} iterations): "
-              f"median {med * 1e3:.0f} ms -> {rate:,.0f} module-steps/s")
+        for variant, options in variants.items():
+            dyn.solve(st, p, **options)
+            walls, cpus, iterations = [], [], 0
+            for _ in range(args.repeats):
+                wall, cpu = time.perf_counter(), time.process_time()
+                iterations = dyn.solve(st, p, **options).friction_iterations
+                walls.append(time.perf_counter() - wall)
+                cpus.append(time.process_time() - cpu)
+            wall, cpu = statistics.median(walls), statistics.median(cpus)
+            n = kin.n_modules * args.steps
+            print(f"{name}, {variant} ({iterations} iterations at most): median {wall * 1e3:.0f} ms wall "
+                  f"-> {n / wall:,.0f} module-steps/s; CPU {cpu * 1e3:.0f} ms -> {n / cpu:,.0f} module-steps/s")
 
 
 if __name__ == "__main__":
