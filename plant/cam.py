@@ -47,10 +47,11 @@ class PitchCurve:
 
     def _tabulate(self, phi: np.ndarray, orders: int) -> np.ndarray:
         """`series(phi, n)` for n < orders, from one cosine and one sine table: the n-th derivative
-        turns (cos, sin) by n quarter turns, i.e. (cos, sin) → (−sin, cos)."""
+        turns (cos, sin) by n quarter turns, i.e. (cos, sin) → (−sin, cos). The harmonics' cos and sin
+        are the powers of e^{i·m·phi} (one complex exponential per node instead of one per harmonic)."""
         w = self.n_lobes * np.arange(1, self.a.size + 1)
-        arg = np.multiply.outer(phi, w)
-        cos, sin = np.cos(arg), np.sin(arg)
+        powers = np.cumprod(np.repeat(np.exp(1j * self.n_lobes * phi)[:, None], self.a.size, axis=1), axis=1)
+        cos, sin = powers.real, powers.imag
         a, b = self.a, self.b
         rows = []
         for n in range(orders):
