@@ -28,7 +28,8 @@ from plant.dam_dynamics import DamLoadMaps, pistons_at
 from plant.dynamics import InverseDynamics
 from plant.kinematics import MotorKinematics
 from plant.parameters import AsBuilt, ParameterError, Prototype
-from plant.rig_kernel import A, CAM, DAM_FIELDS, FRICTION, L14, LOAD, OK, STUCK, T, V, advance
+from plant import rig_kernel as rk
+from plant.rig_kernel import A, CAM, FRICTION, L14, LOAD, OK, STUCK, T, V, advance, state_slices
 from plant.sensors import Readings, SensorSuite, Truth
 from plant.servo_hydraulics import ServoCircuit, initial_state
 
@@ -80,14 +81,18 @@ class Rig:
         reference runs: the mechanism's force (`load_force_n`) is then the inverse model's."""
         seal_n, pin_ratio = self._friction_model(delta_p_pa)
         self.seal_n, self.pin_ratio = seal_n * self.as_built.friction_scale, pin_ratio * self.as_built.friction_scale
-        self.dam = np.zeros(len(DAM_FIELDS))
+        n = self.kin.n_modules
+        slices = state_slices(n)
+        self.state = np.zeros(slices["coef"].stop)
+        """The whole true state in one array (the kernel's); `dam`, `servo`, `cylinder_p`, `piston_s`,
+        `piston_v` and `coef` are views of its parts."""
+        self.dam, self.servo, self.cylinder_p, self.piston_s, self.piston_v, self.coef = (
+            self.state[slices[name]] for name in ("dam", "servo", "cylinder_p", "piston_s", "piston_v", "coef"))
         self.dam[L14] = proto.motor.l14_full_m if l14_m is None else l14_m
         self.dam[STUCK] = 1.0
-        n = self.kin.n_modules
-        self.piston_s, self.piston_v, self.coef = np.empty(n), np.empty(n), np.empty(n)
         phase = stroke_phase(np.array([0.0]), n, self.kin.n_lobes, self.rotation)[:, 0]
-        self.cylinder_p = np.where(np.sin(phase) > 0, self.p_high, self.p_low)
-        self.servo = initial_state(self.circuit)
+        self.cylinder_p[:] = np.where(np.sin(phase) > 0, self.p_high, self.p_low)
+        self.servo[:] = initial_state(self.circuit)
         self._args = self._kernel_args()
         self.servo[:] = self._balanced_chambers()
 
@@ -139,25 +144,33 @@ class Rig:
         return dyn.actuator_seal_n, float(np.mean(band) / np.mean(load))
 
     def _kernel_args(self) -> tuple:
+        """The kernel's constants, tables and geometry (see `plant.rig_kernel.advance`)."""
         c, m, cyl = self.circuit, self.maps, self.proto.cylinder
-        servo = (c.supply_pa, c.tank_pa, c.gain, c.wn, c.zeta, c.leakage, c.cap_area_m2, c.rod_area_m2,
-                 c.retracted_l14_m, c.stroke_m, c.cap_dead_m3, c.rod_dead_m3, c.transition_pa)
-        tables = (m.l14_grid, m.period, self.kin.lobe_period, self.kin.module_angles, self.lift_factor, m.mass, m.c_ll,
-                  m.c_lw, m.c_ww, m.pressure_coefficient, m.piston_s, m.piston_s_per_rad, m.area_m2, m.case_pa)
         lo, hi = self.kin.l14_range_m
-        friction = (self.seal_n, self.pin_ratio, STICK_SPEED_M_S, lo, hi)  # the lock goes in per call
-        cylinder = (cyl.dead_volume_m3, cyl.discharge_coefficient * math.sqrt(2.0 / cyl.density_kg_m3),
-                    cyl.inlet_area_max_m2, cyl.outlet_area_max_m2, cyl.inlet_open_rad, cyl.inlet_close_rad,
-                    cyl.outlet_open_rad, cyl.outlet_close_rad, cyl.valve_ramp_rad,
-                    (cyl.air_fraction, cyl.reference_pressure_pa, cyl.oil_bulk_modulus_pa, cyl.polytropic_index),
-                    cyl.laminar_transition_pa, check_valves(cyl))
-        return servo, tables, friction, cylinder
+        k = np.zeros(rk.CONSTANTS)
+        for index, value in (
+            (rk.PS, c.supply_pa), (rk.PT, c.tank_pa), (rk.GAIN, c.gain), (rk.WN, c.wn), (rk.ZETA, c.zeta),
+            (rk.LEAK, c.leakage), (rk.A_CAP, c.cap_area_m2), (rk.A_ROD, c.rod_area_m2), (rk.RETRACTED, c.retracted_l14_m),
+            (rk.STROKE, c.stroke_m), (rk.V_CAP0, c.cap_dead_m3), (rk.V_ROD0, c.rod_dead_m3),
+            (rk.TRANSITION_SERVO, c.transition_pa), (rk.PERIOD, m.period), (rk.LOBE, self.kin.lobe_period),
+            (rk.AREA, m.area_m2), (rk.CASE_PA, m.case_pa), (rk.SEAL_N, self.seal_n), (rk.PIN_RATIO, self.pin_ratio),
+            (rk.STICK_SPEED, STICK_SPEED_M_S), (rk.LO, lo), (rk.HI, hi), (rk.DEAD, cyl.dead_volume_m3),
+            (rk.ORIFICE_GAIN, cyl.discharge_coefficient * math.sqrt(2.0 / cyl.density_kg_m3)),
+            (rk.IN_MAX, cyl.inlet_area_max_m2), (rk.OUT_MAX, cyl.outlet_area_max_m2), (rk.IN_OPEN, cyl.inlet_open_rad),
+            (rk.IN_CLOSE, cyl.inlet_close_rad), (rk.OUT_OPEN, cyl.outlet_open_rad), (rk.OUT_CLOSE, cyl.outlet_close_rad),
+            (rk.RAMP, cyl.valve_ramp_rad), (rk.AIR, cyl.air_fraction), (rk.P_REF, cyl.reference_pressure_pa),
+            (rk.OIL, cyl.oil_bulk_modulus_pa), (rk.POLY, cyl.polytropic_index), (rk.TRANSITION, cyl.laminar_transition_pa),
+            (rk.K_CHECK, check_valves(cyl)[0]), (rk.CRACK, check_valves(cyl)[1]),
+        ):
+            k[index] = value
+        loads = np.stack([m.mass, m.c_ll, m.c_lw, m.c_ww])
+        pistons = np.stack([m.pressure_coefficient, m.piston_s, m.piston_s_per_rad])
+        return k, m.l14_grid, self.kin.module_angles, self.lift_factor, loads, pistons
 
     def advance_substeps(self, n: int, h_s: float, command: float) -> None:
         """n substeps of h_s seconds at one valve command (the compiled kernel)."""
-        servo, tables, friction, cylinder = self._args
-        status = advance(n, h_s, command, self.dam, self.servo, self.cylinder_p, self.piston_s, self.piston_v, self.coef,
-                         *servo, *tables, *friction, self.locked, self.omega, self.rotation, self.p_high, self.p_low, *cylinder)
+        status = advance(n, h_s, command, self.state, *self._args, self.locked, self.omega, self.rotation, self.p_high,
+                         self.p_low)
         if status != OK:
             raise RuntimeError(f"rig at t = {self.t:.6f} s: a cylinder pressure step found no solution")
 

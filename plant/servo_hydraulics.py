@@ -110,44 +110,41 @@ class ServoCircuit:
 
 
 @njit(cache=True)
+def _lands(x, p, ps, pt, gain, leak, transition, cap):
+    """One chamber's two lands at the clipped spool opening x: the flow from supply into it and from
+    it to tank, and the slope of their difference in its pressure p (for Newton)."""
+    r_in, d_in = signed_root(ps - p, transition)
+    r_out, d_out = signed_root(p - pt, transition)
+    fill = gain * max(x if cap else -x, 0.0)  # x > 0: supply → cap, rod → tank; x < 0 the other way
+    drain = gain * max(-x if cap else x, 0.0)
+    return fill * r_in + leak * (ps - p), drain * r_out + leak * (p - pt), -fill * d_in - drain * d_out - 2.0 * leak
+
+
+@njit(cache=True)
 def _valve_flows(x, pa, pb, ps, pt, gain, leak, transition, out):
     """Flows through the valve for spool x: out = (supply, tank, into cap, into rod); returns the
     derivatives of (into cap) w.r.t. pa and of (into rod) w.r.t. pb, for Newton."""
     x = min(max(x, -1.0), 1.0)
-    r_pa, d_pa = signed_root(ps - pa, transition)
-    r_at, d_at = signed_root(pa - pt, transition)
-    r_pb, d_pb = signed_root(ps - pb, transition)
-    r_bt, d_bt = signed_root(pb - pt, transition)
-    open_p_a = gain * max(x, 0.0)  # supply → cap and rod → tank when extending
-    open_p_b = gain * max(-x, 0.0)  # supply → rod and cap → tank when retracting
-    q_pa = open_p_a * r_pa + leak * (ps - pa)
-    q_at = open_p_b * r_at + leak * (pa - pt)
-    q_pb = open_p_b * r_pb + leak * (ps - pb)
-    q_bt = open_p_a * r_bt + leak * (pb - pt)
-    out[0] = q_pa + q_pb
-    out[1] = q_at + q_bt
-    out[2] = q_pa - q_at
-    out[3] = q_pb - q_bt
-    dcap = -open_p_a * d_pa - leak - open_p_b * d_at - leak
-    drod = -open_p_b * d_pb - leak - open_p_a * d_bt - leak
+    cap_in, cap_out, dcap = _lands(x, pa, ps, pt, gain, leak, transition, True)
+    rod_in, rod_out, drod = _lands(x, pb, ps, pt, gain, leak, transition, False)
+    out[0] = cap_in + rod_in
+    out[1] = cap_out + rod_out
+    out[2] = cap_in - cap_out
+    out[3] = rod_in - rod_out
     return dcap, drod
 
 
 @njit(cache=True)
-def _chamber(p_old, dt, volume, volume_rate, which, x, p_other, ps, pt, gain, leak, transition,
-             air, p_ref, oil, poly, scratch):
-    """Backward-Euler pressure of one chamber (`which` 0 cap, 1 rod): Phi(p) - Phi(p_old) =
+def _chamber(p_old, dt, volume, volume_rate, cap, x, ps, pt, gain, leak, transition, air, p_ref, oil, poly):
+    """Backward-Euler pressure of one chamber (`cap` or the rod side): Phi(p) - Phi(p_old) =
     dt·(Q(p) - dV/dt)/V, solved by Newton in p (Phi = -ln v, dPhi = dp/beta, as in the motor's
     cylinders). Each chamber's valve flow depends on its own pressure only."""
     phi_old = fluid_state(p_old, air, p_ref, oil, poly)[0]
+    x = min(max(x, -1.0), 1.0)
     p = p_old
     for _ in range(50):
-        if which == 0:
-            dq = _valve_flows(x, p, p_other, ps, pt, gain, leak, transition, scratch)[0]
-            q = scratch[2]
-        else:
-            dq = _valve_flows(x, p_other, p, ps, pt, gain, leak, transition, scratch)[1]
-            q = scratch[3]
+        q_in, q_out, dq = _lands(x, p, ps, pt, gain, leak, transition, cap)
+        q = q_in - q_out
         phi, compliance = fluid_state(p, air, p_ref, oil, poly)
         g = phi - phi_old - dt * (q - volume_rate) / volume
         slope = compliance - dt * dq / volume
@@ -164,7 +161,8 @@ def _chamber(p_old, dt, volume, volume_rate, which, x, p_other, ps, pt, gain, le
 @njit(cache=True)
 def _step(state, command, l14, l14_dot, dt, substeps, flows, ps, pt, gain, wn, zeta, leak, a_cap, a_rod,
           retracted, stroke, v_cap0, v_rod0, air, p_ref, oil, poly, transition):
-    """Substeps of the spool (semi-implicit Euler) and both chambers (backward Euler)."""
+    """Substeps of the spool (semi-implicit Euler) and both chambers (backward Euler); the mean flows
+    accumulate into `flows` (4 entries; none, an empty array, to skip them)."""
     h = dt / substeps
     u = min(max(command, -1.0), 1.0)
     scratch = np.zeros(4)
@@ -176,14 +174,15 @@ def _step(state, command, l14, l14_dot, dt, substeps, flows, ps, pt, gain, wn, z
         rate = (state[1] + h * wn * wn * (u - state[0])) / (1.0 + h * (2.0 * zeta * wn + h * wn * wn))
         state[0] += h * rate
         state[1] = rate
-        pa = _chamber(state[2], h, v_cap, a_cap * l14_dot, 0, state[0], state[3], ps, pt, gain, leak,
-                      transition, air, p_ref, oil, poly, scratch)
-        pb = _chamber(state[3], h, v_rod, -a_rod * l14_dot, 1, state[0], pa, ps, pt, gain, leak,
-                      transition, air, p_ref, oil, poly, scratch)
+        pa = _chamber(state[2], h, v_cap, a_cap * l14_dot, True, state[0], ps, pt, gain, leak, transition,
+                      air, p_ref, oil, poly)
+        pb = _chamber(state[3], h, v_rod, -a_rod * l14_dot, False, state[0], ps, pt, gain, leak, transition,
+                      air, p_ref, oil, poly)
         state[2], state[3] = pa, pb
-        _valve_flows(state[0], pa, pb, ps, pt, gain, leak, transition, scratch)
-        for i in range(4):
-            flows[i] += scratch[i] / substeps
+        if flows.size:
+            _valve_flows(state[0], pa, pb, ps, pt, gain, leak, transition, scratch)
+            for i in range(4):
+                flows[i] += scratch[i] / substeps
 
 
 def initial_state(circuit: ServoCircuit, cap_pressure_pa: float | None = None, rod_pressure_pa: float | None = None) -> np.ndarray:
