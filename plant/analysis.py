@@ -8,6 +8,7 @@ from one place. Physics only: arrays in, a result with named fields out.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,13 +108,16 @@ def analyse(
     duration_s: float | None = None,
     dt_s: float = DEFAULT_DT_S,
     clockwise: bool = True,
+    forces_only: bool = False,
 ) -> Analysis:
     """Constant displacement (`l14_end_m` None) or an adjustment l14_start → l14_end with the
     critically damped reference motion (Eq 7) settling in `settling_time_s`.
 
     The adjustment starts after two lobe periods (the pressures forget their initial guess within
     one stroke); by default the run lasts until one lobe period after the settling time, or one
-    revolution plus the start-up at constant displacement.
+    revolution plus the start-up at constant displacement. `forces_only`: the actuator force with
+    and without inertia alone (what a sweep's summary needs, in half the time): the two frictionless
+    variants are then NaN, and so are the joint forces and torques where the DAM is still.
     """
     if speed_rpm <= 0 or delta_p_pa <= 0:
         raise ValueError(f"speed_rpm and delta_p_pa must be > 0, got {speed_rpm!r}, {delta_p_pa!r}")
@@ -139,10 +143,13 @@ def analyse(
         model.proto, t, state.linkage.s, state.linkage.s_dot, cam, -1 if clockwise else 1, p_low + delta_p_pa, p_low
     )
     p = pressures.pressure_pa
-    full = model.dyn.solve(state, p, friction=True, inertia=True)
-    no_friction = model.dyn.solve(state, p, friction=False, inertia=True)
-    no_inertia = model.dyn.solve(state, p, friction=True, inertia=False)
-    pressure_only = model.dyn.solve(state, p, friction=False, inertia=False)
+    full = model.dyn.solve(state, p, friction=True, inertia=True, joints=not forces_only)
+    no_inertia = model.dyn.solve(state, p, friction=True, inertia=False, joints=not forces_only)
+    if forces_only:
+        no_friction = pressure_only = dataclasses.replace(full, actuator_force_n=np.full_like(t, np.nan))
+    else:
+        no_friction = model.dyn.solve(state, p, friction=False, inertia=True)
+        pressure_only = model.dyn.solve(state, p, friction=False, inertia=False)
     return Analysis(
         speed_rpm=speed_rpm, delta_p_pa=delta_p_pa, settling_time_s=settling_time_s,
         l14_start_m=l14_start_m, l14_end_m=l14_end_m, t_step_s=t_step, t_s=t, cam_angle_rad=cam,

@@ -61,7 +61,7 @@ def run_case(case: Case, parameter_file: str = str(DEFAULT_PARAMETER_FILE)) -> S
     """Analyse one case in this process (the model is built once per process and file), with one
     BLAS thread: the workers share the cores, and threaded BLAS on small matrices only contends."""
     with threadpool_limits(limits=1):
-        return summarise(case, analyse_case(_model(parameter_file), case))
+        return summarise(case, analyse_case(_model(parameter_file), case, forces_only=True))
 
 
 def analyse_remote(case: Case, parameter_file: str = str(DEFAULT_PARAMETER_FILE)) -> Analysis:
@@ -70,8 +70,9 @@ def analyse_remote(case: Case, parameter_file: str = str(DEFAULT_PARAMETER_FILE)
         return analyse_case(_model(parameter_file), case)
 
 
-def analyse_case(model: MotorModel, case: Case) -> Analysis:
-    return analyse(model, case.speed_rpm, case.delta_p_pa, case.l14_start_m, case.l14_end_m, case.settling_time_s)
+def analyse_case(model: MotorModel, case: Case, forces_only: bool = False) -> Analysis:
+    return analyse(model, case.speed_rpm, case.delta_p_pa, case.l14_start_m, case.l14_end_m, case.settling_time_s,
+                   forces_only=forces_only)
 
 
 def summarise(case: Case, a: Analysis) -> Summary:
