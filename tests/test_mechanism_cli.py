@@ -1,5 +1,6 @@
 """`vdlm-hil mechanism`: the table and the drawing a user gets."""
 
+import numpy as np
 import pytest
 
 from vdlm_hil.cli import main
@@ -55,10 +56,13 @@ def test_identified_geometry_prints_as_valid_toml(proto):
     """--choose-geometry's output parses as TOML and gives back the geometry exactly (floats by repr)."""
     import tomllib
 
-    from plant.geometry_design import Identification, design_figures
+    from plant.geometry_design import Identification, ModelOffsets, SizingCheck, design_figures
     from vdlm_hil.analysis.mechanism import GEOMETRY_FIELDS, geometry_toml
 
-    ident = Identification(proto, design_figures(proto), -1859.6, 2451.0, -0.2, 3.9, 512, 19700.0)
+    m = proto.motor
+    sizing = SizingCheck(8900.0, 6100.0, (148.0, 33e6, m.l14_full_m, m.l14_half_m), (40.0, 33e6, m.l14_half_m, m.l14_full_m))
+    ident = Identification(proto, design_figures(proto), -1859.6, 2451.0, ModelOffsets(-60.0, 850.0, 360.0), 3.9, 512,
+                           4200.0, sizing, True)
     parsed = tomllib.loads(geometry_toml(ident, 30.0))
     assert parsed == {name: getattr(proto.geometry, name) for name in GEOMETRY_FIELDS}
     assert "np.float64" not in geometry_toml(ident, 30.0)
@@ -66,21 +70,27 @@ def test_identified_geometry_prints_as_valid_toml(proto):
 
 @pytest.mark.slow
 def test_choose_geometry_meets_its_targets(proto):
-    """The whole identification (in this process): stroke 6.000 mm at 0.150 m within 0.05 mm, the
-    full model's holding force within 0.5 % of −1859.6 N, phase and transmission goals met."""
-    from plant.geometry_design import HOLDING_TARGET, PHASE_LIMIT_DEG, TRANSMISSION_BOUND_RAD, choose_geometry
+    """The whole identification (in this process, a short search from the file's geometry and the
+    study's starts): stroke 6.000 mm at 0.150 m within 0.01 mm, the full model's holding force within
+    0.1 % of −1859.6 N, the full model's forces of the paper's grid at T_s 25 ms within the paper's
+    sizing (2 × 328 mm² and 2 × 299 mm² at 13.79 MPa, typed in here), the phase limit and the
+    transmission floor held."""
+    from plant.geometry_design import HOLDING_TARGET, PHASE_LIMIT_DEG, TRANSMISSION_FLOOR_RAD, choose_geometry
 
-    ident = choose_geometry(proto)
+    ident = choose_geometry(proto, seeds=16, random_starts=1)
     f = ident.figures
-    assert f.stroke_half_m == pytest.approx(0.006, abs=5e-5)
-    assert ident.holding_force_n == pytest.approx(HOLDING_TARGET.force_n, rel=5e-3)
-    assert f.max_phase_shift_deg <= PHASE_LIMIT_DEG and f.worst_transmission_deg > TRANSMISSION_BOUND_RAD * 57.29577951308232
+    assert ident.feasible
+    assert f.stroke_half_m == pytest.approx(0.006, abs=1e-5)
+    assert ident.holding_force_n == pytest.approx(HOLDING_TARGET.force_n, rel=1e-3)
+    assert ident.sizing.extension_n <= 2 * 328e-6 * 13.79e6 and ident.sizing.retraction_n <= 2 * 299e-6 * 13.79e6
+    assert f.max_phase_shift_deg <= PHASE_LIMIT_DEG + 1e-6
+    assert f.worst_transmission_deg >= np.rad2deg(TRANSMISSION_FLOOR_RAD)
 
 
 @pytest.mark.slow
 def test_half_force_target_steers_the_identification(proto):
-    """--half-force-n adds a third target: a short search aimed at −3 kN at 50 % ends far nearer to it
-    than the file's geometry (+19 kN at 22 MPa); the printed TOML states the 50 % force and its target."""
+    """--half-force-n adds a target: a short search aimed at −3 kN at 50 % ends far nearer to it
+    than the file's geometry (+4.2 kN at 22 MPa); the printed TOML states the 50 % force and its target."""
     import tomllib
 
     from plant.geometry_design import choose_geometry, design_figures

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plant.geometry_design import (HOLDING_TARGET, PHASE_LIMIT_DEG, TRANSMISSION_BOUND_RAD, Identification,
+from plant.geometry_design import (HOLDING_TARGET, PHASE_LIMIT_DEG, SIZED_EXTENSION_N, SIZED_RETRACTION_N,
+                                   SIZING_SETTLING_TIME_S, TRANSMISSION_BOUND_RAD, TRANSMISSION_FLOOR_RAD, Identification,
                                    actuator_force_limits_n, holding_forces_n)
 from plant.kinematics import MotorKinematics
 
@@ -59,10 +60,11 @@ GEOMETRY_FIELDS = ("theta8_rad", "theta12_full_rad", "tdc_x_m", "tdc_y_m", "four
 
 def geometry_toml(ident: Identification, seconds: float) -> str:
     """The identified [geometry] values as lines of valid TOML (floats by repr(float)), with the
-    targets they meet as comments."""
+    targets they meet, the sizing's forces and the kinematic goals' price as comments."""
     g, f, m = ident.proto.geometry, ident.figures, ident.proto.motor
-    t = HOLDING_TARGET
-    lines = [f"# [geometry] values for {Path(str(ident.proto.source)).name}, identified from {ident.candidates} seeds in {seconds:.1f} s:"]
+    t, z = HOLDING_TARGET, ident.sizing
+    lines = [f"# [geometry] values for {Path(str(ident.proto.source)).name}, identified from {ident.candidates} seeds in {seconds:.1f} s"
+             + ("" if ident.feasible else " (NOT every target met: see below)") + ":"]
     for name in GEOMETRY_FIELDS:
         value = getattr(g, name)
         lines.append(f"{name} = {repr(float(value)) if isinstance(value, float) else int(value)}")
@@ -70,17 +72,27 @@ def geometry_toml(ident: Identification, seconds: float) -> str:
         f"# stroke at l14 = {m.l14_half_m * 1e3:.1f} mm: {f.stroke_half_m * 1e3:.4f} mm (target {m.stroke_max_m / 2 * 1e3:.3f} mm, Table 1)",
         f"# holding force at 100 %, {t.speed_rpm:.0f} rpm, {t.delta_p_pa / 1e6:.0f} MPa: {ident.holding_force_n:.1f} N mean, "
         f"{ident.holding_force_peak_n:.1f} N peak magnitude (target {t.force_n:.1f} N, §3.1; "
-        f"virtual-work proxy {f.holding_force_proxy_n:.1f} N, offset {ident.proxy_offset_n:.1f} N)",
+        f"virtual-work proxy {f.holding_force_proxy_n:.1f} N, offset {ident.offsets.holding_n:.1f} N)",
         f"# holding force at 50 %, same speed and Δp: {ident.half_holding_force_n:.1f} N mean (virtual-work proxy "
         f"{f.holding_forces_proxy_n[-1]:.1f} N; " + ("no target)" if ident.half_force_target_n is None else
                                                      f"study target {ident.half_force_target_n:.1f} N, not a paper number)"),
+        f"# largest forces of the paper's grid at T_s {SIZING_SETTLING_TIME_S * 1e3:.0f} ms (full model): extension "
+        f"{z.extension_n:.0f} N ({_case(z.extension_case, m)}; sizing {SIZED_EXTENSION_N:.0f} N), retraction "
+        f"{z.retraction_n:.0f} N ({_case(z.retraction_case, m)}; sizing {SIZED_RETRACTION_N:.0f} N)",
         f"# largest dead-centre phase shift: {f.max_phase_shift_deg:.2f} deg (limit {PHASE_LIMIT_DEG:.0f} deg)",
-        f"# worst transmission angle: {f.worst_transmission_deg:.2f} deg (bound {TRANSMISSION_BOUND_RAD * 180 / np.pi:.0f} deg)",
+        f"# worst transmission angle: {f.worst_transmission_deg:.2f} deg (goal {np.rad2deg(TRANSMISSION_BOUND_RAD):.0f} deg, "
+        f"floor {np.rad2deg(TRANSMISSION_FLOOR_RAD):.0f} deg)",
+        f"# displacement map's slope at 100 %: {abs(f.stroke_slope_full) / m.stroke_max_m / 10:.2f} % per mm of l14",
         f"# dead-centre slopes ds/dl14 where the actuator is fastest (100->50 %, 50->100 %): "
         f"TDC {f.tdc_slopes[0]:+.3f}, {f.tdc_slopes[1]:+.3f}; BDC {f.bdc_slopes[0]:+.3f}, {f.bdc_slopes[1]:+.3f}",
         f"# TDC drift 100 -> 50 %: {f.tdc_drift_rms_m * 1e3:.2f} mm rms; objective {ident.objective:.4g}",
     ]
     return "\n".join(lines)
+
+
+def _case(case: tuple, m) -> str:
+    speed, dp, start, _end = case
+    return f"{speed:.0f} rpm, {dp / 1e6:.0f} MPa, {'100->50' if start == m.l14_full_m else '50->100'} %"
 
 
 def _draw(ax, kin: MotorKinematics, l14: float, title: str) -> None:
