@@ -19,20 +19,16 @@ import numpy as np
 from scipy.signal import find_peaks
 
 from plant.analysis import Analysis, MotorModel
-from plant.geometry_design import HOLDING_TARGET
+from plant.geometry_design import (GRID_PRESSURES_PA, GRID_SPEEDS_RPM, HOLDING_TARGET, SIZED_EXTENSION_N,
+                                   SIZED_RETRACTION_N, SIZING_PRESSURE_PA, SIZING_SETTLING_TIME_S)
 from plant.parameters import DEFAULT_PARAMETER_FILE
 from plant.reference_motion import natural_frequency
 from vdlm_hil import __version__, strict_json
 from vdlm_hil.analysis.sweep import Case, Summary, run_sweep
 
-SPEEDS_RPM = (40.0, 96.0, 148.0)
-PRESSURES_PA = (22e6, 33e6)
+SPEEDS_RPM = GRID_SPEEDS_RPM
+PRESSURES_PA = GRID_PRESSURES_PA
 SETTLING_TIMES_S = (0.019, 0.025, 0.050, 0.075, 0.100, 0.150)
-SIZING_PRESSURE_PA = 13.79e6  # paper §3.2: 2000 psi
-SIZED_EXTENSION_N = 2 * 328e-6 * SIZING_PRESSURE_PA
-"""What the paper's sizing (§3.2) lets the two actuators push: 2 × 328 mm² × 13.79 MPa."""
-SIZED_RETRACTION_N = 2 * 299e-6 * SIZING_PRESSURE_PA
-"""And pull: 2 × 299 mm² × 13.79 MPa."""
 CONSTANT_CASE_DP_PA = HOLDING_TARGET.delta_p_pa
 """Δp of the constant-displacement row (40 rpm, 100 %): the paper does not state Fig 8's; 22 MPa is
 assumed, for the reasons `plant.geometry_design.HoldingTarget` gives."""
@@ -290,12 +286,64 @@ def _sign_note(summaries: dict, full: float, half: float, wn: float) -> str:
             f"(Eq 7's acceleration at the start of a 25 ms step: {(half - full) * wn ** 2:.0f} m/s².)")
 
 
-def write_report(rows: list[Row], out: Path, meta: dict, notes: list[str], reasons: list[str]) -> None:
+@dataclass(frozen=True)
+class SizingBounds:
+    """Every force of the grid at T_s >= 25 ms (moves and the constant cases) against the paper's
+    sizing (§3.2): 2 × 328 mm² and 2 × 299 mm² at 13.79 MPa."""
+
+    extension_n: float
+    extension_case: str
+    retraction_n: float
+    retraction_case: str
+    exceeding: tuple[str, ...]
+    """One line per case beyond a bound, with by how much."""
+
+    @property
+    def met(self) -> bool:
+        return not self.exceeding
+
+
+def sizing_bounds(summaries: dict, full: float) -> SizingBounds:
+    """The largest extension and retraction of every case at T_s >= 25 ms (and at constant
+    displacement), and the cases beyond the sizing's bounds."""
+    cases = [c for c in summaries if c.settling_time_s is None or c.settling_time_s >= SIZING_SETTLING_TIME_S - 1e-12]
+    ext = max(cases, key=lambda c: summaries[c].max_extension_force_n)
+    ret = max(cases, key=lambda c: summaries[c].max_retraction_force_n)
+    beyond = []
+    for c in cases:
+        e, r = summaries[c].max_extension_force_n, summaries[c].max_retraction_force_n
+        if e > SIZED_EXTENSION_N:
+            beyond.append(f"{_grid_case_name(c, full)}: extension {e / 1e3:.2f} kN, {(e - SIZED_EXTENSION_N) / 1e3:.2f} kN beyond")
+        if r > SIZED_RETRACTION_N:
+            beyond.append(f"{_grid_case_name(c, full)}: retraction {r / 1e3:.2f} kN, {(r - SIZED_RETRACTION_N) / 1e3:.2f} kN beyond")
+    return SizingBounds(summaries[ext].max_extension_force_n, _grid_case_name(ext, full),
+                        summaries[ret].max_retraction_force_n, _grid_case_name(ret, full), tuple(beyond))
+
+
+def _grid_case_name(case: Case, full: float) -> str:
+    if case.settling_time_s is None:
+        return f"{case.speed_rpm:.0f} rpm, {case.delta_p_pa / 1e6:.0f} MPa, constant {'100' if case.l14_start_m == full else '50'} %"
+    return f"{_case_name(case, full)}, T_s {case.settling_time_s * 1e3:.0f} ms"
+
+
+def sizing_lines(bounds: SizingBounds, cases: int) -> list[str]:
+    head = (f"Over the {cases} cases at T_s ≥ {SIZING_SETTLING_TIME_S * 1e3:.0f} ms (both directions, every speed and Δp, "
+            f"and the constant displacements) the largest extension is {bounds.extension_n / 1e3:.2f} kN "
+            f"({bounds.extension_case}) against the sizing's {SIZED_EXTENSION_N / 1e3:.2f} kN (2 × 328 mm² × 13.79 MPa), "
+            f"the largest retraction {bounds.retraction_n / 1e3:.2f} kN ({bounds.retraction_case}) against "
+            f"{SIZED_RETRACTION_N / 1e3:.2f} kN (2 × 299 mm² × 13.79 MPa): ")
+    if bounds.met:
+        return [head + "every force lies within the paper's sizing."]
+    return [head + f"{len(bounds.exceeding)} beyond it:"] + list(bounds.exceeding)
+
+
+def write_report(rows: list[Row], out: Path, meta: dict, notes: list[str], reasons: list[str],
+                 sizing: list[str] = ()) -> None:
     out.mkdir(parents=True, exist_ok=True)
     rows_json = [dict(asdict(r), model=r.model if math.isfinite(r.model) else None, difference=r.difference,
                       tolerance=r.tolerance, verdict=r.verdict) for r in rows]
     data = {"meta": meta, "sign_convention": SIGN_CONVENTION, "rows": rows_json, "inconsistencies": notes,
-            "miss_reasons": reasons}
+            "miss_reasons": reasons, "sizing_bounds": list(sizing)}
     (out / "paper.json").write_text(strict_json.dumps(data), encoding="utf-8")
     predicted = [r for r in rows if r.status == "predicted" and r.paper is not None]
     within = sum(1 for r in predicted if r.verdict.startswith("within"))
@@ -317,6 +365,7 @@ def write_report(rows: list[Row], out: Path, meta: dict, notes: list[str], reaso
         diff = "—" if r.difference is None else f"{100 * r.difference:+.1f} %"
         model = f"{r.model:.4g}" if math.isfinite(r.model) else "—"
         lines.append(f"| {r.result} | {paper} | {model} | {r.unit} | {diff} | {r.status} | {r.verdict} | {r.source} | {r.note} |")
+    lines += ["", "## The paper's actuator sizing", ""] + [f"- {n}" for n in sizing]
     lines += ["", "## Where the paper's numbers disagree with each other", ""] + [f"- {n}" for n in notes]
     lines += ["", "## What sets the misses", ""] + [f"- {n}" for n in reasons]
     (out / "paper.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
@@ -342,5 +391,8 @@ def run_paper(out: Path, executor: cf.Executor | None = None, parameter_file=DEF
     draw_figures(out, series, summaries, model)
     meta = {"parameters": str(model.proto.source), "version": __version__, "cases": len(cases),
             "wall_time_s": time.perf_counter() - start}
-    write_report(rows, out, meta, inconsistencies(model, summaries), miss_reasons(model, summaries))
+    bounds = sizing_bounds(summaries, model.proto.motor.l14_full_m)
+    cases_25 = sum(1 for c in summaries if c.settling_time_s is None or c.settling_time_s >= SIZING_SETTLING_TIME_S - 1e-12)
+    write_report(rows, out, meta, inconsistencies(model, summaries), miss_reasons(model, summaries),
+                 sizing_lines(bounds, cases_25))
     return rows

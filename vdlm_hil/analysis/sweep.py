@@ -52,6 +52,12 @@ class Summary:
     friction_iterations: int
 
 
+CONSTANT_LOBES = 2
+"""A constant case's summary covers this many lobe periods after the pressures' start-up (one lobe):
+the force repeats every 1/35 revolution (5 modules × 7 lobes), so two lobes hold ten of its periods,
+and the grid's constant cases run no longer than that."""
+
+
 @lru_cache(maxsize=4)
 def _model(path: str) -> MotorModel:
     return MotorModel.load(path)
@@ -61,7 +67,11 @@ def run_case(case: Case, parameter_file: str = str(DEFAULT_PARAMETER_FILE)) -> S
     """Analyse one case in this process (the model is built once per process and file), with one
     BLAS thread: the workers share the cores, and threaded BLAS on small matrices only contends."""
     with threadpool_limits(limits=1):
-        return summarise(case, analyse_case(_model(parameter_file), case, forces_only=True))
+        model = _model(parameter_file)
+        duration = None
+        if case.l14_end_m is None:
+            duration = (1 + CONSTANT_LOBES) * 2 * np.pi / model.proto.motor.n_lobes / (case.speed_rpm * 2 * np.pi / 60)
+        return summarise(case, analyse_case(model, case, forces_only=True, duration_s=duration))
 
 
 def analyse_remote(case: Case, parameter_file: str = str(DEFAULT_PARAMETER_FILE)) -> Analysis:
@@ -70,15 +80,18 @@ def analyse_remote(case: Case, parameter_file: str = str(DEFAULT_PARAMETER_FILE)
         return analyse_case(_model(parameter_file), case)
 
 
-def analyse_case(model: MotorModel, case: Case, forces_only: bool = False) -> Analysis:
+def analyse_case(model: MotorModel, case: Case, forces_only: bool = False, duration_s: float | None = None) -> Analysis:
     return analyse(model, case.speed_rpm, case.delta_p_pa, case.l14_start_m, case.l14_end_m, case.settling_time_s,
-                   forces_only=forces_only)
+                   duration_s, forces_only=forces_only)
 
 
 def summarise(case: Case, a: Analysis) -> Summary:
-    """Extremes from one lobe period before the adjustment on (the start-up transient is skipped)."""
+    """Extremes from one lobe period before the adjustment on (the start-up transient is skipped);
+    at constant displacement over `CONSTANT_LOBES` lobe periods from there."""
     lobe = a.t_step_s / 2
     w = a.window(lobe)
+    if case.l14_end_m is None:
+        w &= a.t_s <= (1 + CONSTANT_LOBES) * lobe + 1e-12
     f = a.actuator_force_n[w]
     inertial = f - a.actuator_force_no_inertia_n[w]
     return Summary(
