@@ -93,6 +93,9 @@ SIZING_PRESSURE_PA = 13.79e6
 """The actuators' operating pressure of the paper's sizing (§3.2: 2000 psi)."""
 SIZING_SETTLING_TIME_S = 0.025
 """The settling time the paper sizes the actuators for (§3.2)."""
+GRID_SETTLING_TIMES_S = (0.019, 0.025, 0.050, 0.075, 0.100, 0.150)
+"""Settling times of the paper's grid (Figs 10–11); the sizing holds from `SIZING_SETTLING_TIME_S` up."""
+SIZED_SETTLING_TIMES_S = tuple(t for t in GRID_SETTLING_TIMES_S if t >= SIZING_SETTLING_TIME_S)
 SIZED_EXTENSION_N = 2 * 328e-6 * SIZING_PRESSURE_PA
 """What the paper's sizing (§3.2) lets the two actuators push: 2 × 328 mm² × 13.79 MPa."""
 SIZED_RETRACTION_N = 2 * 299e-6 * SIZING_PRESSURE_PA
@@ -167,7 +170,7 @@ class DesignFigures:
     tdc_slopes: tuple[float, float]
     bdc_slopes: tuple[float, float]
     extension_proxy_n: float = math.nan
-    """`sizing_forces_proxy`: the largest extension and retraction of the grid's T_s 25 ms moves [N]."""
+    """`sizing_forces_proxy`: the largest extension and retraction the grid asks at T_s >= 25 ms [N]."""
     retraction_proxy_n: float = math.nan
     stroke_slope_full: float = math.nan
     """∂stroke/∂l14 at 100 % (the displacement map's slope there, times s_max)."""
@@ -231,20 +234,28 @@ def holding_forces_n(kin: MotorKinematics, l14_m, delta_p_pa: float, phase_point
 
 
 def sizing_forces_proxy(kin: MotorKinematics, dyn: InverseDynamics | None = None,
-                        settling_time_s: float = SIZING_SETTLING_TIME_S) -> tuple[float, float]:
-    """Largest extension and retraction force [N] (both positive) of the 100 → 50 % and 50 → 100 %
-    moves of Eq 7 at the paper's speeds and pressures, frictionless, with the ports' pressures
-    idealised (p_high on the power stroke): the search's estimate of the sizing's forces.
+                        settling_time_s: float = SIZING_SETTLING_TIME_S, envelope_points: tuple[int, int] = (15, 24)
+                        ) -> tuple[float, float]:
+    """Largest extension and retraction force [N] (both positive) the paper's grid asks of the
+    actuators at T_s >= 25 ms, frictionless, with the ports' pressures idealised (p_high on the power
+    stroke): the search's estimate of the sizing's forces. Two parts, at every speed and pressure:
 
-    Each move starts where `plant.analysis.analyse` starts it (two lobes in, so the force ripple has
-    the phase the paper grid's cases have) and is sampled every T_s/100 from a fifth of a lobe (one
-    period of the ripple) before it to a fifth of a lobe after T_s. The six moves are solved as one
-    series (the balances of each step are independent).
+    - the 100 → 50 % and 50 → 100 % moves of Eq 7 at `settling_time_s`, the most inertia: each
+      starts where `plant.analysis.analyse` starts it (two lobes in, so the force ripple has the
+      phase the grid's cases have), sampled every T_s/100 from a fifth of a lobe (one period of the
+      ripple) before it to a fifth of a lobe after T_s;
+    - the quasi-static envelope the slower moves sweep through: the actuator held at
+      `envelope_points[0]` lengths from 100 % to 50 %, over one period of the ripple
+      (`envelope_points[1]` cam angles), the shaft turning.
+    All of it is solved as one series (the balances of each step are independent).
     """
     proto = kin.proto
     dyn = dyn or InverseDynamics(kin)
     m, cyl = proto.motor, proto.cylinder
     dt = settling_time_s / 100
+    period = 2 * np.pi / (m.n_pistons * m.n_lobes)
+    held_l14, held_cam = (g.ravel() for g in np.meshgrid(np.linspace(m.l14_full_m, m.l14_half_m, envelope_points[0]),
+                                                          np.arange(envelope_points[1]) * period / envelope_points[1]))
     parts = []
     for speed in GRID_SPEEDS_RPM:
         omega = rpm_to_rad_s(speed)
@@ -254,6 +265,8 @@ def sizing_forces_proxy(kin: MotorKinematics, dyn: InverseDynamics | None = None
         for start, end in ((m.l14_full_m, m.l14_half_m), (m.l14_half_m, m.l14_full_m)):
             motion = step_motion(t, start, end, settling_time_s, t_step, proto.cam.tolerance_fraction)
             parts.append((omega * t, motion.l14_m, motion.l14_dot_m_s, motion.l14_ddot_m_s2, np.full(t.size, omega)))
+        still = np.zeros(held_l14.size)
+        parts.append((held_cam, held_l14, still, still, np.full(held_l14.size, omega)))
     cam, l14, l14_dot, l14_ddot, omega = (np.concatenate(column) for column in zip(*parts))
     st = kin.solve(cam, l14, l14_dot, l14_ddot, omega)
     high = stroke_phase(cam, m.n_pistons, m.n_lobes, -1) < np.pi
@@ -512,8 +525,8 @@ def _rank(c: Candidate) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class SizingCheck:
-    """The full model's largest extension and retraction over the paper's grid at one settling time [N],
-    and the case of each (speed rpm, Δp Pa, start l14, end l14)."""
+    """The full model's largest extension and retraction over the paper's grid at T_s >= 25 ms [N],
+    and the case of each (speed rpm, Δp Pa, start l14, end l14, T_s s)."""
 
     extension_n: float
     retraction_n: float
@@ -536,19 +549,20 @@ def _case_extremes(proto: Prototype, cases: list) -> list[tuple[float, float]]:
 
 
 def sizing_check(proto: Prototype, executor: cf.Executor | None = None,
-                 settling_time_s: float = SIZING_SETTLING_TIME_S, tasks: int = 4) -> SizingCheck:
-    """The paper's grid of moves at one settling time (both directions, every speed and Δp) by the full
-    model, in `tasks` tasks on the executor: the forces the paper's sizing must hold."""
+                 settling_times_s: tuple[float, ...] = SIZED_SETTLING_TIMES_S, tasks: int = 8) -> SizingCheck:
+    """The paper's grid of moves at T_s >= 25 ms (both directions, every speed and Δp; they start and
+    end at constant displacement) by the full model, in `tasks` tasks on the executor: the forces the
+    paper's sizing must hold."""
     run = executor.submit if executor is not None else _inline
     m = proto.motor
-    cases = [(speed, dp, start, end, settling_time_s) for speed in GRID_SPEEDS_RPM for dp in GRID_PRESSURES_PA
+    cases = [(speed, dp, start, end, ts) for ts in settling_times_s for speed in GRID_SPEEDS_RPM for dp in GRID_PRESSURES_PA
              for start, end in ((m.l14_full_m, m.l14_half_m), (m.l14_half_m, m.l14_full_m))]
     jobs = [run(_case_extremes, proto, cases[i::tasks]) for i in range(tasks)]
     results = [job.result() for job in jobs]
     extremes = {case: value for i, part in enumerate(results) for case, value in zip(cases[i::tasks], part)}
     ext_case = max(extremes, key=lambda c: extremes[c][0])
     ret_case = max(extremes, key=lambda c: extremes[c][1])
-    return SizingCheck(extremes[ext_case][0], extremes[ret_case][1], ext_case[:4], ret_case[:4])
+    return SizingCheck(extremes[ext_case][0], extremes[ret_case][1], ext_case, ret_case)
 
 
 @dataclass(frozen=True)
@@ -565,7 +579,7 @@ class Identification:
     half_holding_force_n: float
     """Mean actuator force at 50 % by the full inverse dynamics, at the target's speed and Δp [N]."""
     sizing: SizingCheck
-    """The full model's sizing forces at T_s 25 ms."""
+    """The full model's sizing forces over the grid at T_s >= 25 ms."""
     feasible: bool
     """Whether the full model meets the sizing's bounds and the fitted targets."""
     half_force_target_n: float | None = None
@@ -666,7 +680,7 @@ HOLDING_TOLERANCE = 0.001
 
 
 def _full_model_check(found: Prototype, executor, target: HoldingTarget) -> _Check:
-    """The full model at a geometry: holding force at 100 %, sizing forces at T_s 25 ms, and the
+    """The full model at a geometry: holding force at 100 %, sizing forces at T_s >= 25 ms, and the
     proxies' differences from them."""
     run = executor.submit if executor is not None else _inline
     holding = run(holding_force_n, found, target)

@@ -60,7 +60,8 @@ def test_identified_geometry_prints_as_valid_toml(proto):
     from vdlm_hil.analysis.mechanism import GEOMETRY_FIELDS, geometry_toml
 
     m = proto.motor
-    sizing = SizingCheck(8900.0, 6100.0, (148.0, 33e6, m.l14_full_m, m.l14_half_m), (40.0, 33e6, m.l14_half_m, m.l14_full_m))
+    sizing = SizingCheck(8900.0, 6100.0, (148.0, 33e6, m.l14_full_m, m.l14_half_m, 0.025),
+                         (40.0, 33e6, m.l14_half_m, m.l14_full_m, 0.025))
     ident = Identification(proto, design_figures(proto), -1859.6, 2451.0, ModelOffsets(-60.0, 850.0, 360.0), 3.9, 512,
                            4200.0, sizing, True)
     parsed = tomllib.loads(geometry_toml(ident, 30.0))
@@ -72,7 +73,7 @@ def test_identified_geometry_prints_as_valid_toml(proto):
 def test_choose_geometry_meets_its_targets(proto):
     """The whole identification (in this process, a short search from the file's geometry and the
     study's starts): stroke 6.000 mm at 0.150 m within 0.01 mm, the full model's holding force within
-    0.1 % of −1859.6 N, the full model's forces of the paper's grid at T_s 25 ms within the paper's
+    0.1 % of −1859.6 N, the full model's forces of the paper's grid at T_s >= 25 ms within the paper's
     sizing (2 × 328 mm² and 2 × 299 mm² at 13.79 MPa, typed in here), the phase limit and the
     transmission floor held."""
     from plant.geometry_design import HOLDING_TARGET, PHASE_LIMIT_DEG, TRANSMISSION_FLOOR_RAD, choose_geometry

@@ -76,7 +76,7 @@ def geometry_toml(ident: Identification, seconds: float) -> str:
         f"# holding force at 50 %, same speed and Δp: {ident.half_holding_force_n:.1f} N mean (virtual-work proxy "
         f"{f.holding_forces_proxy_n[-1]:.1f} N; " + ("no target)" if ident.half_force_target_n is None else
                                                      f"study target {ident.half_force_target_n:.1f} N, not a paper number)"),
-        f"# largest forces of the paper's grid at T_s {SIZING_SETTLING_TIME_S * 1e3:.0f} ms (full model): extension "
+        f"# largest forces of the paper's grid at T_s >= {SIZING_SETTLING_TIME_S * 1e3:.0f} ms (full model): extension "
         f"{z.extension_n:.0f} N ({_case(z.extension_case, m)}; sizing {SIZED_EXTENSION_N:.0f} N), retraction "
         f"{z.retraction_n:.0f} N ({_case(z.retraction_case, m)}; sizing {SIZED_RETRACTION_N:.0f} N)",
         f"# largest dead-centre phase shift: {f.max_phase_shift_deg:.2f} deg (limit {PHASE_LIMIT_DEG:.0f} deg)",
@@ -91,8 +91,8 @@ def geometry_toml(ident: Identification, seconds: float) -> str:
 
 
 def _case(case: tuple, m) -> str:
-    speed, dp, start, _end = case
-    return f"{speed:.0f} rpm, {dp / 1e6:.0f} MPa, {'100->50' if start == m.l14_full_m else '50->100'} %"
+    speed, dp, start, _end, ts = case
+    return f"{speed:.0f} rpm, {dp / 1e6:.0f} MPa, {'100->50' if start == m.l14_full_m else '50->100'} %, T_s {ts * 1e3:.0f} ms"
 
 
 def _draw(ax, kin: MotorKinematics, l14: float, title: str) -> None:

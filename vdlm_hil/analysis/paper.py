@@ -19,8 +19,8 @@ import numpy as np
 from scipy.signal import find_peaks
 
 from plant.analysis import Analysis, MotorModel
-from plant.geometry_design import (GRID_PRESSURES_PA, GRID_SPEEDS_RPM, HOLDING_TARGET, SIZED_EXTENSION_N,
-                                   SIZED_RETRACTION_N, SIZING_PRESSURE_PA, SIZING_SETTLING_TIME_S)
+from plant.geometry_design import (GRID_PRESSURES_PA, GRID_SETTLING_TIMES_S, GRID_SPEEDS_RPM, HOLDING_TARGET,
+                                   SIZED_EXTENSION_N, SIZED_RETRACTION_N, SIZING_PRESSURE_PA, SIZING_SETTLING_TIME_S)
 from plant.parameters import DEFAULT_PARAMETER_FILE
 from plant.reference_motion import natural_frequency
 from vdlm_hil import __version__, strict_json
@@ -28,7 +28,7 @@ from vdlm_hil.analysis.sweep import Case, Summary, run_sweep
 
 SPEEDS_RPM = GRID_SPEEDS_RPM
 PRESSURES_PA = GRID_PRESSURES_PA
-SETTLING_TIMES_S = (0.019, 0.025, 0.050, 0.075, 0.100, 0.150)
+SETTLING_TIMES_S = GRID_SETTLING_TIMES_S
 CONSTANT_CASE_DP_PA = HOLDING_TARGET.delta_p_pa
 """Δp of the constant-displacement row (40 rpm, 100 %): the paper does not state Fig 8's; 22 MPa is
 assumed, for the reasons `plant.geometry_design.HoldingTarget` gives."""
@@ -244,7 +244,8 @@ def inconsistencies(model: MotorModel, summaries: dict) -> list[str]:
 
 
 def miss_reasons(model: MotorModel, summaries: dict) -> list[str]:
-    """What sets the predicted rows' misses, in the model's own numbers: the holding force at 50 %."""
+    """What sets the predicted rows' misses, in the model's own numbers: the holding forces at 100 %
+    and 50 %, the force between them that every move sweeps through, and the inertia of a fast move."""
     full, half = model.proto.motor.l14_full_m, model.proto.motor.l14_half_m
     lines = []
     for dp in PRESSURES_PA:
@@ -253,20 +254,27 @@ def miss_reasons(model: MotorModel, summaries: dict) -> list[str]:
                      f"{c100.max_abs_force_n / 1e3:.2f} kN) and 50 % with {_kn(c50.mean_force_n)} (peak |F| "
                      f"{c50.max_abs_force_n / 1e3:.2f} kN): {c50.max_abs_force_n / c100.max_abs_force_n:.1f} × the 100 % peak.")
     c100, c50 = summaries[Case(96.0, 33e6, full)], summaries[Case(96.0, 33e6, half)]
-    lines.append(f"A 100 → 50 % move ends at the 50 % force, so its peak is at least the 50 % peak: the model's percentages "
-                 f"against constant 100 % start from {_growth(c50, c100):+.0f} %, and those between two settling times from "
-                 f"about 0 %. The paper's +55.8 % bounds its own 50 % peak by 1.558 × the 100 % peak, "
-                 f"{1.558 * c100.max_abs_force_n / 1e3:.2f} kN at this model's 100 % peak: the paper's linkage holds 50 % "
-                 f"with far less force than this geometry, whose 100 % force is fitted but whose 50 % force is not.")
-    lines.append("The sizing rows take the largest forces of all T_s 25 ms cases, which are the 50 % holding forces at "
-                 "33 MPa here; the flow rows follow the rod-side area (1.5 × A_rod) and Eq 7's speed.")
+    slow, fast = summaries[Case(96.0, 33e6, full, half, 0.150)], summaries[Case(96.0, 33e6, full, half, 0.019)]
+    bound = 1.558 * c100.max_abs_force_n
+    lines.append(f"A 100 → 50 % move passes through every displacement between, so its peak is at least the largest "
+                 f"holding force on the way: at T_s 150 ms (96 rpm, 33 MPa) it peaks at {slow.max_abs_force_n / 1e3:.2f} kN, "
+                 f"{_growth(slow, c100):+.0f} % against constant 100 %; a 19 ms move adds the inertia of its start (at the "
+                 f"100 % force) and peaks at {fast.max_abs_force_n / 1e3:.2f} kN. So the percentages between two settling times "
+                 f"stay near {_growth(summaries[Case(96.0, 33e6, full, half, 0.050)], slow):+.0f} % (50 against 150 ms) where the "
+                 f"paper's grow by tens of per cent. The paper's +55.8 % bounds its own peaks by 1.558 × the 100 % peak, "
+                 f"{bound / 1e3:.2f} kN at this model's 100 % peak: this geometry's constant 50 % peak "
+                 f"({c50.max_abs_force_n / 1e3:.2f} kN) is " + ("within" if c50.max_abs_force_n <= bound else "beyond")
+                 + " it, its slow move's " + ("within" if slow.max_abs_force_n <= bound else "beyond") + " it.")
+    at25 = {k: v for k, v in summaries.items() if k.settling_time_s == SIZING_SETTLING_TIME_S}
+    ext = max(at25, key=lambda k: at25[k].max_extension_force_n)
+    ret = max(at25, key=lambda k: at25[k].max_retraction_force_n)
+    lines.append(f"The sizing rows take the largest forces of all T_s 25 ms cases (extension: {_case_name(ext, full)}; "
+                 f"retraction: {_case_name(ret, full)}); the flow rows follow the rod-side area (1.5 × A_rod) and Eq 7's speed.")
     dec, inc = summaries[Case(96.0, 33e6, full, half, 0.019)], summaries[Case(96.0, 33e6, half, full, 0.019)]
-    lines.append(f"The paper's sizing bounds every force at T_s 25 ms by 2 × 328 mm² × 13.79 MPa = {SIZED_EXTENSION_N / 1e3:.2f} kN of "
-                 f"extension and 2 × 299 mm² × 13.79 MPa = {SIZED_RETRACTION_N / 1e3:.2f} kN of retraction; the model's constant 50 % "
-                 f"force at 148 rpm, 33 MPa alone peaks at "
-                 f"{summaries[Case(148.0, 33e6, half)].max_abs_force_n / 1e3:.2f} kN. The paper finds the dynamic forces larger "
-                 f"when the displacement is decreased; the model's inertial force at T_s 19 ms (96 rpm, 33 MPa) is "
-                 f"{dec.max_inertial_force_n / 1e3:.2f} kN decreasing and {inc.max_inertial_force_n / 1e3:.2f} kN increasing.")
+    lines.append(f"The paper finds the dynamic forces larger when the displacement is decreased; the model's inertial force "
+                 f"at T_s 19 ms (96 rpm, 33 MPa) is {dec.max_inertial_force_n / 1e3:.2f} kN decreasing and "
+                 f"{inc.max_inertial_force_n / 1e3:.2f} kN increasing; the constant 50 % force at 148 rpm, 33 MPa peaks at "
+                 f"{summaries[Case(148.0, 33e6, half)].max_abs_force_n / 1e3:.2f} kN.")
     return lines
 
 
