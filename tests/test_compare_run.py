@@ -45,6 +45,27 @@ def test_the_default_run_compares_pass_through_the_command(default_run, capsys):
     assert (default_run / "compare_run.png").stat().st_size > 20_000
 
 
+def test_the_default_campaign_runs_every_step_at_22_mpa_passes_and_compares_pass(default_run, capsys):
+    """Issue 21: the shipped default campaign asks Δp 22 MPa of every step, the 100 → 50 → 100 %
+    moves and the 50 % hold among them (they ran at 5 MPa while the 50 % holding force was +19.7 kN);
+    its run on the simulated rig passes every step without an alarm, and `vdlm-hil compare` on the
+    run says PASS."""
+    import tomllib
+
+    from vdlm_hil.cli import main
+    from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN
+
+    steps = tomllib.loads(DEFAULT_CAMPAIGN.read_text(encoding="utf-8"))["step"]
+    assert steps and all(step["delta_p_pa"] == 22e6 for step in steps)
+    assert any(step["displacement"] == 0.5 and "settling_time_s" not in step for step in steps)  # the 50 % hold
+    assert {step["displacement"] for step in steps if "settling_time_s" in step} == {0.5, 1.0}  # both moves
+    summary = loads((default_run / "summary.json").read_text())
+    assert [row["delta_p_pa"] for row in summary["steps"]] == [22e6] * len(steps)
+    assert all(row["status"] == "pass" and row["alarms"] == [] for row in summary["steps"])
+    assert main(["compare", str(default_run)]) == 0
+    assert capsys.readouterr().out.startswith("PASS:")
+
+
 def test_force_ten_percent_high_fails_and_is_named(recorded, model, nominal):
     """The recorded force × 1.10 (an indirect force measurement reading 10 % high): the force fails
     its band, the headline names it with the count of samples outside, the other signals unchanged."""

@@ -132,3 +132,21 @@ def test_holding_force_is_the_virtual_work_of_the_pistons(kin, dyn):
         ds = (kin.solve(cam, l14 + h).linkage.s - kin.solve(cam, l14 - h).linkage.s) / (2 * h)
         virtual = -((pressure - kin.proto.dynamics.case_pressure_pa) * kin.proto.motor.piston_area_m2 * ds).sum(axis=0)
         assert np.max(np.abs(force - virtual)) < 1e-6 * np.max(np.abs(virtual))
+
+
+def test_actuator_force_alone_matches_the_whole_solve(kin, dyn):
+    """`joints=False` (what a sweep's summary needs) gives the whole solve's actuator force and band
+    within the friction iteration's tolerance (1e-6 of the largest joint force, ~0.03 N here; 0.01 N
+    asked of a force of kN), and leaves the joint forces NaN exactly where the DAM is still."""
+    t = np.linspace(0.0, 0.06, 1201)
+    mo = step_motion(t, 0.121, 0.150, settling_time_s=0.03, t_step_s=0.02)
+    speed = -96 * 2 * np.pi / 60
+    st = kin.solve(speed * t, mo.l14_m, mo.l14_dot_m_s, mo.l14_ddot_m_s2, speed)
+    p = _smooth_pressure(kin, st.cam_angle)
+    whole, alone = dyn.solve(st, p), dyn.solve(st, p, joints=False)
+    assert np.max(np.abs(alone.actuator_force_n - whole.actuator_force_n)) < 0.05
+    assert np.max(np.abs(alone.actuator_band_n - whole.actuator_band_n)) < 0.05
+    still = st.l14_dot == 0.0
+    assert still.any() and (~still).any()
+    assert np.all(np.isnan(alone.joint_forces_n["F_9_4"][:, still])) and np.all(np.isfinite(alone.joint_forces_n["F_9_4"][:, ~still]))
+    assert np.all(np.isfinite(whole.joint_forces_n["F_9_4"]))

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from plant.geometry_design import TRANSMISSION_BOUND_RAD, transmission_angles
+from plant.geometry_design import TRANSMISSION_FLOOR_RAD, transmission_angles
 from plant.reference_motion import step_motion
 
 SPEED = -96 * 2 * np.pi / 60  # the paper's Fig 9: 96 rpm, clockwise
@@ -121,22 +121,25 @@ def test_derivatives_match_central_differences(kin):
 
 def test_identified_geometry_meets_its_kinematic_goals(kin, proto):
     """The goals of plant/geometry_design.py, measured by the kinematics' own functions (not the
-    search's): 6.00 mm at l14 = 0.150 m within 0.05 mm (Table 1's 50 %; the search trades 0.1 mm
-    for one unit of its objective), dead-centre phase shift at most PHASE_LIMIT_DEG at every
-    displacement from end stop to end stop, transmission angles above the bound."""
+    search's): 6.000 mm at l14 = 0.150 m within 0.01 mm (Table 1's 50 %, an equality of the search),
+    dead-centre phase shift at most PHASE_LIMIT_DEG at every displacement from end stop to end stop
+    (the search samples 5 displacements, so 0.2° of slack), transmission angles above the search's
+    floor (its goal, 30°, is the price paid for the sizing: prototype.toml's [geometry])."""
     from plant.geometry_design import PHASE_LIMIT_DEG
 
     m = proto.motor
-    assert float(kin.stroke(m.l14_half_m)[0]) == pytest.approx(0.006, abs=5e-5)
+    assert float(kin.stroke(m.l14_half_m)[0]) == pytest.approx(0.006, abs=1e-5)
     tdc, bdc = kin.dead_centre_phases(np.linspace(m.l14_min_m, m.l14_max_m, 23))
     wrap = lambda a: np.rad2deg(np.mod(a + np.pi, 2 * np.pi) - np.pi)  # noqa: E731
-    assert max(np.max(np.abs(wrap(tdc))), np.max(np.abs(wrap(bdc - np.pi)))) <= PHASE_LIMIT_DEG
-    assert transmission_angles(kin).worst() > TRANSMISSION_BOUND_RAD
+    assert max(np.max(np.abs(wrap(tdc))), np.max(np.abs(wrap(bdc - np.pi)))) <= PHASE_LIMIT_DEG + 0.2
+    assert transmission_angles(kin).worst() > TRANSMISSION_FLOOR_RAD
 
 
 def test_no_toggle_in_the_working_range(kin):
-    angles = transmission_angles(kin)
-    assert angles.worst() > TRANSMISSION_BOUND_RAD, angles
+    """Every joint at least the search's floor from a toggle, sampled more finely than the search
+    does (96 phases, 11 lengths between the end stops)."""
+    angles = transmission_angles(kin, points=96)
+    assert angles.worst() > TRANSMISSION_FLOOR_RAD, angles
 
 
 def test_modules_are_phase_shifted_copies(kin):

@@ -67,15 +67,15 @@ def run_pi(rig, target_l14_m, steps, kp=150.0, ki=2000.0):
     return records["actuator_stroke_m"] + rig.proto.servo.actuator_retracted_l14_m
 
 
-def test_pi_holds_100_percent_within_the_papers_band(rig_args):
-    """At 100 %, 40 rpm (the paper's Fig 8 run) a simple PI holds the measured displacement within
-    ±0.2 % of the setpoint, as the paper's controller did; the Hall reading's noise and steps are
-    0.04 % each."""
+def test_pi_holds_100_percent_within_a_few_hall_steps(rig_args):
+    """At 100 %, 40 rpm (the paper's Fig 8 run) a simple PI holds the measured actuator within ±5 of
+    the Hall sensor's 0.025 mm steps of the setpoint over the last second (its noise is 0.02 mm rms,
+    so a second's samples reach ±3 steps by themselves). The paper's ±0.2 % of displacement is
+    ±0.06 mm with this geometry's map (3.3 % per mm of l14 at 100 %), inside that noise: the campaigns
+    ask ±1 % there (prototype.toml's [geometry])."""
     rig = Rig(**rig_args, l14_m=0.121)
-    lo, hi = rig.kin.l14_range_m
     measured = run_pi(rig, rig.proto.motor.l14_full_m, 1500)
-    frac = rig.kin.fractional_displacement(np.clip(measured[-1000::4], lo, hi))
-    assert np.max(np.abs(frac - 1.0)) < 0.002
+    assert np.max(np.abs(measured[-1000:] - rig.proto.motor.l14_full_m)) <= 5 * rig.proto.sensors.hall_resolution_m + 1e-9
 
 
 def test_pi_settles_100_to_50_percent(rig_args):
@@ -241,9 +241,9 @@ def test_rig_config_as_built_reaches_the_rig_and_names_its_file(tmp_path, proto,
 
 
 def test_actuator_chambers_stay_physical_through_fast_moves(rig_args):
-    """Sampled every 1 ms: the valve centred at 100 %, 22 MPa (the campaigns' hold), then at 5 MPa
-    half open to 50 % and fully reversed to brake and return (harder than the campaigns' Eq 7
-    moves). Cap and rod pressure (all actuators as one) stay above 0 Pa absolute and below the
+    """Sampled every 1 ms: the valve centred at 100 %, 22 MPa (the campaigns' hold), then half open to
+    50 % and fully reversed to brake and return (harder than the campaigns' Eq 7 moves, also at
+    22 MPa). Cap and rod pressure (all actuators as one) stay above 0 Pa absolute and below the
     campaigns' 16 MPa alarm limit (supply 10.44 MPa: a chamber exceeds it only while the DAM's
     inertia or load drives the actuator against a closing port)."""
     rig = Rig(**dict(rig_args, delta_p_pa=22e6), l14_m=0.121)
@@ -258,7 +258,6 @@ def test_actuator_chambers_stay_physical_through_fast_moves(rig_args):
                 return
 
     run(0.0, 300)
-    rig.set_operating_point(40.0, 5e6)
     run(0.5, 400, lambda: rig.l14 >= 0.148)
     assert rig.l14 >= 0.148
     run(-1.0, 400, lambda: rig.l14 <= 0.125)
