@@ -82,12 +82,10 @@ class Rig:
         seal_n, pin_ratio = self._friction_model(delta_p_pa)
         self.seal_n, self.pin_ratio = seal_n * self.as_built.friction_scale, pin_ratio * self.as_built.friction_scale
         n = self.kin.n_modules
-        slices = state_slices(n)
-        self.state = np.zeros(slices["coef"].stop)
+        self._slices = state_slices(n)
+        self.state = np.zeros(self._slices["coef"].stop)
         """The whole true state in one array (the kernel's); `dam`, `servo`, `cylinder_p`, `piston_s`,
-        `piston_v` and `coef` are views of its parts."""
-        self.dam, self.servo, self.cylinder_p, self.piston_s, self.piston_v, self.coef = (
-            self.state[slices[name]] for name in ("dam", "servo", "cylinder_p", "piston_s", "piston_v", "coef"))
+        `piston_v` and `coef` are views of its parts (properties, so that a copy of the rig stays whole)."""
         self.dam[L14] = proto.motor.l14_full_m if l14_m is None else l14_m
         self.dam[STUCK] = 1.0
         phase = stroke_phase(np.array([0.0]), n, self.kin.n_lobes, self.rotation)[:, 0]
@@ -181,6 +179,12 @@ class Rig:
         n = max(1, int(math.ceil(dt_s / self.substep_s - 1e-9)))
         self.advance_substeps(n, dt_s / n, min(max(float(valve_command), -1.0), 1.0))
 
+    dam = property(lambda self: self.state[self._slices["dam"]], doc="the DAM's fields (plant.rig_kernel.DAM_FIELDS)")
+    servo = property(lambda self: self.state[self._slices["servo"]], doc="spool, spool rate, cap and rod pressure")
+    cylinder_p = property(lambda self: self.state[self._slices["cylinder_p"]], doc="cylinder pressures [Pa]")
+    piston_s = property(lambda self: self.state[self._slices["piston_s"]], doc="piston travel [m]")
+    piston_v = property(lambda self: self.state[self._slices["piston_v"]], doc="piston speed [m/s]")
+    coef = property(lambda self: self.state[self._slices["coef"]], doc="pressure coefficients -A_p·∂s/∂l14 [m²]")
     t = property(lambda self: float(self.dam[T]), doc="time [s]")
     cam = property(lambda self: float(self.dam[CAM]), doc="cam (shaft) angle [rad], unwrapped")
     l14 = property(lambda self: float(self.dam[L14]), doc="actuator length [m]")
