@@ -2,8 +2,11 @@
 `vdlm_hil.run.campaign`), so that each test names only what it changes. The texts may keep
 `str.format` fields ("{hold}") for the test to fill."""
 
-GAINS = "[controller]\nkp_per_m = 49.29\nki_per_m_s = 1446.0\n"
+GAINS = "[controller]\nkp_per_m = 50.50\nki_per_m_s = 1481.6\n"
 """campaigns/default.toml's PI gains."""
+HOLD_100 = 0.01
+"""The shipped campaigns' hold band at 100 % (±1 %): the geometry's map is 3.4 % per mm of l14 there,
+so the Hall sensor's own noise reaches ±0.22 % in a second; the paper's ±0.2 % was its geometry's."""
 
 
 def step(name: str = "hold", duration_s: float = 0.3, displacement: float = 1.0, *,
@@ -23,7 +26,7 @@ def campaign(name: str, *steps: str, header: str = "", tables: str = "") -> str:
 
 
 def can_steps(settle_within_s: float | None = None) -> tuple[str, str]:
-    """The cross-process tests' steps: hold 100 % for 1.5 s (±0.2 % after 0.5 s), then Eq 7 to 50 %."""
-    return (step("hold 100 %", 1.5, criteria="hold_after_s = 0.5\nhold_within = 0.002\n"),
+    """The cross-process tests' steps: hold 100 % for 1.5 s (within HOLD_100 after 0.5 s), then Eq 7 to 50 %."""
+    return (step("hold 100 %", 1.5, criteria=f"hold_after_s = 0.5\nhold_within = {HOLD_100}\n"),
             step("100 -> 50 %", 1.0, 0.5, settling_time_s=0.15,
                  criteria="" if settle_within_s is None else f"settle_within_s = {settle_within_s}\n"))

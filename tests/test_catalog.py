@@ -8,7 +8,7 @@ import pytest
 
 from vdlm_hil.cli import main
 from vdlm_hil.strict_json import loads
-from campaign_texts import campaign, step
+from campaign_texts import HOLD_100, campaign, step
 
 CAMPAIGN = campaign("{name}", step(criteria="hold_within = {hold}\n"), header='operator = "{operator}"\n')
 
@@ -29,8 +29,8 @@ def runs(tmp_path_factory):
     os.environ["VDLM_HIL_CATALOG"] = str(catalog)
     codes = []
     try:
-        for folder, name, operator, hold in (("a", "hold-check", "ann", 0.002), ("a", "hold-check", "bob", 1e-6),
-                                             ("b", "hold-check", "ann", 0.002)):
+        for folder, name, operator, hold in (("a", "hold-check", "ann", HOLD_100), ("a", "hold-check", "bob", 1e-6),
+                                             ("b", "hold-check", "ann", HOLD_100)):
             work = base / folder
             work.mkdir(exist_ok=True)
             os.chdir(work)

@@ -71,14 +71,15 @@ def test_outputs_are_written_and_readable(nominal_result, tmp_path):
 
 
 def test_actuator_force_ten_percent_high_is_found(model):
-    """At 75 % (where the nominal force agrees within 2 %) the measured force scaled by 1.10 — an
+    """At 60 % (where the nominal force, +1.4 kN at 5 MPa, agrees within 2 %; nearer 100 % it is a few
+    hundred newtons, the size of the DAM's friction band) the measured force scaled by 1.10 — an
     indirect force measurement reading 10 % high — is reported as ~+10 % and as the largest difference."""
-    samples, metadata = run(model, 0.75)
-    nominal = compare(record_from_samples(samples, metadata, "75 %"), model)
+    samples, metadata = run(model, 0.6)
+    nominal = compare(record_from_samples(samples, metadata, "60 %"), model)
     assert abs(nominal.signals["force_n"].mean_diff_pct) < 2
     high = samples.copy()
     high["force_n"] *= 1.10
-    r = compare(record_from_samples(high, metadata, "75 %, force × 1.10"), model)
+    r = compare(record_from_samples(high, metadata, "60 %, force × 1.10"), model)
     assert r.largest == "force_n"
     assert 8.0 < r.signals["force_n"].mean_diff_pct < 12.0
     for name in ("piston_travel_m", "cylinder_pa"):  # the other signals unchanged
@@ -87,7 +88,10 @@ def test_actuator_force_ten_percent_high_is_found(model):
 
 def test_a_lobe_lift_error_shows_in_the_per_lobe_table(model, nominal_result):
     """One cam lobe lifting 5 % more (as built): the piston's range differs by ~5 % of the stroke in
-    that lobe only, and the piston travel is flagged lobe-periodic; the nominal run's lobes agree."""
+    that lobe beyond the others', and the piston travel is flagged lobe-periodic; the nominal run's
+    lobes agree with each other. Every lobe's range differs by the same ~0.1 mm besides: the model
+    runs at the Hall sensor's l14, off by the unit's calibration error, and near 100 % this geometry's
+    stroke changes by 0.4 mm per mm of l14."""
     errors = [0.0] * 7
     errors[2] = 0.05
     samples, metadata = run(model, 1.0, as_built=AsBuilt(lobe_lift_errors=tuple(errors)))
@@ -95,11 +99,12 @@ def test_a_lobe_lift_error_shows_in_the_per_lobe_table(model, nominal_result):
     assert r.lobe_periodic
     range_diff = np.array([d["range_diff"] for d in r.per_lobe])
     assert np.argmax(range_diff) == 2
-    assert range_diff[2] == pytest.approx(0.05 * 0.012, rel=0.15)
     others = np.delete(range_diff, 2)
-    assert np.all(np.abs(others) < 0.1 * range_diff[2])
+    excess = range_diff[2] - np.median(others)
+    assert excess == pytest.approx(0.05 * 0.012, rel=0.15)
+    assert np.ptp(others) < 0.1 * excess
     nominal = nominal_result.signals["piston_travel_m"]
-    assert np.ptp([d["range_diff"] for d in nominal.per_lobe]) < 0.1 * range_diff[2]
+    assert np.ptp([d["range_diff"] for d in nominal.per_lobe]) < 0.1 * excess
 
 
 def test_a_channel_delay_is_recovered_against_the_shaft_angle(model, nominal):

@@ -1,5 +1,5 @@
 """`vdlm-hil run` → `vdlm-hil compare` end to end on the default campaign (no stand-in loop): the run
-compares PASS against the model; the recorded force scaled by 1.10 fails and is named in the
+compares PASS against the model; the recorded force scaled by 1.30 fails and is named in the
 headline; a 20 MPa spike where the band's time widening would have hidden it fails."""
 
 import numpy as np
@@ -66,13 +66,16 @@ def test_the_default_campaign_runs_every_step_at_22_mpa_passes_and_compares_pass
     assert capsys.readouterr().out.startswith("PASS:")
 
 
-def test_force_ten_percent_high_fails_and_is_named(recorded, model, nominal):
-    """The recorded force × 1.10 (an indirect force measurement reading 10 % high): the force fails
-    its band, the headline names it with the count of samples outside, the other signals unchanged."""
+def test_force_thirty_percent_high_fails_and_is_named(recorded, model, nominal):
+    """The recorded force × 1.30 (an indirect force measurement reading 30 % high): the force fails
+    its band, the headline names it with the count of samples outside, the other signals unchanged.
+    (× 1.10 no longer fails this run: its forces, at most ~5 kN with the geometry inside the paper's
+    sizing, move by less than the band's ±0.6 kN of DAM friction; it failed while the run held 50 %
+    with +6.5 kN at 5 MPa.)"""
     samples, metadata = recorded
     high = samples.copy()
-    high["force_n"] *= 1.10
-    r = compare(record_from_samples(high, metadata, "force × 1.10"), model)
+    high["force_n"] *= 1.30
+    r = compare(record_from_samples(high, metadata, "force × 1.30"), model)
     assert not r.passed and r.failed_signals == ["force_n"]
     f = r.signals["force_n"]
     line = summary_line(r)
@@ -105,9 +108,9 @@ def test_a_spike_the_time_widening_hides_fails(recorded, model, nominal):
 def test_force_ringing_after_a_load_step_passes_within_the_oil_spring_bound(recorded, model, nominal):
     """The measured force follows a step of the load through the actuators' oil springs and the DAM's
     mass; a run across processes rang 53 % of a 1.95 kN step below the model. Ringing of 70 % of the
-    model's steepest one-sample step, decaying, put after it: inside the band that admits an overshoot
-    of up to the step (the undamped bound), outside the band without that allowance; the 10 % error
-    still fails (test above)."""
+    model's steepest one-sample step, decaying, put 3 ms after it (the chambers' response): inside the
+    band that admits an overshoot of up to the step (the undamped bound), outside the band without
+    that allowance; the 30 % error still fails (test above)."""
     samples, metadata = recorded
     t = nominal.t_s
     drop = np.where(nominal.compared[1:], -np.diff(nominal.model["force_n"]), -np.inf)
@@ -116,7 +119,7 @@ def test_force_ringing_after_a_load_step_passes_within_the_oil_spring_bound(reco
     assert 0.7 * step > nominal.signals["force_n"].tolerance.abs  # the ringing exceeds the plain tolerance
     i = int(np.argmin(np.abs(samples["t_s"] - t[k])))
     rung = samples.copy()
-    rung["force_n"][i:i + 6] -= 0.7 * step * (-0.6) ** np.arange(6)
+    rung["force_n"][i + 3:i + 9] -= 0.7 * step * (-0.6) ** np.arange(6)
     record = record_from_samples(rung, metadata, "ringing")
     assert compare(record, model).signals["force_n"].passed
     plain = compare(record, model, {"force_n": {"overshoot": 0.0}}).signals["force_n"]

@@ -68,17 +68,18 @@ def test_fractional_displacement_falls_monotonically(kin):
 
 def test_dead_centres_keep_their_phase(kin):
     """The valve cam is fixed to the shaft, so TDC and BDC must stay near lobe phase 0 and 180°
-    at every displacement: within 5° (a third of the valve's 15° ramps) from 100 % to 50 %."""
+    at every displacement from 100 % to 50 %: within 9°, less than the 10° by which the inlet
+    closes before BDC (6.5° with this geometry; 4.1° with the one before, which ignored the sizing)."""
     m = kin.proto.motor
     tdc, bdc = kin.dead_centre_phases(np.linspace(m.l14_full_m, m.l14_half_m, 13))
     wrap = lambda a: np.rad2deg(np.mod(a + np.pi, 2 * np.pi) - np.pi)  # noqa: E731
-    assert np.max(np.abs(wrap(tdc))) < 5.0
-    assert np.max(np.abs(wrap(bdc - np.pi))) < 5.0
+    assert np.max(np.abs(wrap(tdc))) < 9.0
+    assert np.max(np.abs(wrap(bdc - np.pi))) < 9.0
 
 
 def test_top_dead_centre_stays_inside_the_dead_volume(kin, proto):
-    """TDC moves by a few millimetres with displacement (5.5 mm towards the head at the 152 mm end
-    stop); the cylinder keeps at least a quarter of its dead volume."""
+    """TDC moves by a few millimetres with displacement (0.7 mm towards the head at the 119 mm end
+    stop, 1.6 mm away from it near 70 %); the cylinder keeps at least a quarter of its dead volume."""
     m = proto.motor
     top, _ = kin.dead_centres(np.linspace(m.l14_min_m, m.l14_max_m, 17))
     assert np.max(np.abs(top)) < 6e-3
@@ -168,7 +169,8 @@ def test_moving_pivot_moves_the_dead_centre_envelope(kin):
     assert last.max() - last.min() == pytest.approx(float(kin.stroke(mo.l14_m[-1])[0]), abs=0.05e-3)
     top_end, bottom_end = kin.dead_centres(mo.l14_m[-1])
     assert abs(last.min() - top_end[0]) < 0.05e-3 and abs(last.max() - bottom_end[0]) < 0.05e-3
-    assert last.max() < full_bdc - 5.0e-3  # bottom dead centre came in by about 6 mm
+    # The stroke shrank by 6 mm, about its middle: bottom dead centre came in, top dead centre went out.
+    assert last.max() < full_bdc - 4.0e-3 and last.min() > first.min() + 1.0e-3
 
 
 def test_out_of_range_actuator_length_is_refused(kin):

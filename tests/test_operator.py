@@ -18,8 +18,9 @@ import pytest
 from vdlm_hil.operator.channel import ChannelError, private_folder, send
 from vdlm_hil.recording.mcap_log import read_run
 from vdlm_hil.recording.recover import rerun_cli
+from campaign_texts import HOLD_100
 
-HOLD_WITHIN = 0.002
+HOLD_WITHIN = HOLD_100
 CAMPAIGN = f"""
 [campaign]
 name = "operated"

@@ -166,10 +166,15 @@ def test_faster_adjustments_need_more_inertial_force(model):
 
 def test_adjustments_start_and_end_at_the_constant_forces(model):
     """Paper §4: the signals of every settling time match the constant-displacement forces at the
-    beginning (within 2 % of the force range) and at the end of the adjustment (within 5 %: after a
-    25 ms move the cylinders the check valves emptied or refilled are still off their cycle; measured 4.0 %)."""
+    beginning (within 2 % of the force range) and at the end of the adjustment (within 5 %, two lobes
+    after the settling time: the cylinders the check valves emptied or refilled take a lobe or two to
+    come back on their cycle). At the end the actuator still creeps outwards (Eq 7 only decays), so
+    its force is the extending edge of the constant case's friction band, not the band's middle."""
+    from plant.analysis import analyse
+
     full, half = model.proto.motor.l14_full_m, model.proto.motor.l14_half_m
-    run = analyse_case(model, Case(148.0, 22e6, full, half, 0.025))
+    lobe_s = 2 * np.pi / 7 / (148.0 * 2 * np.pi / 60)
+    run = analyse(model, 148.0, 22e6, full, half, 0.025, duration_s=4 * lobe_s + 0.025)
     before = analyse_case(model, Case(148.0, 22e6, full))
     after = analyse_case(model, Case(148.0, 22e6, half))
     span = np.ptp(run.actuator_force_n)
@@ -179,7 +184,8 @@ def test_adjustments_start_and_end_at_the_constant_forces(model):
     end = run.t_s > run.t_s[-1] - lobe / 2
     n = min(after.t_s.size, run.t_s.size)
     end = end[:n]
-    assert np.max(np.abs(run.actuator_force_n[:n][end] - after.actuator_force_n[:n][end])) < 0.05 * span
+    extending = after.actuator_force_n[:n] + after.actuator_band_n[:n]
+    assert np.max(np.abs(run.actuator_force_n[:n][end] - extending[end])) < 0.05 * span
 
 
 @pytest.mark.slow

@@ -5,7 +5,7 @@ campaigns' staleness limits, their step criteria passing; where it is refused, t
 OS's reason. A sink that fails in the logger process stops the run with the valve safe, exit 3.
 
 The campaign is campaigns/default.toml's header, controller and [safety] as shipped, with its first
-two steps (the hold at 100 % judged on ±0.2 % and the model's force, the Eq 7 move to 50 % judged on
+two steps (the hold at 100 % judged on its ±1 % and the model's force, the Eq 7 move to 50 % judged on
 its settling time): 2.5 s of loop, so that the suite stays fast."""
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ from vdlm_hil.run.campaign import load_campaign
 from vdlm_hil.run.runner import execute
 from vdlm_hil.run.summary import fmt
 from vdlm_hil.strict_json import loads
-from campaign_texts import campaign, step as campaign_step
+from campaign_texts import HOLD_100, campaign, step as campaign_step
 
 SHORT = campaign("short", campaign_step(criteria="hold_within = {hold}\n"), campaign_step("later", 0.2),
                  header='operator = "a. tester"\nrig = "simulated prototype"\n', tables="{safety}\n")
@@ -50,7 +50,7 @@ class Page(HTMLParser):
             self.cells[self._cell]["text"] += data
 
 
-def campaign(tmp_path, hold=0.002, safety=""):
+def campaign(tmp_path, hold=HOLD_100, safety=""):
     path = tmp_path / "short.toml"
     path.write_text(SHORT.format(hold=hold, safety=safety))
     return load_campaign(path)

@@ -71,7 +71,7 @@ def test_pi_holds_100_percent_within_a_few_hall_steps(rig_args):
     """At 100 %, 40 rpm (the paper's Fig 8 run) a simple PI holds the measured actuator within ±5 of
     the Hall sensor's 0.025 mm steps of the setpoint over the last second (its noise is 0.02 mm rms,
     so a second's samples reach ±3 steps by themselves). The paper's ±0.2 % of displacement is
-    ±0.06 mm with this geometry's map (3.3 % per mm of l14 at 100 %), inside that noise: the campaigns
+    ±0.06 mm with this geometry's map (3.4 % per mm of l14 at 100 %), inside that noise: the campaigns
     ask ±1 % there (prototype.toml's [geometry])."""
     rig = Rig(**rig_args, l14_m=0.121)
     measured = run_pi(rig, rig.proto.motor.l14_full_m, 1500)
@@ -94,8 +94,10 @@ def test_pi_settles_100_to_50_percent(rig_args):
 def test_locked_dam_needs_the_inverse_models_force(proto, kin):
     """DAM pinned at 100 %, 40 rpm, 22 MPa (the paper's case): the force the rig's mechanism needs,
     sampled every 100 µs substep, has the inverse model's mean and extremes (within 0.5 %: the
-    rig's backward-Euler cylinder steps against the model's BDF2; the tables' interpolation is 2e-5)
-    and its ripple's strongest harmonic is the 35th per revolution."""
+    rig's backward-Euler cylinder steps against the model's BDF2; the tables' interpolation is 2e-5;
+    the extremes to 0.5 % of the force's range, as the maximum lies near zero) and its ripple's
+    strongest harmonic is a multiple of the 35th per revolution (this geometry's force has two maxima
+    per period: the 70th)."""
     from plant.analysis import MotorModel, analyse
     from plant.dynamics import InverseDynamics
 
@@ -110,10 +112,10 @@ def test_locked_dam_needs_the_inverse_models_force(proto, kin):
     model = analyse(MotorModel(proto, kin, InverseDynamics(kin)), 40.0, 22e6, 0.121, dt_s=1e-4)
     ref = model.actuator_force_no_friction_n[model.window(model.t_step_s)]
     assert force.mean() == pytest.approx(ref.mean(), rel=5e-3)
-    assert force.max() == pytest.approx(ref.max(), rel=5e-3)
-    assert force.min() == pytest.approx(ref.min(), rel=5e-3)
+    assert force.max() == pytest.approx(ref.max(), abs=5e-3 * np.ptp(ref))
+    assert force.min() == pytest.approx(ref.min(), abs=5e-3 * np.ptp(ref))
     spectrum = np.abs(np.fft.rfft(force - force.mean()))
-    assert np.argmax(spectrum) == 35
+    assert np.argmax(spectrum) % 35 == 0
 
 
 def test_centred_valve_holds_a_balanced_load(rig_args):
@@ -121,7 +123,7 @@ def test_centred_valve_holds_a_balanced_load(rig_args):
     stuck after the first step) and the centred valve lets it move no faster than its leakage
     allows, v = 2·C_l·(p_m·(A_cap - A_rod) - F_h)/(A_cap² + A_rod²) with F_h the load (the creep test
     below checks that rate within 5 %; here the chambers still relax, so 1.2× of it bounds the
-    mean over 2 s). With the identified geometry the pistons' 2 MPa load is +2.0 kN here."""
+    mean over 2 s). With the identified geometry the pistons' 2 MPa load is +0.49 kN here."""
     rig = Rig(**dict(rig_args, speed_rpm=0.0, delta_p_pa=0.0), l14_m=0.135)
     start = rig.l14
     rig.step(0.0, 1e-4)
@@ -138,8 +140,9 @@ def test_centred_valve_creeps_at_the_leakage_rate(rig_args):
     p_m ∓ A·v/(2·C_l) (p_m mid-way supply/tank), so the DAM creeps at
     v = 2·C_l·(p_m·(A_cap - A_rod) - F_h)/(A_cap² + A_rod²), F_h = load - friction; measured over
     the last second of 4 s within 5 % (the chambers' compression takes the rest). The assumed
-    leakage gives ~0.3 mm/s here; 10× the friction holds the 1.7 kN the relaxed chambers leave."""
-    rig = Rig(**dict(rig_args, speed_rpm=0.0, delta_p_pa=5e6), l14_m=0.135)
+    leakage gives ~0.3 mm/s here (at l14 = 125 mm, where the relaxed chambers leave 0.9 kN: nearer
+    50 % this geometry's load nearly balances p_m·ΔA); 10× the friction holds it."""
+    rig = Rig(**dict(rig_args, speed_rpm=0.0, delta_p_pa=5e6), l14_m=0.125)
     rig.step(0.0, 3.0)
     start, t0 = rig.l14, rig.t
     rig.step(0.0, 1.0)
@@ -149,9 +152,9 @@ def test_centred_valve_creeps_at_the_leakage_rate(rig_args):
     f_h = tr.load_force_n - tr.friction_force_n
     expected = 2 * c.leakage * (mid * (c.cap_area_m2 - c.rod_area_m2) - f_h) / (c.cap_area_m2**2 + c.rod_area_m2**2)
     assert abs(creep) > 1e-4 and creep == pytest.approx(expected, rel=0.05)
-    held = Rig(**dict(rig_args, speed_rpm=0.0, delta_p_pa=5e6), l14_m=0.135, as_built=AsBuilt(friction_scale=10.0))
+    held = Rig(**dict(rig_args, speed_rpm=0.0, delta_p_pa=5e6), l14_m=0.125, as_built=AsBuilt(friction_scale=10.0))
     held.step(0.0, 4.0)
-    assert held.l14 == 0.135
+    assert held.l14 == 0.125
 
 
 def test_lobe_lift_errors_and_lengthening_show_lobe_by_lobe(proto, kin):
@@ -209,7 +212,7 @@ def test_substep_refinement_converges(rig_args):
 def test_rig_starts_with_its_load_balanced(rig_args, l14_m):
     """At 100 % and at 50 % (a load the cap side alone cannot take with the rod side mid-way) the
     chambers start within tank … supply and their force equals the mechanism's load after the first
-    substep (0.1 %, or 5 N for the small 100 % load at 5 MPa, -0.47 kN: the cylinder pressures move in
+    substep (0.1 %, or 5 N for the small 100 % load at 5 MPa: the cylinder pressures move in
     those 100 µs)."""
     rig = Rig(**rig_args, l14_m=l14_m)
     c = rig.circuit

@@ -8,25 +8,27 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
 from vdlm_hil.recording.mcap_log import read_run
 from vdlm_hil.run.runner import execute
-from campaign_texts import campaign, can_steps, step as campaign_step
+from campaign_texts import HOLD_100, campaign, can_steps, step as campaign_step
 
 
 SHORT = campaign("short", campaign_step(criteria="hold_within = {hold}\n"), campaign_step("later", 0.2), tables="{safety}\n")
 
 
-def short(tmp_path, hold=0.002, safety=""):
+def short(tmp_path, hold=HOLD_100, safety=""):
     path = tmp_path / "short.toml"
     path.write_text(SHORT.format(hold=hold, safety=safety))
     return load_campaign(path)
 
 
 def test_default_campaign_passes_on_sim_in_simulated_time(tmp_path):
-    """Every step passes: the hold at constant conditions within ±0.2 % (100 %, 40 and 96 rpm), the
+    """Every step passes: the hold at constant conditions within 10 of the Hall sensor's 0.025 mm steps
+    (100 %, 40 and 96 rpm; as displacement ±1 %, the map being 3.4 % per mm of l14 there), the
     100 → 50 % and 50 → 100 % adjustments settle within 250 ms, the force within 10 % of the model.
     The run folder holds both summaries and both logs; the MCAP file carries the run's metadata."""
     result = execute(load_campaign(DEFAULT_CAMPAIGN), out=tmp_path)
@@ -34,7 +36,13 @@ def test_default_campaign_passes_on_sim_in_simulated_time(tmp_path):
     assert result.exit_code == 0 and s["status"] == "passed" and s["stop_reason"] == "completed"
     assert [st["status"] for st in s["steps"]] == ["pass"] * 5
     hold = {st["name"]: st["criteria"][0]["measured"] for st in s["steps"] if st["criteria"][0]["criterion"].startswith("hold")}
-    assert hold["hold 100 % at 40 rpm"] <= 0.002 and hold["hold 100 % at 96 rpm"] <= 0.002
+    from plant.kinematics import MotorKinematics
+    from plant.parameters import load_prototype
+
+    proto = load_prototype()
+    full, step = proto.motor.l14_full_m, proto.sensors.hall_resolution_m
+    per_step = abs(float(np.diff(MotorKinematics(proto).fractional_displacement([full, full + step]))[0]))
+    assert hold["hold 100 % at 40 rpm"] <= 10 * per_step and hold["hold 100 % at 96 rpm"] <= 10 * per_step
     down = s["steps"][1]
     assert down["settling"]["measured_s"] <= 0.25 and down["settling"]["predicted_s"] > 0
     assert s["pacing"] == "simulated" and s["timing"]["overruns"] == 0 and s["realtime_factor"] > 1.0
@@ -80,7 +88,7 @@ def test_sigterm_stops_a_real_time_run_with_its_summary(tmp_path, fifo_granted):
     """The command in real time (SCHED_FIFO), the default safety limits, SIGTERM once it runs: exit 3,
     the summary and a closed MCAP file."""
     path = tmp_path / "long.toml"
-    path.write_text(SHORT.format(hold=0.002, safety="").replace("duration_s = 0.3", "duration_s = 30.0"))
+    path.write_text(SHORT.format(hold=HOLD_100, safety="").replace("duration_s = 0.3", "duration_s = 30.0"))
     out = tmp_path / "logs"
     proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "run", str(path), "--pacing", "realtime",
                              "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -128,9 +136,9 @@ CAN_SHORT = campaign("can-short", *can_steps(settle_within_s=0.3), tables=(
 def test_campaign_over_can_with_the_rig_node_in_another_process(tmp_path, fifo_granted):
     """The cross-process path: the loop over the `can` backend against the rig node's process, both
     under SCHED_FIFO, with the shipped campaigns' staleness and overrun limits, completes, settles the
-    Eq 7 move to 50 % within 300 ms (measured 170-205 ms) and holds 100 % within ±0.2 % (measured
-    0.09-0.15 %). SCHED_FIFO does not stop this virtual machine's own stalls (its hypervisor's: up to
-    ~40 ms, bench/bench_loop.py): a step is held to its criteria only if none of its periods stalled
+    Eq 7 move to 50 % within 300 ms (measured 170-205 ms) and holds 100 % within HOLD_100, ±1 %
+    (measured 0.25 %: this geometry's map is 3.4 % per mm of l14 at 100 %). SCHED_FIFO does not stop
+    this virtual machine's own stalls (its hypervisor's: up to ~40 ms, bench/bench_loop.py): a step is held to its criteria only if none of its periods stalled
     for the rig node's command timeout (20 ms), which leaves the last valve command applied that long
     (0.39 % off seen here once); such a step must still complete without alarms other than staleness.
     The must-show form under load, strict, is in tests/test_realtime.py."""

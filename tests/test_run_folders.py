@@ -8,9 +8,9 @@ from datetime import datetime, timezone
 
 from vdlm_hil.recording.recover import rerun_cli
 from vdlm_hil.run.folders import make_run_dir
-from campaign_texts import campaign, step
+from campaign_texts import HOLD_100, campaign, step
 
-SHORT = campaign("twin", step(duration_s=0.2, criteria="hold_within = 0.002\n"))
+SHORT = campaign("twin", step(duration_s=0.2, criteria=f"hold_within = {HOLD_100}\n"))
 
 
 def test_runs_in_the_same_second_race_for_folders_and_each_gets_its_own(tmp_path):

@@ -43,9 +43,25 @@ def valve_gain(proto, kin):
     return linearise(proto, kin, 40.0, 5e6, 0.135, T)
 
 
-def test_linearisation_finds_both_valve_gains(valve_gain):
-    """At 75 % the load resists extension: the valve's gain is lower extending than retracting."""
-    assert 1.0 < valve_gain.extend_m_s < valve_gain.retract_m_s < 6.0
+def test_linearisation_finds_both_valve_gains(proto, kin, valve_gain):
+    """The two gains follow the orifice law: with the ports' drops K²·Q² and the load F on the piston,
+    v² ∝ p_s·A_cap − p_t·A_rod − F extending and p_s·A_rod − p_t·A_cap + F retracting (the same
+    constant), so the gains' ratio is the root of those two; measured within 5 % (the 25 ms pulses
+    also accelerate the DAM against its friction). At l14 = 135 mm, 5 MPa the load is +1.1 kN:
+    extending is the faster by ~7 %, the cap being 1.5 times the rod side's area."""
+    rig = Rig(proto, 40.0, 5e6, l14_m=0.135, kin=kin)
+    rig.locked = True
+    rig.step(0.0, 0.3)
+    loads = []
+    for _ in range(100):
+        rig.step(0.0, 1e-3)
+        loads.append(rig.truth().load_force_n)
+    load = np.mean(loads)
+    c = rig.circuit
+    expected = np.sqrt((c.supply_pa * c.cap_area_m2 - c.tank_pa * c.rod_area_m2 - load)
+                       / (c.supply_pa * c.rod_area_m2 - c.tank_pa * c.cap_area_m2 + load))
+    assert 1.0 < valve_gain.extend_m_s < 6.0 and 1.0 < valve_gain.retract_m_s < 6.0
+    assert valve_gain.extend_m_s / valve_gain.retract_m_s == pytest.approx(expected, rel=0.05)
     assert valve_gain.towards(0.0) == pytest.approx(0.5 * (valve_gain.extend_m_s + valve_gain.retract_m_s))
 
 
