@@ -107,20 +107,58 @@ def test_a_spike_the_time_widening_hides_fails(recorded, model, nominal):
 
 def test_force_ringing_after_a_load_step_passes_within_the_oil_spring_bound(recorded, model, nominal):
     """The measured force follows a step of the load through the actuators' oil springs and the DAM's
-    mass; a run across processes rang 53 % of a 1.95 kN step below the model. Ringing of 70 % of the
-    model's steepest one-sample step, decaying, put 3 ms after it (the chambers' response): inside the
-    band that admits an overshoot of up to the step (the undamped bound), outside the band without
-    that allowance; the 30 % error still fails (test above)."""
+    mass; a run across processes rang 53 % of a 1.95 kN step below the model. Ringing, decaying, put
+    after one of the model's largest drops within the chambers' response time (the band's ±time),
+    deep enough to leave the band without the overshoot allowance and at most 80 % of the drop:
+    inside the band that admits an overshoot of up to the step (the undamped bound), outside the band
+    without it; the 30 % error still fails (test above)."""
+    from dataclasses import replace
+
+    from vdlm_hil.compare.scoring import band
+
     samples, metadata = recorded
-    t = nominal.t_s
-    drop = np.where(nominal.compared[1:], -np.diff(nominal.model["force_n"]), -np.inf)
-    k = int(np.argmax(drop)) + 1
-    step = drop[k - 1]
-    assert 0.7 * step > nominal.signals["force_n"].tolerance.abs  # the ringing exceeds the plain tolerance
+    t, force = nominal.t_s, nominal.model["force_n"]
+    tol = nominal.signals["force_n"].tolerance
+    plain_low, _ = band(force, replace(tol, overshoot=0.0), nominal.dt_s)
+    half = int(round(tol.time_s / nominal.dt_s))
+    drop = np.full(force.size, -np.inf)
+    drop[half:] = np.where(nominal.compared[half:], force[:-half] - force[half:], -np.inf)
+    room = nominal.measured["force_n"] - plain_low  # how deep a dip leaves the plain band
+    # 15 % of the drop beyond the plain band: the alignment's sub-sample lag blends the next sample in.
+    k = next(j for j in np.argsort(drop)[::-1][:50] if room[j] + 0.15 * drop[j] <= 0.8 * drop[j])
+    depth = room[k] + 0.15 * drop[k]
     i = int(np.argmin(np.abs(samples["t_s"] - t[k])))
     rung = samples.copy()
-    rung["force_n"][i + 3:i + 9] -= 0.7 * step * (-0.6) ** np.arange(6)
+    rung["force_n"][i:i + 6] -= depth * (-0.6) ** np.arange(6)
     record = record_from_samples(rung, metadata, "ringing")
     assert compare(record, model).signals["force_n"].passed
     plain = compare(record, model, {"force_n": {"overshoot": 0.0}}).signals["force_n"]
     assert not plain.passed and plain.n_outside >= 1
+
+
+def test_a_cut_run_is_not_compared_unless_allowed_and_says_so(default_run, tmp_path, capsys):
+    """A run.mcap cut at 60 % of its bytes (a run that did not close): the headline says INCOMPLETE
+    with what it holds of the plan, exit 1, nothing written; with --allow-incomplete it is compared
+    over what it holds and still says so, in the headline and compare.json (before: PASS, exit 0,
+    no word of the cut). Recovered by `vdlm-hil recover`, it is still a run that did not close."""
+    from vdlm_hil.cli import main
+
+    data = (default_run / "run.mcap").read_bytes()
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    (cut / "run.mcap").write_bytes(data[:int(0.6 * len(data))])
+    assert main(["compare", str(cut)]) == 1
+    out = capsys.readouterr().out.strip()
+    assert out.startswith("INCOMPLETE: run.mcap is cut short (no stop document): the run did not close; holds ")
+    assert "of 6000 planned periods" in out and out.endswith("not compared (--allow-incomplete compares what it holds)")
+    assert not (cut / "compare.json").exists()
+    assert main(["compare", str(cut), "--allow-incomplete"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("INCOMPLETE: run.mcap is cut short") and "; PASS: " in out
+    doc = loads((cut / "compare.json").read_text())
+    assert doc["headline"].startswith("INCOMPLETE: ") and doc["incomplete"].startswith("run.mcap is cut short")
+    assert (cut / "compare.md").read_text().startswith("# Measured against the model: INCOMPLETE, PASS")
+    main(["recover", str(cut)])
+    capsys.readouterr()
+    assert main(["compare", str(cut)]) == 1
+    assert capsys.readouterr().out.startswith("INCOMPLETE: run.mcap was recovered by `vdlm-hil recover`")

@@ -29,7 +29,10 @@ COMMANDS = {
     "tune": ("vdlm_hil.analysis.tune", "design the PI displacement controller on the linearised simulated rig"),
     "rig": ("vdlm_hil.run.rig_command", "run the simulated rig behind a CAN bus (the rig emulator node)"),
     "compare": ("vdlm_hil.compare.command", "compare a run (or a CSV) with the model: compare.md/.json/.png, model.rrd"),
+    "identify": ("vdlm_hil.identify.command", "fit the model's unknowns to a rig's identification runs; write the parameter file"),
     "recover": ("vdlm_hil.recording.recover", "finish the log files of a run that did not close (killed, power lost)"),
+    "export": ("vdlm_hil.recording.export", "write a run's samples as Parquet, CSV or MDF4, with their units"),
+    "replay": ("vdlm_hil.run.replay", "re-run the estimator and the recorder on a recorded CAN trace (bus.blf) into a run folder"),
     "faults": ("vdlm_hil.analysis.fault_matrix", "run the fault matrix on the simulated rig and write its table"),
     "runs": ("vdlm_hil.catalog.command", "the catalog of runs: list, show, reindex, trend"),
     "ctl": ("vdlm_hil.operator.ctl", "control a running campaign: pause, resume, abort, skip, note"),
@@ -203,7 +206,9 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser(argv).parse_args(argv)
         return args.func(args)
     except UserError as exc:
-        print(f"vdlm-hil: {exc}", file=sys.stderr)
+        from vdlm_hil.text import printable
+
+        print(f"vdlm-hil: {printable(exc)}", file=sys.stderr)  # a name or path from a file: no raw control characters
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("vdlm-hil: interrupted", file=sys.stderr)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vdlm_hil.compare.inputs import headline
 from vdlm_hil.compare.scoring import Comparison, SignalResult, failure_text, summary_line
 from vdlm_hil.strict_json import dumps
 
@@ -18,13 +19,16 @@ DISPLAY = {"piston_travel_m": ("piston travel", "mm", 1e3), "cylinder_pa": ("cyl
            "displacement": ("displacement", "%", 100.0), "force_n": ("actuator force", "N", 1.0)}
 
 
-def write_outputs(result: Comparison, out: Path, run_dir: Path | None = None) -> list[Path]:
-    """Write the five outputs into `out`; the .rrd joins the recording of the run in `run_dir` (default `out`)."""
+def write_outputs(result: Comparison, out: Path, run_dir: Path | None = None, incomplete: str = "") -> list[Path]:
+    """Write the five outputs into `out`; the .rrd joins the recording of the run in `run_dir` (default `out`).
+    `incomplete`: why the record is not the whole run (`Record.incomplete`), leading the headlines."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "compare.md", out / "compare.json", out / "compare.png", out / "compare_run.png", out / "model.rrd"]
-    paths[0].write_text(markdown(result), encoding="utf-8")
-    paths[1].write_text(dumps(result.to_dict(), indent=1) + "\n", encoding="utf-8")
+    paths[0].write_text(markdown(result, incomplete), encoding="utf-8")
+    doc = result.to_dict()
+    doc.update(headline=headline(doc["headline"], incomplete), incomplete=incomplete or None)
+    paths[1].write_text(dumps(doc, indent=1) + "\n", encoding="utf-8")
     figure(result, paths[2])
     run_figure(result, paths[3])
     model_rrd(result, paths[4], Path(run_dir or out))
@@ -41,13 +45,14 @@ def _pct(value: float) -> str:
     return "—" if not math.isfinite(value) else f"{value:+.2f} %"
 
 
-def markdown(result: Comparison) -> str:
+def markdown(result: Comparison, incomplete: str = "") -> str:
     """compare.md: the headline, a row per signal, the bands' reasons, per lobe and per revolution."""
     a = result.alignment
     lines = [
-        f"# Measured against the model: {'PASS' if result.passed else 'FAIL'}", "",
-        summary_line(result), "",
+        f"# Measured against the model: {'INCOMPLETE, ' if incomplete else ''}{'PASS' if result.passed else 'FAIL'}", "",
+        headline(summary_line(result), incomplete), "",
         f"- source: `{result.source}`, {result.duration_s:.3f} s at {1 / result.dt_s:.4g} Hz",
+        _parameters_line(result.parameters),
         f"- alignment: by {a.method}; reference {a.reference or '—'}; lag {a.lag_s * 1e3:.2f} ms"
         + (f" (modulo the lobe period, {a.modulo_s * 1e3:.1f} ms)" if a.modulo_s else "")
         + f"; confidence {a.confidence:.3f} — {'aligned' if a.aligned else '**not aligned**'}: {a.note}",
@@ -55,8 +60,9 @@ def markdown(result: Comparison) -> str:
         "",
         "Differences are measured − model; % of the model's RMS value. Peak difference: the largest |measured − model|",
         "at one time (no time widening). NRMSE is RMSE over the model's range. Band: Simulink Data Inspector tolerance",
-        "max(abs, rel·|model|), widened by ±time. Spikes: samples stepping away and back, each step larger than the model's",
-        "largest step within ±time plus twice the tolerance. Pass: every compared sample inside the band, no spike.",
+        "max(abs + the model's own uncertainty at each sample, rel·|model|), widened by ±time. Spikes: samples stepping",
+        "away and back, each step larger than the model's largest step within ±time plus twice the tolerance. Pass:",
+        "every compared sample inside the band, no spike.",
         "The displacement against its setpoint is the controller's tracking, judged by `vdlm-hil run`, not compared here.", "",
         "| signal | unit | mean meas. | mean model | mean diff | mean diff % | peak difference | RMSE | NRMSE | r | band abs / rel / time | outside the band | spikes | result |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -69,7 +75,8 @@ def markdown(result: Comparison) -> str:
             f"| {name} | {unit} | {_fmt(r.mean_measured, name)} | {_fmt(r.mean_model, name)} | {_fmt(r.mean_diff, name, 3)} "
             f"| {_pct(r.mean_diff_pct)} | {_fmt(r.max_error, name, 3)} at {r.max_error_t_s:.3f} s | {_fmt(r.rmse, name, 3)} | "
             f"{'—' if not math.isfinite(r.nrmse) else f'{r.nrmse:.3f}'} | "
-            f"{'—' if not math.isfinite(r.correlation) else f'{r.correlation:.4f}'} | {_fmt(t.abs, name, 3)} / {t.rel:g} / "
+            f"{'—' if not math.isfinite(r.correlation) else f'{r.correlation:.4f}'} | {_fmt(t.abs, name, 3)}"
+            f"{'' if t.model is None else ' + up to ' + _fmt(float(np.max(t.model)), name, 3)} / {t.rel:g} / "
             f"{t.time_s * 1e3:.2f} ms | {r.n_outside} of {r.n} | {spikes} | {'pass' if r.passed else '**FAIL**'} |")
     for name, why in result.skipped.items():
         lines.append(f"| {name} | | not compared: {why} | | | | | | | | | | | |")
@@ -92,6 +99,14 @@ def markdown(result: Comparison) -> str:
                   f"{_fmt(d['max_error'], name, 3)} | {_fmt(d['range_diff'], name, 3)} |" for d in r.per_revolution]
         lines.append("")
     return "\n".join(lines)
+
+
+def _parameters_line(p: dict) -> str:
+    """Which parameter file the model ran with, its SHA-256, and whether the run used the same bytes."""
+    ran = p.get("run") or {}
+    same = {True: "the file the run used", False: f"**not** the run's (`{ran.get('path')}`, SHA-256 {ran.get('sha256')})",
+            None: "the run recorded no SHA-256"}[p.get("same_as_run")]
+    return f"- parameters: `{p.get('path')}`, SHA-256 {p.get('sha256') or '—'}: {same}"
 
 
 def _lobe_table(name: str, r: SignalResult) -> list[str]:
@@ -202,6 +217,9 @@ def run_figure(result: Comparison, path: Path) -> Path:
                 label=f"failing ({np.count_nonzero(bad)} samples)")
         for a, b in _spans(~result.compared):
             ax.axvspan(t[a], t[b], color="0.85", lw=0)
+        for j, (a, b) in enumerate(_spans(~np.isfinite(result.band_high[name]) & result.compared)):
+            ax.axvspan(t[a], t[b], color="tab:purple", alpha=0.12, lw=0,
+                       label="not judged: the actuator may rest on an end stop" if j == 0 else None)
         ax.set_title(textwrap.fill(f"{label}: {'pass' if r.passed else 'FAIL — ' + failure_text(r)}", 120), fontsize=9,
                      loc="left")
         ax.set_ylabel(f"[{unit}]", fontsize=8)

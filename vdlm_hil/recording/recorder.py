@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vdlm_hil.run.samples import SAMPLE_DTYPE, Event, EventLog, SampleRing, SampleSink
+from vdlm_hil.run.stops import LOG_WRITE_FAILED
 
 DRAIN_PERIOD_S = 0.05
 SLICE_SAMPLES = 50
@@ -187,6 +188,11 @@ class Recorder:
         self._thread: threading.Thread | None = None
 
     @property
+    def behind(self) -> int:
+        """Records committed to the ring that the recorder has not taken yet."""
+        return self.ring.count - self._cursor.position
+
+    @property
     def lost(self) -> int:
         """Records the recorder never saw (it fell more than the ring's capacity behind)."""
         return self._cursor.lost
@@ -222,7 +228,7 @@ class Recorder:
         return self.report
 
     def _sink_failed(self, name: str, error: str) -> None:
-        self.failed.trip(f"log write failed: {name}: {error}")
+        self.failed.trip(f"{LOG_WRITE_FAILED}: {name}: {error}")
 
     # ------------------------------------------------------------------ the thread
     def _run(self, metadata: dict, opened: threading.Event, failure: list) -> None:

@@ -15,7 +15,6 @@ their value in `data-value` so that a reader can check them against summary.json
 
 from __future__ import annotations
 
-from html import escape
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ import numpy as np
 from vdlm_hil import strict_json
 from vdlm_hil.report.svg import COLORS, Band, Marker, Trace, line_plot
 from vdlm_hil.run.summary import fmt
+from vdlm_hil.text import html_text as escape
 
 STYLE = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,Helvetica,Arial,sans-serif;margin:24px auto;max-width:1000px;
@@ -141,9 +141,10 @@ def _step_plots(step: dict, records: np.ndarray) -> str:
     for r in step.get("criteria", []):
         model = r.get("model_force_n")
         if model is not None:
-            half = abs(model) * r["limit"]
-            bands.append(Band(f"model {model / 1e3:.3g} kN ± {100 * r['limit']:.3g} %", (model - half) / 1e3,
-                              (model + half) / 1e3))
+            newer = r.get("unit") == "N"  # the limit in N (relative + absolute), else a fraction of the model (older runs)
+            half = r["limit"] if newer else abs(model) * r["limit"]
+            what = f"{half / 1e3:.3g} kN" if newer else f"{100 * r['limit']:.3g} %"
+            bands.append(Band(f"model {model / 1e3:.3g} kN ± {what}", (model - half) / 1e3, (model + half) / 1e3))
     force = line_plot(t, [Trace("measured force", records["force_n"] / 1e3, COLORS[0])], bands=bands,
                       title="actuator force" + (" against the model's band (mean force criterion)" if bands else ""),
                       xlabel="run time [s]", ylabel="kN")
@@ -194,7 +195,8 @@ def render(summary: dict, records: np.ndarray | None = None) -> str:
         ("software", _software(summary)),
         ("backend, pacing", f"{_text(summary.get('backend'))}, {_text(summary.get('pacing'))}; period "
                             f"{1e3 * summary['period_s']:g} ms" if summary.get("period_s") else _text(summary.get("backend"))),
-        ("motor parameters", f"<code>{_text(summary.get('parameters'))}</code>"),
+        ("motor parameters", f"<code>{_text(summary.get('parameters'))}</code> (SHA-256 "
+                             f"<code>{_text(summary.get('parameters_sha256'))}</code>)"),
         ("rig config", f"<code>{_text(summary.get('rig_config'))}</code>"),
         ("stop reason, exit code", f"{_text(summary['stop_reason'])}; exit code {_text(summary.get('exit_code'))}"),
         ("loop time", f"{summary['loop_time_s']:.3f} s"
@@ -236,7 +238,8 @@ def render(summary: dict, records: np.ndarray | None = None) -> str:
                 body += _step_plots(s, mine)
         steps.append(body)
     words = "".join(f"<li>{escape(line)}</li>" for line in explain(summary))
-    data = strict_json.dumps(summary, indent=None).replace("</", "<\\/")
+    # data, not markup: no "</" to end the script element, no control or non-ASCII character raw in the page
+    data = strict_json.dumps(summary, indent=None, ensure_ascii=True).replace("</", "<\\/").replace("\x7f", "\\u007f")
     return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
             f"<title>Run {escape(summary['run_id'])}: {escape(summary['campaign'])} — {escape(status)}</title>"
             f"<style>{STYLE}</style></head><body>"

@@ -32,14 +32,18 @@ runs). What was granted is in the metadata's and the summary's `realtime`.
 
 In real time the sinks run in the logger process (`Recorder(process=True)`), in simulated time in
 the recorder's thread. A sink that fails during the run (disk full, an exception) sets the
-recorder's `failed` flag, which the loop checks every period: the run stops within about 0.1 s, the
-valve safe, with the stop reason "log write failed: …".
+recorder's `failed` flag; a backend whose link is lost or whose bus trace fails sets its `failure`;
+the loop checks both every period (`vdlm_hil.run.stops.RunStop`): the run stops within about 0.1
+s, the valve safe, with the stop reason "log write failed: …" or "link lost: …". Logs that cannot
+start (disk full) stop the run before the rig is driven; logs that fail as they close make a
+completed run's stop reason "log write failed: …". The summary files go to a fallback folder the
+console names when the run folder cannot take them (`vdlm_hil.run.summary_files`).
 Operator (`vdlm_hil.operator`): the steps run through its `Sequencer` (the safe-state policy, pause,
 resume, skip, recovery along Eq 7), its `OperatorSession` gives the control socket of `vdlm-hil ctl`,
 the keys and the console lines, and `_command` runs its pre-run check before a real rig is driven.
 
 Exit codes: 0 every step passed; 1 a step failed; 3 the run aborted (alarm) or was stopped by a
-signal; 2 bad input or a rig that cannot be reached (nothing run).
+signal, a lost link or a failed log; 2 bad input or a rig that cannot be reached (nothing run).
 """
 
 from __future__ import annotations
@@ -58,6 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plant.errors import OptionError
 from plant.parameters import DEFAULT_PARAMETER_FILE
 from vdlm_hil.run.folders import LogFolderError
 from vdlm_hil.run.summary import EXIT_ABORTED, EXIT_BAD_INPUT, EXIT_FAILED, EXIT_PASSED  # noqa: F401 (exit codes of `run`)
@@ -159,6 +164,7 @@ def metadata(campaign, proto, alarms, rig_config, backend: str, bus: dict | None
     `AlarmSpec`s the run checks (`Safety.specs`, in the order of their bits)."""
     from drivers.daq import CHANNELS
     from vdlm_hil import build_info
+    from vdlm_hil.parameter_file import sha256
 
     cal = rig_config.calibration
     build = build_info()
@@ -176,7 +182,7 @@ def metadata(campaign, proto, alarms, rig_config, backend: str, bus: dict | None
                      "text": campaign.text, "steps": [asdict(s) for s in campaign.steps]},
         "controller": asdict(campaign.gains),
         "alarms": [asdict(a) for a in alarms],
-        "parameters": str(proto.source),
+        "parameters": str(proto.source), "parameters_sha256": sha256(proto.source),
         "rig_config": {"path": rig_config.source, "bus": rig_config.bus, "node": asdict(rig_config.node)},
         "calibration": {c: {"coefficients": list(cal.coefficients[k]), "certificate": cal.certificates[k]}
                         for k, c in enumerate(CHANNELS)},
@@ -219,6 +225,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from plant.parameters import load_prototype
     from plant.rig import Rig
     from vdlm_hil.run.backends import open_run_backend, run_pacing, run_readiness
+    from vdlm_hil.run.campaign import check_rig_limits
     from vdlm_hil.run.controller import PiController
     from vdlm_hil.run.estimator import DisplacementMap, Estimator
     from vdlm_hil.run.folders import check_log_folder, make_run_dir
@@ -226,13 +233,18 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from vdlm_hil.run.plan import campaign_faults, plan_campaign
     from vdlm_hil.run.safety import Safety
     from vdlm_hil.run.samples import Event, EventKind, EventLog, SampleRing
+    from vdlm_hil.recording.recorder import RecorderError
+    from vdlm_hil.run.stops import LOG_WRITE_FAILED, RunStop
     from vdlm_hil.operator.sequencer import Sequencer, ring_capacity
     from vdlm_hil.operator.session import OperatorSession
 
     # plan: nothing touched yet (the backend built, not configured: a setup that does not fit it is one line now)
     pacing = run_pacing(backend, pacing)
+    if viewer and not 0 < viewer_port < 65536:
+        raise OptionError(f"--viewer-port {viewer_port}: must be a port number in 1 ... 65535")
     proto = load_prototype(params)
     rig_config = load_rig_config(rig_config_path or SIM_RIG)
+    check_rig_limits(campaign, rig_config.limits)  # a campaign tightens the rig's limits, never loosens them
     events = EventLog()
     sequence: list[Sequencer] = []
     model: dict = {}  # the kinematics and the displacement map, once planned
@@ -267,7 +279,6 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     grant = rt.enter() if rt else None
     try:
         run_dir = make_run_dir(Path(out), campaign.name)
-        daq.start_trace(run_dir)
         bus = daq.bus_info
         # The ring holds the whole run, so that the steps are judged after it, off the schedule
         # (np.zeros is lazy: memory is taken as records are written).
@@ -280,44 +291,44 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                            LoopConfig(campaign.period_s, realtime=pacing is Pacing.REALTIME))
         sequencer = Sequencer(campaign, plan, loop, daq, events, tolerance_fraction=proto.cam.tolerance_fraction)
         sequence.append(sequencer)
-        if logs:
-            from functools import partial
-
-            from vdlm_hil.recording.mcap_log import McapSink
-            from vdlm_hil.recording.recorder import LOGGER_NICE, LOGGER_NICE_BESIDE_FIFO, Recorder
-            from vdlm_hil.recording.rerun_log import RerunSink
-
-            if rt:  # the sinks in the logger process, off the loop's interpreter lock
-                recorder = Recorder(ring, events, [partial(McapSink, run_dir / "run.mcap"),
-                                                   partial(RerunSink.from_parameters, run_dir / "run.rrd", proto.source,
-                                                           spawn=viewer, port=viewer_port, connect=viewer_url)],
-                                    process=True, cpus=rt.logger_cpus,
-                                    nice=LOGGER_NICE_BESIDE_FIFO if grant.fifo else LOGGER_NICE)
-            else:
-                recorder = Recorder(ring, events, [McapSink(run_dir / "run.mcap"),
-                                                   RerunSink(run_dir / "run.rrd", kin, spawn=viewer, port=viewer_port,
-                                                             connect=viewer_url)])
-            meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name) \
-                | {"operator": operator or campaign.operator}
-            with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command, campaign.period_s):
-                recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
-            loop.stop_flag = recorder.failed  # a sink that failed (disk full, folder gone) stops the run, the valve safe
-        # activate: just before the steps (a bus's backlog drained, its code paths warm)
-        if daq.activate(run_readiness(campaign)) is not Status.SUCCESS:
-            if recorder is not None:
-                recorder.stop(f"fail: {daq.reason}")
-            daq.close()
-            shutil.rmtree(run_dir, ignore_errors=True)  # nothing ran: nothing is left behind
-            raise DaqError(daq.reason)
-        # steps
-        session = OperatorSession(events, campaign.period_s, run_dir.name, console=progress, socket_folder=socket_folder)
-        session.attach(loop)
-        sequencer.control = session.control
-        wall_s, stop_reason, recorder_report = _run_steps(sequencer, recorder, session, pacing, progress, rt)
+        log_failure = ""  # the logs could not start (disk full, the folder gone): the rig is not driven
+        try:
+            daq.start_trace(run_dir)
+            if logs:
+                recorder = _recorder(ring, events, run_dir, proto, kin, rt, grant, viewer, viewer_port, viewer_url)
+                meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name) \
+                    | {"operator": operator or campaign.operator}
+                with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command,
+                                  campaign.period_s):
+                    recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
+        except (OSError, RecorderError, DaqError) as exc:
+            recorder, log_failure = None, f"{LOG_WRITE_FAILED}: {exc}"
+        loop.stop_flag = RunStop(daq, recorder)  # a failed sink, a lost link: the run stops, the valve safe
+        if recorder is not None and pacing is not Pacing.REALTIME:
+            loop.logs_behind = lambda: recorder.behind
+        if log_failure:
+            wall_s, stop_reason, recorder_report = 0.0, log_failure, None
+            events.append(Event(0.0, EventKind.STOP, log_failure, "valve_command", campaign.safety.safe_valve_command,
+                                "safe_valve"))
+        else:
+            # activate: just before the steps (a bus's backlog drained, its code paths warm)
+            if daq.activate(run_readiness(campaign)) is not Status.SUCCESS:
+                if recorder is not None:
+                    recorder.stop(f"fail: {daq.reason}")
+                daq.close()
+                shutil.rmtree(run_dir, ignore_errors=True)  # nothing ran: nothing is left behind
+                raise DaqError(daq.reason)
+            # steps
+            session = OperatorSession(events, campaign.period_s, run_dir.name, console=progress,
+                                      socket_folder=socket_folder, on_control_lost=campaign.safe_state.on_control_lost)
+            session.attach(loop)
+            sequencer.control = session.control
+            wall_s, stop_reason, recorder_report = _run_steps(sequencer, recorder, session, pacing, progress, rt)
     finally:
         if rt:
             rt.leave()
-        daq.close()
+        daq.close()  # the bus released, also after a failed log or a lost link
+    stop_reason = loop.stop_flag.after_close(stop_reason)  # logs that failed as they closed: not a whole run
     # judge, summary
     results = _step_rows([(a, _judge(campaign, a.step, ring.buffer[a.first:a.last], events, plan, proto, a.outcome))
                           for a in sequencer.attempts])
@@ -327,6 +338,24 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     summary["operator"] = operator or campaign.operator
     write_summary(run_dir, summary, ring.buffer[:ring.count])
     return RunResult(run_dir, RunStatus(summary["status"]), summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
+
+
+def _recorder(ring, events, run_dir: Path, proto, kin, rt, grant, viewer: bool, viewer_port: int, viewer_url):
+    """The recorder of run.mcap and run.rrd: its sinks in the logger process in real time (`rt`),
+    off the loop's interpreter lock, else in its thread."""
+    from functools import partial
+
+    from vdlm_hil.recording.mcap_log import McapSink
+    from vdlm_hil.recording.recorder import LOGGER_NICE, LOGGER_NICE_BESIDE_FIFO, Recorder
+    from vdlm_hil.recording.rerun_log import RerunSink
+
+    if rt:
+        return Recorder(ring, events, [partial(McapSink, run_dir / "run.mcap"),
+                                       partial(RerunSink.from_parameters, run_dir / "run.rrd", proto.source,
+                                               spawn=viewer, port=viewer_port, connect=viewer_url)],
+                        process=True, cpus=rt.logger_cpus, nice=LOGGER_NICE_BESIDE_FIFO if grant.fifo else LOGGER_NICE)
+    return Recorder(ring, events, [McapSink(run_dir / "run.mcap"),
+                                   RerunSink(run_dir / "run.rrd", kin, spawn=viewer, port=viewer_port, connect=viewer_url)])
 
 
 def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None):
@@ -407,12 +436,18 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
         rows.append({"criterion": "hold within ±", "measured": err, "limit": c.hold_within, "unit": "fraction",
                      "passed": bool(complete and err is not None and err <= c.hold_within)})
     if c.mean_force_within is not None:
+        from vdlm_hil.model_uncertainty import Transducers, mean_force_limit_n
+
         model = plan.model_force_n[k]
         mean = float(np.mean(hold["force_n"])) if len(hold) else None
-        rel = abs(mean - model) / abs(model) if mean is not None else None
-        rows.append({"criterion": "mean force within", "measured": rel, "limit": c.mean_force_within,
-                     "unit": "fraction of model", "passed": bool(complete and rel is not None and rel <= c.mean_force_within),
-                     "measured_force_n": mean, "model_force_n": model})
+        diff = abs(mean - model) if mean is not None else None
+        limit = mean_force_limit_n(c.mean_force_within, model, plan.model_friction_band_n[k],
+                                   Transducers.from_prototype(proto))
+        rows.append({"criterion": "mean force within", "measured": diff, "limit": limit["limit_n"], "unit": "N",
+                     "passed": bool(complete and diff is not None and diff <= limit["limit_n"]),
+                     "measured_force_n": mean, "model_force_n": model, "relative_limit": limit["relative"],
+                     "absolute_limit_n": limit["absolute_n"], "friction_n": limit["friction_n"],
+                     "transducers_n": limit["transducers_n"]})
     safe = bool(np.any(records["safe_state"])) if len(records) else False
     passed = complete and not safe and all(r["passed"] for r in rows)
     step_events = [e for e in events.all() if e.step == k and e.kind in ("alarm", "overrun")]
@@ -442,7 +477,8 @@ def _step_rows(judged: list) -> list[dict]:
 def _command(args: argparse.Namespace) -> int:
     from drivers.daq import DaqError
     from drivers.faults import parse_fault
-    from vdlm_hil.run.campaign import load_campaign
+    from vdlm_hil.run.campaign import check_rig_limits, load_campaign
+    from vdlm_hil.text import printable
 
     campaign = load_campaign(args.campaign)  # a bad file: CampaignError, one line, exit 2 (cli.main)
     faults = [parse_fault(spec) for spec in args.fault]  # FaultError: one line, exit 2
@@ -457,6 +493,7 @@ def _command(args: argparse.Namespace) -> int:
         from vdlm_hil.operator.prerun import check_before_hardware
 
         rig_config = load_rig_config(args.rig_config or SIM_RIG)
+        check_rig_limits(campaign, rig_config.limits)  # before the operator is asked anything
         check_before_hardware(campaign, rig_config, {**rig_config.bus, **bus_options}, yes=args.yes,
                               allow_uncalibrated=args.allow_uncalibrated)  # PreRunRefused: one line, exit 2
     from vdlm_hil.run.realtime import request_from_args
@@ -468,7 +505,7 @@ def _command(args: argparse.Namespace) -> int:
                          realtime=request_from_args(args, args.rig_config), viewer_url=args.viewer_url,
                          viewer_port=args.viewer_port, operator=args.operator)
     except (DaqError, LogFolderError) as exc:
-        print(f"vdlm-hil: {exc}", file=sys.stderr)
+        print(printable(f"vdlm-hil: {exc}"), file=sys.stderr)
         return EXIT_BAD_INPUT
     s = result.summary
     for step in s["steps"]:
@@ -478,11 +515,11 @@ def _command(args: argparse.Namespace) -> int:
         if settle:
             detail += f"; settling {_fmt(settle['measured_s'], 's')} measured, {_fmt(settle['predicted_s'], 's')} predicted"
         why = f" ({step['failed_by']})" if step.get("failed_by") else ""
-        print(f"step {step['index']} {step['name']}: {step['status']}{why}" + (f" — {detail.lstrip('; ')}" if detail else ""))
+        print(printable(f"step {step['index']} {step['name']}: {step['status']}{why}"
+                        + (f" — {detail.lstrip('; ')}" if detail else "")))
     t = s["timing"]
-    print(f"{s['status']}: {s['stop_reason'].removeprefix('aborted: ')}; {s['loop_time_s']:.2f} s of loop time in "
-          f"{s['wall_time_s']:.2f} s; "
-          f"lateness p99 {_fmt(t['lateness_us']['p99'])} µs, overruns {t['overruns']}")
+    print(printable(f"{s['status']}: {s['stop_reason'].removeprefix('aborted: ')}; {s['loop_time_s']:.2f} s of loop time "
+                    f"in {s['wall_time_s']:.2f} s; lateness p99 {_fmt(t['lateness_us']['p99'])} µs, overruns {t['overruns']}"))
     if s.get("realtime"):
         print(realtime_line(s["realtime"]))
     print(f"run folder: {result.run_dir}")

@@ -17,31 +17,34 @@ from pathlib import Path
 
 import numpy as np
 
-from vdlm_hil import build_info, strict_json
+from vdlm_hil import build_info
+from vdlm_hil.text import printable
 
 EXIT_PASSED, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 3
 """Exit codes of `vdlm-hil run`: every step passed, a step failed, bad input (nothing run), aborted."""
 
 
-def write_summary(run_dir: Path, summary: dict, records: np.ndarray | None = None) -> None:
+def write_summary(run_dir: Path, summary: dict, records: np.ndarray | None = None) -> Path | None:
     """summary.json, summary.md and report.html (plots from `records`, the run's samples) in the run
-    folder; then the run's row in the catalog of runs (a catalog that cannot be written is a
-    warning: the folder is the record)."""
+    folder, else in a fallback folder the console names (`vdlm_hil.run.summary_files`: disk full);
+    then the run's row in the catalog of runs from the folder that holds them (a catalog that cannot
+    be written is a warning: the folder is the record). That folder, None if none could take them."""
     import sqlite3
     import sys
 
-    from vdlm_hil.report.html import write_report
+    from vdlm_hil.run.summary_files import save_summary
 
-    (run_dir / "summary.json").write_text(strict_json.dumps(summary) + "\n", encoding="utf-8")
-    (run_dir / "summary.md").write_text(summary_markdown(summary), encoding="utf-8")
-    write_report(run_dir / "report.html", summary, records)
+    folder = save_summary(run_dir, summary, records)
+    if folder is None:
+        return None
     try:
         from vdlm_hil.catalog.store import Catalog
 
         with Catalog.open() as catalog:
-            catalog.add_run(run_dir)
+            catalog.add_run(folder)
     except (OSError, ValueError, sqlite3.Error) as exc:  # CatalogError is a ValueError; a locked database
         print(f"vdlm-hil: warning: the catalog of runs was not updated: {exc}", file=sys.stderr)
+    return folder
 
 
 def run_info(start: dict | None, campaign=None, run_id: str = "", at_run_end: bool = True) -> dict:
@@ -74,7 +77,7 @@ def run_info(start: dict | None, campaign=None, run_id: str = "", at_run_end: bo
                                      "not a git checkout" if recorded else
                                      "not in the run's metadata" if not at_run_end else
                                      "source tree at the run's end" if mine["commit"] else "not a git checkout")},
-        "parameters": start.get("parameters"),
+        "parameters": start.get("parameters"), "parameters_sha256": start.get("parameters_sha256"),
         "rig_config": (start.get("rig_config") or {}).get("path"),
         "calibration": ({channel: entry.get("certificate") for channel, entry in cal.items()} if cal else None),
     }
@@ -153,8 +156,10 @@ def fmt(value, unit: str = "") -> str:
         return f"{1e3 * value:.1f} ms"
     if unit == "fraction":
         return f"{100 * value:.3f} %"
-    if unit == "fraction of model":
+    if unit == "fraction of model":  # the mean force criterion of runs before it had an absolute part
         return f"{100 * value:.1f} %"
+    if unit == "N":
+        return f"{value:.4g} N"
     return f"{value:.4g}"
 
 
@@ -163,6 +168,11 @@ def realtime_line(grant: dict | None) -> str:
     from vdlm_hil.run.realtime import RealtimeGrant
 
     return RealtimeGrant(**grant).describe() if grant else "real time: simulated pacing"
+
+
+def _cell(text) -> str:
+    """Text in a cell of summary.md's table: a `|` in a step's name or a reason must not open a column."""
+    return str(text).replace("|", "\\|")
 
 
 def summary_markdown(summary: dict) -> str:
@@ -190,25 +200,25 @@ def summary_markdown(summary: dict) -> str:
              "|---|------|--------|-----------|----------|-------|------------------|-------------------------------|----------|----------|"]
     for s in summary["steps"]:
         if "timing" not in s:  # not run, or recovered without its records
-            lines.append(f"| {s['index']} | {s['name']} | {s['status']} | | | | | | | |")
+            lines.append(f"| {s['index']} | {_cell(s['name'])} | {s['status']} | | | | | | | |")
             continue
         settle = s.get("settling")
         settle_text = f"{fmt(settle['measured_s'], 's')} / {fmt(settle['predicted_s'], 's')}" if settle else ""
         rows = s["criteria"] or [None]
         for j, r in enumerate(rows):
-            head = (f"| {s['index']} | {s['name']} | {s['status']} |" if j == 0 else "| | | |")
+            head = (f"| {s['index']} | {_cell(s['name'])} | {s['status']} |" if j == 0 else "| | | |")
             crit = (f" {r['criterion']} | {fmt(r['measured'], r['unit'])} | {fmt(r['limit'], r['unit'])} | "
                     f"{'pass' if r['passed'] else '**fail**'} |" if r else " | | | |")
             tail = (f" {settle_text} | {fmt(s['timing']['work_us']['p99'])} µs | {s['timing']['overruns']} |"
                     if j == 0 else " | | |")
             lines.append(head + crit + tail)
         if s.get("failed_by"):
-            lines.append(f"| | | | failed by: {s['failed_by']} | | | | | | |")
+            lines.append(f"| | | | failed by: {_cell(s['failed_by'])} | | | | | | |")
         for cause in s["alarms"][:5]:
-            lines.append(f"| | | | alarm: {cause} | | | | | | |")
+            lines.append(f"| | | | alarm: {_cell(cause)} | | | | | | |")
     actions = [e for e in summary["events"] if e["kind"] in ("operator", "recovery")]
     if actions:
         lines += ["", "Operator actions and recoveries:", ""]
         lines += [f"- t = {e['t_s']:.3f} s: {e['cause']}" + (f" (from {e['channel']})" if e["channel"] else "")
                   for e in actions]
-    return "\n".join(line for line in lines) + "\n"
+    return "\n".join(printable(line) for line in lines) + "\n"  # text from files and operators: no raw controls
