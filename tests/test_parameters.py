@@ -86,7 +86,7 @@ def test_cli_reports_one_line_without_traceback(tmp_path):
     ("polytropic_index = 1.4 ", "polytropic_index = 14.0 ", r"\[cylinder\] polytropic_index: must lie in \[1, 1.67\]"),
     ("atmospheric_pressure_pa = 101325.0", "atmospheric_pressure_pa = 101325e3",
      r"\[sensors\] atmospheric_pressure_pa: must lie in \[50000, 110000\] Pa"),
-    ("theta8_rad = -1.6465062971063444", "theta8_rad = -164.65", r"\[geometry\] theta8_rad: must lie in \[-6.28319, 6.28319\] rad"),
+    ("theta8_rad = 3.2128413396000273", "theta8_rad = -164.65", r"\[geometry\] theta8_rad: must lie in \[-6.28319, 6.28319\] rad"),
 ])
 def test_values_outside_their_physical_range_are_refused(tmp_path, old, new, expected):
     assert old in TEXT
@@ -101,7 +101,7 @@ def test_the_ranges_are_physical_not_the_prototypes_values(tmp_path):
     edits = {"piston_diameter_m = 0.030 ": "piston_diameter_m = 0.060 ", "piston_seal_d1_m = 0.030 ": "piston_seal_d1_m = 0.060 ",
              "density_kg_m3 = 870.0": "density_kg_m3 = 1080.0", "supply_pressure_pa = 10.44e6": "supply_pressure_pa = 21e6",
              "mu_seal = 0.4 ": "mu_seal = 0.9 ", "n_lobes = 7 ": "n_lobes = 8 ", "m13_kg = 4.06": "m13_kg = 40.6",
-             "theta8_rad = -1.6465062971063444": "theta8_rad = 4.6", "tdc_x_m = 0.09976601702571625": "tdc_x_m = 0.25"}
+             "theta8_rad = 3.2128413396000273": "theta8_rad = 4.6", "tdc_x_m = -0.06584005802968047": "tdc_x_m = 0.25"}
     text = TEXT
     for old, new in edits.items():
         assert old in text, old
@@ -112,9 +112,9 @@ def test_the_ranges_are_physical_not_the_prototypes_values(tmp_path):
 
 @pytest.mark.parametrize(("old", "new", "expected"), [
     ("piston_diameter_m = 0.030 ", "piston_diameter_m = 3e3 ", "[motor] piston_diameter_m: must be at most 0.5 m"),
-    # in range, but the 100 % TDC moves 5.5 mm towards the head: a 60 mm bore needs more than 5.5 cm³ there
-    ("piston_diameter_m = 0.030 ", "piston_diameter_m = 0.060 ",
-     "[cylinder] dead_volume_m3: 5.5e-06 m³ leaves no volume at top dead centre: the piston comes 5.45 mm past"),
+    # in range, but the TDC moves 0.68 mm towards the head at the 119 mm end stop: 0.48 cm³ of the 30 mm bore
+    ("dead_volume_m3 = 5.5e-6 ", "dead_volume_m3 = 0.4e-6 ",
+     "[cylinder] dead_volume_m3: 4e-07 m³ leaves no volume at top dead centre: the piston comes 0.678 mm past"),
 ])
 def test_run_with_parameters_out_of_range_is_one_line_exit_2(tmp_path, capsys, old, new, expected):
     """`vdlm-hil run --params` (it crashed in planning, exit 4): one line naming file and key, no run folder."""

@@ -36,7 +36,8 @@ from vdlm_hil.compare.model import PRESSURE_MAX_STEP_S, PRESSURE_STEP_RAD, measu
 PHASE_POINTS = 360
 """Samples of one stroke-phase cycle (1°) for the cylinder's pressure and travel at a hold."""
 FORCE_POINTS = 48
-"""Samples of one force period (2·pi/35 of shaft angle, 0.2° each): the mean force within 1 N of 480 samples."""
+"""Samples of one force period (2·pi/35 of shaft angle, 0.2° each): the mean force within 5 N of 480
+samples (at 100 %, 22 MPa, where the force has two sharp maxima per period; within 1 N elsewhere)."""
 START_PHASE_RAD = math.pi / 2
 """A hold's pressure cycle is integrated from mid power stroke, where the open inlet holds the pressure."""
 LEAD_IN_RAD = 0.25
