@@ -31,6 +31,7 @@ from plant.kinematics import MotorKinematics
 from plant.parameters import DEFAULT_PARAMETER_FILE, Prototype, load_prototype
 from plant.reference_motion import step_motion
 from vdlm_hil.identify.model import HoldCondition, Trajectory, kinematics, predict_holds, predict_trajectory
+from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
 from vdlm_hil.run.estimator import DisplacementMap
 
 DISPLACEMENTS = (1.0, 0.9, 0.8, 0.7, 0.62, 0.55)
@@ -52,10 +53,11 @@ HOLD_START_S = 0.5
 DITHER_PERIODS = 2
 MOVE_HOLD_S = 0.3
 """Time a move step holds its target after settling (Eq 7 settles in T_s)."""
-HOLD_WITHIN = {1.0: 0.003, 0.9: 0.005}
-"""hold_within per displacement (fraction of full): the dither's ±0.5 mm of l14 plus the load ripple
-against the oil springs; below 90 % a millimetre of l14 is 2 % of displacement (`HOLD_WITHIN_LOW`)."""
-HOLD_WITHIN_LOW = 0.01
+HOLD_TRACKING_M = 0.5e-3
+"""The tracking error of a dithered hold in l14: the Hall sensor's noise, the load's ripple against
+the oil springs and the dither's lag. A hold's hold_within is this through the displacement map's
+slope there (`hold_within`), rounded up to 0.1 %: the map is steepest at 100 % (3.4 % per mm of l14
+with the shipped geometry), where the same tracking is the largest fraction of displacement."""
 
 
 @dataclass(frozen=True)
@@ -183,10 +185,19 @@ def design(proto: Prototype) -> list[StepDesign]:
     return steps
 
 
+def hold_within(kin: MotorKinematics, dmap: DisplacementMap, displacement: float) -> float:
+    """A hold's band (fraction of full displacement): `HOLD_TRACKING_M` of l14 through the map's slope."""
+    l14 = float(dmap.l14_at(displacement))
+    low, high = kin.fractional_displacement([l14 - HOLD_TRACKING_M, l14 + HOLD_TRACKING_M])
+    return math.ceil(abs(float(high - low)) / 2 * 1000 - 1e-9) / 1000
+
+
 def campaign_text(proto: Prototype, steps: list[StepDesign]) -> str:
     """The campaign file for the designed steps, with the margins as comments."""
     retract, extend = actuator_force_limits_n(proto)
-    dmap = DisplacementMap(kinematics(proto))
+    kin = kinematics(proto)
+    dmap = DisplacementMap(kin)
+    gains = load_campaign(DEFAULT_CAMPAIGN).gains
     lines = [
         "# The identification campaign: what `vdlm-hil identify` fits the model to (README, \"Identifying the",
         "# model on a rig\"). Written by `python -m vdlm_hil.identify.design` from the parameter file",
@@ -213,8 +224,8 @@ def campaign_text(proto: Prototype, steps: list[StepDesign]) -> str:
         "",
         "[controller]",
         "# As campaigns/default.toml (`vdlm-hil tune --speed-rpm 40 --delta-p-pa 22e6 --displacement 0.975 --settling-time-s 0.08`).",
-        "kp_per_m = 58.25",
-        "ki_per_m_s = 1709.0",
+        f"kp_per_m = {gains.kp_per_m:g}",
+        f"ki_per_m_s = {gains.ki_per_m_s:g}",
         "",
         "[safety]",
         "safe_valve_command = 0.0",
@@ -232,12 +243,12 @@ def campaign_text(proto: Prototype, steps: list[StepDesign]) -> str:
         if s.dither:
             lines += [f"dither_amplitude_m = {DITHER_AMPLITUDE_M:g}", f"dither_period_s = {DITHER_PERIOD_S:g}",
                       "[step.criteria]", f"hold_after_s = {HOLD_START_S:g}",
-                      f"hold_within = {HOLD_WITHIN.get(s.displacement, HOLD_WITHIN_LOW):g}"]
+                      f"hold_within = {hold_within(kin, dmap, s.displacement):g}"]
         elif s.full_move:
             lines += ["[step.criteria]", f"settle_within_s = {s.settling_time_s + 0.1:g}"]
         else:  # the 2 % band of a short move is narrower than the DAM's motion under the load's ripple
             lines += ["[step.criteria]", f"hold_after_s = {2 * s.settling_time_s:g}",
-                      f"hold_within = {HOLD_WITHIN.get(s.displacement, HOLD_WITHIN_LOW):g}"]
+                      f"hold_within = {hold_within(kin, dmap, s.displacement):g}"]
     return "\n".join(lines) + "\n"
 
 
