@@ -283,17 +283,12 @@ def _compare(run: Path, params: Path, out: Path) -> dict:
 @pytest.mark.slow
 def test_the_held_out_run_compares_pass_against_the_fitted_file_and_fail_against_the_shipped(hidden, tmp_path):
     """The default campaign on the hidden truth's rig: against the shipped file it fails (the 50 %
-    stroke, the forces), against the fitted one it passes. Compare's bands must hold for any valid
-    parameter file for this (issue 21, item 4): while they fail the truth's own file, the fitted file
-    must do no worse than the truth's, and the test says so instead of passing."""
+    stroke, the forces), against the fitted one it passes (compare's bands hold for any valid
+    parameter file, issue 21, item 4: with the geometry before they failed the truth's own file too)."""
     shipped = _compare(hidden["held_out"], DEFAULT_PARAMETER_FILE, tmp_path / "shipped")
     fitted = _compare(hidden["held_out"], hidden["fitted"], tmp_path / "fitted")
-    assert not shipped["passed"]
-    if not fitted["passed"]:
-        truth = _compare(hidden["held_out"], hidden["truth"], tmp_path / "truth")
-        failing = {name for name, s in fitted["signals"].items() if not s["passed"]}
-        assert not truth["passed"] and failing <= {name for name, s in truth["signals"].items() if not s["passed"]}
-        pytest.xfail(f"compare fails the hidden truth's own file too ({truth['headline']}); fitted: {fitted['headline']}")
+    assert not shipped["passed"], shipped["headline"]
+    assert fitted["passed"], fitted["headline"]
 
 
 @pytest.mark.slow
