@@ -1,5 +1,6 @@
-"""Wall time of the two long analysis commands, as a user runs them (goals on 2 cores:
-`vdlm-hil mechanism --choose-geometry` under 60 s, `vdlm-hil paper` under 30 s).
+"""Wall time of the two long analysis commands, as a user runs them (goal on 2 cores: `vdlm-hil
+paper` under 15 s, issue 21; `vdlm-hil mechanism --choose-geometry`, a constrained multistart search
+checked by the full model, is timed without a goal).
 
 Each command runs as a fresh process (imports, numba cache, worker start-up included), `repeats`
 times; prints every wall time, the median, and the median CPU time of the command and its workers
