@@ -15,8 +15,8 @@ Frames of other ids (foreign nodes, a flood) take no part in the clock. `write()
 repeats the last operating point at their DBC cycle times (no thread of its own).
 
 With `trace_path` (or `start_trace(folder)`: `folder/bus.blf`) every frame received and sent is
-recorded by python-can's own writer for the suffix (`.blf`, `.asc`, `.log`, …), on a background
-thread so that file I/O stays off the loop.
+recorded by python-can's own writer for the suffix (`.blf`, `.asc`, `.log`, …), in a child process
+(`drivers.bus_trace`) so that neither the file's I/O nor its encoding holds the loop's interpreter lock.
 
 Lifecycle (`drivers.daq`): `configure` opens the bus (a bus that cannot be opened: FAILURE, one line
 naming interface, channel and what the OS said); `activate` is the readiness handshake on the wall
@@ -40,14 +40,13 @@ from __future__ import annotations
 import errno
 import logging
 import math
-import queue
 import socket
-import threading
 import time
 from pathlib import Path
 
 import can
 
+from drivers.bus_trace import TraceRecorder
 from drivers.codec import HEARTBEAT_TIMEOUT_S, HIL_STATES, MeasurementDecoder
 from drivers.daq import BEFORE_RUN_S, DaqBackend, DaqError, Measurement, Pacing, Readiness, RunSetup
 from drivers.faults import FRAME_KINDS, FaultyBus
@@ -117,49 +116,6 @@ def open_bus(interface: str, channel: str, **options) -> can.BusABC:
     except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as exc:
         text = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
         raise DaqError(f"{where}: {text}".splitlines()[0]) from None
-
-
-class TraceRecorder:
-    """Frames to a python-can log file (writer chosen by the suffix) from a background thread. A
-    write that fails (disk full) ends the trace: `error` says why in one line, later frames are
-    dropped, and `close` finishes the file as far as it can, never raising."""
-
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = can.Logger(str(self.path))
-        except (OSError, ValueError) as exc:
-            raise DaqError(f"cannot record the CAN trace to {self.path}: {getattr(exc, 'strerror', None) or exc}") from None
-        self.error = ""
-        self._queue: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._drain, name="can-trace", daemon=True)
-        self._thread.start()
-
-    def put(self, msg: can.Message) -> None:
-        if not self.error:
-            self._queue.put(msg)
-
-    def _drain(self) -> None:
-        while (msg := self._queue.get()) is not None:
-            if self.error:
-                continue
-            try:
-                self._writer.on_message_received(msg)
-            except Exception as exc:  # the writers raise OSError, and their own types on a broken file
-                self._failed(exc)
-
-    def _failed(self, exc: Exception) -> None:
-        self.error = self.error or f"{self.path.name}: {type(exc).__name__}: {exc}"
-
-    def close(self) -> None:
-        """Write what is queued and close the file (complete, readable by `can.LogReader`)."""
-        self._queue.put(None)
-        self._thread.join()
-        try:
-            self._writer.stop()
-        except Exception as exc:
-            self._failed(exc)
 
 
 def bus_settings(config, options: dict) -> tuple[str, str, dict]:
@@ -238,7 +194,7 @@ class CanDaq(DaqBackend):
         self._faults, self._on_fault = tuple(faults), on_event
 
     def start_trace(self, folder: Path) -> Path:
-        self.recorder = TraceRecorder(Path(folder) / "bus.blf")
+        self.recorder = TraceRecorder(Path(folder) / "bus.blf", self.channel)
         return self.recorder.path
 
     # ------------------------------------------------------------------ the lifecycle
@@ -248,7 +204,7 @@ class CanDaq(DaqBackend):
             if self._faults else bus
         if self.trace_path is not None:
             try:
-                self.recorder = TraceRecorder(self.trace_path)
+                self.recorder = TraceRecorder(self.trace_path, self.channel)
             except DaqError:
                 self.bus.shutdown()
                 raise
