@@ -45,8 +45,9 @@ def test_default_campaign_passes_on_sim_in_simulated_time(tmp_path):
     assert hold["hold 100 % at 40 rpm"] <= 10 * per_step and hold["hold 100 % at 96 rpm"] <= 10 * per_step
     down = s["steps"][1]
     assert down["settling"]["measured_s"] <= 0.25 and down["settling"]["predicted_s"] > 0
-    assert s["pacing"] == "simulated" and s["timing"]["overruns"] == 0 and s["realtime_factor"] > 1.0
-    assert s["loop_time_s"] == pytest.approx(6.0)
+    assert s["pacing"] == "simulated" and s["timing"]["overruns"] == 0
+    assert s["loop_time_s"] == pytest.approx(6.0)  # how fast it ran is the host's (bench/), only its arithmetic here
+    assert s["wall_time_s"] > 0 and s["realtime_factor"] == pytest.approx(s["loop_time_s"] / s["wall_time_s"])
     md = (result.run_dir / "summary.md").read_text()
     step_rows = [line.split("|") for line in md.splitlines() if line.startswith("| ") and line.split("|")[1].strip().isdigit()]
     assert "PASSED" in md and [row[3].strip() for row in step_rows] == ["pass"] * 5
