@@ -221,3 +221,15 @@ def test_two_servers_cannot_share_a_port():
             SocketcandServerBus(port=first.address[1])
     finally:
         first.shutdown()
+
+
+def test_rig_command_whose_reader_has_gone_stops_cleanly(tmp_path):
+    """The node's reader closes its end of stdout (a harness that read the first line): the closing line
+    finds no reader, which is no crash (exit 0, no crash file), where it was a BrokenPipeError."""
+    proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "rig", "--duration-s", "1"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().startswith("vdlm-hil rig:")
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert not list(tmp_path.glob("crash-*")) and "BrokenPipe" not in err

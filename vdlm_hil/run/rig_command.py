@@ -123,9 +123,12 @@ def run(args: argparse.Namespace) -> int:
     if args.truth_log:
         emulator.save_truth(args.truth_log)
     errors = ", ".join(f"{k} {v}" for k, v in emulator.codec.errors.items() if v) or "none"
-    print(f"vdlm-hil rig: stopped after {emulator.ticks} periods ({emulator.late_periods} late, "
-          f"{emulator.schedule_resets} schedule resets), {emulator.commands} valve commands, bad frames: {errors}",
-          flush=True)
+    try:
+        print(f"vdlm-hil rig: stopped after {emulator.ticks} periods ({emulator.late_periods} late, "
+              f"{emulator.schedule_resets} schedule resets), {emulator.commands} valve commands, bad frames: {errors}",
+              flush=True)
+    except BrokenPipeError:  # whoever read the node's output has gone (a test harness, a closed pipe): not a crash
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 
