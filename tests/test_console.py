@@ -51,3 +51,48 @@ def test_control_refuses_what_makes_no_sense():
     assert not control.paused
     assert [(e.action, e.t_s, e.channel) for e in events.all()] == [("pause", 1.5, "keyboard"), ("abort", 1.5, "ctl")]
     assert not control.submit("explode").ok
+
+
+def test_alarm_line_speaks_in_the_operators_units():
+    """The alarm of the issue: a cap pressure of 22.854 MPa over its 16 MPa limit reads in MPa, a
+    stale count of periods in ms at the run's period, a force residual in kN by its name's suffix."""
+    events, lines = EventLog(), []
+    console = Console(events, write=lines.append, period_s=1e-3)
+    events.append(Event(1.5, "alarm", "over_pressure:actuator1_cap_pa: 2.2854e+07 above 1.6e+07",
+                        "actuator1_cap_pa", 2.2854e7, "safe_state", 1))
+    events.append(Event(1.6, "alarm", "stale:cylinder_pa: 20 above 20", "age_periods:cylinder_pa", 20.0,
+                        "abort", 1))
+    events.append(Event(1.7, "alarm", "residual:force_n: 1234.5 above 1000", "residual:force_n", 1234.5,
+                        "indicate", 1))
+    events.append(Event(1.8, "alarm_cleared", "over_pressure:actuator1_cap_pa back within limits",
+                        "actuator1_cap_pa", 1.55e7, step=1))
+    console.poll()
+    assert lines[0].endswith("ALARM over_pressure:actuator1_cap_pa: 22.85 MPa, above its limit of 16.00 MPa "
+                             "-> SAFE STATE (step 2)")
+    assert "stale:cylinder_pa: 20.0 ms, at its limit of 20.0 ms -> ABORT" in lines[1]
+    assert "residual:force_n: 1.23 kN, above its limit of 1.00 kN -> indicated" in lines[2]
+    assert lines[3].endswith("cleared: over_pressure:actuator1_cap_pa back within limits (15.50 MPa)")
+    assert "e+07" not in "".join(lines)
+
+
+def test_readings_in_operator_units():
+    from vdlm_hil.operator.readings import reading
+
+    assert reading(0.01234, "m") == "12.34 mm"
+    assert reading(0.75, "1") == "75.00 %"
+    assert reading(-52_400.0, "N") == "-52.40 kN"
+    assert reading(0.0125, "s") == "12.5 ms"
+    assert reading(float("nan"), "Pa") == "not a number"
+    assert reading(3.0, "frames") == "3 frames"
+
+
+def test_ended_by_names_the_alarm_in_units():
+    from vdlm_hil.operator.console import ended_by
+
+    alarm = Event(1.5, "alarm", "over_pressure:actuator1_cap_pa: 2.2854e+07 above 1.6e+07", "actuator1_cap_pa",
+                  2.2854e7, "safe_state", 0)
+    whole, short = ended_by(StepResult(Outcome.SAFE_STATE, alarm.cause), [alarm], 1e-3)
+    assert whole == "a safe state: over_pressure:actuator1_cap_pa: 22.85 MPa, above its limit of 16.00 MPa"
+    assert short == "a safe state: over_pressure:actuator1_cap_pa"
+    assert ended_by(StepResult(Outcome.COMPLETED), [alarm]) is None
+    assert ended_by(StepResult(Outcome.STOPPED, "SIGINT"))[0] == "SIGINT"

@@ -38,7 +38,7 @@ class OperatorSession:
     def __init__(self, events: EventLog, period_s: float, run_id: str, *, console: bool = True,
                  socket_folder: str | Path | None = None, on_control_lost: str = "abort"):
         self.control = OperatorControl(events, period_s)
-        self.console = Console(events) if console else None
+        self.console = Console(events, period_s=period_s) if console else None
         self.on_control_lost = on_control_lost
         self.server = None
         self.lost = ""  # why the control socket stopped working, once it has
