@@ -21,7 +21,8 @@ import numpy as np
 
 from vdlm_hil import strict_json
 from vdlm_hil.report.svg import COLORS, Band, Marker, Trace, line_plot
-from vdlm_hil.run.summary import fmt
+from vdlm_hil.operator.readings import alarm_text
+from vdlm_hil.run.summary import criterion_result, criterion_verdict, explain, fmt, operator_line, verdict_words
 from vdlm_hil.text import html_text as escape
 
 STYLE = """
@@ -31,68 +32,19 @@ h1{font-size:1.5em;margin-bottom:4px}h2{border-bottom:1px solid #ccc;padding-bot
 table{border-collapse:collapse;margin:6px 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:left;vertical-align:top}
 th{background:#f3f3f3}table.kv th{width:190px}
 .verdict{font-size:1.3em;font-weight:bold;padding:10px 14px;border-radius:6px;margin:10px 0}
-.passed,.pass{color:#155724}.verdict.passed{background:#d4edda}
+.passed,.pass{color:#155724}.unjudged{color:#555}.verdict.passed{background:#d4edda}
 .failed,.fail{color:#721c24}.verdict.failed{background:#f8d7da}
 .aborted{color:#7a4b00}.verdict.aborted{background:#fff0c2}
 .verdict.recovered,.recovered{background:#e2e3f3;color:#23265a}
-td.pass{background:#eef8f0}td.fail{background:#fbeaea}
+td.pass{background:#eef8f0}td.fail{background:#fbeaea}td.unjudged{background:#f1f1f1;color:#555}
 svg.plot{display:block;margin:4px 0}svg text{font-size:10px;fill:#333}
 svg .t{font-size:11px;font-weight:bold}svg .g{stroke:#e5e5e5}svg .yt{text-anchor:end}svg .xt,svg .xl{text-anchor:middle}
 svg .yl{text-anchor:middle}
 .small{color:#666;font-size:.9em}
 """
 
-STATUS_WORDS = {"passed": "PASSED: every step met its criteria", "failed": "FAILED: a step missed its criteria",
-                "aborted": "ABORTED: the run stopped before its end"}
 EVENT_COLORS = {"alarm": "#d62728", "alarm_cleared": "#2ca02c", "fault": "#ff7f0e", "overrun": "#9467bd",
                 "stop": "#000000"}
-
-
-def explain(summary: dict) -> list[str]:
-    """What happened, in sentences: each failed criterion with its value and limit, the stop, the
-    steps not run, alarms, the recorder's errors, a recovery."""
-    lines = []
-    recovered = summary.get("recovered")
-    if recovered:
-        lines.append(f"The run did not close (the process ended without finishing its files); "
-                     f"`vdlm-hil recover` kept what the files held: {recovered.get('note', '')}".rstrip(": "))
-    if summary["status"] == "passed":
-        lines.append("Every step ran to its end and met each of its criteria; no alarm stopped the loop.")
-    for s in summary["steps"]:
-        if s["status"] in ("pass", "not run"):
-            continue
-        name = f"Step {s['index']} ({s['name']})"
-        if "timing" not in s:
-            lines.append(f"{name}: {s.get('note') or s['status']}.")
-            continue
-        if s.get("outcome") not in (None, "completed"):
-            lines.append(f"{name} did not run to its end: {s['outcome']}.")
-        ended_early = s.get("outcome") not in (None, "completed")
-        for r in s.get("criteria", []):
-            if not r["passed"]:
-                if ended_early and r["measured"] is not None:
-                    lines.append(f"{name}: {r['criterion']} {fmt(r['limit'], r['unit'])} not met as the step ended "
-                                 f"early ({fmt(r['measured'], r['unit'])} measured over what it ran).")
-                elif r["measured"] is None:
-                    lines.append(f"{name}: {r['criterion']} {fmt(r['limit'], r['unit'])} could not be measured "
-                                 f"(the step ended before it could be).")
-                else:
-                    lines.append(f"{name}: {r['criterion']} {fmt(r['limit'], r['unit'])} was missed: measured "
-                                 f"{fmt(r['measured'], r['unit'])}.")
-        if s.get("safe_state"):
-            lines.append(f"{name}: the loop held the valve at its safe value during the step (an alarm).")
-        for cause in s.get("alarms", [])[:5]:
-            lines.append(f"{name}: alarm — {cause}.")
-    if summary["status"] == "aborted":
-        lines.append(f"The run stopped early: {summary['stop_reason']}.")
-    not_run = [s for s in summary["steps"] if s["status"] == "not run"]
-    if not_run:
-        names = ", ".join(f"{s['index']} ({s['name']})" for s in not_run)
-        lines.append(f"Not run: step{'s' if len(not_run) > 1 else ''} {names}.")
-    rec = summary.get("recorder") or {}
-    for sink, error in (rec.get("errors") or {}).items():
-        lines.append(f"The {sink} log failed: {error}.")
-    return lines
 
 
 def _kv(rows: list[tuple[str, str]]) -> str:
@@ -116,27 +68,49 @@ def _software(summary: dict) -> str:
 def _criteria_table(k: int, step: dict) -> str:
     rows = ["<table><tr><th>criterion</th><th>measured</th><th>limit</th><th>result</th></tr>"]
     for j, r in enumerate(step.get("criteria", [])):
-        ok = "pass" if r["passed"] else "fail"
+        css = {"pass": "pass", "fail": "fail"}.get(criterion_result(r, step), "unjudged")
         rows.append(f"<tr><td>{escape(r['criterion'])}</td>"
                     f'<td data-key="steps.{k}.criteria.{j}.measured" data-value="{escape(strict_json.dumps(r["measured"], indent=None))}">'
                     f"{escape(fmt(r['measured'], r['unit']))}</td>"
                     f'<td data-key="steps.{k}.criteria.{j}.limit" data-value="{escape(strict_json.dumps(r["limit"], indent=None))}">'
                     f"{escape(fmt(r['limit'], r['unit']))}</td>"
-                    f'<td class="{ok}" data-key="steps.{k}.criteria.{j}.passed">{ok}</td></tr>')
+                    f'<td class="{css}" data-key="steps.{k}.criteria.{j}.passed">{escape(criterion_verdict(r, step))}</td></tr>')
     rows.append("</table>")
     return "".join(rows) if step.get("criteria") else "<p>No criteria: the step is judged on running to its end without an alarm.</p>"
 
 
-def _step_plots(step: dict, records: np.ndarray) -> str:
-    """Displacement against setpoint, the pressures, and the force against the model's band."""
+def step_records(records: np.ndarray, index: int) -> tuple[np.ndarray, list[tuple[float, float]]]:
+    """A step's records for its plots (`index` from 0) with a row of NaN wherever records outside
+    the step's clock (a pause, a recovery before a retry) lie between two of its own, so that the
+    lines break there instead of joining across; and those gaps' (start, end) times."""
+    own = np.flatnonzero(records["step"] == index)
+    mine = records[own]
+    breaks = np.flatnonzero(np.diff(own) > 1)
+    if not breaks.size:
+        return mine, []
+    gaps = [(float(mine["t_s"][b]), float(mine["t_s"][b + 1])) for b in breaks]
+    hole = np.zeros(1, records.dtype)
+    for name in records.dtype.names:
+        if np.issubdtype(records.dtype[name], np.floating):
+            hole[name] = np.nan
+    out = np.insert(mine, breaks + 1, hole)
+    out["t_s"][breaks + 1 + np.arange(breaks.size)] = [0.5 * (a + b) for a, b in gaps]
+    return out, gaps
+
+
+def _step_plots(step: dict, records: np.ndarray, gaps: list[tuple[float, float]] = ()) -> str:
+    """Displacement against setpoint, the pressures, and the force against the model's band; each
+    gap (a pause, a recovery) shaded and left blank."""
     t = records["t_s"]
+    held = [(a, b, "#eeeeee", "held", f"{a:.3f} … {b:.3f} s: outside the step's clock (a pause or a recovery)")
+            for a, b in gaps]
     disp = line_plot(t, [Trace("displacement", 100 * records["displacement"], COLORS[0]),
                          Trace("setpoint", 100 * records["setpoint"], COLORS[1], "5,3")],
-                     title="displacement against setpoint", xlabel="run time [s]", ylabel="%")
+                     title="displacement against setpoint", xlabel="run time [s]", ylabel="%", spans=held)
     pressures = [Trace(name.replace("_pa", "").replace("_", " "), records[name] * 1e-6, COLORS[i])
                  for i, name in enumerate(("actuator1_cap_pa", "actuator1_rod_pa", "actuator2_cap_pa", "actuator2_rod_pa",
                                            "cylinder_pa"))]
-    press = line_plot(t, pressures, title="pressures (absolute)", xlabel="run time [s]", ylabel="MPa")
+    press = line_plot(t, pressures, title="pressures (absolute)", xlabel="run time [s]", ylabel="MPa", spans=held)
     bands = []
     for r in step.get("criteria", []):
         model = r.get("model_force_n")
@@ -147,8 +121,19 @@ def _step_plots(step: dict, records: np.ndarray) -> str:
             bands.append(Band(f"model {model / 1e3:.3g} kN ± {what}", (model - half) / 1e3, (model + half) / 1e3))
     force = line_plot(t, [Trace("measured force", records["force_n"] / 1e3, COLORS[0])], bands=bands,
                       title="actuator force" + (" against the model's band (mean force criterion)" if bands else ""),
-                      xlabel="run time [s]", ylabel="kN")
+                      xlabel="run time [s]", ylabel="kN", spans=held)
     return disp + press + force
+
+
+def _status_class(step: dict) -> str:
+    """A step's colour: green passed, grey not run, red anything else (failed, skipped)."""
+    return {"pass": "pass", "not run": "unjudged"}.get(step["status"], "fail")
+
+
+def _overview_verdict(row: dict, step: dict) -> str:
+    """A criterion's verdict in the steps' overview: PASS is lower case, FAIL shouts, "not judged" says so."""
+    verdict = criterion_verdict(row, step)
+    return "FAIL" if verdict == "fail" else "not judged" if verdict.startswith("not judged") else verdict
 
 
 def _timeline(summary: dict, records: np.ndarray | None) -> str:
@@ -160,15 +145,18 @@ def _timeline(summary: dict, records: np.ndarray | None) -> str:
             if mine.size:
                 spans.append((float(mine[0]), float(mine[-1]), colors.get(s["status"], "#e2e3f3"),
                               f"{s['index']}: {s['status']}", f"step {s['index']}: {s['name']} — {s['status']}"))
-    for e in summary.get("events", []):
-        markers.append(Marker(float(e["t_s"]), f"{e['t_s']:.3f} s {e['kind']}: {e['cause']}", EVENT_COLORS.get(e["kind"], "#555")))
+    period = summary.get("period_s")
+    causes = [alarm_text(e["cause"], e.get("channel") or "", period) if e["kind"] == "alarm" else e["cause"]
+              for e in summary.get("events", [])]
+    for e, cause in zip(summary.get("events", []), causes):
+        markers.append(Marker(float(e["t_s"]), f"{e['t_s']:.3f} s {e['kind']}: {cause}", EVENT_COLORS.get(e["kind"], "#555")))
     x = records["t_s"] if records is not None and len(records) else np.array([m.x for m in markers] or [0.0, 1.0])
     plot = line_plot(x, [], markers=markers, spans=spans, y_axis=False,
                      title="steps (green passed, red failed) and events (hover for the cause)", xlabel="run time [s]",
                      ylabel="", height=110) if x.size else ""
-    rows = "".join(f"<tr><td>{e['t_s']:.3f}</td><td>{escape(e['kind'])}</td><td>{escape(e['cause'])}</td>"
+    rows = "".join(f"<tr><td>{e['t_s']:.3f}</td><td>{escape(e['kind'])}</td><td>{escape(cause)}</td>"
                    f"<td>{_text(e.get('channel'))}</td><td>{_text(e.get('action'))}</td><td>{e.get('step', -1) + 1 or '—'}</td></tr>"
-                   for e in summary.get("events", []))
+                   for e, cause in zip(summary.get("events", []), causes))
     table = ("<table><tr><th>t [s]</th><th>kind</th><th>cause</th><th>channel</th><th>action</th><th>step</th></tr>"
              + rows + "</table>") if rows else "<p>No alarm, fault or overrun.</p>"
     legend = " ".join(f'<span style="color:{c}">■ {k}</span>' for k, c in EVENT_COLORS.items())
@@ -180,14 +168,15 @@ def render(summary: dict, records: np.ndarray | None = None) -> str:
     status = summary["status"]
     recovered = summary.get("recovered")
     verdict_class = "recovered" if recovered else status
-    verdict = STATUS_WORDS.get(status, status.upper())
+    verdict = verdict_words(summary)
     if recovered:
-        verdict = f"RECOVERED, {status.upper()}: what the files held of a run that did not close"
+        verdict = f"RECOVERED, {verdict}: what the files held of a run that did not close"
     t = summary["timing"]
     header = [
         ("campaign", f"{_text(summary['campaign'])} — {_text(summary.get('description'))}"),
         ("campaign file", f"<code>{_text(summary.get('campaign_file'))}</code>"),
-        ("operator", _text(summary.get("operator"))),
+        ("operator", _text(operator_line(summary))),
+        ("tags", _text(", ".join(summary.get("tags") or []))),
         ("rig", _text(summary.get("rig"))),
         ("started (local time)", f"{_text(summary.get('start_time_local'))} "
                                  f'<span class="small">UTC {_text(summary.get("start_time_utc"))}</span>'),
@@ -211,17 +200,17 @@ def render(summary: dict, records: np.ndarray | None = None) -> str:
     overview = ["<table><tr><th>#</th><th>step</th><th>result</th><th>criteria</th><th>settling measured / predicted</th></tr>"]
     for s in summary["steps"]:
         crit = "; ".join(f"{escape(r['criterion'])} {escape(fmt(r['measured'], r['unit']))} "
-                         f"(limit {escape(fmt(r['limit'], r['unit']))}): {'pass' if r['passed'] else 'FAIL'}"
+                         f"(limit {escape(fmt(r['limit'], r['unit']))}): {escape(_overview_verdict(r, s))}"
                          for r in s.get("criteria", []))
         settle = s.get("settling")
         settle_text = f"{fmt(settle['measured_s'], 's')} / {fmt(settle['predicted_s'], 's')}" if settle else ""
         overview.append(f'<tr><td><a href="#step-{s["index"]}">{s["index"]}</a></td><td>{escape(s["name"])}</td>'
-                        f'<td class="{"pass" if s["status"] == "pass" else "fail"}">{escape(s["status"])}</td>'
+                        f'<td class="{_status_class(s)}">{escape(s["status"])}</td>'
                         f"<td>{crit}</td><td>{settle_text}</td></tr>")
     overview.append("</table>")
     steps = []
     for k, s in enumerate(summary["steps"]):
-        head = f'<h3 id="step-{s["index"]}">Step {s["index"]}: {escape(s["name"])} — <span class="{"pass" if s["status"] == "pass" else "fail"}">{escape(s["status"])}</span></h3>'
+        head = f'<h3 id="step-{s["index"]}">Step {s["index"]}: {escape(s["name"])} — <span class="{_status_class(s)}">{escape(s["status"])}</span></h3>'
         if "timing" not in s:
             steps.append(head + f"<p>{_text(s.get('note') or 'not run')}</p>")
             continue
@@ -233,9 +222,9 @@ def render(summary: dict, records: np.ndarray | None = None) -> str:
         alarms = "".join(f"<li>{escape(a)}</li>" for a in s.get("alarms", [])[:10])
         body = head + conditions + _criteria_table(k, s) + (f"<p>Alarms:</p><ul>{alarms}</ul>" if alarms else "")
         if records is not None and len(records):
-            mine = records[records["step"] == s["index"] - 1]
+            mine, gaps = step_records(records, s["index"] - 1)
             if len(mine):
-                body += _step_plots(s, mine)
+                body += _step_plots(s, mine, gaps)
         steps.append(body)
     words = "".join(f"<li>{escape(line)}</li>" for line in explain(summary))
     # data, not markup: no "</" to end the script element, no control or non-ASCII character raw in the page

@@ -163,11 +163,112 @@ def fmt(value, unit: str = "") -> str:
     return f"{value:.4g}"
 
 
-def realtime_line(grant: dict | None) -> str:
-    """What real-time scheduling the run was granted, in words (`RealtimeGrant.describe`)."""
+def realtime_line(grant: dict | None, pacing: str | None = None) -> str:
+    """What real-time scheduling the run was granted, in words (`RealtimeGrant.describe`); without
+    a grant, what its pacing says (a real-time run whose grant was not recorded is not "simulated")."""
     from vdlm_hil.run.realtime import RealtimeGrant
 
-    return RealtimeGrant(**grant).describe() if grant else "real time: simulated pacing"
+    if grant:
+        return RealtimeGrant(**grant).describe()
+    return {"simulated": "real time: simulated pacing (none asked for)",
+            "replay": "real time: none (replayed from a recorded trace)",
+            "realtime": "real time: paced in real time; what scheduling was granted is not recorded"}.get(
+        pacing, f"real time: not recorded ({pacing or 'pacing unknown'})")
+
+
+def criterion_result(row: dict, step: dict) -> str:
+    """A criterion's verdict: "pass", "fail" or "not judged" (its step did not run to its end, and a
+    criterion holds over the whole step). Summaries written before "result" existed: from the step's
+    outcome and the row's "passed"."""
+    if "result" in row:
+        return row["result"]
+    if step.get("outcome") not in (None, "completed"):
+        return "not judged"
+    return "pass" if row.get("passed") else "fail"
+
+
+def criterion_verdict(row: dict, step: dict) -> str:
+    """A criterion's verdict for a table: "pass", "fail", "not judged (the step ended by …)"."""
+    result = criterion_result(row, step)
+    if result != "not judged":
+        return result
+    return row.get("note") or f"not judged (the step ended by {step.get('ended_by') or step.get('outcome')})"
+
+
+def _step_cause(s: dict) -> str:
+    """Why a step did not pass, as the end of a sentence that names it."""
+    if s.get("ended_by") or s.get("outcome") not in (None, "completed"):
+        return f"ended by {s.get('ended_by') or s['outcome']}"
+    missed = [r["criterion"] for r in s.get("criteria", []) if criterion_result(r, s) == "fail"]
+    if missed:
+        return "missed " + ", ".join(missed)
+    return s.get("failed_by") or s.get("note") or s["status"]
+
+
+def verdict_words(summary: dict) -> str:
+    """The verdict in one line with its real cause: "FAILED: step 2 (move) ended by a safe state:
+    …", "FAILED: step 1 (hold) missed hold within ±", "ABORTED in step 3 (hold): SIGINT"."""
+    status, steps = summary["status"], summary["steps"]
+    if status == "passed":
+        return "PASSED: every step ran to its end and met its criteria"
+    if status == "aborted":
+        ended = [s for s in steps if s.get("ended_by") or s.get("outcome") not in (None, "completed")]
+        if ended and "timing" in ended[-1]:
+            s = ended[-1]
+            return f"ABORTED in step {s['index']} ({s['name']}): {s.get('ended_by') or s['outcome']}"
+        return f"ABORTED: {summary['stop_reason']}"
+    failing = [s for s in steps if s["status"] not in ("pass", "not run")]
+    if not failing:
+        return status.upper()
+    first = failing[0]
+    more = f" (and {len(failing) - 1} more step{'s' if len(failing) > 2 else ''})" if len(failing) > 1 else ""
+    return f"{status.upper()}: step {first['index']} ({first['name']}) {_step_cause(first)}{more}"
+
+
+def explain(summary: dict) -> list[str]:
+    """What happened, in sentences: how each step that did not pass ended or what it missed (its
+    value and limit), the criteria not judged, the stop, the steps not run, the recorder's errors,
+    a recovery."""
+    lines = []
+    recovered = summary.get("recovered")
+    if recovered:
+        lines.append(f"The run did not close (the process ended without finishing its files); "
+                     f"`vdlm-hil recover` kept what the files held: {recovered.get('note', '')}".rstrip(": "))
+    if summary["status"] == "passed":
+        lines.append("Every step ran to its end and met each of its criteria; no alarm stopped the loop.")
+    for s in summary["steps"]:
+        if s["status"] in ("pass", "not run"):
+            continue
+        name = f"Step {s['index']} ({s['name']})"
+        if "timing" not in s:
+            lines.append(f"{name}: {s.get('note') or s['status']}.")
+            continue
+        if s.get("ended_by") or s.get("outcome") not in (None, "completed"):
+            lines.append(f"{name} {_step_cause(s)}.")
+        unjudged = [r for r in s.get("criteria", []) if criterion_result(r, s) == "not judged"]
+        if unjudged:
+            what = "; ".join(f"{r['criterion']} {fmt(r['limit'], r['unit'])}"
+                             + (f" ({fmt(r['measured'], r['unit'])} over what it ran)" if r["measured"] is not None else "")
+                             for r in unjudged)
+            lines.append(f"{name}: not judged, as the step did not run to its end: {what}.")
+        for r in s.get("criteria", []):
+            if criterion_result(r, s) == "fail":
+                lines.append(f"{name}: {r['criterion']} {fmt(r['limit'], r['unit'])} was missed: measured "
+                             f"{fmt(r['measured'], r['unit'])}.")
+        if s.get("safe_state"):
+            lines.append(f"{name}: the loop held the valve at its safe value during the step (an alarm).")
+        for cause in s.get("alarms", [])[:5]:
+            lines.append(f"{name}: alarm — {cause}.")
+    if summary["status"] == "aborted":
+        lines.append(f"The run stopped early: {summary['stop_reason']}.")
+    not_run = [s for s in summary["steps"] if s["status"] == "not run"]
+    if not_run:
+        names = ", ".join(f"{s['index']} ({s['name']})" for s in not_run)
+        lines.append(f"Not run: step{'s' if len(not_run) > 1 else ''} {names}.")
+    rec = summary.get("recorder") or {}
+    for sink, error in (rec.get("errors") or {}).items():
+        lines.append(f"The {sink} log failed: {error}.")
+    return lines
 
 
 def _cell(text) -> str:
@@ -175,13 +276,22 @@ def _cell(text) -> str:
     return str(text).replace("|", "\\|")
 
 
+def operator_line(summary: dict) -> str:
+    """Who ran the run and where the name came from (`--operator`, the campaign, CI, the login)."""
+    source = summary.get("operator_from")
+    return f"{summary.get('operator') or '—'}" + (f" ({source})" if source else "")
+
+
 def summary_markdown(summary: dict) -> str:
     """summary.md: the run in a few lines and a table of steps."""
     t = summary["timing"]
     soft = summary.get("software") or {}
     commit = soft.get("commit")
+    tags = summary.get("tags") or []
     lines = [f"# Run {summary['run_id']}: {summary['campaign']} — {summary['status'].upper()}", "",
-             f"- operator: {summary.get('operator') or '—'}; rig: {summary.get('rig') or '—'}",
+             f"**{verdict_words(summary)}**", "",
+             f"- operator: {operator_line(summary)}; rig: {summary.get('rig') or '—'}"
+             + (f"; tags: {', '.join(tags)}" if tags else ""),
              f"- started: {summary.get('start_time_local') or '—'}",
              f"- software: vdlm-hil {soft.get('version', '—')}, commit "
              + (f"{commit[:12]}{' (dirty: uncommitted changes)' if soft.get('dirty') else ''}" if commit
@@ -195,7 +305,7 @@ def summary_markdown(summary: dict) -> str:
              "- lateness p50/p99/p99.9/max: " + " / ".join(fmt(v) for v in t["lateness_us"].values()) + " µs; "
              "work: " + " / ".join(fmt(v) for v in t["work_us"].values()) + f" µs; overruns {t['overruns']}, "
              f"skipped periods {t['skipped_periods']}",
-             f"- {realtime_line(summary.get('realtime'))}", "",
+             f"- {realtime_line(summary.get('realtime'), summary.get('pacing'))}", "",
              "| # | step | result | criterion | measured | limit | criterion result | settling measured / predicted | work p99 | overruns |",
              "|---|------|--------|-----------|----------|-------|------------------|-------------------------------|----------|----------|"]
     for s in summary["steps"]:
@@ -207,12 +317,15 @@ def summary_markdown(summary: dict) -> str:
         rows = s["criteria"] or [None]
         for j, r in enumerate(rows):
             head = (f"| {s['index']} | {_cell(s['name'])} | {s['status']} |" if j == 0 else "| | | |")
+            verdict = criterion_verdict(r, s) if r else ""
             crit = (f" {r['criterion']} | {fmt(r['measured'], r['unit'])} | {fmt(r['limit'], r['unit'])} | "
-                    f"{'pass' if r['passed'] else '**fail**'} |" if r else " | | | |")
+                    f"{'**fail**' if verdict == 'fail' else _cell(verdict)} |" if r else " | | | |")
             tail = (f" {settle_text} | {fmt(s['timing']['work_us']['p99'])} µs | {s['timing']['overruns']} |"
                     if j == 0 else " | | |")
             lines.append(head + crit + tail)
-        if s.get("failed_by"):
+        if s.get("ended_by"):
+            lines.append(f"| | | | ended by: {_cell(s['ended_by'])} | | | | | | |")
+        elif s.get("failed_by"):
             lines.append(f"| | | | failed by: {_cell(s['failed_by'])} | | | | | | |")
         for cause in s["alarms"][:5]:
             lines.append(f"| | | | alarm: {_cell(cause)} | | | | | | |")
