@@ -73,7 +73,11 @@ def check_report(run_dir) -> tuple[dict, Page, str]:
                 cell = page.cells[f"steps.{k}.criteria.{j}.{field}"]
                 assert loads(cell["value"]) == row[field]
                 assert cell["text"] == fmt(row[field], row["unit"])
-            assert page.cells[f"steps.{k}.criteria.{j}.passed"]["text"] == ("pass" if row["passed"] else "fail")
+            shown = page.cells[f"steps.{k}.criteria.{j}.passed"]["text"]
+            if row["passed"] is None:  # a step that did not run to its end: never "fail" beside its value
+                assert shown == row["note"] and shown.startswith("not judged (the step ended by ")
+            else:
+                assert shown == ("pass" if row["passed"] else "fail")
     assert summary["status"].upper() in text
     return summary, page, text
 
@@ -104,6 +108,33 @@ def test_aborted_run_report_says_why_and_what_was_not_run(tmp_path):
     assert summary["status"] == "aborted"
     assert f"The run stopped early: {summary['stop_reason']}." in text.replace("&#x27;", "'")
     assert "Not run: step 2 (later)." in text
+
+
+def test_a_step_ended_by_a_safe_state_is_not_judged_on_its_criteria(tmp_path):
+    """The issue's case: a cap pressure reads full scale for 50 ms in step 1, a safe state ends the
+    step; its hold error (inside the limit over what ran) is "not judged (the step ended by a safe
+    state: …)" in summary.json, summary.md and report.html, never FAIL; the banner names the safe
+    state, not missed criteria; the closing block names report.html and summary.md."""
+    from drivers.faults import parse_fault
+    from vdlm_hil.operator.console import closing_block
+
+    result = execute(campaign(tmp_path), out=tmp_path, faults=[parse_fault("out_of_range:actuator1_cap_pa@0.15+0.05")])
+    summary, _page, text = check_report(result.run_dir)
+    step = summary["steps"][0]
+    row = step["criteria"][0]
+    assert summary["status"] == "failed" and step["status"] == "fail" and step["outcome"].startswith("safe state: ")
+    assert row["measured"] < row["limit"] and row["passed"] is None and row["result"] == "not judged"
+    assert row["note"] == "not judged (the step ended by a safe state: over_pressure:actuator1_cap_pa)"
+    cause = "a safe state: over_pressure:actuator1_cap_pa: 22.85 MPa, above its limit of 16.00 MPa"
+    assert step["ended_by"] == cause
+    banner = f"FAILED: step 1 (hold) ended by {cause}"
+    assert banner in text and "missed" not in text and "FAIL<" not in text
+    md = (result.run_dir / "summary.md").read_text()
+    assert f"**{banner}**" in md and f"| {row['note']} |" in md and "**fail**" not in md
+    block = closing_block(summary, result.run_dir, result.summary_folder)
+    assert block[0] == banner
+    assert f"report:  {result.run_dir / 'report.html'}" in block and f"summary: {result.run_dir / 'summary.md'}" in block
+    assert block[-1] == f"compare with the model: vdlm-hil compare {result.run_dir}"
 
 
 def test_aborted_run_without_logs_still_gets_its_report(tmp_path):

@@ -75,10 +75,11 @@ REALTIME_SWITCH_INTERVAL_S = 1e-4
 def add_parser(sub) -> None:
     """Register `vdlm-hil run`."""
     from drivers import RUN_BACKENDS
-    from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN
 
     p = sub.add_parser("run", help="run a test campaign on the simulated rig or on a rig over CAN")
-    p.add_argument("campaign", nargs="?", default=str(DEFAULT_CAMPAIGN),
+    # the default by its shipped name: importing the campaign module here would load the model, whose
+    # first import compiles kernels before the command can say so (vdlm_hil.operator.compiling)
+    p.add_argument("campaign", nargs="?", default="default",
                    help="campaign file, or a shipped one by name: default, paper_experiment, faults (default: default)")
     p.add_argument("--backend", choices=RUN_BACKENDS, default="sim",
                    help="sim: the rig in-process (default); virtual: the rig node on an in-process CAN bus; can: over a CAN bus")
@@ -96,7 +97,11 @@ def add_parser(sub) -> None:
     p.add_argument("--viewer-url", metavar="URL",
                    help="stream live to a rerun viewer or server already running, e.g. rerun+http://127.0.0.1:9876/proxy")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no event lines, no keys")
-    p.add_argument("--operator", help="who runs the campaign (default: the campaign's [campaign] operator)")
+    p.add_argument("--operator", help="who runs the campaign (default: the campaign's [campaign] operator; "
+                   "required for a real rig)")
+    p.add_argument("--tag", action="append", default=[], metavar="TAG",
+                   help="a tag for the catalog (repeatable); runs tagged test, fault-matrix or replay are left out "
+                        "of `vdlm-hil runs` unless asked for")
     p.add_argument("--yes", action="store_true", help="on a real rig (--backend can, not virtual/vcan/loopback): "
                    "start without asking after the pre-run summary")
     p.add_argument("--allow-uncalibrated", action="store_true",
@@ -127,6 +132,7 @@ class RunResult:
     summary: dict = field(default_factory=dict)
     records: np.ndarray | None = None  # every period's record (SAMPLE_DTYPE)
     events: list = field(default_factory=list)  # every Event
+    summary_folder: Path | None = None  # where summary.json/.md and report.html went (the run folder, a fallback, none)
 
 
 class _KeepRigLink:
@@ -212,13 +218,17 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             rig_config_path: str | Path | None = None, bus_options: dict | None = None, pacing: str | None = None,
             logs: bool = True, viewer: bool = False, progress: bool = False, faults=(), realtime=None,
             viewer_url: str | None = None, viewer_port: int = 9876, operator: str | None = None,
-            socket_folder: str | Path | None = None) -> RunResult:
+            socket_folder: str | Path | None = None, tags=(), compiling=None, status: bool | None = None) -> RunResult:
     """Run a loaded campaign (see the module docstring); the run folder and its summary. `faults`:
     `drivers.faults.Fault`s on the run's clock, beside the campaign steps' own. `realtime`: a
     `RealtimeRequest` for a run paced in real time (default: SCHED_FIFO at the rig config's priority);
     `RealtimeRefused` if it is required and refused. `viewer_url`/`viewer_port`: the live view
-    (`vdlm_hil.recording.rerun_log`); `operator`: who runs it (default the campaign's);
-    `socket_folder`: where the control socket of `vdlm-hil ctl` goes (`vdlm_hil.operator.channel`)."""
+    (`vdlm_hil.recording.rerun_log`); `operator`: who runs it (default the campaign's, then "ci" in
+    CI, then the login name: `vdlm_hil.operator.prerun.run_operator`); `socket_folder`: where the
+    control socket of `vdlm-hil ctl` goes (`vdlm_hil.operator.channel`); `tags`: the catalog's tags
+    of the run; `compiling`: a `KernelCompileProgress` to close before the steps (its bar must not
+    sit under the run's); `status`: the live status line under the progress bar (default: with
+    `progress` on a terminal)."""
     from drivers.calibration import SIM_RIG, load_rig_config
     from drivers.daq import DaqError, Pacing, RunSetup, Status
     from plant.kinematics import MotorKinematics
@@ -235,6 +245,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from vdlm_hil.run.samples import Event, EventKind, EventLog, SampleRing
     from vdlm_hil.recording.recorder import RecorderError
     from vdlm_hil.run.stops import LOG_WRITE_FAILED, RunStop
+    from vdlm_hil.operator.prerun import run_operator
     from vdlm_hil.operator.sequencer import Sequencer, ring_capacity
     from vdlm_hil.operator.session import OperatorSession
 
@@ -245,6 +256,10 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     proto = load_prototype(params)
     rig_config = load_rig_config(rig_config_path or SIM_RIG)
     check_rig_limits(campaign, rig_config.limits)  # a campaign tightens the rig's limits, never loosens them
+    who, who_from = run_operator(operator, campaign)
+    tags = sorted({str(t) for t in tags})
+    if status is None:
+        status = progress and sys.stderr.isatty()
     events = EventLog()
     sequence: list[Sequencer] = []
     model: dict = {}  # the kinematics and the displacement map, once planned
@@ -297,7 +312,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             if logs:
                 recorder = _recorder(ring, events, run_dir, proto, kin, rt, grant, viewer, viewer_port, viewer_url)
                 meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name) \
-                    | {"operator": operator or campaign.operator}
+                    | {"operator": who, "operator_from": who_from, "tags": tags}
                 with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command,
                                   campaign.period_s):
                     recorder.start(meta | {"realtime": grant.to_dict() if grant else None})
@@ -321,7 +336,10 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                                       socket_folder=socket_folder, on_control_lost=campaign.safe_state.on_control_lost)
             session.attach(loop)
             sequencer.control = session.control
-            wall_s, stop_reason, recorder_report = _run_steps(sequencer, recorder, session, pacing, progress, rt)
+            if compiling is not None:
+                compiling.close()
+            wall_s, stop_reason, recorder_report = _run_steps(sequencer, recorder, session, pacing, progress, rt,
+                                                              status)
     finally:
         if rt:
             rt.leave()
@@ -333,9 +351,10 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     summary = _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
                        recorder_report)
     summary["realtime"] = rt.grant.to_dict() if rt else None
-    summary["operator"] = operator or campaign.operator
-    write_summary(run_dir, summary, ring.buffer[:ring.count])
-    return RunResult(run_dir, RunStatus(summary["status"]), summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
+    summary.update(operator=who, operator_from=who_from, tags=tags)
+    folder = write_summary(run_dir, summary, ring.buffer[:ring.count])
+    return RunResult(run_dir, RunStatus(summary["status"]), summary["exit_code"], summary, ring.buffer[:ring.count],
+                     events.all(), folder)
 
 
 def _recorder(ring, events, run_dir: Path, proto, kin, rt, grant, viewer: bool, viewer_port: int, viewer_url):
@@ -356,14 +375,16 @@ def _recorder(ring, events, run_dir: Path, proto, kin, rt, grant, viewer: bool, 
                                    RerunSink(run_dir / "run.rrd", kin, spawn=viewer, port=viewer_port, connect=viewer_url)])
 
 
-def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None):
+def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None, status: bool = False):
     """The steps on the active backend through the operator's `Sequencer`, then the backend's
     deactivation (the safe command out), whatever happened: signals stop the loop after the current
     period, a failed log sink too (the loop checks the recorder's flag); the operator's session is
     polled beside the progress bar; under real time (`rt`, a RealtimeSession) the helper threads join
-    the loop's CPU and the collector runs between steps. The loop's wall time, the run's stop reason
-    and the recorder's report."""
+    the loop's CPU and the collector runs between steps; `status`: the live status line beside the
+    bar (`vdlm_hil.operator.console.StatusLine`, from the same thread). The loop's wall time, the
+    run's stop reason and the recorder's report."""
     from drivers.daq import DaqError, Pacing
+    from vdlm_hil.operator.console import StatusLine
     from vdlm_hil.run.samples import Event, EventKind
     from vdlm_hil.run.watch import Watch
 
@@ -380,7 +401,8 @@ def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None):
         bar.step_name = f"{step.name} [{state}]" if state else step.name
 
     sequencer.on_step = on_step
-    watch = Watch(bar.update, session.poll)
+    line = StatusLine(loop.ring, loop.safety.specs, [s.name for s in campaign.steps]) if progress and status else None
+    watch = Watch(bar.update, session.poll, *((line.update,) if line else ()))
     switch = sys.getswitchinterval()
     if pacing is Pacing.REALTIME:  # a logger thread holding the GIL then hands it over within 0.1 ms, not 5 ms
         sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
@@ -399,6 +421,8 @@ def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None):
         for s, handler in previous.items():
             signal.signal(s, handler)
         watch.close()
+        if line is not None:
+            line.close()
         bar.close()
         safe = campaign.safety.safe_valve_command  # what the deactivation wrote
         loop.events.append(Event(loop.k * campaign.period_s, EventKind.STOP, stop_reason, "valve_command", safe,
@@ -409,8 +433,12 @@ def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None):
 
 
 def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
-    """One step's row: each criterion measured against its limit, settling measured and predicted."""
-    from vdlm_hil.operator.console import failed_by
+    """One step's row: each criterion measured against its limit, settling measured and predicted.
+    A step that did not run to its end is not judged on its criteria (each holds over the whole
+    step): each says "not judged (the step ended by …)" beside what it measured over what ran, and
+    the step fails by how it ended."""
+    from vdlm_hil.operator.console import ended_by, failed_by
+    from vdlm_hil.operator.readings import alarm_text
     from vdlm_hil.operator.sequencer import step_clock
     from vdlm_hil.run.controller import settling_time
     from vdlm_hil.run.loop import Outcome
@@ -425,14 +453,22 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
     if step.moves and len(records):
         measured_settle = settling_time(t, l14, plan.start_l14_m[k], plan.target_l14_m[k], proto.cam.tolerance_fraction)
     complete = outcome.outcome is Outcome.COMPLETED
+    all_events = events.all()
+    ended = ended_by(outcome, all_events, campaign.period_s)
+
+    def verdict(ok: bool) -> dict:
+        if not complete:
+            return {"passed": None, "result": "not judged", "note": f"not judged (the step ended by {ended[1]})"}
+        return {"passed": bool(ok), "result": "pass" if ok else "fail"}
+
     if c.settle_within_s is not None:
-        ok = complete and measured_settle is not None and measured_settle <= c.settle_within_s
+        ok = measured_settle is not None and measured_settle <= c.settle_within_s
         rows.append({"criterion": "settle within", "measured": measured_settle, "limit": c.settle_within_s,
-                     "unit": "s", "passed": bool(ok)})
+                     "unit": "s", **verdict(ok)})
     if c.hold_within is not None:
         err = float(np.max(np.abs(hold["displacement"] - hold["setpoint"]))) if len(hold) else None
         rows.append({"criterion": "hold within ±", "measured": err, "limit": c.hold_within, "unit": "fraction",
-                     "passed": bool(complete and err is not None and err <= c.hold_within)})
+                     **verdict(err is not None and err <= c.hold_within)})
     if c.mean_force_within is not None:
         from vdlm_hil.model_uncertainty import Transducers, mean_force_limit_n
 
@@ -442,21 +478,22 @@ def _judge(campaign, step, records, events, plan, proto, outcome) -> dict:
         limit = mean_force_limit_n(c.mean_force_within, model, plan.model_friction_band_n[k],
                                    Transducers.from_prototype(proto))
         rows.append({"criterion": "mean force within", "measured": diff, "limit": limit["limit_n"], "unit": "N",
-                     "passed": bool(complete and diff is not None and diff <= limit["limit_n"]),
+                     **verdict(diff is not None and diff <= limit["limit_n"]),
                      "measured_force_n": mean, "model_force_n": model, "relative_limit": limit["relative"],
                      "absolute_limit_n": limit["absolute_n"], "friction_n": limit["friction_n"],
                      "transducers_n": limit["transducers_n"]})
     safe = bool(np.any(records["safe_state"])) if len(records) else False
     passed = complete and not safe and all(r["passed"] for r in rows)
-    step_events = [e for e in events.all() if e.step == k and e.kind in ("alarm", "overrun")]
+    step_events = [e for e in all_events if e.step == k and e.kind in ("alarm", "overrun")]
     return {
         "index": k + 1, "name": step.name, "status": "pass" if passed else "skipped" if outcome.outcome is Outcome.SKIPPED
         else "fail", "outcome": str(outcome), "failed_by": None if passed else failed_by(outcome, rows, safe),
+        "ended_by": ended[0] if ended else None,
         "speed_rpm": step.speed_rpm, "delta_p_pa": step.delta_p_pa, "displacement": step.displacement,
         "settling_time_s": step.settling_time_s, "duration_s": step.duration_s,
         "criteria": rows, "safe_state": safe,
         "settling": {"measured_s": measured_settle, "predicted_s": plan.predicted_settling_s[k]} if step.moves else None,
-        "alarms": [e.cause for e in step_events if e.kind == "alarm"],
+        "alarms": [alarm_text(e.cause, e.channel, campaign.period_s) for e in step_events if e.kind == "alarm"],
         "timing": timing(records, sum(1 for e in step_events if e.kind == "overrun")),
     }
 
@@ -473,8 +510,20 @@ def _step_rows(judged: list) -> list[dict]:
 
 
 def _command(args: argparse.Namespace) -> int:
+    from vdlm_hil.operator.compiling import KernelCompileProgress
+
+    compiling = None if args.quiet else KernelCompileProgress()  # the model's first import may compile
+    try:
+        return _run_command(args, compiling)
+    finally:
+        if compiling is not None:
+            compiling.close()
+
+
+def _run_command(args: argparse.Namespace, compiling) -> int:
     from drivers.daq import DaqError
     from drivers.faults import parse_fault
+    from vdlm_hil.operator.console import closing_block
     from vdlm_hil.run.campaign import check_rig_limits, load_campaign
     from vdlm_hil.text import printable
 
@@ -492,8 +541,8 @@ def _command(args: argparse.Namespace) -> int:
 
         rig_config = load_rig_config(args.rig_config or SIM_RIG)
         check_rig_limits(campaign, rig_config.limits)  # before the operator is asked anything
-        check_before_hardware(campaign, rig_config, {**rig_config.bus, **bus_options}, yes=args.yes,
-                              allow_uncalibrated=args.allow_uncalibrated)  # PreRunRefused: one line, exit 2
+        check_before_hardware(campaign, rig_config, {**rig_config.bus, **bus_options}, operator=args.operator,
+                              yes=args.yes, allow_uncalibrated=args.allow_uncalibrated)  # PreRunRefused: exit 2
     from vdlm_hil.run.realtime import request_from_args
 
     try:
@@ -501,24 +550,33 @@ def _command(args: argparse.Namespace) -> int:
                          rig_config_path=args.rig_config, bus_options=bus_options, pacing=args.pacing,
                          logs=not args.no_logs, viewer=args.viewer, progress=not args.quiet, faults=faults,
                          realtime=request_from_args(args, args.rig_config), viewer_url=args.viewer_url,
-                         viewer_port=args.viewer_port, operator=args.operator)
+                         viewer_port=args.viewer_port, operator=args.operator, tags=args.tag, compiling=compiling)
     except (DaqError, LogFolderError) as exc:
         print(printable(f"vdlm-hil: {exc}"), file=sys.stderr)
         return EXIT_BAD_INPUT
     s = result.summary
     for step in s["steps"]:
-        detail = "; ".join(f"{r['criterion']} {_fmt(r['measured'], r['unit'])} (limit {_fmt(r['limit'], r['unit'])})"
-                           for r in step.get("criteria", []))
-        settle = step.get("settling")
-        if settle:
-            detail += f"; settling {_fmt(settle['measured_s'], 's')} measured, {_fmt(settle['predicted_s'], 's')} predicted"
-        why = f" ({step['failed_by']})" if step.get("failed_by") else ""
-        print(printable(f"step {step['index']} {step['name']}: {step['status']}{why}"
-                        + (f" — {detail.lstrip('; ')}" if detail else "")))
+        print(printable(step_line(step)))
     t = s["timing"]
-    print(printable(f"{s['status']}: {s['stop_reason'].removeprefix('aborted: ')}; {s['loop_time_s']:.2f} s of loop time "
-                    f"in {s['wall_time_s']:.2f} s; lateness p99 {_fmt(t['lateness_us']['p99'])} µs, overruns {t['overruns']}"))
+    print(f"loop: {s['loop_time_s']:.2f} s of loop time in {s['wall_time_s']:.2f} s; lateness p99 "
+          f"{_fmt(t['lateness_us']['p99'])} µs, overruns {t['overruns']}")
     if s.get("realtime"):
         print(realtime_line(s["realtime"]))
-    print(f"run folder: {result.run_dir}")
+    print("\n".join(closing_block(s, result.run_dir, result.summary_folder)))
     return result.exit_code
+
+
+def step_line(step: dict) -> str:
+    """A step's line at the end of the run: its result, how it ended or what failed it, each
+    criterion measured against its limit (or not judged), the settling measured and predicted."""
+    from vdlm_hil.run.summary import criterion_result
+
+    detail = "; ".join(f"{r['criterion']} {_fmt(r['measured'], r['unit'])} (limit {_fmt(r['limit'], r['unit'])})"
+                       + (", not judged" if criterion_result(r, step) == "not judged" else "")
+                       for r in step.get("criteria", []))
+    settle = step.get("settling")
+    if settle:
+        detail += f"; settling {_fmt(settle['measured_s'], 's')} measured, {_fmt(settle['predicted_s'], 's')} predicted"
+    why = step.get("ended_by") and f"ended by {step['ended_by']}" or step.get("failed_by")
+    return (f"step {step['index']} {step['name']}: {step['status']}" + (f" ({why})" if why else "")
+            + (f" — {detail.lstrip('; ')}" if detail else ""))
