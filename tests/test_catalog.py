@@ -132,7 +132,7 @@ def test_trend_over_three_runs_gives_three_values(runs, monkeypatch, capsys, tmp
 
 def test_a_catalog_of_the_first_schema_gains_the_parameter_columns(tmp_path):
     """A catalog written before runs recorded their parameter file (schema 1) opens: its rows stay,
-    the two new columns are there (empty for the old rows), and it says schema 2."""
+    the new columns are there (empty for the old rows), and it says schema 3."""
     import sqlite3
 
     from vdlm_hil.catalog.store import Catalog
@@ -150,5 +150,96 @@ def test_a_catalog_of_the_first_schema_gains_the_parameter_columns(tmp_path):
     with Catalog.open(path) as catalog:
         rows = catalog.runs()
         version = catalog.db.execute("PRAGMA user_version").fetchone()[0]
-    assert version == 2 and len(rows) == 1
+    assert version == 3 and len(rows) == 1
     assert rows[0]["run_id"] == "run" and rows[0]["parameters"] is None and rows[0]["parameters_sha256"] is None
+    assert rows[0]["campaign_file"] is None and rows[0]["tags"] == []
+
+
+ABORTING = campaign("hold-check", step(criteria="hold_within = 0.002\n"), step("later", 0.2),
+                    tables='[safe_state]\npolicy = "abort"\n')
+"""Two steps; a safe state aborts the run: the cap pressure's fault (below) ends step 1, step 2 is not run."""
+CAP_FULL_SCALE = "out_of_range:actuator1_cap_pa@0.15+0.05"
+
+
+@pytest.fixture(scope="module")
+def traced(tmp_path_factory):
+    """Runs for tracing, in their own catalog: the campaign of file paper_experiment.toml named
+    "paper-experiment" (as the shipped one is); a hold-check run a safe state aborts in step 1 (its
+    hold error inside the limit over what ran), then one that passes; a run tagged test."""
+    import os
+
+    base = tmp_path_factory.mktemp("traced")
+    catalog = base / "runs.sqlite"
+    old_env, old_cwd = os.environ.get("VDLM_HIL_CATALOG"), os.getcwd()
+    os.environ["VDLM_HIL_CATALOG"] = str(catalog)
+    os.chdir(base)
+    try:
+        (base / "paper_experiment.toml").write_text(CAMPAIGN.format(name="paper-experiment", operator="ann", hold=0.002))
+        (base / "aborting.toml").write_text(ABORTING)
+        (base / "c.toml").write_text(CAMPAIGN.format(name="hold-check", operator="ann", hold=0.002))
+        codes = [main(["run", "paper_experiment.toml", "--quiet", "--no-logs"]),
+                 main(["run", "aborting.toml", "--quiet", "--no-logs", "--operator", "bob", "--fault", CAP_FULL_SCALE]),
+                 main(["run", "c.toml", "--quiet", "--no-logs"]),
+                 main(["run", "c.toml", "--quiet", "--no-logs", "--tag", "test"])]
+    finally:
+        os.chdir(old_cwd)
+        if old_env is None:
+            os.environ.pop("VDLM_HIL_CATALOG", None)
+        else:
+            os.environ["VDLM_HIL_CATALOG"] = old_env
+    assert codes == [0, 3, 0, 0]
+    return catalog
+
+
+def test_a_campaign_is_found_by_its_file_name_or_its_name(traced, monkeypatch, capsys):
+    for name in ("paper_experiment", "paper-experiment", "paper_experiment.toml"):
+        code, out, _ = cli(traced, monkeypatch, capsys, "--campaign", name, "--json")
+        rows = strict(out)
+        assert code == 0 and [(r["campaign"], r["campaign_file"]) for r in rows] == [("paper-experiment",
+                                                                                     "paper_experiment")], name
+    code, out, _ = cli(traced, monkeypatch, capsys, "--campaign", "paper")
+    assert code == 0 and out.startswith("no runs match")
+
+
+def test_test_and_fault_matrix_runs_are_left_out_unless_asked(traced, monkeypatch, capsys):
+    code, out, _ = cli(traced, monkeypatch, capsys, "--json")
+    assert code == 0 and [r["tags"] for r in strict(out)] == [[], [], []]
+    code, out, _ = cli(traced, monkeypatch, capsys)
+    assert out.splitlines()[-1] == "(1 run tagged test or fault-matrix not shown: --all lists them)"
+    code, out, _ = cli(traced, monkeypatch, capsys, "--all", "--json")
+    assert [r["tags"] for r in strict(out)] == [[], [], [], ["test"]]
+    code, out, _ = cli(traced, monkeypatch, capsys, "--tag", "test", "--json")
+    assert [r["tags"] for r in strict(out)] == [["test"]]
+
+
+def test_show_lists_every_planned_step_and_a_step_ended_early_as_not_judged(traced, monkeypatch, capsys):
+    _, out, _ = cli(traced, monkeypatch, capsys, "--result", "aborted", "--json")
+    aborted = strict(out)[0]
+    code, out, _ = cli(traced, monkeypatch, capsys, "show", aborted["folder"], "--json")
+    shown = strict(out)
+    assert code == 0 and [(s["step_name"], s["status"]) for s in shown["steps"]] == [("hold", "fail"),
+                                                                                       ("later", "not run")]
+    row = shown["criteria"][0]
+    assert row["passed"] is None and row["measured"] < row["limit_value"]
+    assert row["note"] == "not judged (the step ended by a safe state: over_pressure:actuator1_cap_pa)"
+    code, out, _ = cli(traced, monkeypatch, capsys, "show", aborted["folder"])
+    table = {line.split()[0]: line.split(None, 3) for line in out.splitlines() if line[:1].isdigit()}
+    assert code == 0 and "FAIL" not in out.replace("ABORTED", "")
+    assert table["1"][1:3] == ["hold", "fail"] and table["1"][3].endswith(row["note"])
+    assert table["2"][1:] == ["later", "not", "run  —"]
+    assert ("  step 1 (hold): a safe state: over_pressure:actuator1_cap_pa: 22.85 MPa, above its limit of 16.00 MPa"
+            in out.splitlines())
+
+
+def test_trend_is_of_one_campaign_and_a_step_ended_early_is_not_a_failure(traced, monkeypatch, capsys, tmp_path):
+    code, out, _ = cli(traced, monkeypatch, capsys, "trend", "1", "hold", "--json")
+    rows = strict(out)
+    assert code == 0 and [(r["campaign"], r["passed"]) for r in rows] == [("hold-check", None), ("hold-check", 1)]
+    code, out, _ = cli(traced, monkeypatch, capsys, "trend", "1", "hold", "--plot", str(tmp_path / "t.png"))
+    assert out.splitlines()[0] == ("campaign hold-check, step 1 (hold), hold within ±: 2 runs (the latest run's "
+                                   "campaign; --campaign for another: paper-experiment)")
+    assert "FAIL" not in out and "not judged (the step ended by a safe state" in out
+    code, out, _ = cli(traced, monkeypatch, capsys, "trend", "1", "hold", "--campaign", "paper_experiment", "--json")
+    assert [r["campaign"] for r in strict(out)] == ["paper-experiment"]
+    code, out, _ = cli(traced, monkeypatch, capsys, "trend", "1", "hold", "--all", "--json")
+    assert len(strict(out)) == 3  # and the run tagged test

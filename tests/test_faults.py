@@ -54,6 +54,18 @@ README_MATRIX = {
 }
 
 
+def test_the_matrix_runs_are_tagged_and_left_out_of_the_runs_listing(matrix):
+    """`vdlm-hil faults` tags each of its runs fault-matrix in the catalog (the session's, set by
+    the conftest): `vdlm-hil runs` leaves them out, `--tag fault-matrix` lists them."""
+    from vdlm_hil.catalog.store import Catalog
+
+    with Catalog.open() as catalog:
+        tagged = catalog.runs(campaign="faults", tag="fault-matrix")
+        listed = [r for r in catalog.runs(campaign="faults", hidden=False)]
+    assert len(tagged) >= len(matrix) and all(r["tags"] == ["fault-matrix"] for r in tagged)
+    assert not {r["folder"] for r in tagged} & {r["folder"] for r in listed}
+
+
 def test_the_matrix_has_the_readme_rows(matrix):
     assert set(matrix) == {"none", *README_MATRIX}
 

@@ -156,7 +156,8 @@ def run_matrix(out: str | Path = "logs/faults", *, rows: list[str] | None = None
     for r in rows or ():
         if not any(spec.startswith(r) for spec in specs):
             raise OptionError(f"--only {r}: no row of the matrix starts with it (rows: {', '.join(specs)})")
-    reference = execute(campaign, backend="virtual", out=Path(out) / "runs", logs=False, progress=False)
+    tags = ("fault-matrix",)  # the catalog leaves them out of `vdlm-hil runs`: they are no test of the rig
+    reference = execute(campaign, backend="virtual", out=Path(out) / "runs", logs=False, progress=False, tags=tags)
     ref_error = _hold_error(reference.records, FAULT_START_S, FAULT_START_S + FAULT_DURATION_S)
     ref_alarms = [e.cause for e in reference.events if e.kind == "alarm" and e.t_s > 0.01]  # the first period: no speed yet
     table = [{"fault": "none", "detected_by": None, "expected_detector": None, "detection_latency_s": None,
@@ -169,7 +170,7 @@ def run_matrix(out: str | Path = "logs/faults", *, rows: list[str] | None = None
         head, *options = exp.spec.split(",")
         fault = parse_fault(",".join([f"{head}@{FAULT_START_S}+{FAULT_DURATION_S}", *options]))
         result = execute(campaign, backend="virtual", out=Path(out) / "runs", logs=logs, faults=[fault],
-                         progress=False)
+                         progress=False, tags=tags)
         table.append(judge_row(exp, result, campaign, fault.start_s, fault.start_s + fault.duration_s, ref_error))
     return table
 

@@ -1,12 +1,15 @@
 """`vdlm-hil runs`: the catalog of runs (`vdlm_hil.catalog.store`).
 
-    vdlm-hil runs [--campaign C] [--result passed|failed|aborted] [--operator O] [--since DATE] [--until DATE] [--json]
+    vdlm-hil runs [--campaign C] [--result passed|failed|aborted] [--operator O] [--since DATE] [--until DATE]
+                  [--tag T] [--all] [--json]
     vdlm-hil runs show RUN [--json]          RUN: its id (the folder's name), a unique start of it, or its folder
     vdlm-hil runs reindex [FOLDER ...]       rebuild from the run folders (the known ones, and these)
-    vdlm-hil runs trend STEP CRITERION [--campaign C] [--plot PNG] [--json]
+    vdlm-hil runs trend STEP CRITERION [--campaign C] [--all] [--plot PNG] [--json]
 
-Dates are local calendar days (YYYY-MM-DD): --since includes its day, --until too. --json prints
-strict JSON (null for a missing number) for scripts.
+Dates are local calendar days (YYYY-MM-DD): --since includes its day, --until too. A campaign is
+its `[campaign] name` or its file's name. Runs tagged test or fault-matrix are left out unless
+--all or --tag names them. A trend is of one campaign: --campaign, else the latest run's. --json
+prints strict JSON (null for a missing number) for scripts.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from datetime import date, datetime, time, timedelta, timezone
 from pathlib import Path
 
 from vdlm_hil import strict_json
-from vdlm_hil.catalog.store import Catalog, CatalogError, default_path, local_time
+from vdlm_hil.catalog.store import HIDDEN_TAGS, Catalog, CatalogError, default_path, is_hidden, local_time
 from vdlm_hil.run.summary import fmt
 from vdlm_hil.text import printable
 
@@ -24,11 +27,13 @@ from vdlm_hil.text import printable
 def add_parser(sub) -> None:
     """Register `vdlm-hil runs`."""
     p = sub.add_parser("runs", help="the catalog of runs: list and filter, show one, reindex, a criterion's trend")
-    p.add_argument("--campaign", help="only runs of this campaign (its name)")
+    p.add_argument("--campaign", help="only runs of this campaign (its [campaign] name or its file's name)")
     p.add_argument("--result", choices=("passed", "failed", "aborted"), help="only runs with this result")
     p.add_argument("--operator", help="only runs by this operator")
     p.add_argument("--since", help="only runs started on or after this local day (YYYY-MM-DD)")
     p.add_argument("--until", help="only runs started on or before this local day (YYYY-MM-DD)")
+    p.add_argument("--tag", help="only runs with this tag (shown even if it is one of " + ", ".join(HIDDEN_TAGS) + ")")
+    p.add_argument("--all", action="store_true", help="also the runs tagged " + " or ".join(HIDDEN_TAGS))
     p.add_argument("--json", action="store_true", help="strict JSON instead of a table")
     p.add_argument("--catalog", type=Path, help=f"the catalog's file (default: ${'{'}VDLM_HIL_CATALOG{'}'} or {default_path()})")
     p.set_defaults(func=_list)
@@ -43,7 +48,9 @@ def add_parser(sub) -> None:
     trend = actions.add_parser("trend", help="a criterion's measured value across runs: a table and a plot")
     trend.add_argument("step", help="step number (1, 2, ...) or name")
     trend.add_argument("criterion", help="criterion name or its start, e.g. 'hold' for 'hold within ±'")
-    trend.add_argument("--campaign", dest="trend_campaign", help="only runs of this campaign")
+    trend.add_argument("--campaign", dest="trend_campaign",
+                       help="the runs of this campaign (default: the campaign of the latest run with the criterion)")
+    trend.add_argument("--all", dest="trend_all", action="store_true", help="also the runs tagged " + " or ".join(HIDDEN_TAGS))
     trend.add_argument("--plot", type=Path, default=Path("trend.png"), help="the plot's file (default: ./trend.png)")
     trend.add_argument("--json", action="store_true", help="strict JSON instead of a table")
     trend.set_defaults(func=_trend)
@@ -81,23 +88,39 @@ def _list(args) -> int:
     try:
         with _open(args) as catalog:
             rows = catalog.runs(args.campaign, args.result, args.operator, _day(args.since, "--since"),
-                                _day(args.until, "--until", end=True))
+                                _day(args.until, "--until", end=True), args.tag)
     except CatalogError as exc:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
         return 2
+    hidden = 0 if args.all or args.tag else sum(1 for r in rows if is_hidden(r))
+    rows = rows if args.all or args.tag else [r for r in rows if not is_hidden(r)]
     if args.json:
         _print_json(rows)
         return 0
     if not rows:
-        print("no runs" + (" match" if any((args.campaign, args.result, args.operator, args.since, args.until)) else
-                           " in the catalog yet (`vdlm-hil runs reindex ./logs` adds a folder's runs)"))
+        print("no runs" + (" match" if any((args.campaign, args.result, args.operator, args.since, args.until, args.tag))
+                           else " in the catalog yet (`vdlm-hil runs reindex ./logs` adds a folder's runs)")
+              + _hidden_note(hidden))
         return 0
-    print(_table(["run", "started (local)", "campaign", "result", "steps", "operator", "commit", "folder"],
+    print(_table(["run", "started (local)", "campaign", "result", "steps", "operator", "tags", "commit", "folder"],
                  [[r["run_id"], local_time(r["start_utc"]), r["campaign"] or "—",
                    r["status"] + (" (recovered)" if r["recovered"] else ""), f"{r['steps_passed']}/{r['steps_total']}",
-                   r["operator"] or "—", (r["software_commit"] or "—")[:10] + ("+" if r["software_dirty"] else ""),
-                   r["folder"]] for r in rows]))
+                   r["operator"] or "—", ",".join(r["tags"]) or "—",
+                   (r["software_commit"] or "—")[:10] + ("+" if r["software_dirty"] else ""), r["folder"]] for r in rows]))
+    if hidden:
+        print(_hidden_note(hidden).strip())
     return 0
+
+
+def _hidden_note(count: int) -> str:
+    """What the listing left out (runs tagged `HIDDEN_TAGS`), and how to see them."""
+    return (f" ({count} run{'s' if count != 1 else ''} tagged {' or '.join(HIDDEN_TAGS)} not shown: --all lists them)"
+            if count else "")
+
+
+def _verdict(row: dict) -> str:
+    """A criterion's result in a table: pass, FAIL, or "not judged (the step ended by …)"."""
+    return "pass" if row["passed"] == 1 else "FAIL" if row["passed"] == 0 else row.get("note") or "not judged"
 
 
 def _show(args) -> int:
@@ -105,25 +128,39 @@ def _show(args) -> int:
         with _open(args) as catalog:
             row = catalog.find(args.run)
             criteria = catalog.criteria(row["folder"])
+            steps = catalog.steps(row["folder"])
     except CatalogError as exc:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        _print_json(row | {"criteria": criteria})
+        _print_json(row | {"steps": steps, "criteria": criteria})
         return 0
     folder = Path(row["folder"])
     lines = [f"run {row['run_id']}: {row['campaign']} — {row['status'].upper()}{' (recovered)' if row['recovered'] else ''}",
              *(f"  {key.replace('_', ' ')}: {row[key] or '—'}" for key in ("operator", "rig", "backend", "host", "stop_reason")),
+             f"  tags: {', '.join(row['tags']) or '—'}",
              f"  started: {local_time(row['start_utc'])} (local)",
              f"  software: {row['software_version'] or '—'}, commit {row['software_commit'] or '—'}"
              f"{' (dirty)' if row['software_dirty'] else ''}",
              f"  parameters: {row['parameters'] or '—'} (SHA-256 {row['parameters_sha256'] or '—'})",
              f"  folder: {folder}  (report: {folder / 'report.html'})"]
     print("\n".join(printable(line) for line in lines))
-    if criteria:
-        print(_table(["step", "name", "criterion", "measured", "limit", "result"],
-                     [[str(c["step_index"]), c["step_name"], c["criterion"], fmt(c["measured"], c["unit"]),
-                       fmt(c["limit_value"], c["unit"]), "pass" if c["passed"] else "FAIL"] for c in criteria]))
+    # every planned step, those without criteria or not run too; a run indexed before the steps
+    # table (schema 3) has its criteria's steps until `runs reindex`
+    steps = steps or [{"step_index": c["step_index"], "step_name": c["step_name"], "status": c["step_status"],
+                       "cause": None} for c in {c["step_index"]: c for c in criteria}.values()]
+    rows = []
+    for st in steps:
+        mine = [c for c in criteria if c["step_index"] == st["step_index"]]
+        head = [str(st["step_index"]), st["step_name"], st["status"] or "—"]
+        rows += [(head if j == 0 else ["", "", ""]) + [c["criterion"], fmt(c["measured"], c["unit"]),
+                                                       fmt(c["limit_value"], c["unit"]), _verdict(c)]
+                 for j, c in enumerate(mine)] or [head + ["—", "", "", ""]]
+    if rows:
+        print(_table(["step", "name", "result", "criterion", "measured", "limit", "criterion result"], rows))
+    for st in steps:  # how each step that did not pass ended, or what failed it
+        if st["cause"] and st["status"] != "pass":
+            print(printable(f"  step {st['step_index']} ({st['step_name']}): {st['cause']}"))
     return 0
 
 
@@ -145,7 +182,8 @@ def _reindex(args) -> int:
 def _trend(args) -> int:
     try:
         with _open(args) as catalog:
-            rows = catalog.trend(args.step, args.criterion, args.trend_campaign)
+            rows = catalog.trend(args.step, args.criterion, args.trend_campaign, args.trend_all)
+            others = [c for c in catalog.campaigns() if rows and c != rows[0]["campaign"]]
     except CatalogError as exc:
         print(f"vdlm-hil: {exc}", file=sys.stderr)
         return 2
@@ -155,16 +193,20 @@ def _trend(args) -> int:
     if args.json:
         _print_json(rows)
         return 0
-    print(printable(f"step {rows[0]['step_index']} ({rows[0]['step_name']}), {rows[0]['criterion']}: {len(rows)} runs"))
+    print(printable(f"campaign {rows[0]['campaign']}, step {rows[0]['step_index']} ({rows[0]['step_name']}), "
+                    f"{rows[0]['criterion']}: {len(rows)} runs"
+                    + ("" if args.trend_campaign or not others else
+                       f" (the latest run's campaign; --campaign for another: {', '.join(others)})")))
     print(_table(["run", "started (local)", "measured", "limit", "result"],
                  [[r["run_id"], local_time(r["start_utc"]), fmt(r["measured"], r["unit"]), fmt(r["limit_value"], r["unit"]),
-                   "pass" if r["passed"] else "FAIL"] for r in rows]))
+                   _verdict(r)] for r in rows]))
     print(f"plot: {trend_plot(rows, args.plot)}")
     return 0
 
 
 def trend_plot(rows: list[dict], path: Path) -> Path:
-    """The measured values against the runs' start times, the limit dashed, failures in red."""
+    """The measured values against the runs' start times, the limit dashed, failures in red, the
+    values of steps that did not run to their end hollow and grey (not judged)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -178,8 +220,12 @@ def trend_plot(rows: list[dict], path: Path) -> Path:
     y = [r["measured"] * scale if r["measured"] is not None else float("nan") for r in rows]
     fig, ax = plt.subplots(figsize=(8, 3.6))
     ax.plot(x, y, "-o", ms=4, label="measured")
-    bad = [k for k, r in enumerate(rows) if not r["passed"]]
+    bad = [k for k, r in enumerate(rows) if r["passed"] == 0]
     ax.plot([x[k] for k in bad], [y[k] for k in bad], "o", color="red", ms=6, label="failed")
+    unjudged = [k for k, r in enumerate(rows) if r["passed"] is None]
+    if unjudged:
+        ax.plot([x[k] for k in unjudged], [y[k] for k in unjudged], "o", mfc="white", mec="0.5", ms=7,
+                label="not judged (step ended early)")
     limits = [r["limit_value"] * scale if r["limit_value"] is not None else float("nan") for r in rows]
     ax.plot(x, limits, "--", color="0.4", label="limit")
     ax.set_ylabel(f"{rows[0]['criterion']} [{unit}]")

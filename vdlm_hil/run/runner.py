@@ -100,7 +100,7 @@ def add_parser(sub) -> None:
     p.add_argument("--operator", help="who runs the campaign (default: the campaign's [campaign] operator; "
                    "required for a real rig)")
     p.add_argument("--tag", action="append", default=[], metavar="TAG",
-                   help="a tag for the catalog (repeatable); runs tagged test, fault-matrix or replay are left out "
+                   help="a tag for the catalog (repeatable); runs tagged test or fault-matrix are left out "
                         "of `vdlm-hil runs` unless asked for")
     p.add_argument("--yes", action="store_true", help="on a real rig (--backend can, not virtual/vcan/loopback): "
                    "start without asking after the pre-run summary")
