@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from drivers.calibration import RIGS_DIR, SIM_RIG, load_rig_config
-from vdlm_hil.operator.prerun import PreRunRefused, check_before_hardware, drives_hardware
+from vdlm_hil.operator.prerun import PreRunRefused, check_before_hardware, drives_hardware, run_operator
 from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
 
 
@@ -36,19 +36,20 @@ def test_real_rig_asks_and_refuses_placeholders():
     proto = load_rig_config(RIGS_DIR / "prototype.toml")
     bus = {**proto.bus}
     with pytest.raises(PreRunRefused, match="to enter.*--allow-uncalibrated"):
-        check_before_hardware(campaign, proto, bus, yes=True, allow_uncalibrated=False)
+        check_before_hardware(campaign, proto, bus, operator="ann", yes=True, allow_uncalibrated=False)
     out = io.StringIO()
-    assert check_before_hardware(campaign, proto, bus, yes=False, allow_uncalibrated=True, stdin=Tty("y\n"), out=out)
+    assert check_before_hardware(campaign, proto, bus, operator="ann", yes=False, allow_uncalibrated=True, stdin=Tty("y\n"), out=out)
     text = out.getvalue()
     for needed in ("prototype.toml", "socketcan", "can0", "actuator1_cap_pa: to enter", "16 MPa", "campaign: default",
+                   "operator ann",
                    "policy continue", "[y/N]", "uncalibrated"):
         assert needed in text, needed
     with pytest.raises(PreRunRefused, match="not confirmed"):
-        check_before_hardware(campaign, proto, bus, yes=False, allow_uncalibrated=True, stdin=Tty("\n"), out=out)
+        check_before_hardware(campaign, proto, bus, operator="ann", yes=False, allow_uncalibrated=True, stdin=Tty("\n"), out=out)
     with pytest.raises(PreRunRefused, match="--yes"):  # no terminal, no silent yes
-        check_before_hardware(campaign, proto, bus, yes=False, allow_uncalibrated=True, stdin=io.StringIO(""), out=out)
+        check_before_hardware(campaign, proto, bus, operator="ann", yes=False, allow_uncalibrated=True, stdin=io.StringIO(""), out=out)
     sim = load_rig_config(SIM_RIG)
-    assert not check_before_hardware(campaign, sim, {**sim.bus}, yes=False, allow_uncalibrated=False)
+    assert not check_before_hardware(campaign, sim, {**sim.bus}, operator=None, yes=False, allow_uncalibrated=False)
 
 
 def test_command_refuses_before_anything_runs(tmp_path):
@@ -59,3 +60,43 @@ def test_command_refuses_before_anything_runs(tmp_path):
     assert proc.returncode == 2 and not out.exists()
     assert proc.stderr.strip().splitlines()[-1].startswith("vdlm-hil: ") and "to enter" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_a_real_rig_needs_its_operator():
+    """Neither --operator nor the campaign's: refused before the summary is printed or anything
+    asked; the campaign's operator is enough."""
+    import dataclasses
+
+    campaign = load_campaign(DEFAULT_CAMPAIGN)
+    assert not campaign.operator  # the shipped default names nobody
+    proto = load_rig_config(RIGS_DIR / "prototype.toml")
+    out = io.StringIO()
+    with pytest.raises(PreRunRefused, match=r"a real rig needs its operator: --operator NAME, or operator"):
+        check_before_hardware(campaign, proto, {**proto.bus}, operator=None, yes=True, allow_uncalibrated=True, out=out)
+    assert out.getvalue() == ""
+    named = dataclasses.replace(campaign, operator="c. lee")
+    assert check_before_hardware(named, proto, {**proto.bus}, operator=None, yes=True, allow_uncalibrated=True, out=out)
+    assert "operator c. lee" in out.getvalue()
+
+
+def test_who_ran_a_run():
+    """--operator, else the campaign's, else "ci" only where the CI variable says so, else the login."""
+    import dataclasses
+    import getpass
+
+    campaign = load_campaign(DEFAULT_CAMPAIGN)
+    named = dataclasses.replace(campaign, operator="c. lee")
+    assert run_operator("ann", named, {"CI": "true"}) == ("ann", "--operator")
+    assert run_operator(None, named, {"CI": "true"})[0] == "c. lee"
+    assert run_operator(None, campaign, {"CI": "true"}) == ("ci", "the CI environment variable")
+    for env in ({}, {"CI": ""}, {"CI": "false"}, {"CI": "0"}):
+        assert run_operator(None, campaign, env)[0] == getpass.getuser(), env
+
+
+def test_command_without_an_operator_refuses_a_real_rig(tmp_path):
+    out = tmp_path / "logs"
+    proc = subprocess.run([sys.executable, "-m", "vdlm_hil.cli", "run", "--backend", "can", "--rig-config",
+                           str(RIGS_DIR / "prototype.toml"), "--allow-uncalibrated", "--yes", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 2 and not out.exists() and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("vdlm-hil: a real rig needs its operator")

@@ -3,6 +3,7 @@ limit no rig meets), aborted (an abort alarm), and recovered (`vdlm-hil recover`
 default run cut to 45 % of its files, as a kill leaves them). Each report is one self-contained
 file (no script, style, image or link from elsewhere), and the numbers it shows are summary.json's."""
 
+import getpass
 import json
 import os
 import shutil
@@ -84,12 +85,15 @@ def check_report(run_dir) -> tuple[dict, Page, str]:
 
 def test_passing_run_report(default_run):
     summary, page, text = check_report(default_run)
-    assert summary["status"] == "passed" and summary["operator"] == "ci"
+    from vdlm_hil.operator.prerun import in_ci
+
+    who = "ci" if in_ci() else getpass.getuser()  # the default campaign names nobody: CI, else the login
+    assert summary["status"] == "passed" and summary["operator"] == who and summary["operator_from"]
     assert summary["start_time_local"] and summary["software"]["version"]
     assert summary["calibration"]["cylinder_pa"] in text  # the certificates, from the run's metadata
     assert text.count("<svg") == 3 * 5 + 1  # three plots per step and the timeline
     md = (default_run / "summary.md").read_text()
-    assert "operator: ci" in md and summary["start_time_local"] in md and "commit" in md
+    assert f"operator: {who} (" in md and summary["start_time_local"] in md and "commit" in md
 
 
 def test_failing_run_report_says_what_failed(tmp_path):
