@@ -227,3 +227,33 @@ def test_recover_of_a_corrupt_mcap_is_one_line(default_run, tmp_path, capsys):
     assert main(["recover", str(damaged)]) == 0
     out = capsys.readouterr()
     assert out.out.count("\n") == 1 and "cannot read" in out.out and "Traceback" not in out.err
+
+
+def test_recover_names_a_safe_state_long_before_the_cut_and_the_pacing(tmp_path):
+    """A safe state ends step 1 (policy continue), the run goes on and is cut in step 2: recover
+    says step 1 ended by that safe state (not "the run did not close"), step 2 by the cut; a run
+    whose start document says real-time pacing is never called "simulated pacing"."""
+    from drivers.faults import parse_fault
+    from vdlm_hil.recording.mcap_log import read_run
+    from vdlm_hil.recording.recover import recover_run, recovered_summary
+    from vdlm_hil.run.summary import summary_markdown
+
+    path = tmp_path / "long.toml"
+    path.write_text(SHORT.format(hold=0.002, safety="").replace("duration_s = 0.2", "duration_s = 2.0"))
+    result = execute(load_campaign(path), out=tmp_path, faults=[parse_fault("out_of_range:actuator1_cap_pa@0.15+0.05")])
+    assert [s["status"] for s in result.summary["steps"]] == ["fail", "pass"]
+    cut = tmp_path / "cut" / result.run_dir.name
+    cut.mkdir(parents=True)
+    shutil.copy(result.run_dir / "run.mcap", cut / "run.mcap")
+    os.truncate(cut / "run.mcap", int(0.75 * (cut / "run.mcap").stat().st_size))  # in step 2 (2 of 2.9 s)
+    recover_run(cut)
+    summary = loads((cut / "summary.json").read_text())
+    first, second = summary["steps"]
+    assert first["outcome"] == result.summary["steps"][0]["outcome"] and first["outcome"].startswith("safe state: ")
+    assert first["criteria"][0]["result"] == "not judged"
+    assert second["outcome"] == "stopped: the run did not close (recovered)"
+    samples, events, meta = read_run(cut / "run.mcap")
+    assert meta["pacing"] == "simulated" and "real time: simulated pacing" in summary_markdown(summary)
+    paced = recovered_summary(cut, samples, events, meta | {"pacing": "realtime", "realtime": None})
+    line = next(li for li in summary_markdown(paced).splitlines() if li.startswith("- real time"))
+    assert line == "- real time: paced in real time; what scheduling was granted is not recorded"

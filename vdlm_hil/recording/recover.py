@@ -203,6 +203,7 @@ def recovered_summary(run_dir: Path, samples: np.ndarray, events: list, meta: di
         "campaign_file": camp.get("path"), **run_info(meta, None, run_dir.name, at_run_end=False),
         "status": status, "stop_reason": stop, "exit_code": code,
         "backend": meta.get("backend"), "bus": meta.get("bus"), "pacing": meta.get("pacing"), "period_s": period or None,
+        "realtime": meta.get("realtime"),  # the grant the run recorded at its start: its pacing in words
         "loop_time_s": float(samples["t_s"][-1] + period) if len(samples) else 0.0, "wall_time_s": None,
         "realtime_factor": None, "timing": timing(samples, overruns) | {"skipped_periods": None},
         "steps": rows,
@@ -265,9 +266,29 @@ def _judge_steps(meta: dict, samples: np.ndarray, events: list) -> list[dict] | 
             rows.append({"index": step.index + 1, "name": step.name, "status": "not run"})
             continue
         outcome = (StepResult(Outcome.COMPLETED) if len(mine) >= len(ref)
-                   else StepResult(Outcome.STOPPED, "the run did not close (recovered)"))
+                   else recorded_end(step.index, events, float(mine["t_s"][0]), float(mine["t_s"][-1])))
         rows.append(_judge(campaign, step, mine, log, plan, proto, outcome))
     return rows
+
+
+def recorded_end(index: int, events: list, first_t_s: float, last_t_s: float):
+    """How a step the file holds only part of ended, by the events of that step it holds between
+    its first and its last record (not those of the recovery before it, which carry its index): a
+    safe state or an abort alarm, the operator's skip or abort (the run's own outcome, in its words);
+    with none of them, the cut: "stopped: the run did not close (recovered)"."""
+    from vdlm_hil.run.loop import Outcome, StepResult
+
+    for e in events:
+        if e.step != index or not first_t_s <= e.t_s <= last_t_s:
+            continue
+        if e.kind == "alarm" and e.action in ("safe_state", "abort"):
+            return StepResult(Outcome.SAFE_STATE if e.action == "safe_state" else Outcome.ABORTED, e.cause)
+        if e.kind == "operator" and e.action == "skip":
+            return StepResult(Outcome.SKIPPED, e.cause.removeprefix("skip: ") if e.cause != "skip"
+                              else f"skipped by {e.channel or 'the operator'}")
+        if e.kind == "operator" and e.action == "abort":
+            return StepResult(Outcome.STOPPED, f"operator abort: {e.cause.removeprefix('abort: ')}")
+    return StepResult(Outcome.STOPPED, "the run did not close (recovered)")
 
 
 def stale_socket_lines(run_id: str) -> list[str]:
