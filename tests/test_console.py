@@ -96,3 +96,28 @@ def test_ended_by_names_the_alarm_in_units():
     assert short == "a safe state: over_pressure:actuator1_cap_pa"
     assert ended_by(StepResult(Outcome.COMPLETED), [alarm]) is None
     assert ended_by(StepResult(Outcome.STOPPED, "SIGINT"))[0] == "SIGINT"
+
+
+def test_the_abort_key_asks_for_a_second_one():
+    """`a` alone only asks; `a` then `a` within 3 s aborts; any other key answers no and does
+    nothing else; a second `a` after 3 s asks again."""
+    import io
+
+    from vdlm_hil.operator.keys import CONFIRM_LINE, NOT_CONFIRMED, KeyReader
+
+    events, said = EventLog(), []
+    control = OperatorControl(events, 1e-3)
+    loop = FakeLoop()
+    control.attach(loop)
+    keys = KeyReader(control, stream=io.StringIO(), notify=said.append)
+    assert not keys.active  # no terminal: no thread, no cbreak; the keys are fed by hand here
+    keys.key("a", 10.0)
+    assert said == [CONFIRM_LINE] and not loop.stop_requested
+    keys.key("p", 11.0)  # the answer: no; not a pause
+    assert said[-1] == NOT_CONFIRMED and not loop.stop_requested and not control.paused
+    keys.key("a", 20.0)
+    keys.key("a", 23.5)  # too late: asks again
+    assert said[-1] == CONFIRM_LINE and not loop.stop_requested
+    keys.key("a", 24.0)
+    assert loop.stop_requested == "operator abort: abort key in the run's terminal"
+    assert [e.action for e in events.all()] == ["abort"]

@@ -176,7 +176,9 @@ def test_two_runs_of_one_id_get_two_sockets_and_a_stale_one_is_replaced(tmp_path
 
 
 def test_keys_in_the_runs_terminal(tmp_path):
-    """On a terminal (a pty here) the progress line shows the keys; p pauses, r resumes, a aborts."""
+    """On a terminal (a pty here) the progress line shows the keys and the status line the live
+    values in MPa; p pauses, r resumes, a asks and another key says no, a a aborts; the closing
+    block names report.html."""
     import fcntl
     import pty
     import struct
@@ -217,12 +219,17 @@ def test_keys_in_the_runs_terminal(tmp_path):
         deadline = time.monotonic() + 120
         while "keys: p pause" not in "".join(seen) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.1)
-        assert "keys: p pause, r resume, s skip, a abort" in "".join(seen)
+        assert "keys: p pause, r resume, s skip, a a abort" in "".join(seen)
         os.write(master, b"p")
         time.sleep(1.0)
         os.write(master, b"r")
         time.sleep(0.5)
         os.write(master, b"a")
+        time.sleep(0.5)
+        os.write(master, b"x")  # not confirmed: the run goes on
+        time.sleep(0.5)
+        assert proc.poll() is None and "abort not confirmed: the run goes on" in "".join(seen)
+        os.write(master, b"aa")
         stdout, _ = proc.communicate(timeout=120)
     finally:
         proc.kill()
@@ -234,6 +241,13 @@ def test_keys_in_the_runs_terminal(tmp_path):
                                                            ("abort", "keyboard")]
     assert s["stop_reason"] == "operator abort: abort key in the run's terminal"
     assert "OPERATOR pause" in "".join(seen)  # the console's line for it
+    assert "abort? press a again within 3 s" in "".join(seen)
+    assert "step 1/2 long hold | displacement " in "".join(seen) and " MPa | rod " in "".join(seen)  # the status line
+    run_dir = next(out.iterdir())
+    assert stdout.splitlines()[-3:] == [f"report:  {run_dir / 'report.html'}", f"summary: {run_dir / 'summary.md'}",
+                                        "compare with the model: no run.mcap in the run folder (--no-logs), "
+                                        "nothing to compare"]
+    assert "ABORTED in step 1 (long hold): " in stdout
 
 
 def test_pause_in_safe_state_then_skip(tmp_path):

@@ -1,5 +1,7 @@
 """Single keys in the run's terminal: p pause, r resume, s skip, a abort (only when stdin is a TTY
-and the run is in the terminal's foreground).
+and the run is in the terminal's foreground). The abort asks for a second `a` within `CONFIRM_S`:
+a key brushed by accident must not stop a run on a rig (any other key answers no, and does
+nothing else; a second `a` later than that asks again).
 
 The terminal goes to cbreak mode for the run (a key acts without Enter; Ctrl-C still sends SIGINT)
 and back to what it was at the end, also after an error. A thread reads the keys (select with a
@@ -13,12 +15,16 @@ import os
 import select
 import sys
 import threading
+import time
 
 from vdlm_hil.operator.control import OperatorControl
 
 KEYS = {"p": "pause", "r": "resume", "s": "skip", "a": "abort"}
-HINT = "keys: p pause, r resume, s skip, a abort"
+HINT = "keys: p pause, r resume, s skip, a a abort"
 ABORT_REASON = "abort key in the run's terminal"
+CONFIRM_S = 3.0
+CONFIRM_LINE = f"abort? press a again within {CONFIRM_S:g} s to abort (any other key: the run goes on)"
+NOT_CONFIRMED = "abort not confirmed: the run goes on"
 
 
 class KeyReader:
@@ -32,6 +38,7 @@ class KeyReader:
         self._saved = None
         self._stop = threading.Event()
         self._thread = None
+        self._abort_asked = -float("inf")  # when the first `a` came (monotonic s)
         try:
             fd = self.stream.fileno()
         except (AttributeError, OSError, ValueError):
@@ -58,10 +65,22 @@ class KeyReader:
             ready, _, _ = select.select([self._fd], [], [], 0.2)
             if not ready:
                 continue
-            key = os.read(self._fd, 1).decode(errors="replace").lower()
-            action = KEYS.get(key)
-            if action is None:
-                continue
+            self.key(os.read(self._fd, 1).decode(errors="replace").lower())
+
+    def key(self, key: str, now_s: float | None = None) -> None:
+        """One key pressed (the module docstring); `now_s` on the monotonic clock."""
+        now_s = time.monotonic() if now_s is None else now_s
+        action = KEYS.get(key)
+        if now_s - self._abort_asked <= CONFIRM_S:  # the answer to "abort?"
+            self._abort_asked = -float("inf")
+            if action != "abort":
+                self.notify(NOT_CONFIRMED)
+                return
+        elif action == "abort":
+            self._abort_asked = now_s
+            self.notify(CONFIRM_LINE)
+            return
+        if action is not None:
             reply = self.control.submit(action, ABORT_REASON if action == "abort" else "", "keyboard")
             if not reply.ok:
                 self.notify(f"key {key!r} ({action}): {reply.message}")
