@@ -299,3 +299,15 @@ def test_pause_in_safe_state_then_skip(tmp_path):
     after = r[(r["t_s"] > ops["resume"] + 0.3) & (r["t_s"] < ops["skip"])]
     assert len(after) and not after["safe_state"].any()
     assert np.max(np.abs(after["displacement"] - 1.0)) <= HOLD_WITHIN  # back under control, holding
+
+
+def test_ctl_exit_codes_are_the_readmes(tmp_path):
+    """Bad input is 2, before any run is looked for (README, "Keys and vdlm-hil ctl"): abort
+    without --reason, a note without its text, no action; no run running is 2 as well."""
+    runtime = Path(tempfile.mkdtemp(prefix="vh-", dir="/tmp"))
+    request_cleanup(runtime)
+    env = {**os.environ, "XDG_RUNTIME_DIR": str(runtime)}
+    for args, says in ((["abort"], "ctl abort: needs --reason TEXT"), (["note"], "ctl note: needs TEXT"),
+                       (["some-run"], "expected an action"), (["pause"], "no run of this user is running")):
+        proc = ctl(env, *args)
+        assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and says in proc.stderr, (args, proc.stderr)

@@ -4,8 +4,9 @@ campaign from a second terminal, over its control socket (`vdlm_hil.operator.cha
 RUN is the run id (`20261215T092651Z-default`) or its folder (`logs/<run-id>`); without it the one
 run of this user that is running: a socket nobody answers on (a run that was killed) does not
 count. Exit codes: 0 the run took the command, 1 it refused it (e.g. resume when not paused), 2 no
-such run, several running and none named, or bad input. Who sent the command is the run's to say
-(the peer's credentials), not ctl's.
+such run, several running and none named, or bad input (no action, abort without --reason, a note
+without its text: nothing is sent). Who sent the command is the run's to say (the peer's
+credentials), not ctl's.
 """
 
 from __future__ import annotations
