@@ -9,6 +9,7 @@ import os
 import shutil
 from html.parser import HTMLParser
 
+import numpy as np
 import pytest
 
 from vdlm_hil.run.campaign import load_campaign
@@ -257,3 +258,27 @@ def test_recover_names_a_safe_state_long_before_the_cut_and_the_pacing(tmp_path)
     paced = recovered_summary(cut, samples, events, meta | {"pacing": "realtime", "realtime": None})
     line = next(li for li in summary_markdown(paced).splitlines() if li.startswith("- real time"))
     assert line == "- real time: paced in real time; what scheduling was granted is not recorded"
+
+
+def test_a_recovery_inside_a_step_is_a_gap_in_its_plots(tmp_path):
+    """Policy retry: a safe state at 0.15 s, the recovery (its periods carry step −1), step 1 again.
+    Step 1's plots break there: each trace is two lines, not one joined across the 1.2 s the step's
+    clock stood still, and the gap is shaded and named."""
+    import re
+
+    from drivers.faults import parse_fault
+
+    path = tmp_path / "retry.toml"
+    path.write_text(SHORT.format(hold=0.002, safety='[safe_state]\npolicy = "retry"\n'))
+    result = execute(load_campaign(path), out=tmp_path, faults=[parse_fault("out_of_range:actuator1_cap_pa@0.15+0.05")])
+    steps = result.records["step"]
+    own = np.flatnonzero(steps == 0)
+    assert np.any(np.diff(own) > 1)  # step 1's records with the recovery's between them
+    check_report(result.run_dir)
+    text = (result.run_dir / "report.html").read_text(encoding="utf-8")
+    step1 = text[text.index('id="step-1"'):text.index('id="step-2"')]
+    plots = step1.split("<svg")[1:]
+    assert len(plots) == 3
+    for plot, traces in zip(plots, (2, 5, 1)):  # displacement and setpoint; five pressures; the force
+        assert plot.count("<polyline") == 2 * traces
+        assert len(re.findall(r"<title>[\d.]+ … [\d.]+ s: outside the step", plot)) == 1
