@@ -121,3 +121,44 @@ def test_the_abort_key_asks_for_a_second_one():
     keys.key("a", 24.0)
     assert loop.stop_requested == "operator abort: abort key in the run's terminal"
     assert [e.action for e in events.all()] == ["abort"]
+
+
+def test_the_compile_line_comes_with_the_first_compilation_only():
+    """numba's compile events drive the line and the bar: nothing while nothing compiles (a warm
+    cache); the line once at the first compilation; the bar over the model's kernels ticks once per
+    kernel (a kernel compiled twice, for two signatures, counts once; a function not of the model
+    not at all)."""
+    import io
+
+    from numba import njit
+
+    from vdlm_hil.operator.compiling import COMPILE_LINE, KernelCompileProgress, model_kernels
+
+    kernels = model_kernels()
+    assert "plant.dam.dyad_solve" in kernels and len(kernels) > 10
+    assert not {k for k in kernels if k.startswith("plant.linkage_solver.")} & {  # inline="always": no compile of its own
+        f"plant.linkage_solver.{n}" for n in _inlined("plant/linkage_solver.py")}
+    lines, err = [], io.StringIO()
+    with KernelCompileProgress(file=err, write=lines.append) as progress:
+        assert lines == [] and progress.bar is None
+        njit(lambda v: v + 1.0)(1.0)  # a fresh function: compiled now, not of the model
+        assert lines == [COMPILE_LINE] and progress.bar.total == len(kernels) and progress.bar.n == 0
+        name = sorted(kernels)[0]
+        progress.started(name)
+        progress.ended(name)
+        progress.ended(name)
+        assert progress.bar.n == 1
+        njit(lambda v: v * 2.0)(1.0)
+        assert lines == [COMPILE_LINE]  # said once
+    assert progress.bar is None
+    njit(lambda v: v - 1.0)(1.0)  # closed: no longer listening
+    assert lines == [COMPILE_LINE]
+
+
+def _inlined(path: str) -> list[str]:
+    """The functions a plant module decorates with inline="always" (read as text)."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / path).read_text()
+    return re.findall(r'inline="always"[^\n]*\)\ndef (\w+)', text)
