@@ -1,5 +1,10 @@
-"""The console's event lines: one per event, alarm trips and clears at most 5 a second (the rest
-counted and said), recoveries and operator actions always; what failed a step."""
+"""The console: event lines (one per event, alarm trips and clears at most 5 a second, the rest
+counted and said; recoveries and operator actions always), alarm values in the operator's units,
+how a step ended and what failed it, the abort key's confirmation, the compile line and bar."""
+
+import sys
+
+import pytest
 
 from vdlm_hil.operator.console import Console, failed_by
 from vdlm_hil.operator.control import OperatorControl
@@ -162,3 +167,40 @@ def _inlined(path: str) -> list[str]:
 
     text = (Path(__file__).parents[1] / path).read_text()
     return re.findall(r'inline="always"[^\n]*\)\ndef (\w+)', text)
+
+
+@pytest.mark.slow
+def test_a_first_run_says_it_compiles_and_shows_the_bar(tmp_path):
+    """`vdlm-hil run` on a terminal (a pty of 200 columns) with an empty numba cache: the compile
+    line comes first, then the bar runs to every model kernel, then the steps; the status line
+    shows the live values in their units."""
+    import fcntl
+    import os
+    import pty
+    import struct
+    import subprocess
+    import termios
+
+    from vdlm_hil.operator.compiling import COMPILE_LINE, model_kernels
+
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 200, 0, 0))
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "VDLM_HIL_CATALOG": str(tmp_path / "c.sqlite")}
+    proc = subprocess.Popen([sys.executable, "-m", "vdlm_hil.cli", "run", "--no-logs", "--out", str(tmp_path / "logs")],
+                            stdin=subprocess.DEVNULL, stdout=slave, stderr=slave, env=env)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 65536)
+        except OSError:  # the other end closed: the run is over
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(master)
+    assert proc.wait(timeout=600) == 0
+    text = b"".join(chunks).decode(errors="replace").replace("\r", "\n")
+    total = len(model_kernels())
+    assert text.index(COMPILE_LINE) < text.index("compiling:   0%") < text.index(f"{total}/{total}") < text.index("step 1 ")
+    assert "| force " in text and " kN | cap " in text and " MPa | rod " in text

@@ -149,7 +149,7 @@ def build_summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, 
 
 
 def fmt(value, unit: str = "") -> str:
-    """A measured value for people: ms for s, % for fractions, "—" for none."""
+    """A measured value for people: ms for s, % for fractions, kN for N, "—" for none."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "—"
     if unit == "s":
@@ -159,7 +159,7 @@ def fmt(value, unit: str = "") -> str:
     if unit == "fraction of model":  # the mean force criterion of runs before it had an absolute part
         return f"{100 * value:.1f} %"
     if unit == "N":
-        return f"{value:.4g} N"
+        return f"{1e-3 * value:.4g} kN"
     return f"{value:.4g}"
 
 
