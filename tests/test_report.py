@@ -105,13 +105,16 @@ def test_failing_run_report_says_what_failed(tmp_path):
     assert (f"Step 1 (hold): hold within ± {fmt(1e-6, 'fraction')} was missed: measured "
             f"{fmt(row['measured'], 'fraction')}.") in text
     assert "operator</th><td>a. tester" in text
+    assert "FAILED: step 1 (hold) missed hold within ±" in text  # the banner: the criterion it missed
 
 
 def test_aborted_run_report_says_why_and_what_was_not_run(tmp_path):
     result = execute(campaign(tmp_path, safety=ABORT), out=tmp_path)
     summary, _page, text = check_report(result.run_dir)
     assert summary["status"] == "aborted"
-    assert f"The run stopped early: {summary['stop_reason']}." in text.replace("&#x27;", "'")
+    assert summary["stop_reason"] == "aborted: always: 0 above -1e+09"  # summary.json keeps the cause as it was
+    # the page in the signal's unit (shaft_angle_rad: degrees), the console's words
+    assert "The run stopped early: aborted: always: 0.0 °, above its limit of -57295779513.1 °." in text
     assert "Not run: step 2 (later)." in text
 
 

@@ -22,7 +22,8 @@ import numpy as np
 from vdlm_hil import strict_json
 from vdlm_hil.report.svg import COLORS, Band, Marker, Trace, line_plot
 from vdlm_hil.operator.readings import alarm_text
-from vdlm_hil.run.summary import criterion_result, criterion_verdict, explain, fmt, operator_line, verdict_words
+from vdlm_hil.run.summary import (criterion_result, criterion_verdict, explain, fmt, operator_line, readable,
+                                  verdict_words)
 from vdlm_hil.text import html_text as escape
 
 STYLE = """
@@ -187,7 +188,7 @@ def render(summary: dict, records: np.ndarray | None = None) -> str:
         ("motor parameters", f"<code>{_text(summary.get('parameters'))}</code> (SHA-256 "
                              f"<code>{_text(summary.get('parameters_sha256'))}</code>)"),
         ("rig config", f"<code>{_text(summary.get('rig_config'))}</code>"),
-        ("stop reason, exit code", f"{_text(summary['stop_reason'])}; exit code {_text(summary.get('exit_code'))}"),
+        ("stop reason, exit code", f"{_text(readable(summary['stop_reason'], summary))}; exit code {_text(summary.get('exit_code'))}"),
         ("loop time", f"{summary['loop_time_s']:.3f} s"
                       + (f" in {summary['wall_time_s']:.2f} s of wall time" if summary.get("wall_time_s") is not None else "")
                       + f"; lateness p99 {fmt(t['lateness_us']['p99'])} µs; overruns {t['overruns']}"

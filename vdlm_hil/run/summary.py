@@ -176,6 +176,18 @@ def realtime_line(grant: dict | None, pacing: str | None = None) -> str:
         pacing, f"real time: not recorded ({pacing or 'pacing unknown'})")
 
 
+def readable(text: str, summary: dict) -> str:
+    """`text` (a stop reason, a recovery's words) with each of the run's alarm causes in it written
+    in the operator's units (`vdlm_hil.operator.readings.alarm_text`): the same cause reads the same
+    in every line of summary.md, report.html and the console."""
+    from vdlm_hil.operator.readings import alarm_text
+
+    for e in summary.get("events") or ():
+        if e["kind"] == "alarm" and e["cause"] in text:
+            text = text.replace(e["cause"], alarm_text(e["cause"], e.get("channel") or "", summary.get("period_s")))
+    return text
+
+
 def criterion_result(row: dict, step: dict) -> str:
     """A criterion's verdict: "pass", "fail" or "not judged" (its step did not run to its end, and a
     criterion holds over the whole step). Summaries written before "result" existed: from the step's
@@ -216,7 +228,7 @@ def verdict_words(summary: dict) -> str:
         if ended and "timing" in ended[-1]:
             s = ended[-1]
             return f"ABORTED in step {s['index']} ({s['name']}): {s.get('ended_by') or s['outcome']}"
-        return f"ABORTED: {summary['stop_reason']}"
+        return f"ABORTED: {readable(summary['stop_reason'], summary)}"
     failing = [s for s in steps if s["status"] not in ("pass", "not run")]
     if not failing:
         return status.upper()
@@ -260,7 +272,7 @@ def explain(summary: dict) -> list[str]:
         for cause in s.get("alarms", [])[:5]:
             lines.append(f"{name}: alarm — {cause}.")
     if summary["status"] == "aborted":
-        lines.append(f"The run stopped early: {summary['stop_reason']}.")
+        lines.append(f"The run stopped early: {readable(summary['stop_reason'], summary)}.")
     not_run = [s for s in summary["steps"] if s["status"] == "not run"]
     if not_run:
         names = ", ".join(f"{s['index']} ({s['name']})" for s in not_run)
@@ -298,7 +310,7 @@ def summary_markdown(summary: dict) -> str:
                 else f"— ({soft.get('commit_from') or 'not a git checkout'})"),
              f"- campaign file: `{summary['campaign_file']}`; backend {summary['backend']}, {summary['pacing']} pacing"
              + (f", period {1e3 * summary['period_s']:g} ms" if summary.get("period_s") else ""),
-             f"- stop reason: {summary['stop_reason']}; exit code {summary['exit_code']}",
+             f"- stop reason: {readable(summary['stop_reason'], summary)}; exit code {summary['exit_code']}",
              f"- recovered by `vdlm-hil recover`: {summary['recovered'].get('note', '')}" if summary.get("recovered") else "",
              f"- loop time {summary['loop_time_s']:.3f} s in {summary['wall_time_s']:.2f} s wall "
              f"(real-time factor {summary['realtime_factor']:.2f})" if summary["realtime_factor"] else "",
@@ -332,6 +344,6 @@ def summary_markdown(summary: dict) -> str:
     actions = [e for e in summary["events"] if e["kind"] in ("operator", "recovery")]
     if actions:
         lines += ["", "Operator actions and recoveries:", ""]
-        lines += [f"- t = {e['t_s']:.3f} s: {e['cause']}" + (f" (from {e['channel']})" if e["channel"] else "")
+        lines += [f"- t = {e['t_s']:.3f} s: {readable(e['cause'], summary)}" + (f" (from {e['channel']})" if e["channel"] else "")
                   for e in actions]
     return "\n".join(printable(line) for line in lines) + "\n"  # text from files and operators: no raw controls
