@@ -244,9 +244,9 @@ def test_keys_in_the_runs_terminal(tmp_path):
     assert "abort? press a again within 3 s" in "".join(seen)
     assert "step 1/2 long hold | displacement " in "".join(seen) and " MPa | rod " in "".join(seen)  # the status line
     run_dir = next(out.iterdir())
-    assert stdout.splitlines()[-3:] == [f"report:  {run_dir / 'report.html'}", f"summary: {run_dir / 'summary.md'}",
+    assert stdout.splitlines()[-4:] == [f"report:  {run_dir / 'report.html'}", f"summary: {run_dir / 'summary.md'}",
                                         "compare with the model: no run.mcap in the run folder (--no-logs), "
-                                        "nothing to compare"]
+                                        "nothing to compare", f"run folder: {run_dir}"]
     assert "ABORTED in step 1 (long hold): " in stdout
 
 

@@ -142,7 +142,7 @@ def test_a_step_ended_by_a_safe_state_is_not_judged_on_its_criteria(tmp_path):
     block = closing_block(summary, result.run_dir, result.summary_folder)
     assert block[0] == banner
     assert f"report:  {result.run_dir / 'report.html'}" in block and f"summary: {result.run_dir / 'summary.md'}" in block
-    assert block[-1] == f"compare with the model: vdlm-hil compare {result.run_dir}"
+    assert block[-2:] == [f"compare with the model: vdlm-hil compare {result.run_dir}", f"run folder: {result.run_dir}"]
 
 
 def test_aborted_run_without_logs_still_gets_its_report(tmp_path):
@@ -235,8 +235,9 @@ def test_recover_of_a_corrupt_mcap_is_one_line(default_run, tmp_path, capsys):
 
 def test_recover_names_a_safe_state_long_before_the_cut_and_the_pacing(tmp_path):
     """A safe state ends step 1 (policy continue), the run goes on and is cut in step 2: recover
-    says step 1 ended by that safe state (not "the run did not close"), step 2 by the cut; a run
-    whose start document says real-time pacing is never called "simulated pacing"."""
+    says step 1 ended by that safe state (not "the run did not close"), step 2 by the cut; the
+    run's tags stay (a recovered test run stays out of the listing); a run whose start document
+    says real-time pacing is never called "simulated pacing"."""
     from drivers.faults import parse_fault
     from vdlm_hil.recording.mcap_log import read_run
     from vdlm_hil.recording.recover import recover_run, recovered_summary
@@ -244,7 +245,8 @@ def test_recover_names_a_safe_state_long_before_the_cut_and_the_pacing(tmp_path)
 
     path = tmp_path / "long.toml"
     path.write_text(SHORT.format(hold=0.002, safety="").replace("duration_s = 0.2", "duration_s = 2.0"))
-    result = execute(load_campaign(path), out=tmp_path, faults=[parse_fault("out_of_range:actuator1_cap_pa@0.15+0.05")])
+    result = execute(load_campaign(path), out=tmp_path, faults=[parse_fault("out_of_range:actuator1_cap_pa@0.15+0.05")],
+                     tags=["test"])
     assert [s["status"] for s in result.summary["steps"]] == ["fail", "pass"]
     cut = tmp_path / "cut" / result.run_dir.name
     cut.mkdir(parents=True)
@@ -256,6 +258,7 @@ def test_recover_names_a_safe_state_long_before_the_cut_and_the_pacing(tmp_path)
     assert first["outcome"] == result.summary["steps"][0]["outcome"] and first["outcome"].startswith("safe state: ")
     assert first["criteria"][0]["result"] == "not judged"
     assert second["outcome"] == "stopped: the run did not close (recovered)"
+    assert summary["tags"] == ["test"] and summary["operator_from"] == result.summary["operator_from"]  # kept
     samples, events, meta = read_run(cut / "run.mcap")
     assert meta["pacing"] == "simulated" and "real time: simulated pacing" in summary_markdown(summary)
     paced = recovered_summary(cut, samples, events, meta | {"pacing": "realtime", "realtime": None})

@@ -184,7 +184,8 @@ def _mpa(value: float) -> str:
 def closing_block(summary: dict, run_dir: Path, folder: Path | None) -> list[str]:
     """The run's last lines on the terminal: the verdict with its cause, what went wrong in words,
     the paths of report.html and summary.md (in `folder`, where the summary files went; None:
-    nowhere), and the command that compares the run with the model (when it left run.mcap)."""
+    nowhere), the command that compares the run with the model (when it left run.mcap), and last
+    the run folder."""
     from vdlm_hil.run.summary import explain, verdict_words
 
     lines = [verdict_words(summary)]
@@ -197,4 +198,5 @@ def closing_block(summary: dict, run_dir: Path, folder: Path | None) -> list[str
         lines.append(f"compare with the model: vdlm-hil compare {shlex.quote(str(run_dir))}")
     else:
         lines.append("compare with the model: no run.mcap in the run folder (--no-logs), nothing to compare")
+    lines.append(f"run folder: {run_dir}")  # the last line, for scripts that take the folder from it
     return [printable(line) for line in lines]

@@ -65,6 +65,7 @@ def run_info(start: dict | None, campaign=None, run_id: str = "", at_run_end: bo
     cal = start.get("calibration")
     return {
         "operator": start.get("operator") or camp.get("operator", getattr(campaign, "operator", None)),
+        "operator_from": start.get("operator_from"), "tags": start.get("tags") or [],  # as the run recorded them
         "rig": camp.get("rig", getattr(campaign, "rig", None)),
         "description": camp.get("description", getattr(campaign, "description", None)),
         "start_time_utc": when,
