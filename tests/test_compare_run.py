@@ -1,5 +1,5 @@
 """`vdlm-hil run` → `vdlm-hil compare` end to end on the default campaign (no stand-in loop): the run
-compares PASS against the model; the recorded force scaled by 1.10 fails and is named in the
+compares PASS against the model; the recorded force scaled by 1.30 fails and is named in the
 headline; a 20 MPa spike where the band's time widening would have hidden it fails."""
 
 import numpy as np
@@ -45,13 +45,37 @@ def test_the_default_run_compares_pass_through_the_command(default_run, capsys):
     assert (default_run / "compare_run.png").stat().st_size > 20_000
 
 
-def test_force_ten_percent_high_fails_and_is_named(recorded, model, nominal):
-    """The recorded force × 1.10 (an indirect force measurement reading 10 % high): the force fails
-    its band, the headline names it with the count of samples outside, the other signals unchanged."""
+def test_the_default_campaign_runs_every_step_at_22_mpa_passes_and_compares_pass(default_run, capsys):
+    """Issue 21: the shipped default campaign asks Δp 22 MPa of every step, the 100 → 50 → 100 %
+    moves and the 50 % hold among them (they ran at 5 MPa while the 50 % holding force was +19.7 kN);
+    its run on the simulated rig passes every step without an alarm, and `vdlm-hil compare` on the
+    run says PASS."""
+    import tomllib
+
+    from vdlm_hil.cli import main
+    from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN
+
+    steps = tomllib.loads(DEFAULT_CAMPAIGN.read_text(encoding="utf-8"))["step"]
+    assert steps and all(step["delta_p_pa"] == 22e6 for step in steps)
+    assert any(step["displacement"] == 0.5 and "settling_time_s" not in step for step in steps)  # the 50 % hold
+    assert {step["displacement"] for step in steps if "settling_time_s" in step} == {0.5, 1.0}  # both moves
+    summary = loads((default_run / "summary.json").read_text())
+    assert [row["delta_p_pa"] for row in summary["steps"]] == [22e6] * len(steps)
+    assert all(row["status"] == "pass" and row["alarms"] == [] for row in summary["steps"])
+    assert main(["compare", str(default_run)]) == 0
+    assert capsys.readouterr().out.startswith("PASS:")
+
+
+def test_force_thirty_percent_high_fails_and_is_named(recorded, model, nominal):
+    """The recorded force × 1.30 (an indirect force measurement reading 30 % high): the force fails
+    its band, the headline names it with the count of samples outside, the other signals unchanged.
+    (× 1.10 no longer fails this run: its forces, at most ~5 kN with the geometry inside the paper's
+    sizing, move by less than the band's ±0.6 kN of DAM friction; it failed while the run held 50 %
+    with +6.5 kN at 5 MPa.)"""
     samples, metadata = recorded
     high = samples.copy()
-    high["force_n"] *= 1.10
-    r = compare(record_from_samples(high, metadata, "force × 1.10"), model)
+    high["force_n"] *= 1.30
+    r = compare(record_from_samples(high, metadata, "force × 1.30"), model)
     assert not r.passed and r.failed_signals == ["force_n"]
     f = r.signals["force_n"]
     line = summary_line(r)
@@ -87,7 +111,7 @@ def test_force_ringing_after_a_load_step_passes_within_the_oil_spring_bound(reco
     after one of the model's largest drops within the chambers' response time (the band's ±time),
     deep enough to leave the band without the overshoot allowance and at most 80 % of the drop:
     inside the band that admits an overshoot of up to the step (the undamped bound), outside the band
-    without it; the 10 % error still fails (test above)."""
+    without it; the 30 % error still fails (test above)."""
     from dataclasses import replace
 
     from vdlm_hil.compare.scoring import band

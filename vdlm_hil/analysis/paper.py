@@ -19,20 +19,16 @@ import numpy as np
 from scipy.signal import find_peaks
 
 from plant.analysis import Analysis, MotorModel
-from plant.geometry_design import HOLDING_TARGET
+from plant.geometry_design import (GRID_PRESSURES_PA, GRID_SETTLING_TIMES_S, GRID_SPEEDS_RPM, HOLDING_TARGET,
+                                   SIZED_EXTENSION_N, SIZED_RETRACTION_N, SIZING_PRESSURE_PA, SIZING_SETTLING_TIME_S)
 from plant.parameters import DEFAULT_PARAMETER_FILE
 from plant.reference_motion import natural_frequency
 from vdlm_hil import __version__, strict_json
 from vdlm_hil.analysis.sweep import Case, Summary, run_sweep
 
-SPEEDS_RPM = (40.0, 96.0, 148.0)
-PRESSURES_PA = (22e6, 33e6)
-SETTLING_TIMES_S = (0.019, 0.025, 0.050, 0.075, 0.100, 0.150)
-SIZING_PRESSURE_PA = 13.79e6  # paper §3.2: 2000 psi
-SIZED_EXTENSION_N = 2 * 328e-6 * SIZING_PRESSURE_PA
-"""What the paper's sizing (§3.2) lets the two actuators push: 2 × 328 mm² × 13.79 MPa."""
-SIZED_RETRACTION_N = 2 * 299e-6 * SIZING_PRESSURE_PA
-"""And pull: 2 × 299 mm² × 13.79 MPa."""
+SPEEDS_RPM = GRID_SPEEDS_RPM
+PRESSURES_PA = GRID_PRESSURES_PA
+SETTLING_TIMES_S = GRID_SETTLING_TIMES_S
 CONSTANT_CASE_DP_PA = HOLDING_TARGET.delta_p_pa
 """Δp of the constant-displacement row (40 rpm, 100 %): the paper does not state Fig 8's; 22 MPa is
 assumed, for the reasons `plant.geometry_design.HoldingTarget` gives."""
@@ -248,7 +244,8 @@ def inconsistencies(model: MotorModel, summaries: dict) -> list[str]:
 
 
 def miss_reasons(model: MotorModel, summaries: dict) -> list[str]:
-    """What sets the predicted rows' misses, in the model's own numbers: the holding force at 50 %."""
+    """What sets the predicted rows' misses, in the model's own numbers: the holding forces at 100 %
+    and 50 %, the force between them that every move sweeps through, and the inertia of a fast move."""
     full, half = model.proto.motor.l14_full_m, model.proto.motor.l14_half_m
     lines = []
     for dp in PRESSURES_PA:
@@ -257,20 +254,27 @@ def miss_reasons(model: MotorModel, summaries: dict) -> list[str]:
                      f"{c100.max_abs_force_n / 1e3:.2f} kN) and 50 % with {_kn(c50.mean_force_n)} (peak |F| "
                      f"{c50.max_abs_force_n / 1e3:.2f} kN): {c50.max_abs_force_n / c100.max_abs_force_n:.1f} × the 100 % peak.")
     c100, c50 = summaries[Case(96.0, 33e6, full)], summaries[Case(96.0, 33e6, half)]
-    lines.append(f"A 100 → 50 % move ends at the 50 % force, so its peak is at least the 50 % peak: the model's percentages "
-                 f"against constant 100 % start from {_growth(c50, c100):+.0f} %, and those between two settling times from "
-                 f"about 0 %. The paper's +55.8 % bounds its own 50 % peak by 1.558 × the 100 % peak, "
-                 f"{1.558 * c100.max_abs_force_n / 1e3:.2f} kN at this model's 100 % peak: the paper's linkage holds 50 % "
-                 f"with far less force than this geometry, whose 100 % force is fitted but whose 50 % force is not.")
-    lines.append("The sizing rows take the largest forces of all T_s 25 ms cases, which are the 50 % holding forces at "
-                 "33 MPa here; the flow rows follow the rod-side area (1.5 × A_rod) and Eq 7's speed.")
+    slow, fast = summaries[Case(96.0, 33e6, full, half, 0.150)], summaries[Case(96.0, 33e6, full, half, 0.019)]
+    bound = 1.558 * c100.max_abs_force_n
+    lines.append(f"A 100 → 50 % move passes through every displacement between, so its peak is at least the largest "
+                 f"holding force on the way: at T_s 150 ms (96 rpm, 33 MPa) it peaks at {slow.max_abs_force_n / 1e3:.2f} kN, "
+                 f"{_growth(slow, c100):+.0f} % against constant 100 %; a 19 ms move adds the inertia of its start (at the "
+                 f"100 % force) and peaks at {fast.max_abs_force_n / 1e3:.2f} kN. So the percentages between two settling times "
+                 f"stay near {_growth(summaries[Case(96.0, 33e6, full, half, 0.050)], slow):+.0f} % (50 against 150 ms) where the "
+                 f"paper's grow by tens of per cent. The paper's +55.8 % bounds its own peaks by 1.558 × the 100 % peak, "
+                 f"{bound / 1e3:.2f} kN at this model's 100 % peak: this geometry's constant 50 % peak "
+                 f"({c50.max_abs_force_n / 1e3:.2f} kN) is " + ("within" if c50.max_abs_force_n <= bound else "beyond")
+                 + " it, its slow move's " + ("within" if slow.max_abs_force_n <= bound else "beyond") + " it.")
+    at25 = {k: v for k, v in summaries.items() if k.settling_time_s == SIZING_SETTLING_TIME_S}
+    ext = max(at25, key=lambda k: at25[k].max_extension_force_n)
+    ret = max(at25, key=lambda k: at25[k].max_retraction_force_n)
+    lines.append(f"The sizing rows take the largest forces of all T_s 25 ms cases (extension: {_case_name(ext, full)}; "
+                 f"retraction: {_case_name(ret, full)}); the flow rows follow the rod-side area (1.5 × A_rod) and Eq 7's speed.")
     dec, inc = summaries[Case(96.0, 33e6, full, half, 0.019)], summaries[Case(96.0, 33e6, half, full, 0.019)]
-    lines.append(f"The paper's sizing bounds every force at T_s 25 ms by 2 × 328 mm² × 13.79 MPa = {SIZED_EXTENSION_N / 1e3:.2f} kN of "
-                 f"extension and 2 × 299 mm² × 13.79 MPa = {SIZED_RETRACTION_N / 1e3:.2f} kN of retraction; the model's constant 50 % "
-                 f"force at 148 rpm, 33 MPa alone peaks at "
-                 f"{summaries[Case(148.0, 33e6, half)].max_abs_force_n / 1e3:.2f} kN. The paper finds the dynamic forces larger "
-                 f"when the displacement is decreased; the model's inertial force at T_s 19 ms (96 rpm, 33 MPa) is "
-                 f"{dec.max_inertial_force_n / 1e3:.2f} kN decreasing and {inc.max_inertial_force_n / 1e3:.2f} kN increasing.")
+    lines.append(f"The paper finds the dynamic forces larger when the displacement is decreased; the model's inertial force "
+                 f"at T_s 19 ms (96 rpm, 33 MPa) is {dec.max_inertial_force_n / 1e3:.2f} kN decreasing and "
+                 f"{inc.max_inertial_force_n / 1e3:.2f} kN increasing; the constant 50 % force at 148 rpm, 33 MPa peaks at "
+                 f"{summaries[Case(148.0, 33e6, half)].max_abs_force_n / 1e3:.2f} kN.")
     return lines
 
 
@@ -290,12 +294,64 @@ def _sign_note(summaries: dict, full: float, half: float, wn: float) -> str:
             f"(Eq 7's acceleration at the start of a 25 ms step: {(half - full) * wn ** 2:.0f} m/s².)")
 
 
-def write_report(rows: list[Row], out: Path, meta: dict, notes: list[str], reasons: list[str]) -> None:
+@dataclass(frozen=True)
+class SizingBounds:
+    """Every force of the grid at T_s >= 25 ms (moves and the constant cases) against the paper's
+    sizing (§3.2): 2 × 328 mm² and 2 × 299 mm² at 13.79 MPa."""
+
+    extension_n: float
+    extension_case: str
+    retraction_n: float
+    retraction_case: str
+    exceeding: tuple[str, ...]
+    """One line per case beyond a bound, with by how much."""
+
+    @property
+    def met(self) -> bool:
+        return not self.exceeding
+
+
+def sizing_bounds(summaries: dict, full: float) -> SizingBounds:
+    """The largest extension and retraction of every case at T_s >= 25 ms (and at constant
+    displacement), and the cases beyond the sizing's bounds."""
+    cases = [c for c in summaries if c.settling_time_s is None or c.settling_time_s >= SIZING_SETTLING_TIME_S - 1e-12]
+    ext = max(cases, key=lambda c: summaries[c].max_extension_force_n)
+    ret = max(cases, key=lambda c: summaries[c].max_retraction_force_n)
+    beyond = []
+    for c in cases:
+        e, r = summaries[c].max_extension_force_n, summaries[c].max_retraction_force_n
+        if e > SIZED_EXTENSION_N:
+            beyond.append(f"{_grid_case_name(c, full)}: extension {e / 1e3:.2f} kN, {(e - SIZED_EXTENSION_N) / 1e3:.2f} kN beyond")
+        if r > SIZED_RETRACTION_N:
+            beyond.append(f"{_grid_case_name(c, full)}: retraction {r / 1e3:.2f} kN, {(r - SIZED_RETRACTION_N) / 1e3:.2f} kN beyond")
+    return SizingBounds(summaries[ext].max_extension_force_n, _grid_case_name(ext, full),
+                        summaries[ret].max_retraction_force_n, _grid_case_name(ret, full), tuple(beyond))
+
+
+def _grid_case_name(case: Case, full: float) -> str:
+    if case.settling_time_s is None:
+        return f"{case.speed_rpm:.0f} rpm, {case.delta_p_pa / 1e6:.0f} MPa, constant {'100' if case.l14_start_m == full else '50'} %"
+    return f"{_case_name(case, full)}, T_s {case.settling_time_s * 1e3:.0f} ms"
+
+
+def sizing_lines(bounds: SizingBounds, cases: int) -> list[str]:
+    head = (f"Over the {cases} cases at T_s ≥ {SIZING_SETTLING_TIME_S * 1e3:.0f} ms (both directions, every speed and Δp, "
+            f"and the constant displacements) the largest extension is {bounds.extension_n / 1e3:.2f} kN "
+            f"({bounds.extension_case}) against the sizing's {SIZED_EXTENSION_N / 1e3:.2f} kN (2 × 328 mm² × 13.79 MPa), "
+            f"the largest retraction {bounds.retraction_n / 1e3:.2f} kN ({bounds.retraction_case}) against "
+            f"{SIZED_RETRACTION_N / 1e3:.2f} kN (2 × 299 mm² × 13.79 MPa): ")
+    if bounds.met:
+        return [head + "every force lies within the paper's sizing."]
+    return [head + f"{len(bounds.exceeding)} beyond it:"] + list(bounds.exceeding)
+
+
+def write_report(rows: list[Row], out: Path, meta: dict, notes: list[str], reasons: list[str],
+                 sizing: list[str] = ()) -> None:
     out.mkdir(parents=True, exist_ok=True)
     rows_json = [dict(asdict(r), model=r.model if math.isfinite(r.model) else None, difference=r.difference,
                       tolerance=r.tolerance, verdict=r.verdict) for r in rows]
     data = {"meta": meta, "sign_convention": SIGN_CONVENTION, "rows": rows_json, "inconsistencies": notes,
-            "miss_reasons": reasons}
+            "miss_reasons": reasons, "sizing_bounds": list(sizing)}
     (out / "paper.json").write_text(strict_json.dumps(data), encoding="utf-8")
     predicted = [r for r in rows if r.status == "predicted" and r.paper is not None]
     within = sum(1 for r in predicted if r.verdict.startswith("within"))
@@ -317,6 +373,7 @@ def write_report(rows: list[Row], out: Path, meta: dict, notes: list[str], reaso
         diff = "—" if r.difference is None else f"{100 * r.difference:+.1f} %"
         model = f"{r.model:.4g}" if math.isfinite(r.model) else "—"
         lines.append(f"| {r.result} | {paper} | {model} | {r.unit} | {diff} | {r.status} | {r.verdict} | {r.source} | {r.note} |")
+    lines += ["", "## The paper's actuator sizing", ""] + [f"- {n}" for n in sizing]
     lines += ["", "## Where the paper's numbers disagree with each other", ""] + [f"- {n}" for n in notes]
     lines += ["", "## What sets the misses", ""] + [f"- {n}" for n in reasons]
     (out / "paper.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
@@ -342,5 +399,8 @@ def run_paper(out: Path, executor: cf.Executor | None = None, parameter_file=DEF
     draw_figures(out, series, summaries, model)
     meta = {"parameters": str(model.proto.source), "version": __version__, "cases": len(cases),
             "wall_time_s": time.perf_counter() - start}
-    write_report(rows, out, meta, inconsistencies(model, summaries), miss_reasons(model, summaries))
+    bounds = sizing_bounds(summaries, model.proto.motor.l14_full_m)
+    cases_25 = sum(1 for c in summaries if c.settling_time_s is None or c.settling_time_s >= SIZING_SETTLING_TIME_S - 1e-12)
+    write_report(rows, out, meta, inconsistencies(model, summaries), miss_reasons(model, summaries),
+                 sizing_lines(bounds, cases_25))
     return rows
