@@ -155,7 +155,7 @@ def test_a_catalog_of_the_first_schema_gains_the_parameter_columns(tmp_path):
     assert rows[0]["campaign_file"] is None and rows[0]["tags"] == []
 
 
-ABORTING = campaign("hold-check", step(criteria="hold_within = 0.002\n"), step("later", 0.2),
+ABORTING = campaign("hold-check", step(criteria=f"hold_within = {HOLD_100}\n"), step("later", 0.2),
                     tables='[safe_state]\npolicy = "abort"\n')
 """Two steps; a safe state aborts the run: the cap pressure's fault (below) ends step 1, step 2 is not run."""
 CAP_FULL_SCALE = "out_of_range:actuator1_cap_pa@0.15+0.05"
@@ -174,9 +174,9 @@ def traced(tmp_path_factory):
     os.environ["VDLM_HIL_CATALOG"] = str(catalog)
     os.chdir(base)
     try:
-        (base / "paper_experiment.toml").write_text(CAMPAIGN.format(name="paper-experiment", operator="ann", hold=0.002))
+        (base / "paper_experiment.toml").write_text(CAMPAIGN.format(name="paper-experiment", operator="ann", hold=HOLD_100))
         (base / "aborting.toml").write_text(ABORTING)
-        (base / "c.toml").write_text(CAMPAIGN.format(name="hold-check", operator="ann", hold=0.002))
+        (base / "c.toml").write_text(CAMPAIGN.format(name="hold-check", operator="ann", hold=HOLD_100))
         codes = [main(["run", "paper_experiment.toml", "--quiet", "--no-logs"]),
                  main(["run", "aborting.toml", "--quiet", "--no-logs", "--operator", "bob", "--fault", CAP_FULL_SCALE]),
                  main(["run", "c.toml", "--quiet", "--no-logs"]),

@@ -244,7 +244,7 @@ def test_recover_names_a_safe_state_long_before_the_cut_and_the_pacing(tmp_path)
     from vdlm_hil.run.summary import summary_markdown
 
     path = tmp_path / "long.toml"
-    path.write_text(SHORT.format(hold=0.002, safety="").replace("duration_s = 0.2", "duration_s = 2.0"))
+    path.write_text(SHORT.format(hold=HOLD_100, safety="").replace("duration_s = 0.2", "duration_s = 2.0"))
     result = execute(load_campaign(path), out=tmp_path, faults=[parse_fault("out_of_range:actuator1_cap_pa@0.15+0.05")],
                      tags=["test"])
     assert [s["status"] for s in result.summary["steps"]] == ["fail", "pass"]
@@ -275,7 +275,7 @@ def test_a_recovery_inside_a_step_is_a_gap_in_its_plots(tmp_path):
     from drivers.faults import parse_fault
 
     path = tmp_path / "retry.toml"
-    path.write_text(SHORT.format(hold=0.002, safety='[safe_state]\npolicy = "retry"\n'))
+    path.write_text(SHORT.format(hold=HOLD_100, safety='[safe_state]\npolicy = "retry"\n'))
     result = execute(load_campaign(path), out=tmp_path, faults=[parse_fault("out_of_range:actuator1_cap_pa@0.15+0.05")])
     steps = result.records["step"]
     own = np.flatnonzero(steps == 0)
