@@ -186,7 +186,9 @@ def test_two_runs_of_one_id_get_two_sockets_and_a_stale_one_is_replaced(tmp_path
 
 
 def test_keys_in_the_runs_terminal(tmp_path):
-    """On a terminal (a pty here) the progress line shows the keys; p pauses, r resumes, a aborts."""
+    """On a terminal (a pty here) the progress line shows the keys and the status line the live
+    values in MPa; p pauses, r resumes, a asks and another key says no, a a aborts; the closing
+    block names report.html."""
     import fcntl
     import pty
     import struct
@@ -227,12 +229,17 @@ def test_keys_in_the_runs_terminal(tmp_path):
         deadline = time.monotonic() + 120
         while "keys: p pause" not in "".join(seen) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.1)
-        assert "keys: p pause, r resume, s skip, a abort" in "".join(seen)
+        assert "keys: p pause, r resume, s skip, a a abort" in "".join(seen)
         os.write(master, b"p")
         time.sleep(1.0)
         os.write(master, b"r")
         time.sleep(0.5)
         os.write(master, b"a")
+        time.sleep(0.5)
+        os.write(master, b"x")  # not confirmed: the run goes on
+        time.sleep(0.5)
+        assert proc.poll() is None and "abort not confirmed: the run goes on" in "".join(seen)
+        os.write(master, b"aa")
         stdout, _ = proc.communicate(timeout=120)
     finally:
         proc.kill()
@@ -244,6 +251,13 @@ def test_keys_in_the_runs_terminal(tmp_path):
                                                            ("abort", "keyboard")]
     assert s["stop_reason"] == "operator abort: abort key in the run's terminal"
     assert "OPERATOR pause" in "".join(seen)  # the console's line for it
+    assert "abort? press a again within 3 s" in "".join(seen)
+    assert "step 1/2 long hold | displacement " in "".join(seen) and " MPa | rod " in "".join(seen)  # the status line
+    run_dir = next(out.iterdir())
+    assert stdout.splitlines()[-4:] == [f"report:  {run_dir / 'report.html'}", f"summary: {run_dir / 'summary.md'}",
+                                        "compare with the model: no run.mcap in the run folder (--no-logs), "
+                                        "nothing to compare", f"run folder: {run_dir}"]
+    assert "ABORTED in step 1 (long hold): " in stdout
 
 
 def test_pause_in_safe_state_then_skip(tmp_path):
@@ -295,3 +309,15 @@ def test_pause_in_safe_state_then_skip(tmp_path):
     after = r[(r["t_s"] > ops["resume"] + 0.3) & (r["t_s"] < ops["skip"])]
     assert len(after) and not after["safe_state"].any()
     assert np.max(np.abs(after["displacement"] - 1.0)) <= HOLD_WITHIN  # back under control, holding
+
+
+def test_ctl_exit_codes_are_the_readmes(tmp_path):
+    """Bad input is 2, before any run is looked for (README, "Keys and vdlm-hil ctl"): abort
+    without --reason, a note without its text, no action; no run running is 2 as well."""
+    runtime = Path(tempfile.mkdtemp(prefix="vh-", dir="/tmp"))
+    request_cleanup(runtime)
+    env = {**os.environ, "XDG_RUNTIME_DIR": str(runtime)}
+    for args, says in ((["abort"], "ctl abort: needs --reason TEXT"), (["note"], "ctl note: needs TEXT"),
+                       (["some-run"], "expected an action"), (["pause"], "no run of this user is running")):
+        proc = ctl(env, *args)
+        assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and says in proc.stderr, (args, proc.stderr)
