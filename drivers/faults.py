@@ -13,6 +13,18 @@ A `Fault` is one kind of trouble on one channel over a time window (optionally r
     flood         foreign ids (not in the DBC) at `rate_hz`, 10 kHz by default: ten times the 1 kHz
                   sensor rate (already more than a 1 Mbit/s bus carries beside the rig's own frames)
     stop_rig      the rig node stops: no frames at all, no heartbeat
+    offset        the channel reads `value` (SI units) more than the sensor gives (a transducer's zero moved)
+    drift         the channel reads `value` per second of the fault's age more (a zero that wanders)
+    gain          the channel reads `value` times what the sensor gives (a transducer's span off: 0.93 reads 7 % low;
+                  gauge pressures scale about the atmosphere, as a transducer's span does)
+    leak          plant: internal leakage across the actuator pistons, cap ↔ rod, `value` in m³/(s·Pa)
+    stick         plant: the DAM's friction (O-rings and pins) multiplied by `value`
+    valve_null    plant: the servo valve's null shifted by `value` of full command (-1 … 1)
+
+Sensor faults inside the ranges (offset, drift, gain) stay within every limit alarm on purpose: the
+residuals of the twin (`vdlm_hil.twin`) are what see them. Plant faults change the simulated rig
+itself (`plant.rig.Rig.set_plant_faults`): where the rig runs (`sim`, the `virtual` node, the rig node
+process) applies them; a backend on a real rig refuses them.
 
 Two layers apply them. `FaultyBus`, a python-can bus (a `can.BusABC`) around another, works on
 frames (drop, delay, bad_checksum, wrong_dlc, freeze, out_of_range, flood): on what the rig node sends
@@ -42,6 +54,7 @@ from pathlib import Path
 
 import can
 
+from drivers.calibration import ATMOSPHERE_PA
 from drivers.codec import HEARTBEAT_TIMEOUT_S, SENSOR_SIGNALS, checksum, load_database
 from drivers.daq import CHANNEL_INDEX, CHANNELS, DaqBackend, Measurement, Readiness
 from plant.errors import UserError
@@ -59,15 +72,25 @@ class FaultKind(StrEnum):
     NAN = "nan"
     FLOOD = "flood"
     STOP_RIG = "stop_rig"
+    OFFSET = "offset"
+    DRIFT = "drift"
+    GAIN = "gain"
+    LEAK = "leak"
+    STICK = "stick"
+    VALVE_NULL = "valve_null"
 
 
 K = FaultKind
 KINDS = tuple(FaultKind)
 FRAME_KINDS = frozenset((K.DROP, K.DELAY, K.BAD_CHECKSUM, K.WRONG_DLC, K.FREEZE, K.OUT_OF_RANGE, K.FLOOD))
 """Kinds `FaultyBus` applies to frames."""
-VALUE_KINDS = frozenset((K.FREEZE, K.OUT_OF_RANGE, K.NAN, K.DROP, K.STOP_RIG))
+SENSOR_KINDS = frozenset((K.OFFSET, K.DRIFT, K.GAIN))
+"""Sensor faults inside the ranges: a changed reading, `value` required."""
+VALUE_KINDS = frozenset((K.FREEZE, K.OUT_OF_RANGE, K.NAN, K.DROP, K.STOP_RIG)) | SENSOR_KINDS
 """Kinds `FaultyDaq` applies to any backend's measurement."""
-NO_CHANNEL_KINDS = frozenset((K.FLOOD, K.STOP_RIG))
+PLANT_KINDS = frozenset((K.LEAK, K.STICK, K.VALVE_NULL))
+"""Faults of the simulated rig itself, applied where it runs (`value` required)."""
+NO_CHANNEL_KINDS = frozenset((K.FLOOD, K.STOP_RIG)) | PLANT_KINDS
 FLOOD_RATE_HZ = 10_000.0
 FOREIGN_IDS = tuple(range(0x300, 0x340))
 """Ids the flood uses: none of them is in drivers/vdlm_rig.dbc."""
@@ -109,8 +132,15 @@ class Fault:
         if self.every_s is not None and not (isinstance(self.every_s, (int, float)) and self.every_s > self.duration_s
                                              and math.isfinite(self.every_s)):
             raise FaultError(f"fault {self.kind}: every_s must be a finite number > duration_s, got {self.every_s!r}")
-        if self.value is not None and (not isinstance(self.value, (int, float)) or isinstance(self.value, bool)):
-            raise FaultError(f"fault {self.kind}: value must be a number, got {self.value!r}")
+        if self.value is not None and (not isinstance(self.value, (int, float)) or isinstance(self.value, bool)
+                                       or not math.isfinite(self.value)):
+            raise FaultError(f"fault {self.kind}: value must be a finite number, got {self.value!r}")
+        if self.kind in SENSOR_KINDS | PLANT_KINDS and self.value is None:
+            raise FaultError(f"fault {self.kind}: needs value=…")
+        if self.kind in (K.LEAK, K.STICK, K.GAIN) and not self.value >= 0:
+            raise FaultError(f"fault {self.kind}: value must be >= 0, got {self.value!r}")
+        if self.kind is K.VALVE_NULL and not -1.0 <= self.value <= 1.0:
+            raise FaultError(f"fault {self.kind}: value must lie in [-1, 1] (of full command), got {self.value!r}")
 
     @property
     def label(self) -> str:
@@ -129,11 +159,15 @@ class Fault:
         return replace(self, start_s=self.start_s + offset_s)
 
     def describe(self) -> str:
-        extra = {"delay": f", {self.delay_s * 1e3:g} ms late", "flood": f", {self.rate_hz:g} frames/s",
-                 "out_of_range": f", reads {self.value:g}" if self.value is not None else ", reads full scale"}
+        v = self.value
+        extra = {"delay": lambda: f", {self.delay_s * 1e3:g} ms late", "flood": lambda: f", {self.rate_hz:g} frames/s",
+                 "out_of_range": lambda: f", reads {v:g}" if v is not None else ", reads full scale",
+                 "offset": lambda: f", reads {v:+g} more", "drift": lambda: f", drifts {v:+g}/s",
+                 "gain": lambda: f", reads ×{v:g}", "leak": lambda: f", {v:g} m³/(s·Pa) across the pistons",
+                 "stick": lambda: f", DAM friction ×{v:g}", "valve_null": lambda: f", valve null {v:+g}"}
         end = f" for {self.duration_s:g} s" if math.isfinite(self.duration_s) else ""
         every = f" every {self.every_s:g} s" if self.every_s else ""
-        return f"fault {self.label} from t = {self.start_s:g} s{end}{every}{extra.get(self.kind, '')}"
+        return f"fault {self.label} from t = {self.start_s:g} s{end}{every}{extra[self.kind]() if self.kind in extra else ''}"
 
 
 _SPEC_KEYS = ("delay_s", "value", "rate_hz", "every_s")
@@ -210,6 +244,31 @@ class FaultWindows:
             if now:
                 active.append(f)
         return active
+
+
+class PlantFaults:
+    """The plant faults among `faults`, applied to a simulated rig at each time (`apply` before its step):
+    the active ones together (friction factors multiplied, null shifts and leaks added)."""
+
+    def __init__(self, faults, on_event=None):
+        self.windows = FaultWindows(faults, PLANT_KINDS, on_event)
+        self._applied = (1.0, 0.0, 0.0)
+
+    def __bool__(self) -> bool:
+        return bool(self.windows.faults)
+
+    def apply(self, rig, t_s: float) -> None:
+        friction, null, leak = 1.0, 0.0, 0.0
+        for f in self.windows.update(t_s):
+            if f.kind is K.STICK:
+                friction *= f.value
+            elif f.kind is K.VALVE_NULL:
+                null += f.value
+            else:
+                leak += f.value
+        if (friction, null, leak) != self._applied:
+            self._applied = (friction, null, leak)
+            rig.set_plant_faults(friction, null, leak)
 
 
 def _channel_frames() -> dict[str, tuple[int, str]]:
@@ -384,6 +443,7 @@ class FaultyDaq(DaqBackend):
         db = load_database()
         frames = _channel_frames()
         self._full_scale = {c: db.get_message_by_frame_id(i).get_signal_by_name(s).maximum for c, (i, s) in frames.items()}
+        self._zero = [ATMOSPHERE_PA if c.endswith("_pa") else 0.0 for c in CHANNELS]  # what a gain scales about
 
     # The lifecycle and what a run records are the inner backend's.
     def _follow(self, status):
@@ -435,6 +495,13 @@ class FaultyDaq(DaqBackend):
                     m.values[k] = f.value if f.value is not None else self._full_scale[CHANNELS[k]]
                 elif f.kind is K.NAN:
                     m.values[k] = math.nan
+                elif f.kind is K.OFFSET:
+                    m.values[k] += f.value
+                elif f.kind is K.DRIFT:
+                    m.values[k] += f.value * (t - t0)
+                elif f.kind is K.GAIN:
+                    zero = self._zero[k]
+                    m.values[k] = zero + f.value * (m.values[k] - zero)
                 else:  # drop, stop_rig: no new data, the last value ageing
                     m.values[k] = value
                     m.fresh[k] = False
@@ -460,6 +527,9 @@ def with_faults(backend: DaqBackend, faults, on_event=None) -> DaqBackend:
     native = [f for f in faults if f.kind in backend.fault_kinds]
     rest = [f for f in faults if f.kind not in backend.fault_kinds]
     refused = [f for f in rest if f.kind not in VALUE_KINDS]
+    if refused and refused[0].kind in PLANT_KINDS:
+        raise FaultError(f"fault {refused[0].label}: a fault of the simulated rig; the {backend.name} backend's rig "
+                         "applies its own (vdlm-hil rig --fault)")
     if refused:
         why = backend.no_frames_hint or f"the {backend.name} backend cannot apply it"
         raise FaultError(f"fault {refused[0].label}: works on frames; {why}")

@@ -41,10 +41,13 @@ COUNT_FIELDS = ("actuator1_cap_counts", "actuator1_rod_counts", "actuator2_cap_c
 class RigNode:
     """One simulated rig on one python-can bus; `tick` is one period, `run` the paced loop."""
 
-    def __init__(self, bus: can.BusABC, rig: Rig, settings: NodeSettings = NodeSettings(), keep_truth: bool = False):
+    def __init__(self, bus: can.BusABC, rig: Rig, settings: NodeSettings = NodeSettings(), keep_truth: bool = False,
+                 plant_faults=None):
+        """`plant_faults`: a `drivers.faults.PlantFaults` applied to the rig at each tick's time."""
         self.bus = bus
         self.rig = rig
         self.settings = settings
+        self.plant_faults = plant_faults
         self.codec = FrameCodec(receives=("HilValveCommand", "HilOperatingPoint", "HilHeartbeat"))
         self._speed = self.codec.message("RigShaft").get_signal_by_name("ShaftSpeed")
         self._retracted_m = rig.proto.servo.actuator_retracted_l14_m
@@ -99,6 +102,8 @@ class RigNode:
             self.state = "SafeValve"
         else:
             self.state = "Running"
+        if self.plant_faults:
+            self.plant_faults.apply(self.rig, now_s)
         self.rig.step(self.valve_command, self.settings.period_s)
         readings = self.rig.sensors()
         self._publish(readings, now_s)

@@ -7,8 +7,9 @@ through the rig's sensor models and the nominal calibration, as frames from the 
 
 Lifecycle: `configure` builds the rig (when given a factory) and loads its compiled kernels by
 stepping a copy once (~10 ms, off the loop's schedule); `activate` checks the first reading;
-`deactivate` applies the safe command for one period (as a bus backend sends it once). Faults: none of its own (no
-frames); the value faults of `drivers.faults.FaultyDaq` apply.
+`deactivate` applies the safe command for one period (as a bus backend sends it once). Faults: the plant faults
+(`drivers.faults.PLANT_KINDS`) on the rig, no frame faults (no frames); the value faults of
+`drivers.faults.FaultyDaq` apply.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from drivers.faults import PLANT_KINDS, PlantFaults
 from drivers.daq import CHANNELS, DaqBackend, DaqError, Measurement, RunSetup, no_more_options
 from plant.rig import Rig
 
@@ -38,6 +40,7 @@ class SimDaq(DaqBackend):
     """The in-process simulated rig behind the DAQ interface; `rig` stays reachable for tests."""
 
     name = "sim"
+    fault_kinds = PLANT_KINDS
     no_frames_hint = "the sim backend has no frames (use --backend virtual)"
 
     def __init__(self, rig: Rig | Callable[[], Rig], period_s: float = 1e-3, calibration=None):
@@ -51,6 +54,10 @@ class SimDaq(DaqBackend):
         self.calibration = None if calibration is None or calibration.is_identity else calibration
         self.period_s = period_s
         self.measurement = Measurement(rig_alive=True)
+        self._plant = PlantFaults(())
+
+    def apply_faults(self, faults, on_event) -> None:
+        self._plant = PlantFaults(faults, on_event)
 
     @classmethod
     def from_options(cls, config, period_s: float, *, rig=None, params=None, **options) -> SimDaq:
@@ -87,6 +94,8 @@ class SimDaq(DaqBackend):
         return m
 
     def _write(self, t_s: float, period_s: float, valve_command: float) -> None:
+        if self._plant:
+            self._plant.apply(self.rig, t_s)
         self.rig.step(float(np.clip(valve_command, -1.0, 1.0)), period_s)
 
     def set_operating_point(self, speed_rpm: float, delta_p_pa: float) -> None:

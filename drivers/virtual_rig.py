@@ -6,7 +6,7 @@ Every frame goes the real way (cantools encoding, counters, checksums, python-ca
 command stamped t_s, and the next `read(t_s', …)` ticks the node at t_s' (one rig period: the rig
 stepped, its frames sent) before the `can` backend takes them, so a run is as fast as the computer
 and the same every time. That makes frame faults (`drivers.faults.FaultyBus` on the node's side)
-deterministic; `stop_rig` stops ticking the node (no frames, no heartbeat, the rig held where it was).
+deterministic; the plant faults change the node's rig (`RigNode`); `stop_rig` stops ticking the node (no frames, no heartbeat, the rig held where it was).
 
 Lifecycle: `configure` builds the rig (when given a factory), warms its kernels, opens the bus and
 ticks the node once, one period before the run's clock starts (its first frames and heartbeat);
@@ -23,7 +23,7 @@ import can
 
 from drivers.can_daq import CanDaq
 from drivers.daq import DaqBackend, DaqError, Measurement, RunSetup, Status, no_more_options
-from drivers.faults import FRAME_KINDS, FaultKind, FaultWindows, FaultyBus
+from drivers.faults import FRAME_KINDS, PLANT_KINDS, FaultKind, FaultWindows, FaultyBus, PlantFaults
 from drivers.rig_node import RigNode
 from drivers.sim import simulated_rig_factory
 from plant.rig import Rig
@@ -35,7 +35,7 @@ class VirtualRigDaq(DaqBackend):
     """See the module docstring; `node` (and `node.rig`) stay reachable for tests."""
 
     name = "virtual"
-    fault_kinds = FRAME_KINDS | {FaultKind.STOP_RIG}
+    fault_kinds = FRAME_KINDS | PLANT_KINDS | {FaultKind.STOP_RIG}
 
     def __init__(self, rig, settings, period_s: float = 1e-3, calibration=None):
         """`rig`: the rig, or a function that builds it at `configure`; `settings`: the node's
@@ -87,7 +87,7 @@ class VirtualRigDaq(DaqBackend):
         self._stops = FaultWindows(self._faults, frozenset((FaultKind.STOP_RIG,)), self._on_fault)
         node_bus = can.Bus(interface="virtual", channel=self.channel, preserve_timestamps=True)
         self.bus = FaultyBus(node_bus, self._faults, lambda: self.clock_s, side="send", on_event=self._on_fault)
-        self.node = RigNode(self.bus, rig, self._settings)
+        self.node = RigNode(self.bus, rig, self._settings, plant_faults=PlantFaults(self._faults, self._on_fault))
         if self.daq.configure() is not Status.SUCCESS:
             self.bus.shutdown()
             raise DaqError(self.daq.reason)

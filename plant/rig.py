@@ -14,6 +14,11 @@ The substeps of one `step` run in one compiled call (`plant.rig_kernel`).
 
 `as_built` (`plant.parameters.AsBuilt`) makes this unit differ from the nominal model: per-lobe
 lift errors, a stroke lengthened by a yielding linkage, other friction. Nominal by default.
+
+Plant faults (`set_plant_faults`, the fault layers' `leak`, `stick`, `valve_null`) change the rig while
+it runs, outside the compiled kernel: the valve's null shift is added to the command at the valve's
+input, the DAM's friction is scaled in the constants the kernel is passed, and the leakage across the
+actuators' pistons is one step after the kernel's substeps (`ServoCircuit.leak_across_pistons`).
 """
 
 from __future__ import annotations
@@ -88,6 +93,7 @@ class Rig:
         phase = stroke_phase(np.array([0.0]), n, self.kin.n_lobes, self.rotation)[:, 0]
         self.cylinder_p = np.where(np.sin(phase) > 0, self.p_high, self.p_low)
         self.servo = initial_state(self.circuit)
+        self.friction_factor, self.valve_null, self.piston_leak_m3_s_pa = 1.0, 0.0, 0.0  # no plant fault
         self._args = self._kernel_args()
         self.servo[:] = self._balanced_chambers()
 
@@ -145,7 +151,8 @@ class Rig:
         tables = (m.l14_grid, m.period, self.kin.lobe_period, self.kin.module_angles, self.lift_factor, m.mass, m.c_ll,
                   m.c_lw, m.c_ww, m.pressure_coefficient, m.piston_s, m.piston_s_per_rad, m.area_m2, m.case_pa)
         lo, hi = self.kin.l14_range_m
-        friction = (self.seal_n, self.pin_ratio, STICK_SPEED_M_S, lo, hi)  # the lock goes in per call
+        friction = (self.seal_n * self.friction_factor, self.pin_ratio * self.friction_factor, STICK_SPEED_M_S, lo,
+                    hi)  # the lock goes in per call
         cylinder = (cyl.dead_volume_m3, cyl.discharge_coefficient * math.sqrt(2.0 / cyl.density_kg_m3),
                     cyl.inlet_area_max_m2, cyl.outlet_area_max_m2, cyl.inlet_open_rad, cyl.inlet_close_rad,
                     cyl.outlet_open_rad, cyl.outlet_close_rad, cyl.valve_ramp_rad,
@@ -161,12 +168,22 @@ class Rig:
         if status != OK:
             raise RuntimeError(f"rig at t = {self.t:.6f} s: a cylinder pressure step found no solution")
 
+    def set_plant_faults(self, friction_factor: float = 1.0, valve_null: float = 0.0, piston_leak_m3_s_pa: float = 0.0) -> None:
+        """Plant faults from now on (module docstring); the defaults are the healthy rig."""
+        if friction_factor != self.friction_factor:
+            self.friction_factor = float(friction_factor)
+            self._args = self._kernel_args()
+        self.valve_null, self.piston_leak_m3_s_pa = float(valve_null), float(piston_leak_m3_s_pa)
+
     def step(self, valve_command: float, dt_s: float) -> None:
         """Advance the true state by dt_s [s] with the servo valve commanded to valve_command (-1 … 1)."""
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
         n = max(1, int(math.ceil(dt_s / self.substep_s - 1e-9)))
-        self.advance_substeps(n, dt_s / n, min(max(float(valve_command), -1.0), 1.0))
+        command = min(max(float(valve_command), -1.0), 1.0)
+        self.advance_substeps(n, dt_s / n, min(max(command + self.valve_null, -1.0), 1.0))
+        if self.piston_leak_m3_s_pa:
+            self.circuit.leak_across_pistons(self.servo, self.l14, self.piston_leak_m3_s_pa, dt_s)
 
     t = property(lambda self: float(self.dam[T]), doc="time [s]")
     cam = property(lambda self: float(self.dam[CAM]), doc="cam (shaft) angle [rad], unwrapped")

@@ -83,6 +83,22 @@ class ServoCircuit:
         x = l14_m - self.retracted_l14_m
         return self.cap_dead_m3 + self.cap_area_m2 * x, self.rod_dead_m3 + self.rod_area_m2 * (self.stroke_m - x)
 
+    def leak_across_pistons(self, state: np.ndarray, l14_m: float, coefficient_m3_s_pa: float, dt_s: float) -> None:
+        """Internal leakage cap ↔ rod across the actuators' pistons (a worn seal: laminar, Q = C·(p_cap − p_rod),
+        C for all actuators together) over dt_s, on `state` in place. The pressure difference relaxes
+        exactly (exponentially, rate C·(beta_cap/V_cap + beta_rod/V_rod)) so that any C is stable at the
+        rig's 1 ms step; it is applied after the step's substeps (the leak is slow beside them)."""
+        if not coefficient_m3_s_pa > 0:
+            return
+        v_cap, v_rod = self.volumes_m3(l14_m)
+        k_cap = 1.0 / (fluid_state(state[2], *self.fluid)[1] * v_cap)  # beta/V [Pa/m³]
+        k_rod = 1.0 / (fluid_state(state[3], *self.fluid)[1] * v_rod)
+        k = k_cap + k_rod
+        d = state[2] - state[3]
+        moved = d * (1.0 - math.exp(-coefficient_m3_s_pa * k * dt_s)) / k  # oil volume cap → rod [m³]
+        state[2] -= k_cap * moved
+        state[3] += k_rod * moved
+
     def force_n(self, cap_pressure_pa: float, rod_pressure_pa: float) -> float:
         """Hydraulic force of all actuators, positive extending."""
         return actuator_force_n(cap_pressure_pa, rod_pressure_pa, self.cap_area_m2, self.rod_area_m2)

@@ -9,7 +9,8 @@ on --host/--port (127.0.0.1 unless another address is asked for): the bus across
 machine without SocketCAN. Any other python-can interface is opened as a client of that bus.
 `--fault SPEC` (repeatable, `drivers.faults`; times from the node's start) puts a frame fault on
 what the node sends: drop, delay or corrupt a channel's frames, freeze it or push it out of range,
-flood the bus with foreign ids. The first line on stdout says where the node is (`start_rig_process` reads it); SIGINT/SIGTERM
+flood the bus with foreign ids; or a plant fault on its rig (leak, stick, valve_null: `drivers.faults`).
+The first line on stdout says where the node is (`start_rig_process` reads it); SIGINT/SIGTERM
 stop it cleanly with a summary line.
 """
 
@@ -46,7 +47,7 @@ def add_parser(sub) -> None:
     p.add_argument("--duration-s", type=float, help="stop after this long (default: run until SIGINT/SIGTERM)")
     p.add_argument("--truth-log", help="on stop, write the rig's true values per period to this .npz")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="a frame fault on what the node sends, KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value] (repeatable)")
+                   help="a frame fault on what the node sends or a plant fault of its rig, KIND[:CHANNEL][@START_S[+DURATION_S]][,key=value] (repeatable)")
     from vdlm_hil.run.realtime import add_arguments as add_realtime_arguments
 
     add_realtime_arguments(p)
@@ -57,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from drivers.calibration import load_rig_config
     from drivers.can_daq import open_bus
     from drivers.daq import DaqError
-    from drivers.faults import FRAME_KINDS, FaultError, FaultyBus, parse_fault
+    from drivers.faults import FRAME_KINDS, PLANT_KINDS, FaultError, FaultyBus, PlantFaults, parse_fault
     from drivers.rig_node import RigNode
     from drivers.socketcand_server import DEFAULT_PORT, SocketcandServerBus
     from plant.parameters import load_prototype
@@ -68,10 +69,10 @@ def run(args: argparse.Namespace) -> int:
     except FaultError as exc:
         print(f"vdlm-hil rig: {exc}", file=sys.stderr)
         return 2
-    unsupported = [f.label for f in faults if f.kind not in FRAME_KINDS]
+    unsupported = [f.label for f in faults if f.kind not in FRAME_KINDS | PLANT_KINDS]
     if unsupported:
-        print(f"vdlm-hil rig: --fault {unsupported[0]}: the node applies frame faults only "
-              f"({', '.join(sorted(FRAME_KINDS))}); stop the node itself to stop it", file=sys.stderr)
+        print(f"vdlm-hil rig: --fault {unsupported[0]}: the node applies frame and plant faults only "
+              f"({', '.join(sorted(FRAME_KINDS | PLANT_KINDS))}); stop the node itself to stop it", file=sys.stderr)
         return 2
     config = load_rig_config(args.config)
     proto = load_prototype(args.params)
@@ -109,10 +110,12 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     start = time.time()
-    node_bus = FaultyBus(bus, faults, lambda: time.time() - start, side="send") if faults else bus
+    frame_faults = [f for f in faults if f.kind in FRAME_KINDS]
+    node_bus = FaultyBus(bus, frame_faults, lambda: time.time() - start, side="send") if frame_faults else bus
+    plant = PlantFaults([f.shifted(start) for f in faults if f.kind in PLANT_KINDS])  # the node ticks on time.time()
     try:
         rig = Rig(proto, node.speed_rpm, node.delta_p_pa, seed=node.seed, as_built=config.as_built)
-        emulator = RigNode(node_bus, rig, node, keep_truth=args.truth_log is not None)
+        emulator = RigNode(node_bus, rig, node, keep_truth=args.truth_log is not None, plant_faults=plant)
         grant = rt.enter()
         rt.adopt_threads()  # the socketcand server's thread beside the node's, just below it
         print(f"vdlm-hil rig: {where}, period {node.period_s * 1e3:g} ms, seed {node.seed}; {grant.describe()}", flush=True)
