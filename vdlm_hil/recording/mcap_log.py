@@ -151,6 +151,10 @@ def _column(values: np.ndarray) -> list:
     return out
 
 
+RESIDUAL_TOPIC = "/residual/twin"
+"""The twin's residuals and residual alarms (`vdlm_hil.twin`), one message per loop record."""
+
+
 class McapSink:
     """`SampleSink` writing one run's MCAP file; see the module docstring."""
 
@@ -228,6 +232,30 @@ class McapSink:
                 self._chunk_t0 = t[0]
             if time.monotonic() - self._last_flush >= self.flush_interval_s or t[-1] - self._chunk_t0 >= self.max_chunk_span_s:
                 self.flush()
+
+    def write_residuals(self, residuals: np.ndarray) -> None:
+        """The twin's residuals (`vdlm_hil.twin.RESIDUAL_DTYPE`) on their own channel, `/residual/twin`
+        (registered with the first batch: a run without the twin has none)."""
+        from vdlm_hil.twin import RESIDUAL_UNITS
+
+        w = self._writer
+        names = residuals.dtype.names
+        if RESIDUAL_TOPIC not in self.counts:
+            schema = {"type": "object", "title": RESIDUAL_TOPIC,
+                      "properties": {n: {"type": ["number", "null"] if residuals.dtype[n].kind == "f" else "integer"}
+                                     for n in names}}
+            sid = w.register_schema(RESIDUAL_TOPIC, "jsonschema", json.dumps(schema).encode())
+            units = {"period": "", "t_s": "s", "alarm_bits": ""} | RESIDUAL_UNITS
+            self._residual_channel = w.register_channel(RESIDUAL_TOPIC, "json", sid, {"units": json.dumps(units)})
+            self._residual_template = "{" + ",".join(f'"{n}":%r' for n in names) + "}"
+            self.counts[RESIDUAL_TOPIC] = 0
+        rows = list(zip(*(_column(residuals[n]) for n in names)))
+        t, period = residuals["t_s"].tolist(), residuals["period"].tolist()
+        for k, row in enumerate(rows):
+            stamp = self._stamp(t[k])
+            w.add_message(self._residual_channel, stamp, (self._residual_template % row).encode(), stamp,
+                          period[k] & 0xFFFFFFFF)
+        self.counts[RESIDUAL_TOPIC] += len(rows)
 
     def _write_event(self, event: Event) -> None:
         d = event.to_dict()
@@ -328,3 +356,28 @@ def read_run(path: str | Path) -> tuple[np.ndarray, list[Event], dict]:
             samples[name] = values
     metadata = dict(start, stop=stop, complete=complete and stop is not None)
     return samples, events, metadata
+
+
+def read_residuals(path: str | Path) -> np.ndarray | None:
+    """The twin's residual records of a run's MCAP file (`RESIDUAL_TOPIC`, `vdlm_hil.twin.RESIDUAL_DTYPE`
+    sorted by period), None for a run logged without the twin."""
+    from mcap.reader import make_reader
+
+    from vdlm_hil.twin import RESIDUAL_DTYPE
+
+    rows = {}
+    with open(path, "rb") as f:
+        try:
+            for _, _, message in make_reader(f).iter_messages(topics=[RESIDUAL_TOPIC]):
+                body = json.loads(message.data)
+                rows[body["period"]] = body
+        except (McapError, EOFError, ValueError, KeyError, struct.error, ZstdError):
+            pass  # a truncated tail: what was read
+    if not rows:
+        return None
+    out = np.zeros(len(rows), RESIDUAL_DTYPE)
+    bodies = [rows[p] for p in sorted(rows)]
+    for name in RESIDUAL_DTYPE.names:
+        values = [b[name] for b in bodies]
+        out[name] = [math.nan if v is None else v for v in values] if RESIDUAL_DTYPE[name].kind == "f" else values
+    return out

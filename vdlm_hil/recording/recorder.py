@@ -24,6 +24,10 @@ sink failure down the pipe; a logger process that ended or stopped taking batche
 loop checks the flag every period (`ControlLoop.stop_flag`) and stops with the valve safe. If the
 loop's process dies, the child sees its pipe close and finishes the files with the stop reason "fail: …".
 
+With a twin (`vdlm_hil.twin.TwinStage`), each batch goes through it first: the residuals to the
+sinks that have `write_residuals`, the residual alarms' changes to `on_residual_alarm` (in the
+recorder's thread; from the child, down the pipe and handed on at the next drain, within ~0.1 s).
+
 Sinks are called from one thread: `open` when the recorder starts (start() waits for it and
 re-raises its error), `write` per batch, `close` with the stop reason after the final drain.
 """
@@ -97,8 +101,9 @@ class SinkGroup:
     """The sinks of one run, called together; a sink that raises is dropped and the others are told."""
 
     def __init__(self, sinks: list[SampleSink], report: RecorderReport,
-                 on_error: Callable[[str, str], None] | None = None):
+                 on_error: Callable[[str, str], None] | None = None, twin=None):
         self.sinks = list(sinks)
+        self.twin = twin  # a `vdlm_hil.twin.TwinStage`, or None
         self.on_error = on_error  # called with (sink name, error) on each sink's failure
         self.names = sink_names(self.sinks)
         self.report = report
@@ -109,6 +114,8 @@ class SinkGroup:
 
     def open(self, metadata: dict) -> None:
         """Open every sink; if one cannot, close those opened with that cause and re-raise."""
+        if self.twin is not None:
+            self.twin.open()
         for k, sink in enumerate(self.sinks):
             try:
                 sink.open(metadata)
@@ -124,7 +131,10 @@ class SinkGroup:
         if len(samples):
             self._last_t = float(samples["t_s"][-1])
         events, self._faults = self._faults + list(events), []
+        residuals = self.twin.process(samples) if self.twin is not None and len(samples) else None
         for k, sink in enumerate(self.sinks):
+            if residuals is not None and hasattr(sink, "write_residuals"):
+                self._call(k, sink.write_residuals, residuals)
             t0 = time.perf_counter()
             self._call(k, sink.write, samples, events)
             spent, name = time.perf_counter() - t0, self.names[k]
@@ -169,7 +179,7 @@ class Recorder:
 
     def __init__(self, ring: SampleRing, events: EventLog, sinks: list, *, process: bool = False,
                  period_s: float = DRAIN_PERIOD_S, slice_samples: int = SLICE_SAMPLES, yield_s: float = YIELD_S,
-                 cpus: tuple[int, ...] | None = None, nice: int = LOGGER_NICE):
+                 cpus: tuple[int, ...] | None = None, nice: int = LOGGER_NICE, twin=None, on_residual_alarm=None):
         if not period_s > 0 or slice_samples < 1:
             raise ValueError(f"period_s must be > 0 and slice_samples >= 1, got {period_s!r}, {slice_samples!r}")
         self.ring, self.events = ring, events
@@ -179,6 +189,7 @@ class Recorder:
         self.failed = StopFlag()
         self.cpus, self.nice = cpus, nice  # the logger process's
         self._sinks = list(sinks)
+        self.twin, self.on_residual_alarm = twin, on_residual_alarm
         self._target: SinkGroup | _ChildLink | None = None
         self._cursor = ring.cursor()
         self._event_cursor = events.cursor()
@@ -202,9 +213,12 @@ class Recorder:
         if self._thread is not None:
             raise RuntimeError("recorder already started")
         if self.process:
-            self._target = _ChildLink(self._sinks, metadata, self.cpus, self.nice)  # raises if the child cannot open its sinks
+            self._target = _ChildLink(self._sinks, metadata, self.cpus, self.nice, self.twin,
+                                      self.on_residual_alarm)  # raises if the child cannot open its sinks
         else:
-            self._target = SinkGroup(self._sinks, self.report, self._sink_failed)
+            if self.twin is not None:
+                self.twin.on_alarm = self.on_residual_alarm
+            self._target = SinkGroup(self._sinks, self.report, self._sink_failed, self.twin)
         opened = threading.Event()
         failure: list[BaseException] = []
         self._thread = threading.Thread(target=self._run, args=(metadata, opened, failure), name="vdlm-hil recorder",
@@ -283,10 +297,11 @@ class _ChildLink:
     """The parent's end of the logger process: starts it, forwards batches, collects its report."""
 
     def __init__(self, factories: list[Callable[[], SampleSink]], metadata: dict, cpus: tuple[int, ...] | None = None,
-                 nice: int = LOGGER_NICE):
+                 nice: int = LOGGER_NICE, twin=None, on_residual_alarm=None):
         ctx = multiprocessing.get_context("spawn")  # no fork of a threaded, numba-laden process
         self._conn, child_conn = ctx.Pipe()
-        self._proc = ctx.Process(target=_child_main, args=(child_conn, factories, metadata, cpus, nice),
+        self.on_residual_alarm = on_residual_alarm
+        self._proc = ctx.Process(target=_child_main, args=(child_conn, factories, metadata, cpus, nice, twin),
                                  name="vdlm-hil logger", daemon=True)
         self._proc.start()
         child_conn.close()
@@ -312,6 +327,8 @@ class _ChildLink:
                 message = self._conn.recv()
                 if message[0] == "failed":
                     on_failure(*message[1:])
+                elif message[0] == "residual" and self.on_residual_alarm is not None:
+                    self.on_residual_alarm(message[1])
         except (EOFError, OSError):
             pass
         if not self._proc.is_alive():
@@ -347,7 +364,7 @@ def _exit_on_sigterm(signum, frame):
     raise SystemExit("SIGTERM")
 
 
-def _child_main(conn, factories, metadata, cpus=None, nice=LOGGER_NICE) -> None:
+def _child_main(conn, factories, metadata, cpus=None, nice=LOGGER_NICE, twin=None) -> None:
     """The logger process: build and open the sinks, write what arrives, report each sink failure at
     once, close on "stop" or when the parent's end of the pipe closes (the loop's process died)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle; it then stops us
@@ -365,8 +382,16 @@ def _child_main(conn, factories, metadata, cpus=None, nice=LOGGER_NICE) -> None:
         except (BrokenPipeError, OSError):
             pass
 
+    def residual(change) -> None:
+        try:
+            conn.send(("residual", change))
+        except (BrokenPipeError, OSError):
+            pass
+
+    if twin is not None:
+        twin.on_alarm = residual
     try:
-        group = SinkGroup([make() for make in factories], report, failed)
+        group = SinkGroup([make() for make in factories], report, failed, twin)
         group.open(metadata)
     except BaseException as exc:
         try:

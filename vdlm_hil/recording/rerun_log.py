@@ -38,6 +38,8 @@ from vdlm_hil.run.samples import Event
 
 APPLICATION_ID = "vdlm-hil"
 MEASURED, MODEL = "/measured", "/model"
+RESIDUAL = "/residual"
+"""The twin's residuals, `/residual/<name>` (`vdlm_hil.twin.RESIDUALS`)."""
 EVENTS_ENTITY = "/events"
 LINKAGE_RATE_HZ = 30.0
 """Display rate of the linkage drawing: smooth to the eye, ~1 kinematic solve per 33 ms of data."""
@@ -85,7 +87,8 @@ def default_blueprint() -> rrb.Blueprint:
     left = rrb.Vertical(*(_series_view(t, f) for t, f in FIG8_ROWS), name="Fig 8")
     right = rrb.Vertical(
         rrb.Spatial2DView(name="linkage", origin="/", contents=[f"+ {MEASURED}/linkage", f"+ {MODEL}/linkage"]),
-        rrb.Tabs(*(_series_view(t, f) for t, f in LOOP_PANELS)),
+        rrb.Tabs(*(_series_view(t, f) for t, f in LOOP_PANELS),
+                 rrb.TimeSeriesView(name="residuals (the twin) [Pa, m, m^3/s]", origin="/", contents=[f"+ {RESIDUAL}/**"])),
         rrb.TextLogView(name="events", origin=EVENTS_ENTITY),
         row_shares=[3, 2, 1],
     )
@@ -389,6 +392,7 @@ class RerunSink:
         self._last_t = 0.0
         self._pending: list[np.ndarray] = []
         self._pending_n = 0
+        self._residuals_pending: list[np.ndarray] = []
         self._last_send = 0.0
 
     @classmethod
@@ -444,8 +448,24 @@ class RerunSink:
         if events:
             self._apply([self._events_call(events)])
 
+    def write_residuals(self, residuals: np.ndarray) -> None:
+        """The twin's residuals (`vdlm_hil.twin.RESIDUAL_DTYPE`), sent with the samples."""
+        self._residuals_pending.append(residuals)
+
+    def _residual_calls(self) -> list[tuple]:
+        from vdlm_hil.twin import LIMITS, RESIDUALS
+
+        if not self._residuals_pending:
+            return []
+        r = np.concatenate(self._residuals_pending)
+        self._residuals_pending = []
+        indexes = _indexes(r["t_s"])
+        return [("send_columns", (f"{RESIDUAL}/{name}",), {"indexes": indexes, "columns": rr.Scalars.columns(scalars=r[name])})
+                for name in RESIDUALS + LIMITS]
+
     def _send_pending(self) -> None:
         if not self._pending:
+            self._apply(self._residual_calls())
             return
         samples = np.concatenate(self._pending)
         self._pending, self._pending_n = [], 0
@@ -454,6 +474,7 @@ class RerunSink:
                   {"indexes": indexes, "columns": rr.Scalars.columns(scalars=samples[f.name].astype(np.float64))})
                  for f in self._fields]
         calls += self._linkage_calls(samples)
+        calls += self._residual_calls()
         self._apply(calls)
         self._last_send = time.monotonic()
 

@@ -4,7 +4,8 @@
                     initial_displacement (sim backend: the sensor units' seed and where the rig starts)
     [controller]    kp_per_m, ki_per_m_s, u_min, u_max        (vdlm_hil.run.controller.PiGains)
     [safety]        safe_valve_command, stale_periods, max_actuator_pressure_pa, position_margin_m,
-                    overrun_budget, overrun_window_s, frozen_periods, foreign_frames_per_period (vdlm_hil.run.safety.SafetyConfig); [[safety.alarm]] extra alarms
+                    overrun_budget, overrun_window_s, frozen_periods, foreign_frames_per_period, residual_action
+                    (vdlm_hil.run.safety.SafetyConfig); [[safety.alarm]] extra alarms
                     (name, signal, low, high, hysteresis, persistence_s, action)
     [[step]]        name, speed_rpm, delta_p_pa, displacement (fraction of full), duration_s,
                     settling_time_s (optional: the move from the previous setpoint follows the paper's
@@ -65,7 +66,7 @@ from drivers.faults import Fault, FaultError, fault_from_table
 from plant.errors import UserError
 from plant.parameters import shipped_names, shipped_or_path
 from vdlm_hil.run.controller import PiGains
-from vdlm_hil.run.safety import AlarmSpec, SafetyConfig
+from vdlm_hil.run.safety import ACTIONS, AlarmSpec, SafetyConfig
 
 CAMPAIGNS_DIR = Path(files("vdlm_hil") / "campaigns")
 """The campaigns shipped as package data; `load_campaign("NAME")` finds them by name."""
@@ -209,8 +210,8 @@ def _known_keys(where: str, table: dict, allowed: tuple[str, ...], prefix: str =
 _REQUIRED = object()
 _CAMPAIGN_KEYS = ("name", "operator", "rig", "description", "period_s", "seed", "initial_displacement")
 _CONTROLLER_KEYS = tuple(f.name for f in fields(PiGains))
-_SAFETY_FIELDS = tuple(f for f in fields(SafetyConfig) if f.name != "extra")  # [[safety.alarm]] gives `extra`
-_SAFETY_KEYS = (*(f.name for f in _SAFETY_FIELDS), "alarm")
+_SAFETY_FIELDS = tuple(f for f in fields(SafetyConfig) if f.name not in ("extra", "residual_action"))  # numbers; [[safety.alarm]] gives `extra`
+_SAFETY_KEYS = (*(f.name for f in _SAFETY_FIELDS), "residual_action", "alarm")
 _ALARM_KEYS = tuple(f.name for f in fields(AlarmSpec) if f.name != "setting")  # `setting`: for the standard alarms only
 _STEP_KEYS = ("name", "speed_rpm", "delta_p_pa", "displacement", "duration_s", "settling_time_s", "dither_amplitude_m",
               "dither_period_s", "criteria", "fault")
@@ -327,6 +328,11 @@ def _safety(path: Path, data: dict, period_s: float, campaign_s: float) -> Safet
         value = _number(where, table, f.name, None, check=check, problem=problem, integer=f.type == "int")
         if value is not None:
             values[f.name] = value
+    if "residual_action" in table:
+        action = table["residual_action"]
+        if action not in ACTIONS:
+            raise CampaignError(f"{where} residual_action: must be one of {', '.join(ACTIONS)}, got {action!r}")
+        values["residual_action"] = action
     window_s = values.get("overrun_window_s", SafetyConfig.overrun_window_s)
     most = math.floor(window_s / period_s / 2)  # a loop behind on every period overruns every other one
     if values.get("overrun_budget", SafetyConfig.overrun_budget) >= most:

@@ -128,6 +128,7 @@ class ControlLoop:
         self.overruns = 0
         self.skipped = 0
         self.logs_behind = None  # in simulated time: records committed and not yet taken by the recorder
+        self.lead_periods = SIMULATED_LEAD_PERIODS  # how far ahead of them (less where the recorder's twin decides alarms)
         self.stop_requested = ""  # set from a signal handler: the loop stops after the current period
         self.stop_flag = None  # an Event with a `reason` (the recorder's `failed`): checked every period, stops likewise
         self.interrupt = ""  # set by the operator's control (pause, skip): the step ends after the current period
@@ -174,7 +175,7 @@ class ControlLoop:
                 wake_ns = self.wait(deadline_ns)
                 t_s = (deadline_ns - self.start_ns) * 1e-9
             else:
-                if self.logs_behind is not None and k % 50 == 0:
+                if self.logs_behind is not None and k % 10 == 0:
                     self._wait_for_logs(stop_flag)
                 wake_ns = deadline_ns = time.perf_counter_ns()  # simulated time is never late
                 t_s = k * period_s
@@ -203,7 +204,7 @@ class ControlLoop:
 
     def _wait_for_logs(self, stop_flag) -> None:
         """Simulated time: sleep while the recorder is more than `SIMULATED_LEAD_PERIODS` behind."""
-        while self.logs_behind() > SIMULATED_LEAD_PERIODS and not (stop_flag is not None and stop_flag.is_set()):
+        while self.logs_behind() > self.lead_periods and not (stop_flag is not None and stop_flag.is_set()):
             time.sleep(1e-3)
 
     def run_period(self, k: int, t_s: float, wake_ns: int, deadline_ns: int, reference_m: float, step: int,

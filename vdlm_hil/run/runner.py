@@ -208,17 +208,25 @@ class _Progress:
         self.bar.close()
 
 
+TWIN_LEAD_PERIODS = 100
+SIMULATED_DRAIN_S = 0.01
+"""In simulated time the loop stays at most 100 periods (0.1 s of loop time) ahead of the records its
+recorder has taken, and the recorder drains every 10 ms: the twin's residual alarms reach the loop's
+safety within ~0.1 s of loop time, as in real time (the logger's pipe, a 50 ms drain)."""
+
+
 def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params: str | Path = DEFAULT_PARAMETER_FILE,
             rig_config_path: str | Path | None = None, bus_options: dict | None = None, pacing: str | None = None,
             logs: bool = True, viewer: bool = False, progress: bool = False, faults=(), realtime=None,
             viewer_url: str | None = None, viewer_port: int = 9876, operator: str | None = None,
-            socket_folder: str | Path | None = None) -> RunResult:
+            socket_folder: str | Path | None = None, twin: bool = True) -> RunResult:
     """Run a loaded campaign (see the module docstring); the run folder and its summary. `faults`:
     `drivers.faults.Fault`s on the run's clock, beside the campaign steps' own. `realtime`: a
     `RealtimeRequest` for a run paced in real time (default: SCHED_FIFO at the rig config's priority);
     `RealtimeRefused` if it is required and refused. `viewer_url`/`viewer_port`: the live view
     (`vdlm_hil.recording.rerun_log`); `operator`: who runs it (default the campaign's);
-    `socket_folder`: where the control socket of `vdlm-hil ctl` goes (`vdlm_hil.operator.channel`)."""
+    `socket_folder`: where the control socket of `vdlm-hil ctl` goes (`vdlm_hil.operator.channel`);
+    `twin`: the model beside the rig in the recorder (`vdlm_hil.twin`; False: without it, for a benchmark side by side)."""
     from drivers.calibration import SIM_RIG, load_rig_config
     from drivers.daq import DaqError, Pacing, RunSetup, Status
     from plant.kinematics import MotorKinematics
@@ -235,6 +243,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from vdlm_hil.run.samples import Event, EventKind, EventLog, SampleRing
     from vdlm_hil.recording.recorder import RecorderError
     from vdlm_hil.run.stops import LOG_WRITE_FAILED, RunStop
+    from vdlm_hil.twin import TwinStage
     from vdlm_hil.operator.sequencer import Sequencer, ring_capacity
     from vdlm_hil.operator.session import OperatorSession
 
@@ -295,7 +304,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         try:
             daq.start_trace(run_dir)
             if logs:
-                recorder = _recorder(ring, events, run_dir, proto, kin, rt, grant, viewer, viewer_port, viewer_url)
+                recorder = _recorder(ring, events, run_dir, proto, kin, rt, grant, viewer, viewer_port, viewer_url,
+                                     TwinStage(proto.source, campaign.period_s) if twin else None, safety.residual_alarm)
                 meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name) \
                     | {"operator": operator or campaign.operator}
                 with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command,
@@ -306,6 +316,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         loop.stop_flag = RunStop(daq, recorder)  # a failed sink, a lost link: the run stops, the valve safe
         if recorder is not None and pacing is not Pacing.REALTIME:
             loop.logs_behind = lambda: recorder.behind
+            loop.lead_periods = TWIN_LEAD_PERIODS
         if log_failure:
             wall_s, stop_reason, recorder_report = 0.0, log_failure, None
             events.append(Event(0.0, EventKind.STOP, log_failure, "valve_command", campaign.safety.safe_valve_command,
@@ -334,15 +345,29 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                           for a in sequencer.attempts])
     summary = _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
                        recorder_report)
+    if logs and twin:  # the twin ran beside the loop: its residuals per step (recomputed from the records, as it formed them)
+        _add_residuals(summary, ring.buffer[:ring.count], proto, campaign.period_s)
     summary["realtime"] = rt.grant.to_dict() if rt else None
     summary["operator"] = operator or campaign.operator
     write_summary(run_dir, summary, ring.buffer[:ring.count])
     return RunResult(run_dir, RunStatus(summary["status"]), summary["exit_code"], summary, ring.buffer[:ring.count], events.all())
 
 
-def _recorder(ring, events, run_dir: Path, proto, kin, rt, grant, viewer: bool, viewer_port: int, viewer_url):
+def _add_residuals(summary: dict, records, proto, period_s: float) -> None:
+    """Each step's residual summary (`vdlm_hil.twin.residual_summary`) into its summary row, `residuals`."""
+    from vdlm_hil.twin import recompute, residual_summary
+
+    rows = {row["step"]: row for row in residual_summary(recompute(records, proto, period_s), records["step"])}
+    for step in summary.get("steps", []):
+        row = rows.get(step.get("index"))
+        step["residuals"] = {k: v for k, v in row.items() if k != "step"} if row else None
+
+
+def _recorder(ring, events, run_dir: Path, proto, kin, rt, grant, viewer: bool, viewer_port: int, viewer_url,
+              twin=None, on_residual_alarm=None):
     """The recorder of run.mcap and run.rrd: its sinks in the logger process in real time (`rt`),
-    off the loop's interpreter lock, else in its thread."""
+    off the loop's interpreter lock, else in its thread; the twin (`vdlm_hil.twin`) beside them, its
+    residual alarms to `on_residual_alarm` (the loop's safety)."""
     from functools import partial
 
     from vdlm_hil.recording.mcap_log import McapSink
@@ -353,9 +378,11 @@ def _recorder(ring, events, run_dir: Path, proto, kin, rt, grant, viewer: bool, 
         return Recorder(ring, events, [partial(McapSink, run_dir / "run.mcap"),
                                        partial(RerunSink.from_parameters, run_dir / "run.rrd", proto.source,
                                                spawn=viewer, port=viewer_port, connect=viewer_url)],
-                        process=True, cpus=rt.logger_cpus, nice=LOGGER_NICE_BESIDE_FIFO if grant.fifo else LOGGER_NICE)
+                        process=True, cpus=rt.logger_cpus, nice=LOGGER_NICE_BESIDE_FIFO if grant.fifo else LOGGER_NICE,
+                        twin=twin, on_residual_alarm=on_residual_alarm)
     return Recorder(ring, events, [McapSink(run_dir / "run.mcap"),
-                                   RerunSink(run_dir / "run.rrd", kin, spawn=viewer, port=viewer_port, connect=viewer_url)])
+                                   RerunSink(run_dir / "run.rrd", kin, spawn=viewer, port=viewer_port, connect=viewer_url)],
+                    twin=twin, on_residual_alarm=on_residual_alarm, period_s=SIMULATED_DRAIN_S)
 
 
 def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None):

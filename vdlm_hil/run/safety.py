@@ -12,6 +12,12 @@ and clears when the signal is back inside by the hysteresis. Actions:
   next step with no such alarm active;
 - `abort`: safe state, and the run stops after this period.
 
+Residual alarms (`residual:<what>`, `vdlm_hil.twin`): the twin decides them off the loop, in the
+recorder (its thresholds, persistence and clearing are the twin's); `residual_alarm` hands each
+change over from the recorder's thread, and the next `check` takes it like any other alarm's trip or
+clear (one change per alarm per period, so a trip and its clear in one drain still show), with the
+action `[safety] residual_action` (`indicate` by default).
+
 Every trip and clear goes into the `EventLog` with time, channel, value, cause and action; an alarm
 built from a setting names it in its cause (e.g. "… above 200.5 ([safety] overrun_budget = 200 …)").
 
@@ -43,6 +49,7 @@ from enum import StrEnum
 from drivers.daq import CHANNEL_INDEX, CHANNELS, Measurement
 from vdlm_hil.run.estimator import Estimator
 from vdlm_hil.run.samples import Event, EventKind, EventLog
+from vdlm_hil.twin import ALARM_NAMES as RESIDUAL_ALARMS
 
 class AlarmAction(StrEnum):
     """What an alarm does when it trips; the values are the names in campaign files and events."""
@@ -65,7 +72,7 @@ BAD_FRAME_KINDS = ("wrong_dlc", "bad_checksum", "counter_stale", "out_of_range",
 def signal_names() -> tuple[str, ...]:
     """Every signal an alarm can watch."""
     return (*CHANNELS, *ESTIMATES, *(f"age_periods:{c}" for c in CHANNELS), *(f"frozen_periods:{c}" for c in CHANNELS),
-            "bad_frames", "foreign_frames", "overruns", "rig_alive")
+            "bad_frames", "foreign_frames", "overruns", "rig_alive", *RESIDUAL_ALARMS)
 
 
 @dataclass(frozen=True)
@@ -110,6 +117,7 @@ class SafetyConfig:
     # so 50 identical ones (0.4^50 for the Hall sensor at rest) are a stuck sensor, not a still rig.
     frozen_periods: int = 50
     foreign_frames_per_period: float = 4.0  # more frames of ids not in the DBC than the rig's own: a flooded bus
+    residual_action: AlarmAction = AlarmAction.INDICATE  # what a residual alarm of the twin does (module docstring)
     extra: tuple[AlarmSpec, ...] = field(default_factory=tuple)
 
     def __post_init__(self):
@@ -121,6 +129,9 @@ class SafetyConfig:
             raise ValueError(f"overrun_window_s must be > 0, got {self.overrun_window_s!r}")
         if not self.foreign_frames_per_period >= 0:
             raise ValueError("foreign_frames_per_period must be >= 0")
+        if self.residual_action not in ACTIONS:
+            raise ValueError(f"residual_action must be one of {', '.join(ACTIONS)}, got {self.residual_action!r}")
+        object.__setattr__(self, "residual_action", AlarmAction(self.residual_action))
         if not (self.max_actuator_pressure_pa > 0 and self.position_margin_m >= 0):
             raise ValueError("max_actuator_pressure_pa must be > 0 and position_margin_m >= 0")
 
@@ -143,6 +154,8 @@ class SafetyConfig:
         out.append(AlarmSpec("loop_overruns", "overruns", high=self.overrun_budget + 0.5, action=AlarmAction.ABORT,
                              setting=f"[safety] overrun_budget = {self.overrun_budget} overruns within "
                                      f"overrun_window_s = {self.overrun_window_s:g} s"))
+        out += [AlarmSpec(name, name, high=0.5, action=self.residual_action,
+                          setting=f"[safety] residual_action = {self.residual_action}") for name in RESIDUAL_ALARMS]
         return out + list(self.extra)
 
 
@@ -187,6 +200,23 @@ class Safety:
         self.last_safe_alarm_s = -math.inf  # the last trip or clear of a safe-state or abort alarm
         self.abort = False
         self.abort_cause = ""
+        self._residual = dict.fromkeys(RESIDUAL_ALARMS, 0.0)  # 1.0 while the twin holds the alarm active
+        self._residual_cause = dict.fromkeys(RESIDUAL_ALARMS, "")
+        self._residual_pending: deque[tuple] = deque()  # the twin's changes not yet taken
+
+    def residual_alarm(self, change: tuple) -> None:
+        """A residual alarm's change from the twin, (name, active, t_s, since_s, value, limit), from any
+        thread: taken by the next `check`."""
+        self._residual_pending.append(change)
+
+    def _take_residual_changes(self) -> None:
+        pending, seen = self._residual_pending, set()
+        while pending and pending[0][0] not in seen:
+            name, active, t_s, since_s, value, limit = pending.popleft()
+            seen.add(name)
+            self._residual[name] = 1.0 if active else 0.0
+            self._residual_cause[name] = (f"{name}: {value:.4g} beyond ±{limit:.4g} since t = {since_s:.3f} s, "
+                                          f"decided at t = {t_s:.3f} s" if active else "")
 
     def _reader(self, signal: str):
         if signal in CHANNEL_INDEX:
@@ -207,6 +237,8 @@ class Safety:
             return lambda: float(self.foreign_frames)
         if signal == "overruns":
             return lambda: float(len(self._overrun_times))
+        if signal in RESIDUAL_ALARMS:
+            return lambda: self._residual[signal]
         return lambda: 1.0 if self._m.rig_alive else 0.0
 
     @property
@@ -236,6 +268,8 @@ class Safety:
         """Evaluate every alarm on this period's measurement and estimate; the safe valve command if
         the safe state holds, else None."""
         self._m = m
+        if self._residual_pending:
+            self._take_residual_changes()
         times = self._overrun_times
         if self.overruns != self._overruns_seen:  # counted by the loop after its last check
             times.extend([t_s] * (self.overruns - self._overruns_seen))
@@ -280,7 +314,9 @@ class Safety:
                 continue
             a.active = True
             bits |= 1 << a.bit
-            if value < s.low:
+            if s.signal in self._residual_cause:
+                cause = self._residual_cause[s.signal]
+            elif value < s.low:
                 cause = f"{s.name}: {value:.6g} below {s.low:.6g}"
             elif value > s.high:
                 cause = f"{s.name}: {value:.6g} above {s.high:.6g}"

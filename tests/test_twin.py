@@ -1,0 +1,151 @@
+"""The twin beside the run (vdlm_hil/twin.py): faults inside the ranges detected by the residual
+alarms within the issue's latency goals where no limit alarm trips, no residual alarm on nominal runs,
+the residual channels in run.mcap and run.rrd.
+
+Fault sizes (the default campaign, simulated time, the recorder's twin deciding and the loop's safety
+taking the alarm, the latency measured on the event the safety logs):
+
+- offset 0.25 MPa on actuator 1's cap transducer: 4.8× its ±0.052 MPa accuracy, the smallest a pair
+  of in-spec transducers (threshold 2 accuracies + noise: 0.108 MPa) sees whatever the other's error
+  (> 2 thresholds); goal 0.3 s.
+- gain 0.93 (7 % low) on actuator 1's cap transducer at the 100 % hold (cap ≈ 3.3 MPa): goal 0.3 s.
+- offset 3 mm on the Hall stroke (3× its ±1 mm accuracy) in the 50 % hold: goal 0.3 s.
+- drift 6 mm/s on the Hall stroke (3× its accuracy within 0.5 s): goal 0.6 s.
+- leak 3.3e-12 m³/(s·Pa) across the pistons: 1 l/min at 5 MPa; goal 0.6 s.
+- valve_null 0.02 (2 % of full command): goal 0.6 s.
+"""
+
+from __future__ import annotations
+
+import subprocess
+
+import numpy as np
+import pytest
+
+from drivers.faults import parse_fault
+from vdlm_hil.recording.mcap_log import RESIDUAL_TOPIC
+from vdlm_hil.recording.recover import rerun_cli
+from vdlm_hil.run.campaign import CAMPAIGNS_DIR, DEFAULT_CAMPAIGN, load_campaign
+from vdlm_hil.run.runner import execute
+from vdlm_hil.twin import ALARM_NAMES, RESIDUALS, recompute
+
+FAULTS = {  # spec -> (the residual alarms that may detect it, latency goal [s])
+    "offset:actuator1_cap_pa@1.0,value=2.5e5": (("residual:cap_pair",), 0.3),
+    "gain:actuator1_cap_pa@1.0,value=0.93": (("residual:cap_pair",), 0.3),
+    "offset:actuator_stroke_m@2.6,value=0.003": (("residual:stroke", "residual:cap_flow", "residual:rod_flow"), 0.3),
+    "drift:actuator_stroke_m@2.6,value=0.006": (("residual:stroke", "residual:cap_flow", "residual:rod_flow"), 0.6),
+    "leak@1.0,value=3.3e-12": (("residual:cap_flow", "residual:rod_flow"), 0.6),
+    "valve_null@1.0,value=0.02": (("residual:cap_flow", "residual:rod_flow"), 0.6),
+}
+
+
+def _alarms(result):
+    return [e for e in result.events if e.kind == "alarm"]
+
+
+@pytest.mark.parametrize("spec", sorted(FAULTS))
+def test_fault_inside_the_ranges_is_a_residual_alarm_and_no_limit_alarm(tmp_path, spec):
+    detectors, goal_s = FAULTS[spec]
+    fault = parse_fault(spec)
+    result = execute(load_campaign(DEFAULT_CAMPAIGN), out=tmp_path, faults=[fault])
+    alarms = _alarms(result)
+    assert alarms, f"{spec}: no alarm at all"
+    assert all(a.channel.startswith("residual:") for a in alarms), [a.cause for a in alarms]  # no limit alarm
+    first = alarms[0]
+    assert first.channel in detectors, first.cause
+    assert 0 < first.t_s - fault.start_s <= goal_s, (first.t_s - fault.start_s, first.cause)
+    assert first.action == "indicate"
+    if fault.kind == "leak":  # the oil balance recovers the leak's flow: -C·(p_cap − p_rod) out of the cap side
+        _the_cap_balance_recovers_the_leak(result.records, fault.value)
+
+
+def _the_cap_balance_recovers_the_leak(records, coefficient):
+    """Over the rest of the 100 % hold (1.2–1.5 s), within 20 % (the Hall's steps over the window,
+    the valve's own land leakage in the model)."""
+    from plant.parameters import load_prototype
+
+    r = recompute(records, load_prototype(), 1e-3)
+    w = (records["t_s"] > 1.2) & (records["t_s"] < 1.5)
+    cap = 0.5 * (records["actuator1_cap_pa"] + records["actuator2_cap_pa"])[w]
+    rod = 0.5 * (records["actuator1_rod_pa"] + records["actuator2_rod_pa"])[w]
+    expected = -coefficient * np.mean(cap - rod)
+    assert np.mean(r["cap_flow_m3_s"][w]) == pytest.approx(expected, rel=0.2)
+    assert np.mean(r["rod_flow_m3_s"][w]) == pytest.approx(-expected, rel=0.2)
+
+
+def test_residual_alarm_takes_the_safe_state_where_the_campaign_says_so(tmp_path):
+    text = (DEFAULT_CAMPAIGN.read_text().replace("[safety]\n", '[safety]\nresidual_action = "safe_state"\n', 1))
+    path = tmp_path / "safe.toml"
+    path.write_text(text)
+    result = execute(load_campaign(path), out=tmp_path, faults=[parse_fault("valve_null@1.0,value=0.02")])
+    first = _alarms(result)[0]
+    assert first.channel.startswith("residual:") and first.action == "safe_state"
+    rec = result.records
+    after = rec[rec["t_s"] > first.t_s + 1e-9][:5]
+    assert np.all(after["safe_state"]) and np.all(after["valve_command"] == 0.0)
+
+
+def test_nominal_default_run_has_no_residual_alarm_and_its_residuals_in_both_logs(default_run):
+    from mcap.reader import make_reader
+
+    from vdlm_hil.recording.mcap_log import read_run
+
+    _, events, _ = read_run(default_run / "run.mcap")
+    assert not [e for e in events if e.kind == "alarm"], [e.cause for e in events if e.kind == "alarm"]
+    with open(default_run / "run.mcap", "rb") as f:
+        counts = {}
+        for _, channel, _ in make_reader(f).iter_messages(topics=[RESIDUAL_TOPIC]):
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    samples, _, _ = read_run(default_run / "run.mcap")
+    assert counts.get(RESIDUAL_TOPIC) == len(samples)
+    for args in (["rrd", "verify", default_run / "run.rrd"], ["mcap", "check", default_run / "run.mcap"]):
+        out = subprocess.run([rerun_cli(), *map(str, args)], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    listing = subprocess.run([rerun_cli(), "rrd", "print", "-v", str(default_run / "run.rrd")], capture_output=True, text=True,
+                             timeout=120).stdout
+    for name in RESIDUALS:
+        assert f"/residual/{name}" in listing, name
+
+
+def test_residuals_do_not_depend_on_the_batches_they_come_in(default_run, proto):
+    """The logger process takes whole drains, the recorder's thread slices of 50, the summary all at
+    once: the same residuals (the twin carries its windows from batch to batch)."""
+    from vdlm_hil.recording.mcap_log import read_residuals, read_run
+
+    samples = read_run(default_run / "run.mcap")[0][:3000]
+    a, b = recompute(samples, proto, 1e-3, batch=50), recompute(samples, proto, 1e-3, batch=137)
+    for name in RESIDUALS:
+        assert np.allclose(a[name], b[name], rtol=1e-9, atol=0, equal_nan=True), name
+    logged = read_residuals(default_run / "run.mcap")[:3000]  # and what the run's own twin logged
+    for name in RESIDUALS:
+        assert np.allclose(logged[name], a[name], rtol=1e-9, atol=0, equal_nan=True), name
+
+
+def test_nominal_virtual_backend_has_no_residual_alarm(tmp_path):
+    result = execute(load_campaign(DEFAULT_CAMPAIGN), out=tmp_path, backend="virtual")
+    assert not [a.cause for a in _alarms(result)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(20))
+def test_nominal_runs_over_20_seeds_of_the_sensors_raise_no_residual_alarm(tmp_path, seed):
+    campaign = load_campaign(DEFAULT_CAMPAIGN)
+    from dataclasses import replace
+
+    result = execute(replace(campaign, seed=seed), out=tmp_path)
+    assert not [a.cause for a in _alarms(result) if a.channel in ALARM_NAMES]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["paper_experiment", "identification"])
+def test_every_shipped_nominal_campaign_raises_no_residual_alarm(tmp_path, name):
+    """faults.toml injects faults on purpose: not a nominal campaign."""
+    result = execute(load_campaign(CAMPAIGNS_DIR / f"{name}.toml"), out=tmp_path)
+    assert not [a.cause for a in _alarms(result) if a.channel in ALARM_NAMES]
+
+
+@pytest.mark.slow
+def test_nominal_realtime_run_across_processes_raises_no_residual_alarm(tmp_path):
+    """Real time: the twin in the logger process, its decisions down the pipe."""
+    result = execute(load_campaign(DEFAULT_CAMPAIGN), out=tmp_path, pacing="realtime")
+    assert not [a.cause for a in _alarms(result) if a.channel in ALARM_NAMES]

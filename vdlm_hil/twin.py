@@ -1,0 +1,340 @@
+"""The model beside the rig during a run: residuals of the measurements against each other and against
+the model, and the residual alarms that watch them.
+
+It works on the loop's records as the recorder drains them (`Twin.process`, a batch at a time, its
+state carried from batch to batch), off the loop's critical path: in the logger process of a
+real-time run, in the recorder's thread otherwise (`vdlm_hil.recording.recorder`). What it decides
+reaches the loop's safety as `residual:<what>` alarms (`vdlm_hil.run.safety`).
+
+Residuals (measured − predicted, SI units), each a mean over `WINDOW_S` to take the sensors' noise:
+
+- `cap_pair_pa`, `rod_pair_pa`: actuator 1's cap (rod) pressure − actuator 2's. Both actuators hang
+  on the same valve ports through equal hoses: the same pressure, read by two transducers.
+- `stroke_m`: the Hall stroke − the stroke the LVDT's piston travel implies at the measured shaft
+  angle (the kinematic tables, `plant.dam_dynamics.pistons_at`): (s_LVDT − s(l14_Hall, θ)) / ∂s/∂l14,
+  only where |∂s/∂l14| ≥ `MIN_PISTON_PER_L14` (near the top dead centre the piston barely sees the
+  linkage; NaN there).
+- `cap_flow_m3_s`, `rod_flow_m3_s`: each chamber's oil balance over `FLOW_WINDOW_S`: the volume the
+  measured motion and the pressures' compression took (A·Δx + V/beta·Δp) − the volume the valve gave
+  at the recorded commands and measured pressures (the valve's flow equation,
+  `plant.servo_hydraulics._valve_flows`, the spool following the command with the lag 2ζ/ωn). A
+  leak across the pistons and a shifted valve null both break it; a healthy rig's is noise.
+
+Not covered: the force from the pressures against the force the linkage needs (it needs the five
+cylinders' pressures integrated live, as `vdlm-hil compare` does after the run), the cylinder
+pressure and the shaft encoder (no redundancy without that model).
+
+Thresholds (`thresholds`) come from the datasheets (`vdlm_hil.model_uncertainty.Transducers`, the
+source of compare's bands) and the parameter file; an alarm trips when |residual| has exceeded its
+threshold for `PERSISTENCE_S` in a row and clears when it has stayed below `CLEAR_FRACTION` of it
+as long.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from plant.cylinder_pressure import fluid_state
+from plant.dam_dynamics import DamLoadMaps, pistons_at
+from plant.kinematics import MotorKinematics
+from plant.parameters import Prototype
+from plant.servo_hydraulics import ServoCircuit, _valve_flows
+from vdlm_hil.model_uncertainty import Transducers
+
+RESIDUALS = ("cap_pair_pa", "rod_pair_pa", "stroke_m", "cap_flow_m3_s", "rod_flow_m3_s")
+_UNITS = ("Pa", "Pa", "m", "m^3/s", "m^3/s")
+LIMITS = ("cap_pair_limit_pa", "rod_pair_limit_pa", "stroke_limit_m", "cap_flow_limit_m3_s", "rod_flow_limit_m3_s")
+"""Each residual's limit at each record, e.g. `cap_pair_limit_pa`."""
+RESIDUAL_UNITS = dict(zip(RESIDUALS + LIMITS, _UNITS + _UNITS))
+RESIDUAL_DTYPE = np.dtype([("period", "i8"), ("t_s", "f8"), *((name, "f8") for name in RESIDUALS + LIMITS),
+                           ("alarm_bits", "u4")])
+"""One record per loop record: its period and time, each residual and its limit, and the residual
+alarms active (bit k: RESIDUALS[k]); logged as `/residual/twin` (run.mcap) and `/residual/<name>` (run.rrd)."""
+ALARM_NAMES = ("residual:cap_pair", "residual:rod_pair", "residual:stroke", "residual:cap_flow", "residual:rod_flow")
+"""The alarms' names, one per residual (in the events, the console, summary.json, report.html)."""
+WINDOW_S = 0.02
+"""Mean of the pair and stroke residuals: 20 samples at 1 kHz take the transducers' noise to a fifth."""
+FLOW_WINDOW_S = 0.05
+"""The oil balance's window: the Hall's 25 µm steps and noise over 50 ms are ~0.8 mm/s of speed."""
+PERSISTENCE_S = 0.05
+CLEAR_FRACTION = 0.8
+MIN_PISTON_PER_L14 = 0.1
+"""The stroke residual is formed where the piston moves at least 0.1 mm per mm of the actuator."""
+VALVE_FLOW_TOLERANCE = 0.2
+"""The valve's flow gain within ±10 % of its rating (assumed: a usual servo valve's tolerance), and as much again for
+what the first-order lag misses of the spool in the fastest moves (the default campaign's moves reach 0.9 of a
+10 % band: measured)."""
+L14_STEP_M = 2e-4
+"""The one-sided difference of ∂s/∂l14 (the kinematics are smooth: compare's step)."""
+
+
+@njit(cache=True)
+def _valve_volumes(spool, cap, rod, u, dt, lag, ps, pt, gain, leak, transition, out_cap, out_rod):
+    """Volume into the cap and rod chambers per period [m³] at the recorded commands u, the spool
+    following them with a first-order lag (`spool` carried in and returned)."""
+    scratch = np.zeros(4)
+    a = dt / (lag + dt)
+    for k in range(u.size):
+        _valve_flows(spool, cap[k], rod[k], ps, pt, gain, leak, transition, scratch)
+        out_cap[k] = scratch[2] * dt
+        out_rod[k] = scratch[3] * dt
+        spool += a * (u[k] - spool)
+    return spool
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """What each residual of a healthy rig stays within (SI units): `values` the constant part; the stroke's limit adds the LVDT's and the encoder's accuracy through each sample's
+    ∂s/∂l14 and ∂s/∂θ, the flows' `VALVE_FLOW_TOLERANCE` of the valve's flow."""
+
+    values: dict
+    lvdt_m: float
+    encoder_rad: float
+
+
+def thresholds(proto: Prototype) -> Thresholds:
+    """The residual alarms' thresholds for a parameter file (module docstring)."""
+    tr = Transducers.from_prototype(proto)
+    s = proto.sensors
+    noise_pa = s.actuator_pressure_noise_fs * s.actuator_pressure_range_pa
+    pair = 2 * tr.actuator_pa + 2 * s.noise_bound_sigmas * noise_pa / math.sqrt(WINDOW_S * 1e3)
+    # The Hall's noise and steps at both ends of the window, each at the file's sigma bound.
+    hall_dx = 2 * s.noise_bound_sigmas * tr.hall_noise_m
+    circuit = ServoCircuit.from_prototype(proto)
+    flow_noise = (circuit.cap_area_m2 * hall_dx + _compression_m3_pa(circuit) * 2 * s.noise_bound_sigmas * noise_pa) / FLOW_WINDOW_S
+    values = {"cap_pair_pa": pair, "rod_pair_pa": pair, "stroke_m": tr.hall_m + hall_dx,
+              "cap_flow_m3_s": flow_noise, "rod_flow_m3_s": flow_noise}
+    return Thresholds(values, tr.lvdt_m, tr.encoder_rad)
+
+
+def _compression_m3_pa(circuit: ServoCircuit) -> float:
+    """The largest chamber's V/beta [m³/Pa] (oil only, the stiffest case for a noisy pressure)."""
+    v = max(circuit.volumes_m3(circuit.retracted_l14_m)[0], circuit.volumes_m3(circuit.retracted_l14_m + circuit.stroke_m)[0])
+    return v * fluid_state(circuit.supply_pa, *circuit.fluid)[1]
+
+
+class Twin:
+    """Residuals and residual alarms over the loop's records, batch by batch (module docstring)."""
+
+    def __init__(self, proto: Prototype, period_s: float, kin: MotorKinematics | None = None):
+        self.proto = proto
+        self.kin = kin or MotorKinematics(proto)
+        self.maps = DamLoadMaps(self.kin)
+        self.circuit = c = ServoCircuit.from_prototype(proto)
+        self.period_s = period_s
+        self.thresholds = thresholds(proto)
+        self._limit = np.array([self.thresholds.values[n] for n in RESIDUALS])
+        self._n_mean = max(1, int(round(WINDOW_S / period_s)))
+        self._n_flow = max(2, int(round(FLOW_WINDOW_S / period_s)))
+        self._needed = max(1, int(math.ceil(PERSISTENCE_S / period_s - 1e-9)))
+        self._lag_s = 2 * proto.servo.spool_damping_ratio / proto.servo.spool_natural_frequency_rad_s
+        self._spool = 0.0
+        self._valve = (c.supply_pa, c.tank_pa, c.gain, c.leakage, c.transition_pa)
+        self._tail: np.ndarray | None = None  # the last records of the previous batch, for the windows
+        self._over = np.zeros(len(RESIDUALS), dtype=np.int64)  # samples in a row beyond (or, active, within) the limit
+        self.active = np.zeros(len(RESIDUALS), dtype=bool)
+        self.since_s = np.full(len(RESIDUALS), math.nan)  # when each active alarm's residual first left its limit
+        n = self.kin.n_modules
+        self._s, self._sd, self._coef = np.empty(n), np.empty(n), np.empty(n)
+        self._lift = np.ones(self.kin.n_lobes)
+        lo, hi = self.kin.l14_range_m
+        self._l14_lo, self._l14_hi = lo, hi
+        self.retracted_l14_m = proto.servo.actuator_retracted_l14_m
+
+    # ------------------------------------------------------------------ the residuals
+    def _piston_s(self, l14: float, cam: float) -> float:
+        m = self.maps
+        pistons_at(l14, 0.0, cam, 0.0, m.l14_grid, self.kin.lobe_period, self.kin.module_angles, self._lift, m.piston_s,
+                   m.piston_s_per_rad, m.pressure_coefficient, m.area_m2, self._s, self._sd, self._coef)
+        return float(self._s[0])
+
+    def _stroke_residual(self, stroke, lvdt, angle) -> tuple[np.ndarray, np.ndarray]:
+        """Hall − the stroke the LVDT implies, and the LVDT's and encoder's share of its limit, per sample."""
+        out, extra = np.full(stroke.size, np.nan), np.full(stroke.size, np.nan)
+        lo, hi = self._l14_lo, self._l14_hi
+        th = self.thresholds
+        for k in range(stroke.size):
+            l14 = stroke[k] + self.retracted_l14_m
+            if not lo <= l14 <= hi - L14_STEP_M or not math.isfinite(lvdt[k] + angle[k]):
+                continue
+            s0 = self._piston_s(l14, angle[k])
+            slope = (self._piston_s(l14 + L14_STEP_M, angle[k]) - s0) / L14_STEP_M
+            if abs(slope) >= MIN_PISTON_PER_L14:
+                out[k] = -(lvdt[k] - s0) / slope
+                per_rad = abs(self._piston_s(l14, angle[k] + 1e-3) - s0) / 1e-3
+                extra[k] = (th.lvdt_m + per_rad * th.encoder_rad) / abs(slope)
+        return out, extra
+
+    def residuals(self, records: np.ndarray) -> np.ndarray:
+        """The residuals of these records (the next ones after the previous call's); their limits per
+        sample in `limits` (records × RESIDUALS)."""
+        n = len(records)
+        out = np.zeros(n, RESIDUAL_DTYPE)
+        out["t_s"], out["period"] = records["t_s"], records["period"]
+        if n == 0:
+            return out
+        tail = self._tail
+        both = records if tail is None else np.concatenate([tail, records])
+        m = len(both) - n
+        cap = 0.5 * (both["actuator1_cap_pa"] + both["actuator2_cap_pa"])
+        rod = 0.5 * (both["actuator1_rod_pa"] + both["actuator2_rod_pa"])
+        raw = {"cap_pair_pa": both["actuator1_cap_pa"] - both["actuator2_cap_pa"],
+               "rod_pair_pa": both["actuator1_rod_pa"] - both["actuator2_rod_pa"]}
+        stroke_new, extra_new = self._stroke_residual(records["actuator_stroke_m"], records["piston_travel_m"],
+                                                      records["shaft_angle_rad"])
+        raw["stroke_m"] = np.concatenate([self._stroke_tail, stroke_new]) if tail is not None else stroke_new
+        extra = np.concatenate([self._extra_tail, extra_new]) if tail is not None else extra_new
+        limits = np.empty((n, len(RESIDUALS)))
+        limits[:] = self._limit
+        for name in ("cap_pair_pa", "rod_pair_pa", "stroke_m"):
+            out[name] = _trailing_mean(raw[name], self._n_mean)[m:]
+        limits[:, 2] += _trailing_mean(extra, self._n_mean)[m:]
+        # The oil balance: the valve's volume per period at the recorded command (applied after the sample).
+        c = self.circuit
+        q_cap, q_rod = np.empty(n), np.empty(n)
+        self._spool = _valve_volumes(self._spool, cap[m:], rod[m:], np.nan_to_num(records["valve_command"]), self.period_s,
+                                     self._lag_s, *self._valve, q_cap, q_rod)
+        q_cap = np.concatenate([self._q_tail[0], q_cap]) if tail is not None else q_cap
+        q_rod = np.concatenate([self._q_tail[1], q_rod]) if tail is not None else q_rod
+        x = both["actuator_stroke_m"]
+        w = self._n_flow
+        for name, p, q, area, sign in (("cap_flow_m3_s", cap, q_cap, c.cap_area_m2, 1.0),
+                                       ("rod_flow_m3_s", rod, q_rod, c.rod_area_m2, -1.0)):
+            res = np.full(len(both), np.nan)
+            if len(both) > w:
+                volume = c.volumes_m3(0.5 * (x[w:] + x[:-w]) + self.retracted_l14_m)[0 if sign > 0 else 1]
+                compliance = np.array([fluid_state(max(pk, 1e4), *c.fluid)[1] for pk in p[w:]]) * volume
+                given = np.cumsum(np.concatenate([[0.0], q]))
+                valve = given[w:len(both)] - given[:len(both) - w]  # periods k-w … k-1 delivered into sample k
+                taken = sign * area * (x[w:] - x[:-w]) + compliance * (p[w:] - p[:-w])
+                res[w:] = (taken - valve) / (w * self.period_s)
+                tolerance = np.zeros(len(both))
+                tolerance[w:] = VALVE_FLOW_TOLERANCE * np.abs(valve) / (w * self.period_s)
+                limits[:, RESIDUALS.index(name)] += tolerance[m:]
+            out[name] = res[m:]
+        keep = min(len(both), max(self._n_mean, self._n_flow) + 1)
+        self._tail = both[-keep:].copy()
+        self._stroke_tail = raw["stroke_m"][-keep:].copy()
+        self._extra_tail = extra[-keep:].copy()
+        self._q_tail = (q_cap[-keep:].copy(), q_rod[-keep:].copy())
+        self.limits = limits
+        for j, name in enumerate(LIMITS):
+            out[name] = limits[:, j]
+        return out
+
+    # ------------------------------------------------------------------ the alarms
+    def process(self, records: np.ndarray) -> tuple[np.ndarray, list[tuple]]:
+        """Residuals of these records and the alarms' changes: (residual records, [(name, active, t_s,
+        since_s, value, limit), …]) in time order."""
+        out = self.residuals(records)
+        changes = []
+        for j, name in enumerate(RESIDUALS):
+            r = out[name]
+            for k in range(len(out)):
+                v = r[k]
+                limit = self.limits[k]
+                if not math.isfinite(v):
+                    continue
+                if not self.active[j]:
+                    if abs(v) > limit[j]:
+                        self._over[j] += 1
+                        if self._over[j] == 1:
+                            self.since_s[j] = out["t_s"][k]
+                        if self._over[j] >= self._needed:
+                            self.active[j], self._over[j] = True, 0
+                            changes.append((ALARM_NAMES[j], True, float(out["t_s"][k]), float(self.since_s[j]), float(v),
+                                            float(limit[j])))
+                    else:
+                        self._over[j] = 0
+                elif abs(v) < CLEAR_FRACTION * limit[j]:
+                    self._over[j] += 1
+                    if self._over[j] >= self._needed:
+                        self.active[j], self._over[j] = False, 0
+                        changes.append((ALARM_NAMES[j], False, float(out["t_s"][k]), float(self.since_s[j]), float(v),
+                                        float(limit[j])))
+                else:
+                    self._over[j] = 0
+                if self.active[j]:
+                    out["alarm_bits"][k] |= 1 << j
+        changes.sort(key=lambda c: c[2])
+        return out, changes
+
+
+def _trailing_mean(x: np.ndarray, n: int) -> np.ndarray:
+    """Mean of the last n values at each sample (fewer at the start), NaN ignored (NaN where all are)."""
+    good = np.isfinite(x)
+    s = np.cumsum(np.concatenate([[0.0], np.where(good, x, 0.0)]))
+    c = np.cumsum(np.concatenate([[0], good.astype(np.int64)]))
+    idx = np.arange(1, x.size + 1)
+    lo = np.maximum(idx - n, 0)
+    count = c[idx] - c[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, (s[idx] - s[lo]) / np.maximum(count, 1), np.nan)
+
+
+class TwinStage:
+    """The twin inside the recorder's sink group (`vdlm_hil.recording.recorder.SinkGroup`): residuals
+    of each batch to the sinks that take them (`write_residuals`), the alarms' changes to `on_alarm`.
+    Picklable until `open` (the logger process builds the model there)."""
+
+    def __init__(self, params_file, period_s: float):
+        self.params_file, self.period_s = str(params_file), period_s
+        self.twin: Twin | None = None
+        self.on_alarm = None  # called with each change (name, active, t_s, since_s, value, limit)
+
+    def open(self) -> None:
+        from plant.parameters import load_prototype
+
+        self.twin = Twin(load_prototype(self.params_file), self.period_s)
+
+    def process(self, samples: np.ndarray) -> np.ndarray:
+        residuals, changes = self.twin.process(samples)
+        if self.on_alarm is not None:
+            for change in changes:
+                self.on_alarm(change)
+        return residuals
+
+
+def residual_summary(residuals: np.ndarray, steps: np.ndarray) -> list[dict]:
+    """Per step (the loop records' `step`, one per residual record): each residual's largest |value|,
+    its limit there and their ratio, and how long its alarm was active [s] (NaN-free: None where the
+    residual was never formed)."""
+    out = []
+    dt = float(np.median(np.diff(residuals["t_s"]))) if len(residuals) > 1 else 0.0
+    for step in sorted(int(k) for k in np.unique(steps) if k >= 0):
+        r = residuals[steps == step]
+        row = {"step": step + 1}
+        for j, (name, limit) in enumerate(zip(RESIDUALS, LIMITS)):
+            ratio = np.abs(r[name]) / r[limit]
+            if not np.any(np.isfinite(ratio)):
+                row[name] = None
+                continue
+            k = int(np.nanargmax(ratio))
+            row[name] = {"max_abs": float(abs(r[name][k])), "limit": float(r[limit][k]), "max_ratio": float(ratio[k]),
+                         "alarm_s": float(np.sum((r["alarm_bits"] >> j) & 1) * dt), "alarm": ALARM_NAMES[j]}
+        out.append(row)
+    return out
+
+
+def recompute(records: np.ndarray, proto: Prototype, period_s: float, batch: int = 50) -> np.ndarray:
+    """The residuals the run's twin formed, recomputed from its records (the same batches' worth)."""
+    twin = Twin(proto, period_s)
+    return np.concatenate([twin.process(records[k:k + batch])[0] for k in range(0, max(len(records), 1), batch)]) \
+        if len(records) else np.zeros(0, RESIDUAL_DTYPE)
+
+
+def summary_lines(rows: list[dict]) -> list[str]:
+    """The per-step residual summary as text lines (the end of `vdlm-hil compare`)."""
+    lines = ["residuals (the twin; largest |residual| / its limit per step, alarm time):"]
+    for row in rows:
+        parts = []
+        for name in RESIDUALS:
+            v = row.get(name)
+            parts.append(f"{name} —" if v is None else
+                         f"{name} {v['max_ratio']:.2f}" + (f" ALARM {v['alarm_s']:.2f} s" if v["alarm_s"] > 0 else ""))
+        lines.append(f"  step {row['step']}: " + ", ".join(parts))
+    return lines
