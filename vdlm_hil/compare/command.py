@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
+
 def add_parser(sub) -> None:
     """Register `vdlm-hil compare` on the CLI's subparsers."""
     p = sub.add_parser("compare", help="compare a run (or a CSV) with the model: compare.md/.json/.png, model.rrd")
@@ -52,5 +54,24 @@ def _run_cli(args: argparse.Namespace) -> int:
     result = compare(record, model, overrides)
     paths = write_outputs(result, out, run if run.is_dir() else run.parent, incomplete=record.incomplete)
     print(headline(summary_line(result), record.incomplete))
+    for line in _residual_lines(run):
+        print(line)
     print("outputs: " + ", ".join(str(p) for p in paths))
     return 0 if result.passed else 1
+
+
+def _residual_lines(run: Path) -> list[str]:
+    """The twin's residuals per step, from the run's run.mcap (nothing for a CSV or a run without them)."""
+    from vdlm_hil.recording.mcap_log import read_residuals, read_run
+    from vdlm_hil.twin import residual_summary, summary_lines
+
+    mcap = run / "run.mcap" if run.is_dir() else run
+    if mcap.suffix != ".mcap" or not mcap.is_file():
+        return []
+    residuals = read_residuals(mcap)
+    if residuals is None:
+        return []
+    samples = read_run(mcap)[0]
+    step = dict(zip(samples["period"].tolist(), samples["step"].tolist()))
+    steps = np.array([step.get(p, -1) for p in residuals["period"].tolist()])
+    return summary_lines(residual_summary(residuals, steps))

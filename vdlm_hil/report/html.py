@@ -127,6 +127,20 @@ def _criteria_table(k: int, step: dict) -> str:
     return "".join(rows) if step.get("criteria") else "<p>No criteria: the step is judged on running to its end without an alarm.</p>"
 
 
+def _residual_table(residuals: dict | None) -> str:
+    """The twin's residuals in a step (`vdlm_hil.twin.residual_summary`): largest |residual|, its limit, alarm time."""
+    if not residuals:
+        return ""
+    rows = "".join(
+        f"<tr><td>{escape(name)}</td>" + ("<td colspan=4>not formed</td></tr>" if v is None else
+                                           f"<td>{v['max_abs']:.4g}</td><td>{v['limit']:.4g}</td><td>{v['max_ratio']:.2f}</td>"
+                                           f"<td>{escape(v['alarm']) + ' ' + fmt(v['alarm_s'], 's') if v['alarm_s'] else 'no alarm'}</td></tr>")
+        for name, v in residuals.items())
+    return ("<p>Residuals of the twin (measured − predicted; largest |residual| in the step, its limit there):</p>"
+            "<table><tr><th>residual</th><th>largest |r|</th><th>limit</th><th>ratio</th><th>alarm</th></tr>"
+            + rows + "</table>")
+
+
 def _step_plots(step: dict, records: np.ndarray) -> str:
     """Displacement against setpoint, the pressures, and the force against the model's band."""
     t = records["t_s"]
@@ -232,6 +246,7 @@ def render(summary: dict, records: np.ndarray | None = None) -> str:
                       + f"; work p99 {fmt(s['timing']['work_us']['p99'])} µs, overruns {s['timing']['overruns']}</p>")
         alarms = "".join(f"<li>{escape(a)}</li>" for a in s.get("alarms", [])[:10])
         body = head + conditions + _criteria_table(k, s) + (f"<p>Alarms:</p><ul>{alarms}</ul>" if alarms else "")
+        body += _residual_table(s.get("residuals"))
         if records is not None and len(records):
             mine = records[records["step"] == s["index"] - 1]
             if len(mine):
