@@ -25,7 +25,7 @@ FAULTS = CAMPAIGNS_DIR / "faults.toml"
 
 @pytest.fixture(scope="module")
 def matrix(tmp_path_factory):
-    return {row["fault"]: row for row in run_matrix(tmp_path_factory.mktemp("faults"))}
+    return {row["fault"]: row for row in run_matrix(tmp_path_factory.mktemp("faults"), nominal_runs=2)}
 
 
 def test_reference_run_raises_no_alarm(matrix):
@@ -54,8 +54,35 @@ README_MATRIX = {
 }
 
 
+# The README's rows of the faults inside the ranges: fault -> (residual alarms that may detect it, goal [s]).
+README_RESIDUAL_ROWS = {
+    "offset:actuator1_cap_pa,value=2.5e5": (("residual:cap_pair",), 0.3),
+    "gain:actuator1_rod_pa,value=0.93": (("residual:rod_pair",), 0.3),
+    "offset:actuator_stroke_m,value=0.003": (("residual:stroke", "residual:cap_flow", "residual:rod_flow"), 0.3),
+    "drift:actuator_stroke_m,value=0.006": (("residual:stroke", "residual:cap_flow", "residual:rod_flow"), 0.6),
+    "leak,value=3.3e-12": (("residual:cap_flow", "residual:rod_flow"), 0.6),
+    "valve_null,value=0.02": (("residual:cap_flow", "residual:rod_flow"), 0.6),
+}
+FALSE_ALARM_ROW = "none × 2 (seeds 0–1)"
+
+
 def test_the_matrix_has_the_readme_rows(matrix):
-    assert set(matrix) == {"none", *README_MATRIX}
+    assert set(matrix) == {"none", *README_MATRIX, *README_RESIDUAL_ROWS, FALSE_ALARM_ROW}
+
+
+@pytest.mark.parametrize("fault", sorted(README_RESIDUAL_ROWS))
+def test_fault_inside_the_ranges_row(matrix, fault):
+    """A residual alarm first, within the issue's goal; no limit alarm at all."""
+    detectors, goal_s = README_RESIDUAL_ROWS[fault]
+    row = matrix[fault]
+    assert row["detected_by"] is not None and row["detected_by"].split(":")[0] + ":" + row["detected_by"].split(":")[1] in detectors
+    assert 0 < row["detection_latency_s"] <= goal_s
+    assert row["limit_alarms"] == "none" and row["ok"]
+
+
+def test_no_false_residual_alarm_over_the_nominal_runs(matrix):
+    row = matrix[FALSE_ALARM_ROW]
+    assert row["false_alarms"] == 0 and row["nominal_runs"] == 2 and row["ok"]
 
 
 @pytest.mark.parametrize("fault", sorted(README_MATRIX))

@@ -13,6 +13,13 @@ larger than in the same window of a reference run without a fault, plus `HOLD_MA
 lost (periods in which a channel of the faulted frame brought no new reading). The reference run is
 the matrix's first row ("none"): it must raise no alarm at all.
 
+The faults inside the ranges (sensor offset, drift, gain; plant leak, stick, valve_null) have their
+own rows: they start at `RESIDUAL_FAULT_START_S` and last to the run's end (their latency goals are
+up to 0.6 s), their runs keep their logs' recorder (the twin lives there, `vdlm_hil.twin`), and a row
+gives beside the residual alarm that detected them what the limit alarms did (mostly: nothing). The
+false-alarm figure: residual alarms over `--nominal-runs` nominal runs of the campaign (seeds 0, 1, …),
+per hour of run time.
+
 Writes faults.md and faults.json into --out (default logs/faults); exit 0 when every row met its
 stated latency, action and safe band, 1 otherwise.
 """
@@ -37,6 +44,8 @@ HOLD_MARGIN = 2e-4
 """Carry-on rows: how much more |displacement − setpoint| may reach than without the fault (0.02 % of
 full displacement, a quarter of a Hall step's worth at 75 %)."""
 ACTION_RANK = {"": 0, "indicate": 1, "safe_state": 2, "abort": 3}
+RESIDUAL_FAULT_START_S = 0.3
+NOMINAL_RUNS = 5
 
 
 @dataclass(frozen=True)
@@ -81,7 +90,27 @@ def expected_rows(stale_periods: int, frozen_periods: int, period_s: float) -> l
                  "10 kHz of foreign ids: counted and ignored, the loop carries on"),
         Expected("stop_rig", "stale:actuator_stroke_m", stale, "safe_state",
                  "no frames at all: every channel stale, then the heartbeat (0.35 s)"),
+    ] + residual_rows()
+
+
+def residual_rows() -> list[Expected]:
+    """The faults inside the ranges, at the sizes tests/test_twin.py justifies, with the issue's goals."""
+    return [
+        Expected("offset:actuator1_cap_pa,value=2.5e5", "residual:cap_pair", 0.3, "indicate",
+                 "0.25 MPa (4.8× the transducer's accuracy) against actuator 2's cap transducer on the same port"),
+        Expected("gain:actuator1_rod_pa,value=0.93", "residual:rod_pair", 0.3, "indicate",
+                 "7 % low against actuator 2's rod transducer on the same port"),
+        Expected("offset:actuator_stroke_m,value=0.003", "residual:", 0.3, "indicate",
+                 "3 mm (3× the Hall's accuracy): the oil balance sees the step, the LVDT's piston travel the offset"),
+        Expected("drift:actuator_stroke_m,value=0.006", "residual:", 0.6, "indicate",
+                 "6 mm/s: against the stroke the LVDT's piston travel implies and the chambers' oil balance"),
+        Expected("leak,value=3.3e-12", "residual:", 0.6, "indicate",
+                 "1 l/min at 5 MPa across the pistons: the valve's flow no longer balances the chambers"),
+        Expected("valve_null,value=0.02", "residual:", 0.6, "indicate",
+                 "the valve's null 2 % off: the controller's command gives another flow than the model's"),
     ]
+    # Not a row yet: stick (the DAM's friction ×3) needs the force residual, the force the linkage
+    # needs from the five cylinders' pressures live, which the twin does not build (README).
 
 
 def _hold_error(records, start_s: float, end_s: float) -> float:
@@ -130,22 +159,30 @@ def judge_row(exp: Expected, result, campaign, start_s: float, end_s: float, ref
     if action == "abort":
         tail = r["t_s"] >= end_s
         lost_text += f"; run stopped at t = {float(r['t_s'][-1]):.3f} s" if not np.any(tail) else ""
-    ok = (first is not None and first.cause.split(":")[0] == exp.detector.split(":")[0]
-          and latency <= exp.latency_s + 1e-9 and action == exp.action and in_band
-          and safe_within_period is not False and len(faults_logged) >= 1)
+    limit_alarms = sorted({e.cause.split(":")[0] for e in alarms if not e.channel.startswith("residual:")})
+    if exp.detector.startswith("residual:"):  # inside the ranges: a residual alarm first, in time; the hold may suffer
+        ok = (first is not None and first.cause.startswith(exp.detector) and latency <= exp.latency_s + 1e-9
+              and len(faults_logged) >= 1)
+    else:
+        ok = (first is not None and first.cause.split(":")[0] == exp.detector.split(":")[0]
+              and latency <= exp.latency_s + 1e-9 and action == exp.action and in_band
+              and safe_within_period is not False and len(faults_logged) >= 1)
     return {
         "fault": exp.spec, "detected_by": first.cause if first else None,
         "expected_detector": exp.detector, "detection_latency_s": latency, "stated_latency_s": exp.latency_s,
         "action": {"indicate": "carry on (indicate)", "safe_state": "safe state", "abort": "abort"}.get(action, "none"),
         "expected_action": exp.action, "safe_band": "yes" if in_band else "no",
         "safe_within_one_period": safe_within_period, "data_lost": lost_text, "lost_periods": lost,
+        "limit_alarms": ", ".join(limit_alarms) or "none",
         "hold_error": hold_error, "fault_events": len(faults_logged), "alarms": [e.cause for e in alarms][:8], "why": exp.why, "ok": bool(ok),
         "stop_reason": result.summary.get("stop_reason"),
     }
 
 
-def run_matrix(out: str | Path = "logs/faults", *, rows: list[str] | None = None, logs: bool = False) -> list[dict]:
-    """Every row (or those whose spec starts with one of `rows`), one run each on the virtual backend."""
+def run_matrix(out: str | Path = "logs/faults", *, rows: list[str] | None = None, logs: bool = False,
+               nominal_runs: int = NOMINAL_RUNS) -> list[dict]:
+    """Every row (or those whose spec starts with one of `rows`), one run each on the virtual backend;
+    then the false-alarm row over `nominal_runs` nominal runs."""
     from drivers.faults import parse_fault
     from vdlm_hil.run.campaign import load_campaign
     from vdlm_hil.run.runner import execute
@@ -156,7 +193,7 @@ def run_matrix(out: str | Path = "logs/faults", *, rows: list[str] | None = None
     for r in rows or ():
         if not any(spec.startswith(r) for spec in specs):
             raise OptionError(f"--only {r}: no row of the matrix starts with it (rows: {', '.join(specs)})")
-    reference = execute(campaign, backend="virtual", out=Path(out) / "runs", logs=False, progress=False)
+    reference = execute(campaign, backend="virtual", out=Path(out) / "runs", logs=True, progress=False)
     ref_error = _hold_error(reference.records, FAULT_START_S, FAULT_START_S + FAULT_DURATION_S)
     ref_alarms = [e.cause for e in reference.events if e.kind == "alarm" and e.t_s > 0.01]  # the first period: no speed yet
     table = [{"fault": "none", "detected_by": None, "expected_detector": None, "detection_latency_s": None,
@@ -167,11 +204,33 @@ def run_matrix(out: str | Path = "logs/faults", *, rows: list[str] | None = None
         if rows is not None and not any(exp.spec.startswith(r) for r in rows):
             continue
         head, *options = exp.spec.split(",")
-        fault = parse_fault(",".join([f"{head}@{FAULT_START_S}+{FAULT_DURATION_S}", *options]))
-        result = execute(campaign, backend="virtual", out=Path(out) / "runs", logs=logs, faults=[fault],
+        inside = exp.detector.startswith("residual:")
+        window = f"{RESIDUAL_FAULT_START_S}" if inside else f"{FAULT_START_S}+{FAULT_DURATION_S}"
+        fault = parse_fault(",".join([f"{head}@{window}", *options]))
+        result = execute(campaign, backend="virtual", out=Path(out) / "runs", logs=logs or inside, faults=[fault],
                          progress=False)
-        table.append(judge_row(exp, result, campaign, fault.start_s, fault.start_s + fault.duration_s, ref_error))
+        end_s = min(fault.start_s + fault.duration_s, float(result.records["t_s"][-1]))
+        table.append(judge_row(exp, result, campaign, fault.start_s, end_s, ref_error))
+    if rows is None and nominal_runs > 0:
+        table.append(false_alarm_row(campaign, out, nominal_runs, reference))
     return table
+
+
+def false_alarm_row(campaign, out, n: int, reference) -> dict:
+    """Residual alarms over n nominal runs (seeds 0 … n-1; seed 0 is the reference run), per hour."""
+    from dataclasses import replace
+
+    from vdlm_hil.run.runner import execute
+
+    runs = [reference] + [execute(replace(campaign, seed=seed), backend="virtual", out=Path(out) / "runs", logs=True,
+                                  progress=False) for seed in range(1, n)]
+    count = sum(1 for r in runs for e in r.events if e.kind == "alarm" and e.channel.startswith("residual:"))
+    hours = sum(len(r.records) for r in runs) * campaign.period_s / 3600.0
+    return {"fault": f"none × {n} (seeds 0–{n - 1})", "detected_by": None, "expected_detector": None,
+            "detection_latency_s": None, "stated_latency_s": None, "action": "none", "expected_action": "",
+            "safe_band": "yes", "data_lost": "none", "limit_alarms": "none", "hold_error": math.nan,
+            "alarms": [], "false_alarms": count, "false_alarms_per_hour": count / hours, "nominal_runs": n,
+            "why": f"nominal runs: {count} residual alarm(s) in {hours * 3600:g} s of run time", "ok": count == 0}
 
 
 def _ms(value) -> str:
@@ -182,12 +241,13 @@ def matrix_markdown(table: list[dict]) -> str:
     lines = ["# Fault matrix", "",
              f"campaigns/faults.toml (hold at 75 %) on the virtual backend (rig node on an in-process python-can bus, "
              f"simulated time); each fault from t = {FAULT_START_S:g} s for {FAULT_DURATION_S * 1e3:g} ms.", "",
-             "| fault | detected by | detection latency (stated) | action taken | valve command in safe band | data lost | ok |",
-             "|-------|-------------|----------------------------|--------------|----------------------------|-----------|----|"]
+             "| fault | detected by | detection latency (stated) | action taken | limit alarms | valve command in safe band | data lost | ok |",
+             "|-------|-------------|----------------------------|--------------|--------------|----------------------------|-----------|----|"]
     for row in table:
         detected = row["detected_by"] or ("—" if row["fault"] == "none" else "not detected")
         stated = f" (≤ {_ms(row['stated_latency_s'])})" if row["stated_latency_s"] is not None else ""
-        lines.append(f"| {row['fault']} | {detected} | {_ms(row['detection_latency_s'])}{stated} | {row['action']} | {row['safe_band']} | {row['data_lost']} | "
+        lines.append(f"| {row['fault']} | {detected} | {_ms(row['detection_latency_s'])}{stated} | {row['action']} | "
+                     f"{row.get('limit_alarms', '—')} | {row['safe_band']} | {row['data_lost']} | "
                      f"{'yes' if row['ok'] else 'NO'} |")
     lines += ["", "Why each is detected where it is:", ""]
     lines += [f"- `{row['fault']}`: {row['why']}." for row in table]
@@ -200,12 +260,14 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="logs/faults", help="folder for faults.md / faults.json (default: logs/faults)")
     p.add_argument("--only", action="append", metavar="KIND", help="only the rows whose fault starts with this (repeatable)")
     p.add_argument("--logs", action="store_true", help="also write run.mcap / run.rrd of each row's run")
+    p.add_argument("--nominal-runs", type=int, default=NOMINAL_RUNS,
+                   help=f"nominal runs for the false-alarm figure (default {NOMINAL_RUNS}; 0: none)")
     p.set_defaults(func=_command)
 
 
 def _command(args: argparse.Namespace) -> int:
     out = output_folder(args.out)  # an unwritable folder stops here, before the runs
-    table = run_matrix(out, rows=args.only, logs=args.logs)
+    table = run_matrix(out, rows=args.only, logs=args.logs, nominal_runs=max(0, args.nominal_runs))
     (out / "faults.json").write_text(strict_json.dumps(table) + "\n", encoding="utf-8")
     text = matrix_markdown(table)
     (out / "faults.md").write_text(text, encoding="utf-8")
