@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from plant.cylinder_pressure import fluid_state
+from plant.cylinder_pressure import bulk_modulus, fluid_state
 from plant.dam_dynamics import DamLoadMaps, pistons_at
 from plant.kinematics import MotorKinematics
 from plant.parameters import Prototype
@@ -207,7 +207,7 @@ class Twin:
             res = np.full(len(both), np.nan)
             if len(both) > w:
                 volume = c.volumes_m3(0.5 * (x[w:] + x[:-w]) + self.retracted_l14_m)[0 if sign > 0 else 1]
-                compliance = np.array([fluid_state(max(pk, 1e4), *c.fluid)[1] for pk in p[w:]]) * volume
+                compliance = volume / bulk_modulus(np.maximum(p[w:], 1e4), self.proto.cylinder)
                 given = np.cumsum(np.concatenate([[0.0], q]))
                 valve = given[w:len(both)] - given[:len(both) - w]  # periods k-w … k-1 delivered into sample k
                 taken = sign * area * (x[w:] - x[:-w]) + compliance * (p[w:] - p[:-w])
