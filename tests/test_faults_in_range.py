@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from drivers.calibration import ATMOSPHERE_PA
-from drivers.daq import CHANNEL_INDEX
 from drivers.faults import FaultError, PlantFaults, fault_from_table, parse_fault, with_faults
 from drivers.sim import SimDaq
 from plant.cylinder_pressure import fluid_state

@@ -149,3 +149,31 @@ def test_nominal_realtime_run_across_processes_raises_no_residual_alarm(tmp_path
     """Real time: the twin in the logger process, its decisions down the pipe."""
     result = execute(load_campaign(DEFAULT_CAMPAIGN), out=tmp_path, pacing="realtime")
     assert not [a.cause for a in _alarms(result) if a.channel in ALARM_NAMES]
+
+
+@pytest.mark.slow
+def test_across_processes_nominal_no_residual_alarm_and_the_rig_nodes_plant_fault_is_seen(tmp_path):
+    """The can backend against `vdlm-hil rig` in its own process (socketcand), in real time: the
+    healthy rig raises no residual alarm; the node's own valve_null (on from its start) is a
+    residual:*_flow alarm and no limit alarm."""
+    from vdlm_hil.run.rig_command import start_rig_process
+
+    campaign = load_campaign(DEFAULT_CAMPAIGN)
+    with start_rig_process() as node:
+        healthy = execute(campaign, backend="can", out=tmp_path, bus_options=node.daq_options)
+    assert not [a.cause for a in _alarms(healthy) if a.channel in ALARM_NAMES]
+    with start_rig_process("--fault", "valve_null,value=0.02") as node:
+        faulty = execute(campaign, backend="can", out=tmp_path, bus_options=node.daq_options)
+    alarms = _alarms(faulty)
+    assert alarms and alarms[0].channel in ("residual:cap_flow", "residual:rod_flow"), [a.cause for a in alarms]
+    assert all(a.channel.startswith("residual:") for a in alarms), [a.cause for a in alarms]
+
+
+def test_a_bad_residual_action_is_one_line_naming_the_key(tmp_path):
+    from vdlm_hil.run.campaign import CampaignError
+
+    path = tmp_path / "bad.toml"
+    path.write_text(DEFAULT_CAMPAIGN.read_text().replace("[safety]\n", '[safety]\nresidual_action = "ignore"\n', 1))
+    with pytest.raises(CampaignError) as err:
+        load_campaign(path)
+    assert "[safety] residual_action" in str(err.value) and "\n" not in str(err.value)
