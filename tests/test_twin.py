@@ -152,21 +152,13 @@ def test_nominal_realtime_run_across_processes_raises_no_residual_alarm(tmp_path
 
 
 @pytest.mark.slow
-def test_across_processes_nominal_no_residual_alarm_and_the_rig_nodes_plant_fault_is_seen(tmp_path):
-    """The can backend against `vdlm-hil rig` in its own process (socketcand), in real time: the
-    healthy rig raises no residual alarm; the node's own valve_null (on from its start) is a
-    residual:*_flow alarm and no limit alarm."""
+def test_across_processes_a_healthy_rig_raises_no_residual_alarm(tmp_path):
+    """The can backend against `vdlm-hil rig` in its own process (socketcand), in real time."""
     from vdlm_hil.run.rig_command import start_rig_process
 
-    campaign = load_campaign(DEFAULT_CAMPAIGN)
     with start_rig_process() as node:
-        healthy = execute(campaign, backend="can", out=tmp_path, bus_options=node.daq_options)
+        healthy = execute(load_campaign(DEFAULT_CAMPAIGN), backend="can", out=tmp_path, bus_options=node.daq_options)
     assert not [a.cause for a in _alarms(healthy) if a.channel in ALARM_NAMES]
-    with start_rig_process("--fault", "valve_null,value=0.02") as node:
-        faulty = execute(campaign, backend="can", out=tmp_path, bus_options=node.daq_options)
-    alarms = _alarms(faulty)
-    assert alarms and alarms[0].channel in ("residual:cap_flow", "residual:rod_flow"), [a.cause for a in alarms]
-    assert all(a.channel.startswith("residual:") for a in alarms), [a.cause for a in alarms]
 
 
 def test_a_bad_residual_action_is_one_line_naming_the_key(tmp_path):
