@@ -57,7 +57,7 @@ def test_samples_are_the_mcap_messages_with_their_units(complete, default_run):
     by_topic, units = mcap_messages(default_run / "run.mcap")
     seen = {"t_s"}
     for topic, messages in by_topic.items():
-        if topic == "/events":
+        if topic == "/events" or topic.startswith("/residual/"):  # the twin's residuals: their own records (read_residuals)
             continue
         assert [m["t_s"] for m in messages] == s.index.tolist(), topic
         for name, unit in units[topic].items():

@@ -39,7 +39,7 @@ from zstandard import ZstdError
 
 from plant.errors import UserError
 from vdlm_hil import __version__, strict_json
-from vdlm_hil.recording.channels import EVENTS_TOPIC, GROUPS, JOIN, JOIN_FIELDS, RUN_LOG_FORMAT, Field, Group
+from vdlm_hil.recording.channels import EVENTS_TOPIC, FIELDS, GROUPS, JOIN, JOIN_FIELDS, RUN_LOG_FORMAT, Field, Group
 from vdlm_hil.run.samples import SAMPLE_DTYPE, Event
 
 FLUSH_INTERVAL_S = 0.25
@@ -245,7 +245,7 @@ class McapSink:
                       "properties": {n: {"type": ["number", "null"] if residuals.dtype[n].kind == "f" else "integer"}
                                      for n in names}}
             sid = w.register_schema(RESIDUAL_TOPIC, "jsonschema", json.dumps(schema).encode())
-            units = {"period": "", "t_s": "s", "alarm_bits": ""} | RESIDUAL_UNITS
+            units = {n: FIELDS[n].unit for n in ("period", "t_s", "alarm_bits")} | RESIDUAL_UNITS
             self._residual_channel = w.register_channel(RESIDUAL_TOPIC, "json", sid, {"units": json.dumps(units)})
             self._residual_template = "{" + ",".join(f'"{n}":%r' for n in names) + "}"
             self.counts[RESIDUAL_TOPIC] = 0
