@@ -14,6 +14,11 @@ The substeps of one `step` run in one compiled call (`plant.rig_kernel`).
 
 `as_built` (`plant.parameters.AsBuilt`) makes this unit differ from the nominal model: per-lobe
 lift errors, a stroke lengthened by a yielding linkage, other friction. Nominal by default.
+
+Plant faults (`set_plant_faults`, the fault layers' `leak`, `stick`, `valve_null`) change the rig while
+it runs, outside the compiled kernel: the valve's null shift is added to the command at the valve's
+input, the DAM's friction is scaled in the constants the kernel is passed, and the leakage across the
+actuators' pistons is one step after the kernel's substeps (`ServoCircuit.leak_across_pistons`).
 """
 
 from __future__ import annotations
@@ -91,6 +96,7 @@ class Rig:
         phase = stroke_phase(np.array([0.0]), n, self.kin.n_lobes, self.rotation)[:, 0]
         self.cylinder_p[:] = np.where(np.sin(phase) > 0, self.p_high, self.p_low)
         self.servo[:] = initial_state(self.circuit)
+        self.friction_factor, self.valve_null, self.piston_leak_m3_s_pa = 1.0, 0.0, 0.0  # no plant fault
         self._args = self._kernel_args()
         self.servo[:] = self._balanced_chambers()
 
@@ -151,7 +157,7 @@ class Rig:
             (rk.LEAK, c.leakage), (rk.A_CAP, c.cap_area_m2), (rk.A_ROD, c.rod_area_m2), (rk.RETRACTED, c.retracted_l14_m),
             (rk.STROKE, c.stroke_m), (rk.V_CAP0, c.cap_dead_m3), (rk.V_ROD0, c.rod_dead_m3),
             (rk.TRANSITION_SERVO, c.transition_pa), (rk.PERIOD, m.period), (rk.LOBE, self.kin.lobe_period),
-            (rk.AREA, m.area_m2), (rk.CASE_PA, m.case_pa), (rk.SEAL_N, self.seal_n), (rk.PIN_RATIO, self.pin_ratio),
+            (rk.AREA, m.area_m2), (rk.CASE_PA, m.case_pa), (rk.SEAL_N, self.seal_n * self.friction_factor), (rk.PIN_RATIO, self.pin_ratio * self.friction_factor),
             (rk.STICK_SPEED, STICK_SPEED_M_S), (rk.LO, lo), (rk.HI, hi), (rk.DEAD, cyl.dead_volume_m3),
             (rk.ORIFICE_GAIN, cyl.discharge_coefficient * math.sqrt(2.0 / cyl.density_kg_m3)),
             (rk.IN_MAX, cyl.inlet_area_max_m2), (rk.OUT_MAX, cyl.outlet_area_max_m2), (rk.IN_OPEN, cyl.inlet_open_rad),
@@ -172,12 +178,22 @@ class Rig:
         if status != OK:
             raise RuntimeError(f"rig at t = {self.t:.6f} s: a cylinder pressure step found no solution")
 
+    def set_plant_faults(self, friction_factor: float = 1.0, valve_null: float = 0.0, piston_leak_m3_s_pa: float = 0.0) -> None:
+        """Plant faults from now on (module docstring); the defaults are the healthy rig."""
+        if friction_factor != self.friction_factor:
+            self.friction_factor = float(friction_factor)
+            self._args = self._kernel_args()
+        self.valve_null, self.piston_leak_m3_s_pa = float(valve_null), float(piston_leak_m3_s_pa)
+
     def step(self, valve_command: float, dt_s: float) -> None:
         """Advance the true state by dt_s [s] with the servo valve commanded to valve_command (-1 … 1)."""
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
         n = max(1, int(math.ceil(dt_s / self.substep_s - 1e-9)))
-        self.advance_substeps(n, dt_s / n, min(max(float(valve_command), -1.0), 1.0))
+        command = min(max(float(valve_command), -1.0), 1.0)
+        self.advance_substeps(n, dt_s / n, min(max(command + self.valve_null, -1.0), 1.0))
+        if self.piston_leak_m3_s_pa:
+            self.circuit.leak_across_pistons(self.servo, self.l14, self.piston_leak_m3_s_pa, dt_s)
 
     dam = property(lambda self: self.state[self._slices["dam"]], doc="the DAM's fields (plant.rig_kernel.DAM_FIELDS)")
     servo = property(lambda self: self.state[self._slices["servo"]], doc="spool, spool rate, cap and rod pressure")
