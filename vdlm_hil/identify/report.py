@@ -38,7 +38,8 @@ def _fmt(value: float, unit: str) -> str:
 
 
 def physical_residuals(fit: Fit) -> dict[str, dict[str, float]]:
-    """Per target kind, the rms miss in its unit before and after (the normalised residuals times their σ)."""
+    """Per target kind, the rms miss in its unit before and after (the normalised residuals times their σ,
+    the fit's scale of the kind included)."""
     p = fit.problem
     sigmas = {
         "hold force": p.hold_force_sigma_n,
@@ -47,6 +48,7 @@ def physical_residuals(fit: Fit) -> dict[str, dict[str, float]]:
         "piston travel": np.concatenate([h.travel_sigma_m for h in p.holds]),
         "move force": np.concatenate([m.force_sigma_n for m in p.moves]) if p.moves else np.zeros(0),
     }
+    sigmas = {b: sigmas[b] * scale for b, scale in zip(BLOCKS, p.block_scale)}
     units = {"hold force": "N", "hold band": "N", "cylinder pressure": "Pa", "piston travel": "m", "move force": "N"}
     out = {}
     for block in BLOCKS:
