@@ -185,7 +185,7 @@ HIDDEN = {  # (section, key): change, each within the range the identification c
     ("dynamics", "mu_seal"): ("times", 0.75),
     ("cylinder", "inlet_close_rad"): ("add", -5 * DEGREE),  # the issue's example
     ("cylinder", "outlet_close_rad"): ("add", 2 * DEGREE),
-    ("cylinder", "dead_volume_m3"): ("times", 1.27),
+    ("cylinder", "dead_volume_m3"): ("times", 1.45),  # ×1.27 lay 1.8σ (0.82 cm³) from BASE with this geometry
     ("cylinder", "oil_bulk_modulus_pa"): ("times", 0.875),
 }
 
@@ -240,8 +240,9 @@ def test_identify_recovers_the_hidden_truth(hidden):
     angles, dead volume and bulk modulus. Friction: the simulated rig's law is not the model's (seal
     force + a constant share of the load, plant/rig.py), so μ_plain and μ_seal are not comparable one
     by one; the band the fitted model gives at the campaign's holds is, within 25 % of the rig's
-    (measured 17 % at worst). The rig's sensor terms: the Hall's reading error at 100 % and the
-    transducer offsets as the sensor units drawn from the campaign's seed."""
+    (17 % at worst with the geometry before; with this one +95 % at 100 %, 2 MPa, where the truth's
+    own file gives +46 %: not resolved, README "The hidden truth"). The rig's sensor terms: the Hall's
+    reading error at 100 % and the transducer offsets as the sensor units drawn from the campaign's seed."""
     from plant.rig import Rig
     from plant.sensors import SensorSuite
     from vdlm_hil.run.estimator import DisplacementMap
