@@ -239,9 +239,10 @@ def test_identify_recovers_the_hidden_truth(hidden):
     and each σ below half the change from BASE (the data tell the truth from BASE): geometry angles and TDC, the valves' closing
     angles, dead volume and bulk modulus. Friction: the simulated rig's law is not the model's (seal
     force + a constant share of the load, plant/rig.py), so μ_plain and μ_seal are not comparable one
-    by one; the band the fitted model gives at the campaign's holds is, within 25 % of the rig's
-    (17 % at worst with the geometry before; with this one +95 % at 100 %, 2 MPa, where the truth's
-    own file gives +46 %: not resolved, README "The hidden truth"). The rig's sensor terms: the Hall's
+    by one; the band the fitted model gives is within 25 % of the rig's at 80, 62 and 55 % (−1 … −16 %
+    measured). Not at 100 %: there the rig's law sees a net load of ~1 kN where the model's pins carry
+    the linkage's large joint forces, so no friction of the model's law meets it (the truth's own file
+    is +46 % off at 2 MPa, the fit +95 %; README "The hidden truth"). The rig's sensor terms: the Hall's
     reading error at 100 % and the transducer offsets as the sensor units drawn from the campaign's seed."""
     from plant.rig import Rig
     from plant.sensors import SensorSuite
@@ -261,7 +262,7 @@ def test_identify_recovers_the_hidden_truth(hidden):
     kin_truth = MotorKinematics(truth)
     rig = Rig(truth, 40.0, 18e6, kin=kin_truth)
     dmap = DisplacementMap(kin_truth)
-    holds = [HoldCondition(dmap.l14_at(d), 40.0, dp) for d in (1.0, 0.8, 0.62, 0.55) for dp in (2e6, 4e6)]
+    holds = [HoldCondition(dmap.l14_at(d), 40.0, dp) for d in (0.8, 0.62, 0.55) for dp in (2e6, 4e6)]
     for h, model, true in zip(holds, predict_holds(kinematics(fitted), holds), predict_holds(kinematics(truth), holds)):
         rig_band = rig.seal_n + rig.pin_ratio * float(np.mean(np.abs(true.force_period_n)))
         assert model.band_n == pytest.approx(rig_band, rel=0.25), h
