@@ -72,7 +72,7 @@ README_RESIDUAL_ROWS = {
     "gain:actuator1_rod_pa,value=0.93": (("residual:rod_pair",), 0.3),
     "offset:actuator_stroke_m,value=0.003": (("residual:stroke", "residual:cap_flow", "residual:rod_flow"), 0.3),
     "drift:actuator_stroke_m,value=0.006": (("residual:stroke", "residual:cap_flow", "residual:rod_flow"), 0.6),
-    "leak,value=3.3e-12": (("residual:cap_flow", "residual:rod_flow"), 0.6),
+    "leak,value=1.5e-11": (("residual:cap_flow", "residual:rod_flow"), 0.6),
     "valve_null,value=0.02": (("residual:cap_flow", "residual:rod_flow"), 0.6),
 }
 FALSE_ALARM_ROW = "none × 2 (seeds 0–1)"

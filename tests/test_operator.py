@@ -237,7 +237,9 @@ def test_keys_in_the_runs_terminal(tmp_path):
         os.write(master, b"a")
         time.sleep(0.5)
         os.write(master, b"x")  # not confirmed: the run goes on
-        time.sleep(0.5)
+        deadline = time.monotonic() + 30  # the answer as soon as the run's keyboard poll has it (later on a loaded machine)
+        while "abort not confirmed" not in "".join(seen) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
         assert proc.poll() is None and "abort not confirmed: the run goes on" in "".join(seen)
         os.write(master, b"aa")
         stdout, _ = proc.communicate(timeout=120)

@@ -104,8 +104,9 @@ def residual_rows() -> list[Expected]:
                  "3 mm (3× the Hall's accuracy): the oil balance sees the step, the LVDT's piston travel the offset"),
         Expected("drift:actuator_stroke_m,value=0.006", "residual:", 0.6, "indicate",
                  "6 mm/s: against the stroke the LVDT's piston travel implies and the chambers' oil balance"),
-        Expected("leak,value=3.3e-12", "residual:", 0.6, "indicate",
-                 "1 l/min at 5 MPa across the pistons: the valve's flow no longer balances the chambers"),
+        Expected("leak,value=1.5e-11", "residual:", 0.6, "indicate",
+                 "1 l/min across the pistons at this hold's 1.1 MPa between cap and rod: the valve's flow no longer "
+                 "balances the chambers"),
         Expected("valve_null,value=0.02", "residual:", 0.6, "indicate",
                  "the valve's null 2 % off: the controller's command gives another flow than the model's"),
     ]
