@@ -19,12 +19,15 @@ from pathlib import Path
 from numba.core import event
 
 COMPILE_LINE = "compiling the model's kernels once, ~20 s (later runs load them from numba's cache)"
+NOT_IN_A_RUN = {"plant.balance_kernel.kinetic_energy"}
+"""Kernels no run calls (numba compiles on the first call): the energy of the physics checks
+(`plant.dynamics.DamDynamics.kinetic_energy_j`). Left out of the bar, which would stop short of them."""
 
 
 def model_kernels() -> set[str]:
-    """The qualified names of the model's compiled kernels: every function a `plant` module compiles
-    with numba's `njit` (as a decorator or `njit(...)(f)`), those inlined into their callers left
-    out. Read from the sources, not imported: the first compilation starts while a `plant` module is
+    """The qualified names of the model's compiled kernels a run compiles: every function a `plant`
+    module compiles with numba's `njit` (as a decorator or `njit(...)(f)`), those inlined into their
+    callers and those `NOT_IN_A_RUN` left out. Read from the sources, not imported: the first compilation starts while a `plant` module is
     being imported, and importing the others then would re-enter that import."""
     import plant
 
@@ -37,7 +40,7 @@ def model_kernels() -> set[str]:
                 names.add(f"{module}.{node.name}")
             elif isinstance(node, ast.Call) and _is_njit(node.func) and node.args and isinstance(node.args[0], ast.Name):
                 names.add(f"{module}.{node.args[0].id}")  # name = njit(...)(function)
-    return names
+    return names - NOT_IN_A_RUN
 
 
 def _is_njit(node) -> bool:
