@@ -1,6 +1,8 @@
 """`vdlm-hil run --viewer`: a viewer that cannot be reached, or one that is served, never holds the run
 (the old sink blocked for ever in its gRPC shutdown); both files pass rerun's own checks."""
 
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -101,7 +103,7 @@ def test_served_viewer_gets_the_run_and_the_run_ends_in_time(tmp_path, baseline_
     spawn one on (the spawned viewer hands over to it and exits 0): no complaint, the run ends in time."""
     port = free_port()
     server = subprocess.Popen([rerun_cli(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
@@ -111,8 +113,8 @@ def test_served_viewer_gets_the_run_and_the_run_ends_in_time(tmp_path, baseline_
             time.sleep(0.1)
         args = (how, f"rerun+http://127.0.0.1:{port}/proxy") if how == "--viewer-url" else (how, "--viewer-port", str(port))
         proc, wall = run(tmp_path, *args)
-    finally:
-        server.terminate()
+    finally:  # the whole group: `rerun` is a wrapper whose viewer binary would outlive it
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=30)
     assert proc.returncode == 0, proc.stderr
     assert "viewer" not in proc.stderr, proc.stderr
