@@ -65,7 +65,10 @@ class KeyReader:
             ready, _, _ = select.select([self._fd], [], [], 0.2)
             if not ready:
                 continue
-            self.key(os.read(self._fd, 1).decode(errors="replace").lower())
+            typed = os.read(self._fd, 64).decode(errors="replace").lower()
+            now_s = time.monotonic()  # keys waiting together were typed before this read: one time for all
+            for key in typed:
+                self.key(key, now_s)
 
     def key(self, key: str, now_s: float | None = None) -> None:
         """One key pressed (the module docstring); `now_s` on the monotonic clock."""

@@ -218,11 +218,13 @@ class _Progress:
         self.bar.close()
 
 
-TWIN_LEAD_PERIODS = 100
+TWIN_LEAD_PERIODS = 40
 SIMULATED_DRAIN_S = 0.01
-"""In simulated time the loop stays at most 100 periods (0.1 s of loop time) ahead of the records its
+"""In simulated time the loop stays at most 40 periods (0.04 s of loop time) ahead of the records its
 recorder has taken, and the recorder drains every 10 ms: the twin's residual alarms reach the loop's
-safety within ~0.1 s of loop time, as in real time (the logger's pipe, a 50 ms drain)."""
+safety within ~0.05 s of loop time whatever the host's speed (at 100 periods a loaded machine put a
+stroke drift's alarm 0.117 s after the twin's decision, past the 0.6 s goal); in real time the
+logger's pipe and its 50 ms drain set that delay."""
 
 
 def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params: str | Path = DEFAULT_PARAMETER_FILE,
