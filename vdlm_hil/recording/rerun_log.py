@@ -46,6 +46,9 @@ LINKAGE_RATE_HZ = 30.0
 LINE_RADIUS_M = 6e-4
 SEND_SAMPLES = 250
 SEND_INTERVAL_S = 0.25
+CLOSE_FLUSH_TIMEOUT_S = 30.0
+"""How long closing waits for run.rrd's writer: on a full disk rerun's flush waits for ever, and the run
+would never end; past it the flush raises and the sink is reported failed (`log write failed`)."""
 """The sink sends when it holds this many records or this much wall time has passed: fewer, larger
 chunks (each chunk costs ~2 kB and ~0.1 ms per entity) at a live-view delay of at most ~0.3 s."""
 
@@ -518,7 +521,7 @@ class RerunSink:
                                                        media_type=rr.MediaType.MARKDOWN)), {"static": True})]
         for name, args, kwargs in calls:
             getattr(rec, name)(*args, **kwargs)
-        rec.flush()
+        rec.flush(timeout_sec=CLOSE_FLUSH_TIMEOUT_S)
         rec.disconnect()
         self.rec = None
         if self.live is not None:
