@@ -8,8 +8,9 @@ clock; the `virtual` backend: its simulated clock); every `heartbeat_period_s` i
 When no good valve command has arrived for
 `command_timeout_s` (or none yet) the valve is held at `safe_valve_command` and the heartbeat says
 SafeValve; the next good command resumes. `run` keeps absolute deadlines: a late period is caught
-up at once (counted in `late_periods`); more than `MAX_LAG_PERIODS` behind, the schedule restarts
-from now (counted in `schedule_resets`), so rig time never runs ahead of the wall clock.
+up at once (counted in `late_periods`; the longest lag while an application commands the valve in
+`max_lag_s`); more than `MAX_LAG_PERIODS` behind, the schedule restarts from now (counted in
+`schedule_resets`), so rig time never runs ahead of the wall clock.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ class RigNode:
         self.state = "SafeValve"
         self.ticks = 0
         self.late_periods = 0
+        self.max_lag_s = 0.0  # the longest a tick woke past its deadline in `run` while Running [s]: the node's own stalls
         self.schedule_resets = 0
         self.commands = 0  # good valve commands received
         self.operating_point: tuple[float, float] | None = None
@@ -183,6 +185,8 @@ class RigNode:
             if delay > 0:
                 time.sleep(delay)
             now = time.perf_counter()
+            if self.state == "Running":  # an application is there to see the frames come late
+                self.max_lag_s = max(self.max_lag_s, now - next_t)
             if now - next_t > MAX_LAG_PERIODS * period:
                 next_t = now
                 self.schedule_resets += 1

@@ -85,10 +85,13 @@ class Machine:
       where the hypervisor's steal on the loop's CPU during the run covers every overrun (each
       needs a stall of the period less the work's median), or the machine is measured again: skip
       with that figure where it can no longer keep time, fail with both figures where it can;
-    - `run.judge_stalls(result, limit_s)`: where a step did not pass and the loop stalled for at
-      least `limit_s` (a channel's staleness limit: no loop holds its criteria through that), skip
-      if the hypervisor took at least as much of the loop's CPU during the run as the loop spent
-      past its deadlines in all, else leave it to the test's own assertions.
+    - `run.judge_stalls(result, limit_s, node=None, no_alarm=False)`: where a step did not pass (or,
+      for a test that asks for `no_alarm`, a channel went stale) and the loop stalled for at least
+      `limit_s` (a channel's staleness limit: no loop holds its criteria through that), skip if the
+      hypervisor took at least as much of the loop's CPU during the run as the loop spent past its
+      deadlines in all; with the stopped rig node (`RigProcess`), skip where the data's longest gap
+      reached `limit_s` only by the node's own longest lag behind its schedule (the stand-in for the
+      rig's hardware stalled, not the application); else leave it to the test's own assertions.
 
     K and MARGIN_PER_S, from 16 runs of the cross-process campaign with its logs, each beside the
     bare loop measured just before it (bench/bench_cross.py: quiet and with a co-running SCHED_FIFO
@@ -207,17 +210,24 @@ class Beside:
                     f"{m.K:g} x the bare loop's + {m.MARGIN_PER_S:g} per second; the machine before the run: "
                     f"{self.before.describe()}; after it: {after.describe()}")
 
-    def judge_stalls(self, result, limit_s: float) -> None:
-        summary = result.summary
-        if summary["stop_reason"] == "completed" and all(st["status"] == "pass" for st in summary["steps"]):
+    def judge_stalls(self, result, limit_s: float, node=None, no_alarm: bool = False) -> None:
+        summary, rec = result.summary, result.records
+        stale = no_alarm and any(e.kind == "alarm" and e.cause.startswith("stale:") for e in result.events)
+        if summary["stop_reason"] == "completed" and all(st["status"] == "pass" for st in summary["steps"]) and not stale:
             return
-        rec = result.records
         stall_s = float((rec["lateness_s"] + rec["work_s"]).max()) if len(rec) else 0.0
         behind_s = float(np.clip(rec["lateness_s"] + rec["work_s"] - summary["period_s"], 0.0, None).sum())
         if stall_s >= limit_s and self.steal_s >= behind_s:
             pytest.skip(f"the hypervisor took {self.steal_s * 1e3:.0f} ms of the loop's CPU during the run, at least "
                         f"the {behind_s * 1e3:.0f} ms the loop spent past its deadlines; its longest stall, "
                         f"{stall_s * 1e3:.1f} ms, is past the {limit_s * 1e3:g} ms no loop holds its criteria through")
+        lag_s = node.max_lag_s if node is not None else None
+        fresh_t = rec["t_s"][rec["fresh_mask"] != 0]
+        gap_s = float(np.diff(fresh_t).max()) if len(fresh_t) > 1 else 0.0
+        if lag_s is not None and gap_s >= limit_s and gap_s - lag_s < limit_s:
+            pytest.skip(f"the rig node itself woke {lag_s * 1e3:.1f} ms past a deadline (the emulator standing in for "
+                        f"the rig's own hardware; the application cannot hasten it): without that stall the data's "
+                        f"longest gap, {gap_s * 1e3:.1f} ms, would be inside the {limit_s * 1e3:g} ms staleness limit")
 
 
 @pytest.fixture(scope="session")

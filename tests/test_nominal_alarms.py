@@ -27,8 +27,8 @@ def test_cross_process_bus_raises_no_alarm(tmp_path, beside):
     """The rig node in its own process over socketcand, real time under SCHED_FIFO (skipped, with the
     OS's reason, where it is refused, and with the machine's figure where it cannot keep 1 kHz:
     tests/conftest.py), the default campaign's safety settings: no alarm at all, and every step
-    passes, unless the hypervisor stalled the loop past the staleness limit (then the test skips
-    naming the time it took)."""
+    passes, unless the hypervisor stalled the loop, or the machine the rig node, past the staleness
+    limit (then the test skips naming the time it took: `Beside.judge_stalls`)."""
     from vdlm_hil.run.rig_command import start_rig_process
 
     path = tmp_path / "can.toml"
@@ -37,6 +37,6 @@ def test_cross_process_bus_raises_no_alarm(tmp_path, beside):
     with start_rig_process() as node, beside:
         result = execute(campaign, backend="can", out=tmp_path, bus_options=node.daq_options, logs=False)
     beside.judge_overruns(result.summary)
-    beside.judge_stalls(result, campaign.safety.stale_periods * campaign.period_s)
+    beside.judge_stalls(result, campaign.safety.stale_periods * campaign.period_s, node, no_alarm=True)
     assert [e.cause for e in alarms(result)] == []
     assert result.exit_code == 0, [(s["name"], s.get("failed_by")) for s in result.summary["steps"]]

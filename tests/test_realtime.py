@@ -188,7 +188,7 @@ def test_real_time_campaign_across_processes_on_socketcand_passes_under_load(tmp
     with start_rig_process() as node, beside, load_from_the_recorders_start(tmp_path / "logs"):
         result = execute(campaign, backend="can", out=tmp_path / "logs", bus_options=node.daq_options)
     beside.judge_overruns(result.summary, load=True)
-    beside.judge_stalls(result, campaign.safety.stale_periods * campaign.period_s)  # the rig's data go stale
+    beside.judge_stalls(result, campaign.safety.stale_periods * campaign.period_s, node)  # the rig's data go stale
     assert_passed(result)
     assert result.summary["bus"]["interface"] == "socketcand"
     rig_cpu = ",".join(map(str, cpu_plan().rig))

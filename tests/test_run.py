@@ -126,7 +126,7 @@ def test_default_campaign_passes_on_can_with_the_rig_node_in_another_process(tmp
         result = execute(campaign, backend="can", out=tmp_path, bus_options=node.daq_options, logs=False)
     s = result.summary
     beside.judge_overruns(s)
-    beside.judge_stalls(result, campaign.safety.stale_periods * campaign.period_s)
+    beside.judge_stalls(result, campaign.safety.stale_periods * campaign.period_s, node)
     assert s["pacing"] == "realtime" and s["backend"] == "can"
     assert result.exit_code == 0, [(st["name"], st.get("criteria"), st.get("alarms", [])[:3]) for st in s["steps"]]
     assert (result.run_dir / "bus.blf").stat().st_size > 0  # python-can's own trace of the bus

@@ -127,8 +127,8 @@ def run(args: argparse.Namespace) -> int:
         emulator.save_truth(args.truth_log)
     errors = ", ".join(f"{k} {v}" for k, v in emulator.codec.errors.items() if v) or "none"
     try:
-        print(f"vdlm-hil rig: stopped after {emulator.ticks} periods ({emulator.late_periods} late, "
-              f"{emulator.schedule_resets} schedule resets), {emulator.commands} valve commands, bad frames: {errors}",
+        print(f"vdlm-hil rig: stopped after {emulator.ticks} periods ({emulator.late_periods} late, at most "
+              f"{emulator.max_lag_s * 1e3:.1f} ms behind while commanded, {emulator.schedule_resets} schedule resets), {emulator.commands} valve commands, bad frames: {errors}",
               flush=True)
     except BrokenPipeError:  # whoever read the node's output has gone (a test harness, a closed pipe): not a crash
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
@@ -145,6 +145,7 @@ class RigProcess:
     channel: str
     truth_log: Path | None
     banner: str = ""  # the node's first line: where it is and the real-time scheduling it was granted
+    summary: str = ""  # what the node printed after it, once stopped (`stop`)
 
     @property
     def daq_options(self) -> dict:
@@ -153,6 +154,8 @@ class RigProcess:
 
     def stop(self, timeout_s: float = 10.0) -> str:
         """SIGTERM, wait, and return what the node printed after its first line (its summary)."""
+        if self.process.stdout.closed:  # stopped and read before
+            return self.summary
         if self.process.poll() is None:
             self.process.send_signal(signal.SIGTERM)
         try:
@@ -160,7 +163,15 @@ class RigProcess:
         except subprocess.TimeoutExpired:
             self.process.kill()
             out, _ = self.process.communicate()
-        return out or ""
+        self.summary = out or ""
+        return self.summary
+
+    @property
+    def max_lag_s(self) -> float | None:
+        """The longest the stopped node's ticks woke past their deadlines while an application commanded
+        the valve [s] (its summary), None before it stopped."""
+        found = re.search(r"at most ([\d.]+) ms behind while commanded", self.summary)
+        return float(found.group(1)) * 1e-3 if found else None
 
     def __enter__(self) -> RigProcess:
         return self
