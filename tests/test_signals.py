@@ -75,6 +75,37 @@ def test_signal_stops_the_run_with_finished_files(tmp_path, sig, beside, started
     rerun_checks(run_dir)
 
 
+SIGNAL_AS_THE_FOLDER_IS_MADE = """
+import os, signal, sys
+from vdlm_hil.cli import main
+from vdlm_hil.run import folders
+made = folders.make_run_dir
+def make_and_signal(*args, **kwargs):
+    run_dir = made(*args, **kwargs)
+    os.kill(os.getpid(), signal.SIGTERM)
+    return run_dir
+folders.make_run_dir = make_and_signal
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_signal_before_the_steps_stops_the_run_with_its_summary(tmp_path):
+    """A SIGTERM once the run's folder exists, before the steps (the logs and the logger process
+    starting, a first kernel compile: seconds on a loaded machine), here sent by the run itself as
+    its folder is made: the run stops at its first period with its summary and finished logs, where
+    it died with neither."""
+    out = tmp_path / "logs"
+    done = subprocess.run([sys.executable, "-c", SIGNAL_AS_THE_FOLDER_IS_MADE, "run", str(long_campaign(tmp_path)),
+                           "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 3, (done.returncode, done.stderr[-800:])
+    (run_dir,) = out.iterdir()
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["status"] == "aborted" and s["stop_reason"] == "SIGTERM"
+    assert s["timing"]["periods"] == 1  # the loop stopped after its first period, as for any signal
+    samples, _, meta = read_run(run_dir / "run.mcap")
+    assert meta["complete"] and meta["stop"]["reason"] == "SIGTERM" and len(samples) == 1
+
+
 def test_sigkill_mid_campaign_is_recovered_losing_at_most_a_second(tmp_path, beside, started):
     """SIGKILL to the run and its logger process at once (as a power loss: a killed loop alone leaves
     the logger to finish the files, tests/test_recorder.py): `vdlm-hil recover` salvages them."""

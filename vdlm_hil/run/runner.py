@@ -13,6 +13,9 @@ The run's lifecycle, each stage in the module named after it:
 
 The recorder (run.mcap, run.rrd) starts with the run's metadata once the folder exists; a progress
 bar follows the ring from its own thread; SIGINT/SIGTERM stop the loop after the current period.
+A signal once the run's folder is made, before the steps (the logs and the logger process starting,
+the rig's handshake), is held (`_Signals`): the run stops at its first period, the valve safe, with
+its summary and finished logs, rather than dying with neither.
 
 Backends (`drivers.BACKENDS`): `sim` (the rig in-process), `virtual` (the rig node and the CAN backend
 on an in-process python-can bus, in simulated time: the frame path, deterministic), `can` (a rig over
@@ -199,6 +202,30 @@ def metadata(campaign, proto, alarms, rig_config, backend: str, bus: dict | None
     }
 
 
+class _Signals:
+    """SIGINT/SIGTERM while the run's folder exists: the loop's `stop_requested` (held until the
+    loop exists, then handed to it); the previous handlers back on `restore`."""
+
+    def __init__(self):
+        self.name, self.loop = "", None
+        self._previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _on_signal(self, sig, _frame) -> None:
+        self.name = signal.Signals(sig).name
+        if self.loop is not None:
+            self.loop.stop_requested = self.name
+
+    def attach(self, loop) -> None:
+        """The loop stops for a signal from here, and at its first period for one that came before."""
+        self.loop = loop
+        if self.name:
+            loop.stop_requested = self.name
+
+    def restore(self) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+
+
 class _Progress:
     """A tqdm bar over the campaign's periods; `update` from a `Watch`'s thread (no terminal I/O in the loop)."""
 
@@ -308,6 +335,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     recorder = None
     # real time from here (the rig handshake on a loaded machine needs it too) to the end, also on errors
     grant = rt.enter() if rt else None
+    signals = _Signals()
     try:
         run_dir = make_run_dir(Path(out), campaign.name)
         bus = daq.bus_info
@@ -320,6 +348,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         safety = Safety(campaign.safety, est, events, campaign.period_s)
         loop = ControlLoop(daq, est, safety, PiController(campaign.gains, campaign.period_s), ring, events,
                            LoopConfig(campaign.period_s, realtime=pacing is Pacing.REALTIME))
+        signals.attach(loop)
         sequencer = Sequencer(campaign, plan, loop, daq, events, tolerance_fraction=proto.cam.tolerance_fraction)
         sequence.append(sequencer)
         log_failure = ""  # the logs could not start (disk full, the folder gone): the rig is not driven
@@ -361,6 +390,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
             wall_s, stop_reason, recorder_report = _run_steps(sequencer, recorder, session, pacing, progress, rt,
                                                               status)
     finally:
+        signals.restore()
         if rt:
             rt.leave()
         daq.close()  # the bus released, also after a failed log or a lost link
@@ -414,7 +444,7 @@ def _recorder(ring, events, run_dir: Path, proto, kin, rt, grant, viewer: bool, 
 def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None, status: bool = False):
     """The steps on the active backend through the operator's `Sequencer`, then the backend's
     deactivation (the safe command out), whatever happened: signals stop the loop after the current
-    period, a failed log sink too (the loop checks the recorder's flag); the operator's session is
+    period (`_Signals`), a failed log sink too (the loop checks the recorder's flag); the operator's session is
     polled beside the progress bar; under real time (`rt`, a RealtimeSession) the helper threads join
     the loop's CPU and the collector runs between steps; `status`: the live status line beside the
     bar (`vdlm_hil.operator.console.StatusLine`, from the same thread). The loop's wall time, the
@@ -425,8 +455,6 @@ def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None, st
     from vdlm_hil.run.watch import Watch
 
     loop, campaign = sequencer.loop, sequencer.campaign
-    previous = {s: signal.signal(s, lambda sig, _f: setattr(loop, "stop_requested", signal.Signals(sig).name))
-                for s in (signal.SIGINT, signal.SIGTERM)}
     bar = _Progress(loop.ring, sequencer.plan.periods, disable=not progress)
     if session.hint:
         bar.bar.set_postfix_str(session.hint, refresh=False)
@@ -454,8 +482,6 @@ def _run_steps(sequencer, recorder, session, pacing, progress: bool, rt=None, st
         wall_s = time.perf_counter() - wall0
         sys.setswitchinterval(switch)
         loop.daq.deactivate()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
         watch.close()
         if line is not None:
             line.close()
