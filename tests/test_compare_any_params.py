@@ -6,8 +6,8 @@ for those parameters (`vdlm_hil.model_uncertainty`), so the same runs judged aga
 different file fail. Each run records the parameter file it used (path and SHA-256) in summary.json,
 run.mcap and the catalog; each comparison in compare.json and compare.md.
 
-Two files run in the fast suite (the issue's force and criterion failures: θ8 + 0.015 rad, TDC
-0.6 mm higher); all six with `-m slow`. Each prints its comparison's smallest margins (run with -s)."""
+One file runs in the fast suite (the issue's force failure: θ8 + 0.015 rad, an end stop 0.12 mm from
+the 50 % setpoint); all six with `-m slow` (CI runs them). Each prints its comparison's smallest margins (run with -s)."""
 
 import json
 
@@ -23,7 +23,7 @@ from vdlm_hil.parameter_file import sha256
 from vdlm_hil.recording.mcap_log import read_run
 from vdlm_hil.strict_json import loads
 
-FAST = ("theta8", "tdc_y")
+FAST = ("theta8",)
 
 
 @pytest.fixture(scope="module")

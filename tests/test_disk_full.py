@@ -169,6 +169,7 @@ def test_disk_full_at_the_summary_on_sim(disk, monkeypatch, capsys):
     assert catalog_row(result)["status"] == "aborted"
 
 
+@pytest.mark.slow
 def test_disk_full_in_the_middle_of_a_run_on_can(disk, monkeypatch, capsys, caplog, beside):
     """Over socketcand to the rig node's process, in real time (the sinks in the logger process, the
     bus trace in its child process): the same, and the bus shut down (no "SocketCanDaemonBus was not

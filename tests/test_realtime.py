@@ -170,6 +170,7 @@ def tmp_path_campaign(tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_real_time_campaign_on_sim_passes_under_load(tmp_path, beside):
     campaign = shipped_short(tmp_path)
     with beside, load_from_the_recorders_start(tmp_path / "logs"):
@@ -181,6 +182,7 @@ def test_real_time_campaign_on_sim_passes_under_load(tmp_path, beside):
     assert meta["complete"] and meta["realtime"]["scheduler"] == "SCHED_FIFO" and meta["realtime"]["memory_locked"]
 
 
+@pytest.mark.slow
 def test_real_time_campaign_across_processes_on_socketcand_passes_under_load(tmp_path, beside):
     from vdlm_hil.run.rig_command import start_rig_process
 

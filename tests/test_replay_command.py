@@ -2,7 +2,8 @@
 socketcand in a child process, as tests/test_run.py) replayed through the estimator and the
 recorder into a run folder: from its run folder it gives the run's measurements and estimates
 exactly, a corrected calibration changes them by exactly that, `compare` takes the folder and
-passes; a trace on its own is replayed by its campaign's plan and passes too; bad input is one line."""
+passes; a trace on its own is replayed by its campaign's plan and passes too; bad input is one line.
+All `slow` (CI's slow set): the run across processes they replay takes ~30 s."""
 
 import shutil
 
@@ -14,6 +15,8 @@ import vdlm_hil
 from drivers.calibration import SIM_RIG
 from drivers.daq import CHANNELS
 from vdlm_hil.cli import main
+
+pytestmark = pytest.mark.slow
 
 CAN_SHORT = campaign("can-short", *can_steps(settle_within_s=0.3), tables=(
     "[safety]\nstale_periods = 20\noverrun_budget = 200\n"))
@@ -98,14 +101,12 @@ def test_a_corrected_certificate_changes_exactly_its_channel(can_run, tmp_path, 
     assert again.metadata["calibration"]["cylinder_pa"]["coefficients"] == [0.0, 1.01]
 
 
-@pytest.mark.slow
 def test_the_replayed_run_compares_pass(replayed, capsys):
     """`vdlm-hil compare` on the replay's folder: exit 0, PASS (`slow`: the model run, ~30 s on 2 cores)."""
     assert main(["compare", str(replayed)]) == 0
     assert capsys.readouterr().out.startswith("PASS: piston_travel_m, cylinder_pa, force_n within their bands")
 
 
-@pytest.mark.slow
 def test_a_trace_on_its_own_is_replayed_by_its_campaign_and_compares_pass(can_run, tmp_path, capsys):
     """The bus.blf copied out of its folder: without --campaign one line, exit 2; with it, the plan's
     2500 periods from the first operating point, each step judged, and `compare` passes."""

@@ -50,7 +50,7 @@ def rerun_checks(run_dir: Path) -> None:
         assert done.returncode == 0, f"rerun {' '.join(cmd[:2])}: {done.stderr[-500:]}"
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("sig", [pytest.param(signal.SIGINT, marks=pytest.mark.slow), signal.SIGTERM])
 def test_signal_stops_the_run_with_finished_files(tmp_path, sig, beside, started):
     proc, run_dir, _ = start_run(tmp_path, started)
     try:
