@@ -224,3 +224,36 @@ def test_a_sink_raising_enospc_stops_the_run_and_the_summary_falls_back(tmp_path
     where = Path(result.summary["fallback"]["folder"])
     assert where.parent == spare and loads((where / "summary.json").read_text())["exit_code"] == 3
     catalog_row(result)
+
+
+def test_run_rrd_on_a_full_disk_is_an_error_and_rerun_is_left_whole(disk, kin):
+    """run.rrd's writer meets the full disk: the sink's next write raises ENOSPC naming run.rrd, its
+    close raises it again, and rerun's stream is torn down at once (rerun's own file writer left its
+    stream's threads waiting for ever there, and the next garbage collection hung the process:
+    `vdlm_hil.recording.rrd_pipe`). The teardown runs in a thread, so that a hang fails the test."""
+    import threading
+
+    from log_streams import synthetic_samples
+    from vdlm_hil.recording.rerun_log import RerunSink
+
+    sink = RerunSink(disk.root / "run-full" / "run.rrd", kin)
+    sink.open({"run_id": "run-full", "backend": "sim"})
+    sink.write(synthetic_samples(500), [])
+    disk.fill()
+    with pytest.raises(OSError) as raised:
+        for start in range(500, 60_000, 500):  # the writer's next bytes meet the full disk
+            sink.write(synthetic_samples(500, start), [])
+            sink.rec.flush(timeout_sec=10)
+    assert raised.value.errno == errno.ENOSPC and raised.value.filename.endswith("run.rrd")
+    with pytest.raises(OSError, match="No space left on device"):
+        sink.close("fail: disk full")
+    done = threading.Event()
+
+    def teardown():
+        nonlocal sink
+        del sink
+        gc.collect()
+        done.set()
+
+    threading.Thread(target=teardown, daemon=True).start()
+    assert done.wait(30), "rerun's stream did not come apart within 30 s"

@@ -34,6 +34,7 @@ from plant.kinematics import MotorKinematics
 from plant.errors import OptionError
 from vdlm_hil import strict_json
 from vdlm_hil.recording.channels import FIELDS, GROUPS, Field
+from vdlm_hil.recording.rrd_pipe import RrdPipe
 from vdlm_hil.run.samples import Event
 
 APPLICATION_ID = "vdlm-hil"
@@ -47,8 +48,8 @@ LINE_RADIUS_M = 6e-4
 SEND_SAMPLES = 250
 SEND_INTERVAL_S = 0.25
 CLOSE_FLUSH_TIMEOUT_S = 30.0
-"""How long closing waits for run.rrd's writer: on a full disk rerun's flush waits for ever, and the run
-would never end; past it the flush raises and the sink is reported failed (`log write failed`)."""
+"""How long closing waits for run.rrd's writer and its pipe's copy; past it the sink is reported failed
+(`log write failed`) rather than the run waiting for ever."""
 """The sink sends when it holds this many records or this much wall time has passed: fewer, larger
 chunks (each chunk costs ~2 kB and ~0.1 ms per entity) at a live-view delay of at most ~0.3 s."""
 
@@ -389,6 +390,7 @@ class RerunSink:
         self.linkage_period_s = 1.0 / linkage_rate_hz
         self.retracted_l14_m = kin.proto.servo.actuator_retracted_l14_m
         self.rec: rr.RecordingStream | None = None
+        self.pipe: RrdPipe | None = None  # run.rrd's bytes from rerun's writer (`vdlm_hil.recording.rrd_pipe`)
         self.live: LiveView | None = None
         self._next_frame_t = -np.inf
         self._fields = [f for g in GROUPS for f in g.fields]
@@ -430,8 +432,13 @@ class RerunSink:
     def open(self, metadata: dict) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         run_id = self.recording_id or self.path.parent.name  # logs/<run-id>/run.rrd
+        self.pipe = RrdPipe(self.path)
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
-        self.rec.set_sinks(rr.FileSink(str(self.path)), default_blueprint=default_blueprint())
+        try:
+            self.rec.set_sinks(rr.FileSink(self.pipe.path), default_blueprint=default_blueprint())
+        except BaseException:
+            self.pipe.close(CLOSE_FLUSH_TIMEOUT_S)
+            raise
         self._start_live(run_id)
         calls = [("send_recording_name", (run_id,), {}),
                  ("log", ("/run/start", rr.TextDocument(_document("run start", metadata),
@@ -442,6 +449,7 @@ class RerunSink:
         self._last_send = time.monotonic()
 
     def write(self, samples: np.ndarray, events: list[Event]) -> None:
+        self.pipe.check()  # the disk full: the recorder learns it at the next batch
         if len(samples):
             self._pending.append(samples)
             self._pending_n += len(samples)
@@ -522,13 +530,16 @@ class RerunSink:
         for name, args, kwargs in calls:
             getattr(rec, name)(*args, **kwargs)
         rec.flush(timeout_sec=CLOSE_FLUSH_TIMEOUT_S)
-        rec.disconnect()
+        rec.disconnect()  # rerun's writer finishes the file and closes the pipe
         self.rec = None
-        if self.live is not None:
-            self.live.close(calls)
-            if self.live.dropped:
-                self.notify(f"viewer {self.live.url}: {self.live.dropped} batches dropped for a slow viewer "
-                            "(the files have every record)")
+        try:
+            self.pipe.close(CLOSE_FLUSH_TIMEOUT_S)
+        finally:
+            if self.live is not None:
+                self.live.close(calls)
+                if self.live.dropped:
+                    self.notify(f"viewer {self.live.url}: {self.live.dropped} batches dropped for a slow viewer "
+                                "(the files have every record)")
 
 
 def _event_text(e: Event) -> str:
