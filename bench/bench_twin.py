@@ -22,7 +22,7 @@ import numpy as np
 from plant.parameters import load_prototype
 from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
 from vdlm_hil.run.runner import execute
-from vdlm_hil.twin import Twin
+from vdlm_hil.twin import Twin, operating_points
 
 
 def _pass(twin: Twin, records, batch: int = 50) -> float:
@@ -44,7 +44,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         os.environ.setdefault("VDLM_HIL_CATALOG", str(Path(tmp) / "runs.sqlite"))
         records = execute(campaign, out=tmp, logs=False).records
-        built = Twin(proto, campaign.period_s)  # built once before a run (the logger opens it with its sinks)
+        # built once before a run (the logger opens it with its sinks)
+        built = Twin(proto, campaign.period_s, operating_points=operating_points(campaign.steps))
         copy.deepcopy(built).process(records[:200])  # compiled code loaded; `built` stays fresh
         seconds = statistics.median(_pass(copy.deepcopy(built), records) for _ in range(args.passes))
         loop_s = len(records) * campaign.period_s

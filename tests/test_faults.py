@@ -71,7 +71,8 @@ README_RESIDUAL_ROWS = {
     "offset:actuator1_cap_pa,value=2.5e5": (("residual:cap_pair",), 0.3),
     "gain:actuator1_rod_pa,value=0.93": (("residual:rod_pair",), 0.3),
     "offset:actuator_stroke_m,value=0.003": (("residual:stroke", "residual:cap_flow", "residual:rod_flow"), 0.3),
-    "drift:actuator_stroke_m,value=0.006": (("residual:stroke", "residual:cap_flow", "residual:rod_flow"), 0.6),
+    "drift:actuator_stroke_m,value=0.006": (("residual:stroke", "residual:cap_flow", "residual:rod_flow", "residual:force"),
+                                            0.6),
     "leak,value=1.5e-11": (("residual:cap_flow", "residual:rod_flow"), 0.6),
     "valve_null,value=0.02": (("residual:cap_flow", "residual:rod_flow"), 0.6),
 }

@@ -13,6 +13,11 @@ taking the alarm, the latency measured on the event the safety logs):
 - drift 6 mm/s on the Hall stroke (3× its accuracy within 0.5 s): goal 0.6 s.
 - leak 3.3e-12 m³/(s·Pa) across the pistons: 1 l/min at 5 MPa; goal 0.6 s.
 - valve_null 0.02 (2 % of full command): goal 0.6 s.
+- stick ×3 (the DAM's friction) from 2.6 s, in the 50 % hold, where the load's ripple at 22 MPa drives the
+  DAM against its friction: the force residual, goal 0.6 s (measured 0.19 s: the twin decides 0.11 s
+  after the fault, the window's 0.1 s mean and the smoothing's 10 ms; the safety takes it up to 40
+  periods later, the loop's lead on the twin in simulated time). In the 100 % hold the stuck DAM's
+  force stays inside the nominal band: there a binding pin shows at the next move only.
 """
 
 from __future__ import annotations
@@ -27,15 +32,25 @@ from vdlm_hil.recording.mcap_log import RESIDUAL_TOPIC
 from vdlm_hil.recording.recover import rerun_cli
 from vdlm_hil.run.campaign import CAMPAIGNS_DIR, DEFAULT_CAMPAIGN, load_campaign
 from vdlm_hil.run.runner import execute
-from vdlm_hil.twin import ALARM_NAMES, RESIDUALS, recompute
+from vdlm_hil.twin import ALARM_NAMES, RESIDUALS, operating_points, recompute
+
+POINTS = operating_points(load_campaign(DEFAULT_CAMPAIGN).steps)
+BATCH_EXACT = [name for name in RESIDUALS if name != "force_n"]
+"""The residuals formed bit for bit alike whatever the batches; the force's cylinder pressures restart
+their integrator's two-step history at each batch (Eq 12 from the carried pressures): within
+`FORCE_BATCH_N` of each other."""
+FORCE_BATCH_N = 0.5
+"""0.1 % of the force residual's ~0.5 kN limit (measured: 0.03 N)."""
 
 FAULTS = {  # spec -> (the residual alarms that may detect it, latency goal [s])
     "offset:actuator1_cap_pa@1.0,value=2.5e5": (("residual:cap_pair",), 0.3),
     "gain:actuator1_cap_pa@1.0,value=0.93": (("residual:cap_pair",), 0.3),
     "offset:actuator_stroke_m@2.6,value=0.003": (("residual:stroke", "residual:cap_flow", "residual:rod_flow"), 0.3),
-    "drift:actuator_stroke_m@2.6,value=0.006": (("residual:stroke", "residual:cap_flow", "residual:rod_flow"), 0.6),
+    "drift:actuator_stroke_m@2.6,value=0.006": (("residual:stroke", "residual:cap_flow", "residual:rod_flow",
+                                                 "residual:force"), 0.6),  # the load tables at a DAM the Hall misplaces
     "leak@1.0,value=3.3e-12": (("residual:cap_flow", "residual:rod_flow"), 0.6),
     "valve_null@1.0,value=0.02": (("residual:cap_flow", "residual:rod_flow"), 0.6),
+    "stick@2.6,value=3": (("residual:force",), 0.6),
 }
 
 
@@ -113,12 +128,52 @@ def test_residuals_do_not_depend_on_the_batches_they_come_in(default_run, proto)
     from vdlm_hil.recording.mcap_log import read_residuals, read_run
 
     samples = read_run(default_run / "run.mcap")[0][:3000]
-    a, b = recompute(samples, proto, 1e-3, batch=50), recompute(samples, proto, 1e-3, batch=137)
-    for name in RESIDUALS:
-        assert np.allclose(a[name], b[name], rtol=1e-9, atol=0, equal_nan=True), name
+    a = recompute(samples, proto, 1e-3, batch=50, points=POINTS)
+    b = recompute(samples, proto, 1e-3, batch=137, points=POINTS)
     logged = read_residuals(default_run / "run.mcap")[:3000]  # and what the run's own twin logged
-    for name in RESIDUALS:
-        assert np.allclose(logged[name], a[name], rtol=1e-9, atol=0, equal_nan=True), name
+    for other in (b, logged):
+        for name in BATCH_EXACT:
+            assert np.allclose(other[name], a[name], rtol=1e-9, atol=0, equal_nan=True), name
+        assert np.array_equal(np.isfinite(other["force_n"]), np.isfinite(a["force_n"]))
+        assert np.count_nonzero(np.isfinite(a["force_n"])) > 2000  # formed after the pressures' start-up
+        assert np.allclose(other["force_n"], a["force_n"], rtol=0, atol=FORCE_BATCH_N, equal_nan=True)
+
+
+HOLD_FRACTION = 0.4
+"""A healthy hold's mean force residual within 0.4 of its limit: the model gives the middle of the
+friction band, a held DAM rests anywhere in it (measured: up to 0.30, the 50 % hold, where the load's
+ripple makes it stick and slip)."""
+SLIDE_TOLERANCE = 0.4
+"""Friction ×3 against the healthy run where the DAM slides a whole window: the two runs' moves are
+not the same trajectory (the controller's integral meets three times the friction: the DAM breaks
+away later and faster, the chambers ring otherwise): measured 1.31 and 0.78 of the prediction."""
+
+
+def test_force_residual_physics_holds_and_friction_x3_in_the_moves(default_run, proto, tmp_path):
+    """Healthy: each hold's mean force residual within HOLD_FRACTION of its limit. Friction ×3 from
+    1.0 s: where the DAM slides through a whole window (the 100 → 50 % move extends the actuator over
+    1.52–1.62 s, the 50 → 100 % move retracts it over 3.52–3.62 s: the records at 1.63 s and 3.63 s carry
+    those windows) the residual moves by what the friction model says: the DAM's friction, then three
+    times the model's band half-width against the motion, less the nominal one the twin expects:
+    2 × the band (the limit less the transducers' part), in the direction of the motion."""
+    from vdlm_hil.model_uncertainty import Transducers
+    from vdlm_hil.recording.mcap_log import read_residuals
+
+    healthy = read_residuals(default_run / "run.mcap")
+    t = healthy["t_s"]
+    for a, b in ((0.6, 1.5), (2.7, 3.5), (4.7, 6.0)):  # the holds, after the pressures' start-up and the moves' end
+        w = (t >= a) & (t < b) & np.isfinite(healthy["force_n"])
+        assert abs(np.mean(healthy["force_n"][w])) <= HOLD_FRACTION * np.mean(healthy["force_limit_n"][w]), (a, b)
+    result = execute(load_campaign(DEFAULT_CAMPAIGN), out=tmp_path, faults=[parse_fault("stick@1.0,value=3")],
+                     logs=False)
+    stuck = recompute(result.records, proto, 1e-3, points=POINTS)
+    transducers_n = Transducers.from_prototype(proto).force_n
+    for at_s, direction in ((1.63, 1.0), (3.63, -1.0)):
+        k = int(np.argmin(np.abs(stuck["t_s"] - at_s)))
+        assert abs(healthy["t_s"][k] - at_s) < 1e-9
+        predicted = direction * 2 * (stuck["force_limit_n"][k] - transducers_n)
+        moved = stuck["force_n"][k] - healthy["force_n"][k]
+        assert moved == pytest.approx(predicted, rel=SLIDE_TOLERANCE), (at_s, moved, predicted)
 
 
 def test_nominal_virtual_backend_has_no_residual_alarm(tmp_path):

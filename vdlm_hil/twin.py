@@ -20,12 +20,32 @@ Residuals (measured − predicted, SI units), each a mean over `WINDOW_S` to tak
   `plant.servo_hydraulics._valve_flows`, the spool following the command with the lag 2ζ/ωn). A
   leak across the pistons and a shifted valve null both break it; a healthy rig's is noise.
 
-Not covered: the force from the pressures against the force the linkage needs (it needs the five
-cylinders' pressures integrated live, as `vdlm-hil compare` does after the run), the cylinder
-pressure and the shaft encoder (no redundancy without that model).
+- `force_n` (`ForceBalance`): the actuators' force from the measured cap and rod pressures
+  (`plant.servo_hydraulics.actuator_force_n`, the loop's) − the force the linkage needs at the
+  measured state, as `vdlm-hil compare` forms it: the Hall stroke and the shaft angle smoothed with
+  its centred filter (`vdlm_hil.compare.model.smoothing_kernels`; so the residual of record k is that
+  of the sample half the filter's window before it, 10 ms), the five cylinders' pressures by Eq 12
+  (`plant.cylinder_pressure.integrate_pressures`) at the Δp the campaign step holds, carried from batch
+  to batch (from the last formed sample's pressures; each batch restarts only the integrator's
+  two-step history, 0.03 N), the DAM's load tables (`DamLoadMaps.load`: M·l̈14 + the rest, the
+  middle of the friction band) and the model's nominal friction: where the smoothed Hall moves faster
+  than its noise can make it, the band's half-width (`friction_half_band_n`, on every
+  FRICTION_SUBSAMPLE-th sample, held between) against the motion; a still DAM rests anywhere in its
+  band, 0 expected. A mean over `FORCE_WINDOW_S`; not formed for SETTLE_LOBES lobe periods after the
+  pressures start (compare's start-up), where the Hall places the actuator within its accuracy of an
+  end stop, or without the campaign's Δp (`operating_points`). The pistons' travel and speed come
+  from the load tables' kinematics (`pistons_at`, the rig's) rather than the linkage solver compare
+  runs: the same kinematics (the default run's largest residual per half second against its limit
+  alike to two decimals), the force residual's cost 40 % less (measured). A binding DAM (`stick`)
+  shows where the DAM must move: its force leaves the band.
+
+Not covered: the cylinder pressure and the shaft encoder (no redundancy without that model).
 
 Thresholds (`thresholds`) come from the datasheets (`vdlm_hil.model_uncertainty.Transducers`, the
-source of compare's bands) and the parameter file; an alarm trips when |residual| has exceeded its
+source of compare's bands) and the parameter file, the force's from the model's own uncertainty at
+each state: the transducers' accuracy on the areas plus the window's mean friction band half-width
+(the absolute part of the run's mean force criterion, `mean_force_limit_n`: a DAM held at either
+edge of its band reads that far off the middle); an alarm trips when |residual| has exceeded its
 threshold for `PERSISTENCE_S` in a row and clears when it has stayed below `CLEAR_FRACTION` of it
 as long.
 """
@@ -38,23 +58,28 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from plant.cylinder_pressure import bulk_modulus, fluid_state
+from plant.cylinder_pressure import bulk_modulus, fluid_state, integrate_pressures
 from plant.dam_dynamics import DamLoadMaps, pistons_at
 from plant.kinematics import MotorKinematics
 from plant.parameters import Prototype
-from plant.servo_hydraulics import ServoCircuit, _valve_flows
-from vdlm_hil.model_uncertainty import Transducers
+from plant.servo_hydraulics import ServoCircuit, _valve_flows, actuator_force_n
+from vdlm_hil.compare.model import (FRICTION_SUBSAMPLE, PRESSURE_MAX_STEP_S, PRESSURE_STEP_RAD, CompareModel,
+                                    actuator_areas_m2, smoothing_kernels)
+from vdlm_hil.compare.scoring import SETTLE_LOBES
+from vdlm_hil.model_uncertainty import Transducers, friction_half_band_n, stop_contact
 
-RESIDUALS = ("cap_pair_pa", "rod_pair_pa", "stroke_m", "cap_flow_m3_s", "rod_flow_m3_s")
-_UNITS = ("Pa", "Pa", "m", "m^3/s", "m^3/s")
-LIMITS = ("cap_pair_limit_pa", "rod_pair_limit_pa", "stroke_limit_m", "cap_flow_limit_m3_s", "rod_flow_limit_m3_s")
+RESIDUALS = ("cap_pair_pa", "rod_pair_pa", "stroke_m", "cap_flow_m3_s", "rod_flow_m3_s", "force_n")
+_UNITS = ("Pa", "Pa", "m", "m^3/s", "m^3/s", "N")
+LIMITS = ("cap_pair_limit_pa", "rod_pair_limit_pa", "stroke_limit_m", "cap_flow_limit_m3_s", "rod_flow_limit_m3_s",
+          "force_limit_n")
 """Each residual's limit at each record, e.g. `cap_pair_limit_pa`."""
 RESIDUAL_UNITS = dict(zip(RESIDUALS + LIMITS, _UNITS + _UNITS))
 RESIDUAL_DTYPE = np.dtype([("period", "i8"), ("t_s", "f8"), *((name, "f8") for name in RESIDUALS + LIMITS),
                            ("alarm_bits", "u4")])
 """One record per loop record: its period and time, each residual and its limit, and the residual
 alarms active (bit k: RESIDUALS[k]); logged as `/residual/twin` (run.mcap) and `/residual/<name>` (run.rrd)."""
-ALARM_NAMES = ("residual:cap_pair", "residual:rod_pair", "residual:stroke", "residual:cap_flow", "residual:rod_flow")
+ALARM_NAMES = ("residual:cap_pair", "residual:rod_pair", "residual:stroke", "residual:cap_flow", "residual:rod_flow",
+               "residual:force")
 """The alarms' names, one per residual (in the events, the console, summary.json, report.html)."""
 WINDOW_S = 0.02
 """Mean of the pair and stroke residuals: 20 samples at 1 kHz take the transducers' noise to a fifth."""
@@ -68,6 +93,9 @@ VALVE_FLOW_TOLERANCE = 0.2
 """The valve's flow gain within ±10 % of its rating (assumed: a usual servo valve's tolerance), and as much again for
 what the first-order lag misses of the spool in the fastest moves (the default campaign's moves reach 0.9 of a
 10 % band: measured)."""
+FORCE_WINDOW_S = 0.1
+"""Mean of the force residual: half a lobe period at 40 rpm (the load's ripple), the DAM's stick–slip and the
+chambers' ringing (a few ms) averaged; a healthy default run's mean stays within 0.64 of its limit (measured)."""
 L14_STEP_M = 2e-4
 """The one-sided difference of ∂s/∂l14 (the kinematics are smooth: compare's step)."""
 
@@ -84,6 +112,164 @@ def _valve_volumes(spool, cap, rod, u, dt, lag, ps, pt, gain, leak, transition, 
         out_rod[k] = scratch[3] * dt
         spool += a * (u[k] - spool)
     return spool
+
+
+@njit(cache=True)
+def _pistons_along(l14, l14_dot, angle, omega, grid, lobe, module_angles, lift, s_t, s_theta_t, p_t, area, s, s_dot):
+    """Every module's piston travel and speed (modules × samples) along measured states (`pistons_at`)."""
+    n_mod = module_angles.size
+    one_s, one_v, coef = np.empty(n_mod), np.empty(n_mod), np.empty(n_mod)
+    for k in range(l14.size):
+        pistons_at(l14[k], l14_dot[k], angle[k], omega[k], grid, lobe, module_angles, lift, s_t, s_theta_t, p_t, area,
+                   one_s, one_v, coef)
+        s[:, k], s_dot[:, k] = one_s, one_v
+
+
+class ForceBalance:
+    """The force residual (module docstring), its state carried from batch to batch: the records'
+    last smoothing window, the cylinder pressures at the last formed sample, the friction band's
+    last knot, the residual's window. `operating_points[step]` = (speed [rad/s], Δp [Pa]) the load
+    drive holds in each campaign step; without them (None) the residual is not formed."""
+
+    def __init__(self, proto: Prototype, period_s: float, kin: MotorKinematics, maps: DamLoadMaps,
+                 operating_points=None):
+        self.proto, self.period_s = proto, period_s
+        self.model = CompareModel(proto, kin, maps)
+        self.points = None if operating_points is None else [(float(w), float(dp)) for w, dp in operating_points]
+        self.kernels = smoothing_kernels(period_s)
+        self.half = self.kernels[0].size // 2
+        self.n_window = max(1, int(round(FORCE_WINDOW_S / period_s)))
+        tr = Transducers.from_prototype(proto)
+        self.transducers_n, self.hall_m = tr.force_n, tr.hall_m
+        # The smoothed Hall's speed that its noise alone reaches (the file's sigma bound through the derivative's weights).
+        self.still_m_s = tr.noise_bound_sigmas * tr.hall_noise_m * float(np.linalg.norm(self.kernels[1]))
+        self.areas = actuator_areas_m2(proto)
+        self.lobe_rad = 2 * math.pi / kin.n_lobes
+        self._lift = np.ones(kin.n_lobes)  # the nominal cam
+        self._inputs: np.ndarray | None = None  # the last records (angle, stroke, pressures, step), for the smoothing
+        self._first = 0  # global index of the first of them
+        self._formed = 0  # global index of the next sample to form
+        self._carry = None  # (t, s, s_dot, angle, pressure, rotation) at the last formed sample, or None
+        self._settled_s = math.inf  # the pressures forget their start from this time on
+        self._band = math.nan  # the friction band's last knot
+        self._raw = np.zeros(0)  # the last window of raw residuals and bands, up to sample `_formed`
+        self._band_tail = np.zeros(0)
+
+    def residual(self, records: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The force residual and its limit at these records (the next ones after the previous call's):
+        at record k the mean over `FORCE_WINDOW_S` up to the sample `half` before it (the smoothing's centre)."""
+        n = len(records)
+        total = self._first + (0 if self._inputs is None else len(self._inputs)) + n
+        if self.points is None:
+            return np.full(n, np.nan), np.full(n, self.transducers_n)
+        fields = ("t_s", "shaft_angle_rad", "actuator_stroke_m", "step", "actuator1_cap_pa", "actuator1_rod_pa",
+                  "actuator2_cap_pa", "actuator2_rod_pa")
+        new = np.empty(n, [(f, records.dtype[f]) for f in fields])
+        for f in fields:
+            new[f] = records[f]
+        both = new if self._inputs is None else np.concatenate([self._inputs, new])
+        h = self.half
+        start = max(self._formed, self._first + h)  # the first sample with its whole window on the left
+        stop = total - h  # … and on the right
+        raw, band = np.zeros(0), np.zeros(0)
+        if stop > start and len(both) >= 2 * h + 1:
+            raw, band = self._form(both, start - self._first, stop - self._first)
+            self._formed = stop
+        raw = np.concatenate([self._raw, raw])
+        band = np.concatenate([self._band_tail, band])
+        first_raw = self._formed - raw.size  # global index of raw[0]
+        w = self.n_window
+        mean = _trailing_mean(raw, w, min_count=w)
+        band_mean = _trailing_mean(band, w)
+        # Record g (global) carries the window ending at sample g - h.
+        at = np.arange(total - n, total) - h - first_raw
+        ok = (at >= 0) & (at < raw.size)
+        out, limit = np.full(n, np.nan), np.full(n, self.transducers_n)
+        out[ok] = mean[at[ok]]
+        limit[ok] += np.nan_to_num(band_mean[at[ok]])
+        self._raw, self._band_tail = raw[-(w - 1):] if w > 1 else raw[:0], band[-(w - 1):] if w > 1 else band[:0]
+        keep = min(len(both), 2 * h + 1)
+        self._inputs, self._first = both[-keep:].copy(), total - keep
+        return out, limit
+
+    def _form(self, both: np.ndarray, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """Raw residual and friction band at the buffer's samples a … b-1 (each with h samples either side)."""
+        h, model = self.half, self.model
+        lo, hi = model.kin.l14_range_m
+        part = both[a - h:b + h]
+        raw, band = np.full(b - a, np.nan), np.full(b - a, np.nan)
+        angle_in = part["shaft_angle_rad"]
+        l14_in = part["actuator_stroke_m"] + model.retracted_l14_m()
+        if not (np.all(np.isfinite(angle_in)) and np.all(np.isfinite(l14_in))):
+            self._carry = None  # the pressures start again after the gap
+            return raw, band
+        angle, omega, alpha = (np.convolve(angle_in, k, "valid") for k in self.kernels)
+        l14, l14_dot, l14_ddot = (np.convolve(l14_in, k, "valid") for k in self.kernels)
+        l14 = np.clip(l14, lo, hi)
+        mine = both[a:b]
+        t, step = mine["t_s"], mine["step"].astype(np.int64)
+        # Every piston's travel and speed from the load tables' kinematics (as the rig's): the linkage solver's cost spared.
+        m = model.maps
+        s, s_dot = np.empty((m.kin.n_modules, b - a)), np.empty((m.kin.n_modules, b - a))
+        _pistons_along(l14, l14_dot, angle, omega, m.l14_grid, m.kin.lobe_period, m.kin.module_angles, self._lift,
+                       m.piston_s, m.piston_s_per_rad, m.pressure_coefficient, m.area_m2, s, s_dot)
+        pressure = np.full(s.shape, np.nan)
+        rotation = np.where(omega >= 0, 1, -1)
+        cuts = np.flatnonzero((np.diff(step) != 0) | (np.diff(rotation) != 0)) + 1
+        for i, j in zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [b - a]])):
+            pressure[:, i:j] = self._pressures(t[i:j], s[:, i:j], s_dot[:, i:j], angle[i:j], omega[i:j], int(step[i]),
+                                               int(rotation[i]))
+        good = np.all(np.isfinite(pressure), axis=0) & (t >= self._settled_s)
+        good &= stop_contact(self.proto, l14, self.hall_m) == 0  # an end stop takes a force the model does not know
+        if not np.any(good):
+            return raw, band
+        load = model.maps.load(l14[good], l14_dot[good], angle[good], omega[good], pressure[:, good])
+        needed = load.force_n(l14_ddot[good])
+        # The friction band at every FRICTION_SUBSAMPLE-th sample (global index), held to the next.
+        index = np.flatnonzero(good)
+        knots = index[(index + (self._first + a)) % FRICTION_SUBSAMPLE == 0]
+        held = np.full(b - a, np.nan)
+        if knots.size:
+            held[knots] = friction_half_band_n(model.kin, model.dyn, angle[knots], l14[knots], omega[knots],
+                                               pressure[:, knots])
+        held[0] = self._band if not math.isfinite(held[0]) else held[0]
+        filled = np.maximum.accumulate(np.where(np.isfinite(held), np.arange(b - a), 0))
+        held = held[filled]
+        self._band = float(held[-1])
+        band[good] = held[good]
+        a_cap, a_rod = self.areas
+        measured = (actuator_force_n(mine["actuator1_cap_pa"], mine["actuator1_rod_pa"], a_cap, a_rod)
+                    + actuator_force_n(mine["actuator2_cap_pa"], mine["actuator2_rod_pa"], a_cap, a_rod))[good]
+        moving = np.abs(l14_dot[good]) > self.still_m_s
+        friction = np.where(moving, np.sign(l14_dot[good]) * band[good], 0.0)  # still: anywhere in the band
+        raw[good] = measured - needed - friction
+        return raw, band
+
+    def _pressures(self, t, s, s_dot, angle, omega, step, rotation) -> np.ndarray:
+        """The five cylinders' pressures (Eq 12) at these samples of one step and one direction, on from
+        the last formed sample's (carried, also into a new step's Δp, as `vdlm-hil compare` carries them),
+        or, after a gap or a reversal, from the integrator's start (not judged for SETTLE_LOBES lobes)."""
+        n = t.size
+        if not 0 <= step < len(self.points) or not self.points[step][1] > 0:
+            self._carry = None
+            return np.full(s.shape, np.nan)
+        speed, dp = self.points[step]
+        carry = self._carry
+        if carry is not None and carry[5] == rotation:  # on from the last formed sample (a new step's Δp from there)
+            t, angle = np.concatenate([[carry[0]], t]), np.concatenate([[carry[3]], angle])
+            s, s_dot = np.hstack([carry[1][:, None], s]), np.hstack([carry[2][:, None], s_dot])
+            p_start, skip = carry[4], 1
+        elif n < 2:
+            return np.full(s.shape, np.nan)  # a lone sample: the next ones start the integration
+        else:
+            p_start, skip = None, 0
+            self._settled_s = float(t[0]) + SETTLE_LOBES * self.lobe_rad / max(abs(float(np.median(omega))), 1e-3)
+        p_low = self.proto.cylinder.low_pressure_pa
+        res = integrate_pressures(self.proto, t, s, s_dot, angle, rotation, p_low + dp, p_low, p_start_pa=p_start,
+                                  max_step_s=min(PRESSURE_MAX_STEP_S, PRESSURE_STEP_RAD / max(abs(speed), 1e-6)))
+        p = res.pressure_pa
+        self._carry = (float(t[-1]), s[:, -1].copy(), s_dot[:, -1].copy(), float(angle[-1]), p[:, -1].copy(), rotation)
+        return p[:, skip:]
 
 
 @dataclass(frozen=True)
@@ -107,7 +293,7 @@ def thresholds(proto: Prototype) -> Thresholds:
     circuit = ServoCircuit.from_prototype(proto)
     flow_noise = (circuit.cap_area_m2 * hall_dx + _compression_m3_pa(circuit) * 2 * s.noise_bound_sigmas * noise_pa) / FLOW_WINDOW_S
     values = {"cap_pair_pa": pair, "rod_pair_pa": pair, "stroke_m": tr.hall_m + hall_dx,
-              "cap_flow_m3_s": flow_noise, "rod_flow_m3_s": flow_noise}
+              "cap_flow_m3_s": flow_noise, "rod_flow_m3_s": flow_noise, "force_n": tr.force_n}
     return Thresholds(values, tr.lvdt_m, tr.encoder_rad)
 
 
@@ -120,10 +306,11 @@ def _compression_m3_pa(circuit: ServoCircuit) -> float:
 class Twin:
     """Residuals and residual alarms over the loop's records, batch by batch (module docstring)."""
 
-    def __init__(self, proto: Prototype, period_s: float, kin: MotorKinematics | None = None):
+    def __init__(self, proto: Prototype, period_s: float, kin: MotorKinematics | None = None, operating_points=None):
         self.proto = proto
         self.kin = kin or MotorKinematics(proto)
         self.maps = DamLoadMaps(self.kin)
+        self.force = ForceBalance(proto, period_s, self.kin, self.maps, operating_points)
         self.circuit = c = ServoCircuit.from_prototype(proto)
         self.period_s = period_s
         self.thresholds = thresholds(proto)
@@ -221,6 +408,8 @@ class Twin:
         self._stroke_tail = raw["stroke_m"][-keep:].copy()
         self._extra_tail = extra[-keep:].copy()
         self._q_tail = (q_cap[-keep:].copy(), q_rod[-keep:].copy())
+        j = RESIDUALS.index("force_n")
+        out["force_n"], limits[:, j] = self.force.residual(records)
         self.limits = limits
         for j, name in enumerate(LIMITS):
             out[name] = limits[:, j]
@@ -264,8 +453,9 @@ class Twin:
         return out, changes
 
 
-def _trailing_mean(x: np.ndarray, n: int) -> np.ndarray:
-    """Mean of the last n values at each sample (fewer at the start), NaN ignored (NaN where all are)."""
+def _trailing_mean(x: np.ndarray, n: int, min_count: int = 1) -> np.ndarray:
+    """Mean of the last n values at each sample (fewer at the start), NaN ignored (NaN where fewer than
+    `min_count` are values)."""
     good = np.isfinite(x)
     s = np.cumsum(np.concatenate([[0.0], np.where(good, x, 0.0)]))
     c = np.cumsum(np.concatenate([[0], good.astype(np.int64)]))
@@ -273,7 +463,7 @@ def _trailing_mean(x: np.ndarray, n: int) -> np.ndarray:
     lo = np.maximum(idx - n, 0)
     count = c[idx] - c[lo]
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(count > 0, (s[idx] - s[lo]) / np.maximum(count, 1), np.nan)
+        return np.where(count >= max(min_count, 1), (s[idx] - s[lo]) / np.maximum(count, 1), np.nan)
 
 
 class TwinStage:
@@ -281,15 +471,16 @@ class TwinStage:
     of each batch to the sinks that take them (`write_residuals`), the alarms' changes to `on_alarm`.
     Picklable until `open` (the logger process builds the model there)."""
 
-    def __init__(self, params_file, period_s: float):
+    def __init__(self, params_file, period_s: float, operating_points=None):
         self.params_file, self.period_s = str(params_file), period_s
+        self.operating_points = operating_points
         self.twin: Twin | None = None
         self.on_alarm = None  # called with each change (name, active, t_s, since_s, value, limit)
 
     def open(self) -> None:
         from plant.parameters import load_prototype
 
-        self.twin = Twin(load_prototype(self.params_file), self.period_s)
+        self.twin = Twin(load_prototype(self.params_file), self.period_s, operating_points=self.operating_points)
 
     def process(self, samples: np.ndarray) -> np.ndarray:
         residuals, changes = self.twin.process(samples)
@@ -320,9 +511,16 @@ def residual_summary(residuals: np.ndarray, steps: np.ndarray) -> list[dict]:
     return out
 
 
-def recompute(records: np.ndarray, proto: Prototype, period_s: float, batch: int = 50) -> np.ndarray:
-    """The residuals the run's twin formed, recomputed from its records (the same batches' worth)."""
-    twin = Twin(proto, period_s)
+def operating_points(steps) -> list[tuple[float, float]]:
+    """(speed [rad/s], Δp [Pa]) per campaign step (each with `speed_rpm` and `delta_p_pa`): what the
+    load drive holds, for the force residual."""
+    return [(st.speed_rpm * 2 * math.pi / 60, st.delta_p_pa) for st in steps]
+
+
+def recompute(records: np.ndarray, proto: Prototype, period_s: float, batch: int = 50, points=None) -> np.ndarray:
+    """The residuals the run's twin formed, recomputed from its records (the same batches' worth);
+    `points`: the campaign's `operating_points` (without them no force residual)."""
+    twin = Twin(proto, period_s, operating_points=points)
     return np.concatenate([twin.process(records[k:k + batch])[0] for k in range(0, max(len(records), 1), batch)]) \
         if len(records) else np.zeros(0, RESIDUAL_DTYPE)
 

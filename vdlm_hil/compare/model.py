@@ -102,6 +102,13 @@ def smoothing_coefficients(dt_s: float, window_s: float = SMOOTHING_WINDOW_S) ->
     return savgol_coeffs(_window(dt_s, window_s), 3)
 
 
+def smoothing_kernels(dt_s: float, window_s: float = SMOOTHING_WINDOW_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The smoothing's convolution weights for its value, first and second derivative: `smooth` away
+    from the record's ends is `np.convolve(x, weights, "valid")` (the live twin's, a batch at a time)."""
+    n = _window(dt_s, window_s)
+    return tuple(savgol_coeffs(n, 3, deriv=d, delta=dt_s) for d in (0, 1, 2))
+
+
 def smooth(x: np.ndarray, dt_s: float, window_s: float = SMOOTHING_WINDOW_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Value, first and second derivative of a sampled signal by a centred Savitzky–Golay fit (cubic)."""
     n = _window(dt_s, window_s)

@@ -91,7 +91,7 @@ def default_blueprint() -> rrb.Blueprint:
     right = rrb.Vertical(
         rrb.Spatial2DView(name="linkage", origin="/", contents=[f"+ {MEASURED}/linkage", f"+ {MODEL}/linkage"]),
         rrb.Tabs(*(_series_view(t, f) for t, f in LOOP_PANELS),
-                 rrb.TimeSeriesView(name="residuals (the twin) [Pa, m, m^3/s]", origin="/", contents=[f"+ {RESIDUAL}/**"])),
+                 rrb.TimeSeriesView(name="residuals (the twin) [Pa, m, m^3/s, N]", origin="/", contents=[f"+ {RESIDUAL}/**"])),
         rrb.TextLogView(name="events", origin=EVENTS_ENTITY),
         row_shares=[3, 2, 1],
     )

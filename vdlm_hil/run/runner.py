@@ -261,7 +261,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     from vdlm_hil.recording.recorder import RecorderError
     from vdlm_hil.run.stops import LOG_WRITE_FAILED, RunStop
     from vdlm_hil.operator.prerun import run_operator
-    from vdlm_hil.twin import TwinStage
+    from vdlm_hil.twin import TwinStage, operating_points
     from vdlm_hil.operator.sequencer import Sequencer, ring_capacity
     from vdlm_hil.operator.session import OperatorSession
 
@@ -326,8 +326,9 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
         try:
             daq.start_trace(run_dir)
             if logs:
-                recorder = _recorder(ring, events, run_dir, proto, kin, rt, grant, viewer, viewer_port, viewer_url,
-                                     TwinStage(proto.source, campaign.period_s) if twin else None, safety.residual_alarm)
+                stage = TwinStage(proto.source, campaign.period_s, operating_points(campaign.steps)) if twin else None
+                recorder = _recorder(ring, events, run_dir, proto, kin, rt, grant, viewer, viewer_port, viewer_url, stage,
+                                     safety.residual_alarm)
                 meta = metadata(campaign, proto, safety.specs, rig_config, backend, bus, pacing, run_dir.name) \
                     | {"operator": who, "operator_from": who_from, "tags": tags}
                 with _KeepRigLink(daq if backend == "can" else None, campaign.safety.safe_valve_command,
@@ -371,7 +372,7 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
     summary = _summary(campaign, run_dir, backend, bus, pacing, results, ring, loop, events, wall_s, stop_reason,
                        recorder_report)
     if logs and twin:  # the twin ran beside the loop: its residuals per step (recomputed from the records, as it formed them)
-        _add_residuals(summary, ring.buffer[:ring.count], proto, campaign.period_s)
+        _add_residuals(summary, ring.buffer[:ring.count], proto, campaign)
     summary["realtime"] = rt.grant.to_dict() if rt else None
     summary.update(operator=who, operator_from=who_from, tags=tags)
     folder = write_summary(run_dir, summary, ring.buffer[:ring.count])
@@ -379,11 +380,12 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                      events.all(), folder)
 
 
-def _add_residuals(summary: dict, records, proto, period_s: float) -> None:
+def _add_residuals(summary: dict, records, proto, campaign) -> None:
     """Each step's residual summary (`vdlm_hil.twin.residual_summary`) into its summary row, `residuals`."""
-    from vdlm_hil.twin import recompute, residual_summary
+    from vdlm_hil.twin import operating_points, recompute, residual_summary
 
-    rows = {row["step"]: row for row in residual_summary(recompute(records, proto, period_s), records["step"])}
+    residuals = recompute(records, proto, campaign.period_s, points=operating_points(campaign.steps))
+    rows = {row["step"]: row for row in residual_summary(residuals, records["step"])}
     for step in summary.get("steps", []):
         row = rows.get(step.get("index"))
         step["residuals"] = {k: v for k, v in row.items() if k != "step"} if row else None
