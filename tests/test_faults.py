@@ -59,9 +59,9 @@ def test_the_matrix_runs_are_tagged_and_left_out_of_the_runs_listing(matrix):
     the conftest): `vdlm-hil runs` leaves them out, `--tag fault-matrix` lists them."""
     from vdlm_hil.catalog.store import Catalog
 
-    with Catalog.open() as catalog:
-        tagged = catalog.runs(campaign="faults", tag="fault-matrix")
-        listed = [r for r in catalog.runs(campaign="faults", hidden=False)]
+    with Catalog.open() as catalog:  # the stick row runs the default campaign: every campaign's runs
+        tagged = catalog.runs(tag="fault-matrix")
+        listed = [r for r in catalog.runs(hidden=False)]
     assert len(tagged) >= len(matrix) and all(r["tags"] == ["fault-matrix"] for r in tagged)
     assert not {r["folder"] for r in tagged} & {r["folder"] for r in listed}
 
@@ -75,6 +75,7 @@ README_RESIDUAL_ROWS = {
                                             0.6),
     "leak,value=1.5e-11": (("residual:cap_flow", "residual:rod_flow"), 0.6),
     "valve_null,value=0.02": (("residual:cap_flow", "residual:rod_flow"), 0.6),
+    "stick,value=3": (("residual:force",), 0.6),
 }
 FALSE_ALARM_ROW = "none × 2 (seeds 0–1)"
 

@@ -15,7 +15,9 @@ the matrix's first row ("none"): it must raise no alarm at all.
 
 The faults inside the ranges (sensor offset, drift, gain; plant leak, stick, valve_null) have their
 own rows: they start at `RESIDUAL_FAULT_START_S` and last to the run's end (their latency goals are
-up to 0.6 s), their runs keep their logs' recorder (the twin lives there, `vdlm_hil.twin`), and a row
+up to 0.6 s; stick runs the default campaign from 2.6 s, its 50 % hold at 22 MPa: in faults.toml's
+hold the stuck DAM's force stays inside the nominal friction band, nothing to see until it must
+move), their runs keep their logs' recorder (the twin lives there, `vdlm_hil.twin`), and a row
 gives beside the residual alarm that detected them what the limit alarms did (mostly: nothing). The
 false-alarm figure: residual alarms over `--nominal-runs` nominal runs of the campaign (seeds 0, 1, …),
 per hour of run time.
@@ -57,6 +59,8 @@ class Expected:
     latency_s: float  # stated bound on the detection latency from the fault's start
     action: str  # strongest action expected: indicate (carry on), safe_state, abort
     why: str
+    campaign: Path | None = None  # another campaign than faults.toml (the stick row: a hold where the DAM must move)
+    start_s: float | None = None  # when the fault starts, if not at RESIDUAL_FAULT_START_S
 
 
 def expected_rows(stale_periods: int, frozen_periods: int, period_s: float) -> list[Expected]:
@@ -103,15 +107,19 @@ def residual_rows() -> list[Expected]:
         Expected("offset:actuator_stroke_m,value=0.003", "residual:", 0.3, "indicate",
                  "3 mm (3× the Hall's accuracy): the oil balance sees the step, the LVDT's piston travel the offset"),
         Expected("drift:actuator_stroke_m,value=0.006", "residual:", 0.6, "indicate",
-                 "6 mm/s: against the stroke the LVDT's piston travel implies and the chambers' oil balance"),
+                 "6 mm/s: against the stroke the LVDT's piston travel implies, the chambers' oil balance, and the "
+                 "force the linkage needs where the Hall misplaces the DAM"),
         Expected("leak,value=1.5e-11", "residual:", 0.6, "indicate",
                  "1 l/min across the pistons at this hold's 1.1 MPa between cap and rod: the valve's flow no longer "
                  "balances the chambers"),
         Expected("valve_null,value=0.02", "residual:", 0.6, "indicate",
                  "the valve's null 2 % off: the controller's command gives another flow than the model's"),
+        Expected("stick,value=3", "residual:force", 0.6, "indicate",
+                 "the DAM's friction ×3 in the default campaign's 50 % hold from 2.6 s (22 MPa: the load's ripple "
+                 "drives the DAM against its friction): the force from the pressures leaves the model's friction "
+                 "band around the force the linkage needs; faults.toml's 75 % hold at 5 MPa holds the DAM still, "
+                 "inside even the nominal band", campaign=CAMPAIGNS_DIR / "default.toml", start_s=2.6),
     ]
-    # Not a row yet: stick (the DAM's friction ×3) needs the force residual, the force the linkage
-    # needs from the five cylinders' pressures live, which the twin does not build (README).
 
 
 def _hold_error(records, start_s: float, end_s: float) -> float:
@@ -207,12 +215,13 @@ def run_matrix(out: str | Path = "logs/faults", *, rows: list[str] | None = None
             continue
         head, *options = exp.spec.split(",")
         inside = exp.detector.startswith("residual:")
-        window = f"{RESIDUAL_FAULT_START_S}" if inside else f"{FAULT_START_S}+{FAULT_DURATION_S}"
+        window = f"{exp.start_s or RESIDUAL_FAULT_START_S}" if inside else f"{FAULT_START_S}+{FAULT_DURATION_S}"
         fault = parse_fault(",".join([f"{head}@{window}", *options]))
-        result = execute(campaign, backend="virtual", out=Path(out) / "runs", logs=logs or inside, faults=[fault],
+        its = load_campaign(exp.campaign) if exp.campaign else campaign
+        result = execute(its, backend="virtual", out=Path(out) / "runs", logs=logs or inside, faults=[fault],
                          progress=False, tags=tags)
         end_s = min(fault.start_s + fault.duration_s, float(result.records["t_s"][-1]))
-        table.append(judge_row(exp, result, campaign, fault.start_s, end_s, ref_error))
+        table.append(judge_row(exp, result, its, fault.start_s, end_s, ref_error))
     if rows is None and nominal_runs > 0:
         table.append(false_alarm_row(campaign, out, nominal_runs, reference))
     return table
@@ -242,7 +251,9 @@ def _ms(value) -> str:
 def matrix_markdown(table: list[dict]) -> str:
     lines = ["# Fault matrix", "",
              f"campaigns/faults.toml (hold at 75 %) on the virtual backend (rig node on an in-process python-can bus, "
-             f"simulated time); each fault from t = {FAULT_START_S:g} s for {FAULT_DURATION_S * 1e3:g} ms.", "",
+             f"simulated time); each fault from t = {FAULT_START_S:g} s for {FAULT_DURATION_S * 1e3:g} ms, the faults inside "
+             f"the ranges from t = {RESIDUAL_FAULT_START_S:g} s to the run's end (stick: campaigns/default.toml from "
+             f"2.6 s, its 50 % hold).", "",
              "| fault | detected by | detection latency (stated) | action taken | limit alarms | valve command in safe band | data lost | ok |",
              "|-------|-------------|----------------------------|--------------|--------------|----------------------------|-----------|----|"]
     for row in table:
