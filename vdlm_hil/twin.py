@@ -248,7 +248,9 @@ class ForceBalance:
     def _pressures(self, t, s, s_dot, angle, omega, step, rotation) -> np.ndarray:
         """The five cylinders' pressures (Eq 12) at these samples of one step and one direction, on from
         the last formed sample's (carried, also into a new step's Δp, as `vdlm-hil compare` carries them),
-        or, after a gap or a reversal, from the integrator's start (not judged for SETTLE_LOBES lobes)."""
+        or, after a gap or a reversal, from the integrator's start (not judged for SETTLE_LOBES lobes).
+        Readings that give Eq 12 no volume or no step (the Hall jumping, a piston placed past its dead
+        volume between samples) leave the pressures unknown there (NaN) and start them again after."""
         n = t.size
         if not 0 <= step < len(self.points) or not self.points[step][1] > 0:
             self._carry = None
@@ -265,8 +267,12 @@ class ForceBalance:
             p_start, skip = None, 0
             self._settled_s = float(t[0]) + SETTLE_LOBES * self.lobe_rad / max(abs(float(np.median(omega))), 1e-3)
         p_low = self.proto.cylinder.low_pressure_pa
-        res = integrate_pressures(self.proto, t, s, s_dot, angle, rotation, p_low + dp, p_low, p_start_pa=p_start,
-                                  max_step_s=min(PRESSURE_MAX_STEP_S, PRESSURE_STEP_RAD / max(abs(speed), 1e-6)))
+        try:
+            res = integrate_pressures(self.proto, t, s, s_dot, angle, rotation, p_low + dp, p_low, p_start_pa=p_start,
+                                      max_step_s=min(PRESSURE_MAX_STEP_S, PRESSURE_STEP_RAD / max(abs(speed), 1e-6)))
+        except (ValueError, RuntimeError):  # no volume or no step for Eq 12 on these readings: start again after them
+            self._carry = None
+            return np.full(s[:, skip:].shape, np.nan)
         p = res.pressure_pa
         self._carry = (float(t[-1]), s[:, -1].copy(), s_dot[:, -1].copy(), float(angle[-1]), p[:, -1].copy(), rotation)
         return p[:, skip:]
