@@ -1,7 +1,9 @@
 """Fault injection: the fault matrix row by row (expectations from the README's table), faults from a
 campaign step and from the command line, and a 10 kHz foreign-id flood in simulated time: what it
 changes in a run and what each foreign frame costs read(). The flood against the real-time loop
-across processes is measured by bench/bench_flood.py."""
+across processes is measured by bench/bench_flood.py. The matrix's tests are `slow` (CI's slow set):
+its runs take about a minute and a half; tests/test_safety.py and tests/test_twin.py trip the alarms
+in the fast suite."""
 
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ def matrix(tmp_path_factory):
     return {row["fault"]: row for row in run_matrix(tmp_path_factory.mktemp("faults"), nominal_runs=2)}
 
 
+@pytest.mark.slow
 def test_reference_run_raises_no_alarm(matrix):
     ref = matrix["none"]
     assert ref["ok"] and ref["alarms"] == []
@@ -54,6 +57,7 @@ README_MATRIX = {
 }
 
 
+@pytest.mark.slow
 def test_the_matrix_runs_are_tagged_and_left_out_of_the_runs_listing(matrix):
     """`vdlm-hil faults` tags each of its runs fault-matrix in the catalog (the session's, set by
     the conftest): `vdlm-hil runs` leaves them out, `--tag fault-matrix` lists them."""
@@ -80,10 +84,12 @@ README_RESIDUAL_ROWS = {
 FALSE_ALARM_ROW = "none × 2 (seeds 0–1)"
 
 
+@pytest.mark.slow
 def test_the_matrix_has_the_readme_rows(matrix):
     assert set(matrix) == {"none", *README_MATRIX, *README_RESIDUAL_ROWS, FALSE_ALARM_ROW}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fault", sorted(README_RESIDUAL_ROWS))
 def test_fault_inside_the_ranges_row(matrix, fault):
     """A residual alarm first, within the issue's goal; no limit alarm at all."""
@@ -94,11 +100,13 @@ def test_fault_inside_the_ranges_row(matrix, fault):
     assert row["limit_alarms"] == "none" and row["ok"]
 
 
+@pytest.mark.slow
 def test_no_false_residual_alarm_over_the_nominal_runs(matrix):
     row = matrix[FALSE_ALARM_ROW]
     assert row["false_alarms"] == 0 and row["nominal_runs"] == 2 and row["ok"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fault", sorted(README_MATRIX))
 def test_fault_matrix_row(matrix, fault):
     """Detected by the README's alarm within its stated latency (simulated time: exact, no machine
@@ -120,6 +128,7 @@ def test_fault_matrix_row(matrix, fault):
     assert row["ok"]
 
 
+@pytest.mark.slow
 def test_matrix_data_lost_is_what_the_fault_took(matrix):
     window_ms = FAULT_DURATION_S * 1e3
     assert matrix["flood"]["data_lost"] == "none"

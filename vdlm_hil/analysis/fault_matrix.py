@@ -9,7 +9,8 @@ first and its latency from the fault's start, against the latency the design sta
 the action taken (the strongest of the alarms that tripped: abort > safe state > indicate); whether
 the valve command stayed in the safe band (safe-state and abort rows: exactly the safe command from
 the period of detection to the fault's end; carry-on rows: the hold error while the fault is on no
-larger than in the same window of a reference run without a fault, plus `HOLD_MARGIN`); and the data
+larger than in the same window of a reference run without a fault, plus `HOLD_MARGIN`; the rows
+inside the ranges only indicate, so their cell gives the hold error instead); and the data
 lost (periods in which a channel of the faulted frame brought no new reading). The reference run is
 the matrix's first row ("none"): it must raise no alarm at all.
 
@@ -122,6 +123,14 @@ def residual_rows() -> list[Expected]:
     ]
 
 
+def _safe_band(exp: Expected, in_band: bool, hold_error: float) -> str:
+    """The safe-band cell: yes/no for the limit rows; a row inside the ranges only indicates (the loop
+    keeps control on the faulty reading, so no safe band is asked of it): its hold error instead."""
+    if exp.detector.startswith("residual:"):
+        return f"not asked (indicate; measured hold error {hold_error * 100:.2f} %)"
+    return "yes" if in_band else "no"
+
+
 def _hold_error(records, start_s: float, end_s: float) -> float:
     w = (records["t_s"] >= start_s - 1e-9) & (records["t_s"] < end_s - 1e-9)
     return float(np.max(np.abs(records["displacement"][w] - records["setpoint"][w]))) if np.any(w) else math.nan
@@ -180,7 +189,7 @@ def judge_row(exp: Expected, result, campaign, start_s: float, end_s: float, ref
         "fault": exp.spec, "detected_by": first.cause if first else None,
         "expected_detector": exp.detector, "detection_latency_s": latency, "stated_latency_s": exp.latency_s,
         "action": {"indicate": "carry on (indicate)", "safe_state": "safe state", "abort": "abort"}.get(action, "none"),
-        "expected_action": exp.action, "safe_band": "yes" if in_band else "no",
+        "expected_action": exp.action, "safe_band": _safe_band(exp, in_band, hold_error),
         "safe_within_one_period": safe_within_period, "data_lost": lost_text, "lost_periods": lost,
         "limit_alarms": ", ".join(limit_alarms) or "none",
         "hold_error": hold_error, "fault_events": len(faults_logged), "alarms": [e.cause for e in alarms][:8], "why": exp.why, "ok": bool(ok),
