@@ -233,3 +233,32 @@ def test_rig_command_whose_reader_has_gone_stops_cleanly(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     assert not list(tmp_path.glob("crash-*")) and "BrokenPipe" not in err
+
+
+def _node_truth(tmp_path, name: str, *extra: str) -> dict:
+    """1.2 s of `vdlm-hil rig` in its own process with no application (the valve at its safe
+    command, 0), its truth log read back."""
+    path = tmp_path / f"{name}.npz"
+    with start_rig_process("--duration-s", "1.2", "--no-rt", *extra, truth_log=path) as node:
+        node.process.wait(timeout=60)
+    assert node.process.returncode == 0, node.stop()
+    return dict(np.load(path))
+
+
+def test_the_node_applies_plant_faults_in_its_own_process(tmp_path):
+    """`vdlm-hil rig --fault` puts a plant fault on its rig (times from the node's start): a valve
+    null shifted by 2 % of full command from 0.5 s moves the DAM under the safe command as a 2 %
+    command would (the stroke goes out, where a healthy node's stays), and a leak across the pistons
+    from 0.5 s bleeds the cap-rod pressure difference; before 0.5 s each run is the healthy one,
+    period for period (same seed)."""
+    healthy = _node_truth(tmp_path, "healthy")
+    null = _node_truth(tmp_path, "null", "--fault", "valve_null@0.5,value=0.02")
+    leak = _node_truth(tmp_path, "leak", "--fault", "leak@0.5,value=1e-10")
+    n = min(len(healthy["t_rig_s"]), len(null["t_rig_s"]), len(leak["t_rig_s"]))
+    before = healthy["t_rig_s"][:n] < 0.4  # the node's ticks before its fault (0.5 s of wall time from its start)
+    for run in (null, leak):
+        assert np.array_equal(run["actuator_stroke_m"][:n][before], healthy["actuator_stroke_m"][:n][before])
+    moved_m = null["actuator_stroke_m"][n - 1] - healthy["actuator_stroke_m"][n - 1]
+    assert moved_m > 1e-4, moved_m  # out by more than the Hall's 25 µm steps four times over
+    gap = lambda run: run["actuator_cap_pa"][n - 1] - run["actuator_rod_pa"][n - 1]  # noqa: E731
+    assert abs(gap(leak)) < 0.5 * abs(gap(healthy)), (gap(leak), gap(healthy))

@@ -6,12 +6,16 @@ nothing else; a second `a` later than that asks again).
 The terminal goes to cbreak mode for the run (a key acts without Enter; Ctrl-C still sends SIGINT)
 and back to what it was at the end, also after an error. A thread reads the keys (select with a
 timeout, so it ends with the run); each goes to `OperatorControl.submit` with source "keyboard".
+What it says goes through a queue to a thread of its own: a line written above the progress bars
+(`tqdm.write`) once took 2.6 s (measured in tests/test_operator.py's terminal), and the reader then
+took the answer to "abort?" past its 3 s.
 The abort key's reason says where it came from: a typed reason needs `vdlm-hil ctl abort --reason`.
 """
 
 from __future__ import annotations
 
 import os
+import queue
 import select
 import sys
 import threading
@@ -34,6 +38,8 @@ class KeyReader:
         self.control = control
         self.stream = stream or sys.stdin
         self.notify = notify or (lambda line: None)
+        self._lines: queue.Queue[str | None] = queue.Queue()  # what the reader says, for `_say_lines`
+        self._sayer = None
         self.active = False
         self._saved = None
         self._stop = threading.Event()
@@ -58,7 +64,20 @@ class KeyReader:
         tty.setcbreak(fd)
         self.active = True
         self._thread = threading.Thread(target=self._run, name="vdlm-hil keys", daemon=True)
+        self._sayer = threading.Thread(target=self._say_lines, name="vdlm-hil keys' lines", daemon=True)
         self._thread.start()
+        self._sayer.start()
+
+    def _say_lines(self) -> None:
+        while (line := self._lines.get()) is not None:
+            self.notify(line)
+
+    def _say(self, line: str) -> None:
+        """A line for the console: queued for its thread while the keys are read, else said at once."""
+        if self._sayer is not None:
+            self._lines.put(line)
+        else:
+            self.notify(line)
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -77,22 +96,25 @@ class KeyReader:
         if now_s - self._abort_asked <= CONFIRM_S:  # the answer to "abort?"
             self._abort_asked = -float("inf")
             if action != "abort":
-                self.notify(NOT_CONFIRMED)
+                self._say(NOT_CONFIRMED)
                 return
         elif action == "abort":
             self._abort_asked = now_s
-            self.notify(CONFIRM_LINE)
+            self._say(CONFIRM_LINE)
             return
         if action is not None:
             reply = self.control.submit(action, ABORT_REASON if action == "abort" else "", "keyboard")
             if not reply.ok:
-                self.notify(f"key {key!r} ({action}): {reply.message}")
+                self._say(f"key {key!r} ({action}): {reply.message}")
 
     def close(self) -> None:
         """Stop reading and give the terminal back as it was."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(1.0)
+        if self._sayer is not None:
+            self._lines.put(None)  # after what is queued
+            self._sayer.join(1.0)
         if self._saved is not None:
             import termios
 

@@ -192,6 +192,7 @@ class Recorder:
         self.twin, self.on_residual_alarm = twin, on_residual_alarm
         self._target: SinkGroup | _ChildLink | None = None
         self._cursor = ring.cursor()
+        self._written = 0  # the ring's position up to which the sinks and the twin are through
         self._event_cursor = events.cursor()
         self._stop = threading.Event()
         self._stop_reason = ""
@@ -200,8 +201,9 @@ class Recorder:
 
     @property
     def behind(self) -> int:
-        """Records committed to the ring that the recorder has not taken yet."""
-        return self.ring.count - self._cursor.position
+        """Records committed to the ring that the recorder has not written yet (those taken and still
+        in its sinks' and the twin's hands count too: a twin's alarm comes once its batch is through)."""
+        return self.ring.count - self._written
 
     @property
     def lost(self) -> int:
@@ -282,11 +284,14 @@ class Recorder:
         self.report.events += len(new_events)
         if isinstance(self._target, _ChildLink):
             self._target.write(samples, new_events)
+            self._written = self._cursor.position
             self.report.samples += len(samples)
             self._target.poll_failures(self._sink_failed)
             return True
+        start = self._cursor.position - len(samples)
         for k in range(0, max(len(samples), 1), self.slice_samples):
             self._target.write(samples[k:k + self.slice_samples], new_events if k == 0 else [])
+            self._written = start + min(k + self.slice_samples, len(samples))
             if self.yield_s:
                 time.sleep(self.yield_s)
         return True

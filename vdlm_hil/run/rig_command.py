@@ -7,7 +7,7 @@ test.
 `--interface socketcand` makes the node the socketcand server itself (drivers/socketcand_server.py)
 on --host/--port (127.0.0.1 unless another address is asked for): the bus across processes on a
 machine without SocketCAN. Any other python-can interface is opened as a client of that bus.
-`--fault SPEC` (repeatable, `drivers.faults`; times from the node's start) puts a frame fault on
+`--fault SPEC` (repeatable, `drivers.faults`; times from the node's first period) puts a frame fault on
 what the node sends: drop, delay or corrupt a channel's frames, freeze it or push it out of range,
 flood the bus with foreign ids; or a plant fault on its rig (leak, stick, valve_null: `drivers.faults`).
 The first line on stdout says where the node is (`start_rig_process` reads it); SIGINT/SIGTERM
@@ -17,6 +17,8 @@ stop it cleanly with a summary line.
 from __future__ import annotations
 
 import argparse
+import copy
+import math
 import os
 import re
 import signal
@@ -109,16 +111,19 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    start = time.time()
+    start = math.inf  # the faults' clock starts with the node's periods (below)
     frame_faults = [f for f in faults if f.kind in FRAME_KINDS]
     node_bus = FaultyBus(bus, frame_faults, lambda: time.time() - start, side="send") if frame_faults else bus
-    plant = PlantFaults([f.shifted(start) for f in faults if f.kind in PLANT_KINDS])  # the node ticks on time.time()
     try:
         rig = Rig(proto, node.speed_rpm, node.delta_p_pa, seed=node.seed, as_built=config.as_built)
-        emulator = RigNode(node_bus, rig, node, keep_truth=args.truth_log is not None, plant_faults=plant)
+        copy.deepcopy(rig).step(0.0, node.period_s)  # loads the compiled kernels before the faults' clock starts
+        emulator = RigNode(node_bus, rig, node, keep_truth=args.truth_log is not None)
         grant = rt.enter()
         rt.adopt_threads()  # the socketcand server's thread beside the node's, just below it
         print(f"vdlm-hil rig: {where}, period {node.period_s * 1e3:g} ms, seed {node.seed}; {grant.describe()}", flush=True)
+        # Fault times count from here: from the node's start, building its rig took ~1 s, past a fault at 0.5 s.
+        start = time.time()
+        emulator.plant_faults = PlantFaults([f.shifted(start) for f in faults if f.kind in PLANT_KINDS])  # on time.time()
         emulator.run(stop, args.duration_s)
     finally:
         rt.leave()
