@@ -198,6 +198,45 @@ def test_logger_process_writes_what_the_thread_writes(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
 
 
+class AffinitySink:
+    """Writes, as it closes, the CPUs each thread of its process may run on (one line per thread)."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def open(self, metadata):
+        pass
+
+    def write(self, samples, events):
+        pass
+
+    def close(self, stop_reason):
+        tids = os.listdir(f"/proc/{os.getpid()}/task")
+        self.path.write_text("\n".join(f"{tid} {sorted(os.sched_getaffinity(int(tid)))}" for tid in tids))
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2 or not Path("/proc/self/task").is_dir(),
+                    reason="needs two CPUs and Linux's /proc")
+def test_every_thread_of_the_logger_process_stays_off_the_loops_cpu(tmp_path):
+    """Started from a thread pinned to one CPU (the loop's) with `cpus` another, every thread of the
+    logger process, rerun's and those its imports start, may run only on `cpus`."""
+    loop_cpu, logger_cpu = sorted(os.sched_getaffinity(0))[-1], sorted(os.sched_getaffinity(0))[0]
+    own = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {loop_cpu})
+    try:
+        rec = Recorder(SampleRing(), EventLog(), [partial(RerunSink.from_parameters, tmp_path / "run.rrd"),
+                                                  partial(AffinitySink, tmp_path / "threads.txt")],
+                       process=True, cpus=(logger_cpu,))
+        rec.start({})
+        assert os.sched_getaffinity(0) == {loop_cpu}  # the caller is back where it was
+        rec.stop("completed")
+    finally:
+        os.sched_setaffinity(0, own)
+    threads = (tmp_path / "threads.txt").read_text().splitlines()
+    assert len(threads) >= 3, threads  # rerun's threads among them
+    assert all(line.endswith(f" [{logger_cpu}]") for line in threads), threads
+
+
 def test_logger_process_reports_a_sink_that_cannot_open(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")

@@ -10,8 +10,8 @@ The sinks' work (JSON, compression, Arrow) then runs either
   are mostly Python, and Python work in a thread holds the interpreter lock the loop needs when it
   wakes (for up to the switch interval: 5 ms by default, 0.1 ms in a real-time `vdlm-hil run`). The
   child, once its sinks are open, runs at `nice` (+19 by default, so on a busy machine a loop at normal priority gets the CPU
-  first; beside a loop under SCHED_FIFO, `LOGGER_NICE_BESIDE_FIFO`) on `cpus` if given
-  (`vdlm_hil.run.realtime`'s plan: not the loop's CPU); see bench/bench_logging.py.
+  first; beside a loop under SCHED_FIFO, `LOGGER_NICE_BESIDE_FIFO`) on `cpus` if given, from its
+  start (`vdlm_hil.run.realtime`'s plan: not the loop's CPU); see bench/bench_logging.py.
 
 In-thread, writes go in slices of at most `slice_samples` records with a `yield_s` sleep between.
 The loop never waits for the recorder: if it falls more than the ring's capacity behind, the oldest
@@ -298,6 +298,25 @@ class Recorder:
 
 
 # ---------------------------------------------------------------------- the logger process
+def _start_on(proc, cpus) -> None:
+    """Start `proc` with `cpus` as its affinity from its first instruction (None: the caller's): the
+    calling thread moves there for the fork and back. Pinning the child from inside pins only its
+    own thread; the threads its imports start, and the kernel's record of where its memory map ran,
+    stayed on the loop's CPU."""
+    own, moved = os.sched_getaffinity(0), False
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+            moved = True
+        except OSError:  # a CPU not allowed: the child starts where the caller runs
+            pass
+    try:
+        proc.start()
+    finally:
+        if moved:
+            os.sched_setaffinity(0, own)
+
+
 class _ChildLink:
     """The parent's end of the logger process: starts it, forwards batches, collects its report."""
 
@@ -306,9 +325,9 @@ class _ChildLink:
         ctx = multiprocessing.get_context("spawn")  # no fork of a threaded, numba-laden process
         self._conn, child_conn = ctx.Pipe()
         self.on_residual_alarm = on_residual_alarm
-        self._proc = ctx.Process(target=_child_main, args=(child_conn, factories, metadata, cpus, nice, twin),
+        self._proc = ctx.Process(target=_child_main, args=(child_conn, factories, metadata, nice, twin),
                                  name="vdlm-hil logger", daemon=True)
-        self._proc.start()
+        _start_on(self._proc, cpus)
         child_conn.close()
         self.report = RecorderReport()
         answer = self._receive(CHILD_START_TIMEOUT_S)
@@ -369,16 +388,11 @@ def _exit_on_sigterm(signum, frame):
     raise SystemExit("SIGTERM")
 
 
-def _child_main(conn, factories, metadata, cpus=None, nice=LOGGER_NICE, twin=None) -> None:
+def _child_main(conn, factories, metadata, nice=LOGGER_NICE, twin=None) -> None:
     """The logger process: build and open the sinks, write what arrives, report each sink failure at
     once, close on "stop" or when the parent's end of the pipe closes (the loop's process died)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle; it then stops us
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
-    if cpus:  # off the loop's CPU; the threads the sinks start inherit it
-        try:
-            os.sched_setaffinity(0, set(cpus))
-        except OSError:
-            pass
     report = RecorderReport()
 
     def failed(name: str, error: str) -> None:
