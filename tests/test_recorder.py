@@ -237,6 +237,25 @@ def test_every_thread_of_the_logger_process_stays_off_the_loops_cpu(tmp_path):
     assert all(line.endswith(f" [{logger_cpu}]") for line in threads), threads
 
 
+def test_a_killed_logger_process_stops_the_run_with_its_exit_code(tmp_path):
+    """SIGKILL of the logger process mid-run: within a few drains the recorder's flag says the logger
+    process ended, with its exit code (-9), whether the next send or the next poll notices first."""
+    import multiprocessing
+
+    ring, events = SampleRing(), EventLog()
+    rec = Recorder(ring, events, [partial(McapSink, tmp_path / "run.mcap")], process=True)
+    rec.start({})
+    produce(ring, events, 200, 0.001, batch=20)
+    (child,) = [p for p in multiprocessing.active_children() if p.name == "vdlm-hil logger"]
+    os.kill(child.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 10
+    while not rec.failed.is_set() and time.monotonic() < deadline:
+        produce(ring, events, 20, 0.001, batch=20)
+    report = rec.stop("completed")
+    assert rec.failed.reason == "log write failed: logger process: ended (exit code -9); records since lost"
+    assert report.errors["logger process"].startswith("ended (exit code -9)")
+
+
 def test_logger_process_reports_a_sink_that_cannot_open(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")

@@ -363,12 +363,19 @@ class _ChildLink:
     def write(self, samples: np.ndarray, events: list[Event]) -> None:
         try:
             self._conn.send(("write", samples.tobytes(), events))
-        except (BrokenPipeError, ConnectionError, OSError):
-            self._note_end()
+        except (BrokenPipeError, ConnectionError, OSError) as exc:
+            self._note_end(exc)
 
-    def _note_end(self) -> None:
-        if "logger process" not in self.report.errors:
-            self.report.errors["logger process"] = f"ended (exit code {self._proc.exitcode}); records since lost"
+    def _note_end(self, exc: OSError | None = None) -> None:
+        """The child's end as the reason: its exit code (waited for up to 1 s after a failed send, as
+        it may still be exiting), else what the pipe said."""
+        if "logger process" in self.report.errors:
+            return
+        if exc is not None:
+            self._proc.join(timeout=1.0)
+        code = self._proc.exitcode
+        what = f"ended (exit code {code})" if code is not None else f"stopped taking batches ({exc})"
+        self.report.errors["logger process"] = f"{what}; records since lost"
 
     def close(self, stop_reason: str) -> None:
         try:
@@ -379,7 +386,7 @@ class _ChildLink:
                     self.report = message[1]
                     break
         except (BrokenPipeError, ConnectionError, OSError, RecorderError) as exc:
-            self.report.errors["logger process"] = f"no report: {exc}"
+            self.report.errors.setdefault("logger process", f"no report: {exc}")  # its end, if known, says more
         self._proc.join(timeout=30)
         self._conn.close()
 
