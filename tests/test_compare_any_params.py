@@ -71,6 +71,7 @@ def test_a_run_passes_its_criteria_and_compares_pass_against_its_own_parameters(
     assert r.passed, summary_line(r)
 
 
+@pytest.mark.slow
 def test_the_runs_against_a_clearly_different_file_fail(variant_run, default_run):
     """θ8 + 0.015 rad moves the 50 % stroke by 0.35 mm and the 100 % force by 0.9 kN: the θ8 run
     against the shipped file, and the shipped run against the θ8 file, fail on the piston travel
@@ -81,6 +82,7 @@ def test_the_runs_against_a_clearly_different_file_fail(variant_run, default_run
         assert not r.passed and "piston_travel_m" in r.failed_signals, summary_line(r)
 
 
+@pytest.mark.slow
 def test_the_force_criterion_holds_for_a_small_force_and_fails_for_the_wrong_file(variant_run, default_run):
     """TDC 0.6 mm higher holds 100 % with −0.83 kN at 22 MPa: step 1's mean force criterion, relative
     + absolute (the friction band at that operating point and the transducers), passes on this
@@ -100,6 +102,7 @@ def test_the_force_criterion_holds_for_a_small_force_and_fails_for_the_wrong_fil
         assert not force["passed"] and force["measured"] > force["limit"], force
 
 
+@pytest.mark.slow
 def test_each_run_and_comparison_records_its_parameter_file(variant_run, capsys):
     """summary.json, run.mcap's metadata and the catalog name the parameter file and the SHA-256 of
     its bytes; compare.json and compare.md name the file compared against and whether it is the

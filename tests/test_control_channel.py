@@ -162,6 +162,7 @@ def test_the_next_run_removes_stale_sockets(tmp_path):
     assert remove_stale([folder]) == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("planted", ["over-permissive", "another user's"])
 def test_a_planted_socket_folder_gives_the_run_a_private_one(tmp_path, runtime, planted):
     """Someone pre-creates the socket folder (mode 0777, or theirs): the run takes a private folder

@@ -145,6 +145,7 @@ def test_disk_full_before_the_logs_open_on_sim(disk, monkeypatch, capsys):
     catalog_row(result)
 
 
+@pytest.mark.slow
 def test_disk_full_as_the_logs_close_on_sim(disk, monkeypatch, capsys):
     """Every step completed, then the files' ends cannot be written: not a passed run."""
     from vdlm_hil.recording.recorder import Recorder
@@ -157,6 +158,7 @@ def test_disk_full_as_the_logs_close_on_sim(disk, monkeypatch, capsys):
     catalog_row(result)
 
 
+@pytest.mark.slow
 def test_disk_full_at_the_summary_on_sim(disk, monkeypatch, capsys):
     """The logs whole, the summary cannot be written in the run folder: its stop reason says so."""
     import vdlm_hil.run.summary_files as summary_files

@@ -139,6 +139,7 @@ def test_no_fault_window_is_open_during_the_handshake(rig):
         assert not m.fresh[stroke] and math.isfinite(m.values[stroke])
 
 
+@pytest.mark.slow
 def test_a_run_whose_rig_never_answers_leaves_no_folder(tmp_path):
     """`can` on a bus where no rig answers: configure succeeds (the bus opens), activation fails after
     its 5 s on the wall clock; the run stops with that one line (DaqError: exit 2 on the command line),

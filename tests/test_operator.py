@@ -69,7 +69,8 @@ def ctl(env, *args):
                           text=True, timeout=60)
 
 
-@pytest.mark.parametrize("pacing", ["simulated", pytest.param("realtime", marks=pytest.mark.slow)])
+@pytest.mark.slow  # 20 s; ctl abort in the fast suite: test_control_channel.py
+@pytest.mark.parametrize("pacing", ["simulated", "realtime"])
 def test_pause_resume_abort_through_ctl(tmp_path, pacing, request):
     """(In real time: the shipped overrun budget, the run skipped where the machine cannot keep 1 kHz
     and its overruns judged against the machine's, tests/conftest.py.)"""

@@ -245,6 +245,7 @@ def _node_truth(tmp_path, name: str, *extra: str) -> dict:
     return dict(np.load(path))
 
 
+@pytest.mark.slow
 def test_the_node_applies_plant_faults_in_its_own_process(tmp_path):
     """`vdlm-hil rig --fault` puts a plant fault on its rig (times from the node's start): a valve
     null shifted by 2 % of full command from 0.5 s moves the DAM under the safe command as a 2 %

@@ -6,6 +6,8 @@ import sys
 import threading
 from datetime import datetime, timezone
 
+import pytest
+
 from vdlm_hil.recording.recover import rerun_cli
 from vdlm_hil.run.folders import make_run_dir
 from campaign_texts import HOLD_100, campaign, step
@@ -33,6 +35,7 @@ def test_runs_in_the_same_second_race_for_folders_and_each_gets_its_own(tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in made)
 
 
+@pytest.mark.slow
 def test_two_runs_started_at_the_same_instant_get_two_folders_that_verify(tmp_path):
     """Two `vdlm-hil run` processes on one campaign and one log folder, started together: both pass,
     two run folders, and their run.rrd and run.mcap pass `rerun rrd verify` and `rerun mcap check`."""

@@ -58,7 +58,11 @@ def _alarms(result):
     return [e for e in result.events if e.kind == "alarm"]
 
 
-@pytest.mark.parametrize("spec", sorted(FAULTS))
+FAST_FAULTS = ("offset:actuator1_cap_pa@1.0,value=2.5e5", "leak@1.0,value=3.3e-12", "stick@2.6,value=3")
+"""One sensor, one servo and one linkage fault in the fast suite; the others ~12 s each, in the slow one."""
+
+
+@pytest.mark.parametrize("spec", [s if s in FAST_FAULTS else pytest.param(s, marks=pytest.mark.slow) for s in sorted(FAULTS)])
 def test_fault_inside_the_ranges_is_a_residual_alarm_and_no_limit_alarm(tmp_path, spec):
     detectors, goal_s = FAULTS[spec]
     fault = parse_fault(spec)
@@ -88,6 +92,7 @@ def _the_cap_balance_recovers_the_leak(records, coefficient):
     assert np.mean(r["rod_flow_m3_s"][w]) == pytest.approx(-expected, rel=0.2)
 
 
+@pytest.mark.slow
 def test_residual_alarm_takes_the_safe_state_where_the_campaign_says_so(tmp_path):
     text = (DEFAULT_CAMPAIGN.read_text().replace("[safety]\n", '[safety]\nresidual_action = "safe_state"\n', 1))
     path = tmp_path / "safe.toml"

@@ -14,6 +14,8 @@ from vdlm_hil.recording.recover import rerun_cli
 from vdlm_hil.recording.rerun_log import VIEWER_CLOSE_TIMEOUT_S
 from campaign_texts import campaign, step
 
+pytestmark = pytest.mark.slow  # four runs beside a viewer and a baseline run: ~70 s
+
 CAMPAIGN = campaign("viewer", step(duration_s=1.0))
 MARGIN_S = VIEWER_CLOSE_TIMEOUT_S + 6.0
 """What a viewer may add to a run: the close's bounded wait, plus the shared machine's variation
