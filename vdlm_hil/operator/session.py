@@ -78,14 +78,15 @@ class OperatorSession:
             self.console.poll()
 
     def _channel_lost(self, why: str) -> None:
+        """The policy first, then the line: the loop stops at its next period, not once the console's
+        write returns (a slow terminal's took seconds; a run once ended as completed meanwhile)."""
         self.lost = why
         if self.on_control_lost == "continue":
             then = "the run goes on ([safe_state] on_control_lost = \"continue\"): the keys and Ctrl-C still work"
         else:
+            self.control.stop(f"control channel lost: {why}")
             then = "the run stops with the valve safe ([safe_state] on_control_lost = \"abort\")"
         self._say(f"control channel lost: {why}; `vdlm-hil ctl` cannot reach this run; {then}", action="channel_lost")
-        if self.on_control_lost != "continue":
-            self.control.stop(f"control channel lost: {why}")
 
     def close(self) -> None:
         if self.keys is not None:
