@@ -1,6 +1,8 @@
 """The run's rerun recording: verified by rerun's own tool, one row per sample on every series, the
 linkage drawn at the display rate with the mechanism's true link lengths, model series beside it."""
 
+import math
+import os
 import re
 import signal
 import subprocess
@@ -141,7 +143,7 @@ def test_live_stream_reaches_a_running_viewer_server(kin, tmp_path):
         port = s.getsockname()[1]
     live = tmp_path / "live.rrd"
     server = subprocess.Popen([RERUN, "--bind", "127.0.0.1", "--port", str(port), "--save", str(live)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:  # until it listens
@@ -157,14 +159,29 @@ def test_live_stream_reaches_a_running_viewer_server(kin, tmp_path):
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and rows_per_entity_lenient(live)[entity("cylinder_pa")] < 500:
             time.sleep(0.2)
-    finally:
-        server.send_signal(signal.SIGINT)
+    finally:  # the whole group: `rerun` is a wrapper whose server binary outlived it (one left per suite run)
+        os.killpg(server.pid, signal.SIGINT)
         try:
             server.wait(timeout=30)
         except subprocess.TimeoutExpired:  # seen once under load: the server kept running after SIGINT;
-            server.kill()  # what it saved by then is judged below, as it would be after a clean exit
+            os.killpg(server.pid, signal.SIGKILL)  # what it saved by then is judged below, as after a clean exit
             server.wait(timeout=30)
+        _wait_for_group(server.pid)
     assert rows_per_entity(live)[entity("cylinder_pa")] == 500 == rows_per_entity(sink.path)[entity("cylinder_pa")]
+
+
+def _wait_for_group(pgid: int, timeout_s: float = 30.0) -> None:
+    """Until no process of the group is left (SIGKILL at the timeout)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return
+        if time.monotonic() > deadline:
+            os.killpg(pgid, signal.SIGKILL)
+            deadline = math.inf
+        time.sleep(0.1)
 
 
 def rows_per_entity_lenient(path) -> Counter:
