@@ -211,8 +211,13 @@ class AffinitySink:
         pass
 
     def close(self, stop_reason):
-        tids = os.listdir(f"/proc/{os.getpid()}/task")
-        self.path.write_text("\n".join(f"{tid} {sorted(os.sched_getaffinity(int(tid)))}" for tid in tids))
+        lines = []
+        for tid in os.listdir(f"/proc/{os.getpid()}/task"):
+            try:
+                lines.append(f"{tid} {sorted(os.sched_getaffinity(int(tid)))}")
+            except ProcessLookupError:  # ended meanwhile (rerun's, as its sink closed: seen under load)
+                pass
+        self.path.write_text("\n".join(lines))
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2 or not Path("/proc/self/task").is_dir(),
