@@ -216,42 +216,39 @@ def _dead_server(monkeypatch):
     monkeypatch.setattr(ControlServer, "_serve", fails)
 
 
-def test_a_lost_channel_stops_the_run_before_its_line_is_written(tmp_path, monkeypatch):
-    """on_control_lost = "abort": the stop is asked for before the console line, so a console write
-    that takes 2 s (a slow terminal) does not let the run go on to its end meanwhile."""
-    from vdlm_hil.operator import session
+def _run_with_a_dead_channel(tmp_path, monkeypatch, extra: str = ""):
+    """A 30 s (loop time) simulated run whose control thread fails at once: the result and its
+    channel_lost event (30 s, so that the watch's first poll, 0.2 s of wall time, comes inside it)."""
     from vdlm_hil.run.campaign import load_campaign
     from vdlm_hil.run.runner import execute
 
     _dead_server(monkeypatch)
-    write = session._write
-    monkeypatch.setattr(session, "_write", lambda text: (time.sleep(2.0), write(text)))
     path = tmp_path / "c.toml"
-    path.write_text(LONG.format(duration=30.0, extra=""))
+    path.write_text(LONG.format(duration=30.0, extra=extra))
     folder = Path(tempfile.mkdtemp(prefix="vh-", dir="/tmp"))
     try:
         result = execute(load_campaign(path), out=tmp_path / "logs", logs=False, socket_folder=folder / "s")
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     (lost,) = [e for e in result.events if e.kind == "operator" and e.action == "channel_lost"]
+    return result, lost
+
+
+def test_a_lost_channel_stops_the_run_before_its_line_is_written(tmp_path, monkeypatch):
+    """on_control_lost = "abort": the stop is asked for before the console line, so a console write
+    that takes 2 s (a slow terminal) does not let the run go on to its end meanwhile."""
+    from vdlm_hil.operator import session
+
+    write = session._write
+    monkeypatch.setattr(session, "_write", lambda text: (time.sleep(2.0), write(text)))
+    result, lost = _run_with_a_dead_channel(tmp_path, monkeypatch)
     assert result.exit_code == 3 and result.summary["stop_reason"].startswith("control channel lost: ")
     assert result.records["t_s"][-1] < lost.t_s + 0.5  # stopped where it was said, not 2 s of wall time on
 
 
 @pytest.mark.parametrize("policy", ["abort", "continue"])
 def test_a_control_channel_that_dies_is_said_and_the_policy_decides(tmp_path, monkeypatch, policy):
-    from vdlm_hil.run.campaign import load_campaign
-    from vdlm_hil.run.runner import execute
-
-    _dead_server(monkeypatch)
-    path = tmp_path / "c.toml"
-    path.write_text(LONG.format(duration=30.0, extra=f'[safe_state]\non_control_lost = "{policy}"'))
-    folder = Path(tempfile.mkdtemp(prefix="vh-", dir="/tmp"))
-    try:
-        result = execute(load_campaign(path), out=tmp_path / "logs", logs=False, socket_folder=folder / "s")
-    finally:
-        shutil.rmtree(folder, ignore_errors=True)
-    (lost,) = [e for e in result.events if e.kind == "operator" and e.action == "channel_lost"]
+    result, lost = _run_with_a_dead_channel(tmp_path, monkeypatch, f'[safe_state]\non_control_lost = "{policy}"')
     assert lost.cause.startswith("control channel lost: the control thread failed: RuntimeError: injected")
     if policy == "abort":
         assert result.exit_code == 3 and result.summary["stop_reason"].startswith("control channel lost: ")
