@@ -300,9 +300,8 @@ class Recorder:
 # ---------------------------------------------------------------------- the logger process
 def _start_on(proc, cpus) -> None:
     """Start `proc` with `cpus` as its affinity from its first instruction (None: the caller's): the
-    calling thread moves there for the fork and back. Pinning the child from inside pins only its
-    own thread; the threads its imports start, and the kernel's record of where its memory map ran,
-    stayed on the loop's CPU."""
+    calling thread moves there for the fork and back. Pinning the child from inside pinned only its
+    own thread; the threads its imports start (rerun's, numpy's) stayed on the loop's CPU."""
     own, moved = os.sched_getaffinity(0), False
     if cpus:
         try:
