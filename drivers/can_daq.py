@@ -11,6 +11,8 @@ outlier, dropped and counted (`bad_timestamp`); `RESYNC_FRAMES` in a row that ag
 are the peer's clock stepping (forward, or back), and the estimate follows them at once (counted
 `clock_jump`): the times already taken move onto the new clock, so ages go on unbroken and no
 channel goes stale for it. A frame stamped inf or NaN is dropped and counted (`bad_timestamp`).
+The first `RESYNC_FRAMES` rig frames are taken as they come, each tightening the estimate: a first read
+that came late (a loaded machine) bounds the offset only loosely, and the next frame would look early.
 Frames of other ids (foreign nodes, a flood) take no part in the clock. `write()` sends the valve command; it also sends the application's heartbeat and
 repeats the last operating point at their DBC cycle times (no thread of its own).
 
@@ -160,6 +162,7 @@ class CanDaq(DaqBackend):
         self._faults, self._on_fault = (), None
         self._t_s = BEFORE_RUN_S  # the time of the current read, that the frame faults' windows are on
         self._offset_s = math.inf  # local clock minus the frames' clock
+        self._taken = 0  # rig frames applied: the estimate is young for the first RESYNC_FRAMES of them
         self._local_s = clock()
         self._last_stamp: dict[int, float] = {}  # per rig frame id: the stamp of its last frame taken
         self._held: list[tuple[can.Message, float]] = []  # out-of-step rig frames: (frame, local - stamp)
@@ -283,13 +286,19 @@ class CanDaq(DaqBackend):
         newest stamp applied (-inf: none). `local`: the local clock as the frame was taken."""
         t, last = msg.timestamp, self._last_stamp.get(msg.arbitration_id, -math.inf)
         offset = self._offset_s
-        if not math.isfinite(offset) or (t - (local - offset) <= CLOCK_STEP_S and t >= last - CLOCK_STEP_S):
-            if self._held:  # the frames held back were outliers: this one is in step with the clock
-                self.codec.errors["bad_timestamp"] += len(self._held)
-                self._held.clear()
-            return self._apply(msg)
+        if self._taken < RESYNC_FRAMES:  # young: a late first read bounds the offset loosely, the next frames tighten it
+            self._offset_s = min(offset, local - t)
+        elif not (t - (local - offset) <= CLOCK_STEP_S and t >= last - CLOCK_STEP_S):
+            return self._hold(msg, local - t, offset)
+        if self._held:  # the frames held back were outliers: this one is in step with the clock
+            self.codec.errors["bad_timestamp"] += len(self._held)
+            self._held.clear()
+        return self._apply(msg)
+
+    def _hold(self, msg: can.Message, delay: float, offset: float) -> float:
+        """Hold back a frame out of step with the clock; follow the frames held once they make a step."""
         held = self._held
-        held.append((msg, local - t))
+        held.append((msg, delay))
         if len(held) < RESYNC_FRAMES:
             return -math.inf
         delays = [delay for _, delay in held]
@@ -321,6 +330,7 @@ class CanDaq(DaqBackend):
 
     def _apply(self, msg: can.Message) -> float:
         self._last_stamp[msg.arbitration_id] = msg.timestamp
+        self._taken += 1
         self.decoder.apply(msg)
         return msg.timestamp
 

@@ -129,3 +129,27 @@ def test_a_run_through_every_clock_trouble_passes(tmp_path, monkeypatch):
     assert not [e for e in r.events if e.kind == "alarm"]
     errors = backends[0].measurement.errors
     assert errors["bad_timestamp"] == 3 and errors["clock_jump"] == 1, errors
+
+
+def test_a_first_read_that_comes_late_does_not_hold_back_the_next_frames(rig):
+    """The first frames wait 20 ms for their read (a loaded machine): the estimate that read gives is
+    20 ms loose, and the next frames, read at once, looked 20 ms early: held back as a clock step
+    (before: `clock_jump` 1, the stroke stale for two periods; in a test reading one frame, never read)."""
+    channel = f"test_frame_clock_{next(_channels)}"
+    node_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    now = [100.0]
+    node = RigNode(node_bus, rig(), NodeSettings())
+    try:
+        with CanDaq("virtual", channel, clock=lambda: now[0], preserve_timestamps=True) as daq:
+            node.tick(now[0])
+            now[0] += 0.02
+            daq.read(now[0], PERIOD_S)
+            for k in range(1, 50):
+                now[0] += PERIOD_S
+                node.tick(now[0])
+                m = daq.read(now[0], PERIOD_S)
+                daq.write(now[0], PERIOD_S, 0.0)
+                assert m.fresh[:6].all() and np.max(m.age_s[:6]) <= PERIOD_S + 1e-9, (k, m.age_s)
+            assert m.errors["clock_jump"] == m.errors["bad_timestamp"] == 0, m.errors
+    finally:
+        node_bus.shutdown()
