@@ -62,7 +62,6 @@ def wait_for_socket(folder, proc, known=()):
     while time.monotonic() < deadline and proc.poll() is None:
         mine = [p for p in folder.glob("*/*.sock") if p not in known] + [p for p in folder.glob("*.sock") if p not in known]
         if mine:
-            time.sleep(0.3)  # the steps have started
             return mine[0]
         time.sleep(0.05)
     raise AssertionError(f"no control socket: {proc.communicate(timeout=30) if proc.poll() is not None else 'run alive'}")
@@ -256,3 +255,22 @@ def test_a_control_channel_that_dies_is_said_and_the_policy_decides(tmp_path, mo
         assert stop["action"] == "safe_valve" and stop["value"] == 0.0  # the deactivation's safe command, last
     else:
         assert result.exit_code == 0 and result.summary["stop_reason"] == "completed"
+
+
+def test_a_command_that_finds_the_socket_finds_the_run(runtime):
+    """The session takes the loop before its socket exists: the first command is taken at once.
+    Before: the runner attached the loop after the socket was up, and a note sent in between (seen
+    under load) was refused, "the run has not started its steps yet"."""
+    from vdlm_hil.operator.channel import send
+    from vdlm_hil.operator.session import OperatorSession
+
+    events = EventLog()
+    loop = SimpleNamespace(k=7, interrupt="", stop_requested="")
+    session = OperatorSession(events, 1e-3, "r1", loop, console=False, socket_folder=runtime)
+    try:
+        assert send("r1", "note", "first", folder=runtime).ok
+        assert send("r1", "abort", "at once", folder=runtime).ok
+        assert loop.stop_requested == "operator abort: at once"
+    finally:
+        session.close()
+    assert [(e.t_s, e.action) for e in events.all() if e.kind == "operator"] == [(7e-3, "note"), (7e-3, "abort")]

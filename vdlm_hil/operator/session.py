@@ -1,6 +1,6 @@
 """The operator's side of one run, set up and torn down together: the command state
 (`OperatorControl`), the control socket (`ControlServer`), the keys (`KeyReader`, only on a TTY),
-the console lines (`Console`). The runner makes one when the run folder exists, polls it from its
+the console lines (`Console`). The runner makes one for the run's `ControlLoop` before the steps, polls it from its
 progress thread and closes it when the loop has stopped.
 
 The control socket is watched: each poll asks its `health()`. When it stops working during the
@@ -35,9 +35,10 @@ class OperatorSession:
     """See the module docstring; `console=False` (a quiet run) prints no event lines and reads no keys;
     `on_control_lost`: the campaign's `[safe_state] on_control_lost`."""
 
-    def __init__(self, events: EventLog, period_s: float, run_id: str, *, console: bool = True,
+    def __init__(self, events: EventLog, period_s: float, run_id: str, loop: object, *, console: bool = True,
                  socket_folder: str | Path | None = None, on_control_lost: str = "abort"):
         self.control = OperatorControl(events, period_s)
+        self.control.attach(loop)  # before the socket exists: a command that finds the socket finds the run
         self.console = Console(events, period_s=period_s) if console else None
         self.on_control_lost = on_control_lost
         self.server = None
@@ -64,10 +65,6 @@ class OperatorSession:
     def hint(self) -> str:
         """What the progress line shows of the keys ("" without a TTY)."""
         return HINT if self.keys is not None and self.keys.active else ""
-
-    def attach(self, loop: object) -> None:
-        """The run's `ControlLoop`, once it exists."""
-        self.control.attach(loop)
 
     def poll(self) -> None:
         if self.server is not None and not self.lost:

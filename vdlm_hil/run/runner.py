@@ -382,9 +382,8 @@ def execute(campaign, *, backend: str = "sim", out: str | Path = "logs", params:
                 shutil.rmtree(run_dir, ignore_errors=True)  # nothing ran: nothing is left behind
                 raise DaqError(daq.reason)
             # steps
-            session = OperatorSession(events, campaign.period_s, run_dir.name, console=progress,
+            session = OperatorSession(events, campaign.period_s, run_dir.name, loop, console=progress,
                                       socket_folder=socket_folder, on_control_lost=campaign.safe_state.on_control_lost)
-            session.attach(loop)
             sequencer.control = session.control
             if compiling is not None:
                 compiling.close()
