@@ -291,39 +291,40 @@ if __name__ == "__main__":
         ring.buffer[ring.count % ring.capacity] = block[ring.count]
         ring.commit()
     if time.monotonic() - last_report >= 0.02:
-        print(ring.count, flush=True)
+        print(ring.count, ring.count - rec.behind, flush=True)  # committed, and handed to the sinks (a lower bound)
         last_report = time.monotonic()
     time.sleep(0.001)
 """
 
 
-def run_and_kill(tmp_path, process: bool) -> tuple[Path, int]:
+def run_and_kill(tmp_path, process: bool) -> tuple[Path, int, int]:
     """Run the CHILD script with the recorder (in-thread or with its logger process) until ~3 s of
-    records are committed, SIGKILL it; the MCAP path and the last count it reported."""
+    records are committed, SIGKILL it; the MCAP path and the last counts it reported: records
+    committed, and records the recorder had handed to its sinks (or the logger process) by then."""
     path = tmp_path / "killed" / "run.mcap"
     script = tmp_path / "child.py"
     script.write_text(CHILD.format(tests=str(ROOT / "tests"), path=str(path), process=process))
     child = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=ROOT)
-    committed = 0
+    committed = handed = 0
     deadline = time.monotonic() + 120
     try:
         while committed < 3000 and time.monotonic() < deadline:  # ~3 s of run
             line = child.stdout.readline()
             if not line:
                 break
-            committed = int(line)
+            committed, handed = map(int, line.split())
     finally:
         os.kill(child.pid, signal.SIGKILL)
         child.wait(timeout=30)
     assert committed >= 3000, "the child did not run"
-    return path, committed
+    return path, committed, handed
 
 
 def test_killed_process_loses_at_most_about_a_second(tmp_path):
     """SIGKILL while logging at 1 kHz: NonSeekingReader reads every complete chunk; the periods read
-    are gapless from 0 and at most 1 s (1000 records, +20 for the child's report cadence) short of
-    what the loop had committed when it was killed."""
-    path, committed = run_and_kill(tmp_path, process=False)
+    are gapless from 0 and at most 1 s (1000 records: the chunk being filled) short of what the
+    recorder had handed to the sink when it was killed (on a loaded machine its thread lags the loop)."""
+    path, committed, handed = run_and_kill(tmp_path, process=False)
     periods = {g.topic: [] for g in GROUPS}
     with open(path, "rb") as f, pytest.raises((McapError, struct.error)):  # no footer: the cut shows
         for _, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False):
@@ -333,7 +334,7 @@ def test_killed_process_loses_at_most_about_a_second(tmp_path):
     for topic, got in periods.items():
         assert got == list(range(len(got))), topic
     read = len(periods["/timing"])
-    assert committed - 20 - 1000 <= read <= committed + 20
+    assert handed - 1000 <= read <= committed + 20
     samples, _, meta = read_run(path)
     assert len(samples) == read and meta["stop"] is None and not meta["complete"]
     # vdlm-hil recover: a finished file with the same records, the cut one kept beside it
@@ -349,9 +350,10 @@ def test_killed_process_loses_at_most_about_a_second(tmp_path):
 
 def test_killed_loop_process_leaves_a_finished_file(tmp_path):
     """SIGKILL of the loop's process only: its logger process sees the pipe close, writes what it
-    had and finishes the file (footer, stop document "fail: …"); at most ~0.1 s is missing (the
-    last undrained batch and the child's report cadence)."""
-    path, committed = run_and_kill(tmp_path, process=True)
+    had and finishes the file (footer, stop document "fail: …"): every record the recorder had
+    handed to it is there, whatever was still in the pipe included. (What the recorder's thread had
+    not drained yet is lost with the process: ~0.1 s on a quiet machine, more where load starves it.)"""
+    path, committed, handed = run_and_kill(tmp_path, process=True)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:  # the logger process finishes on its own
         try:
@@ -364,4 +366,4 @@ def test_killed_loop_process_leaves_a_finished_file(tmp_path):
     assert meta["complete"] and meta["stop"]["exit_status"] == "fail"
     assert "ended without stopping the recorder" in meta["stop"]["reason"]
     assert np.array_equal(samples["period"], np.arange(len(samples)))
-    assert committed - 20 - 100 <= len(samples) <= committed + 20
+    assert handed <= len(samples) <= committed + 20

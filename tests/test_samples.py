@@ -38,9 +38,9 @@ def test_drain_racing_the_producer_hands_out_no_torn_record():
     old = sys.getswitchinterval()
     sys.setswitchinterval(1e-6)
     try:
+        cursor = ring.cursor()  # before the producer runs: every record is seen or counted lost
         producer = threading.Thread(target=produce)
         producer.start()
-        cursor = ring.cursor()
         seen, torn, last = 0, 0, -1
         drains = 0
         while not (done.is_set() and cursor.position == ring.count):
