@@ -229,3 +229,60 @@ def test_a_bad_residual_action_is_one_line_naming_the_key(tmp_path):
     with pytest.raises(CampaignError) as err:
         load_campaign(path)
     assert "[safety] residual_action" in str(err.value) and "\n" not in str(err.value)
+
+
+def _rig_records(proto, how: str, late=range(1125, 1145), period_s=1e-3):
+    """1.5 s of the simulated rig under a 2 Hz valve command (±0.03, the actuator well inside its
+    stroke), read once a period as a rig node's frames are, except in `late`: `gap`, the loop overran
+    and read nothing while the rig ran on under the last command; `held`, the loop read but the rig's
+    frames were late, its records hold the last reading (not fresh) while the commands go on."""
+    from drivers.daq import CHANNELS
+    from plant.rig import Rig
+    from vdlm_hil.run.samples import SAMPLE_DTYPE
+
+    rig, rows, last = Rig(proto, seed=1), [], None
+    u = 0.0
+    for k in range(1500):
+        if not (how == "gap" and k in late):
+            u = 0.03 * np.sin(2 * np.pi * 2.0 * k * period_s)
+            if how == "held" and k in late:
+                row = last.copy()
+                row["fresh_mask"] = 0
+            else:
+                row = np.zeros((), SAMPLE_DTYPE)
+                si = rig.suite.to_si(rig.sensors())
+                row["daq_t_s"] = si.t_s
+                for name in CHANNELS:
+                    row[name] = getattr(si, name)
+                row["fresh_mask"] = (1 << len(CHANNELS)) - 1
+                last = row.copy()
+            row["period"], row["t_s"], row["valve_command"] = k, k * period_s, u
+            rows.append(row)
+        rig.step(u, period_s)
+    return np.array(rows)
+
+
+@pytest.mark.parametrize("how", ["gap", "held"])
+def test_the_oil_balance_holds_through_readings_that_come_late(proto, how):
+    """20 ms of the rig's motion at the command's peak without a reading on time. The balance is on the
+    DAQ's clock (`daq_t_s`): after an overrun's gap it is judged at once, within its limit; windows
+    that hold a longer hole of held readings (`FLOW_MAX_HOLE`) are not judged, and once past it the
+    balance is within its limit again. Before: it counted one period of valve flow per record, 1.8× its
+    limit after the gap (an alarm) or across the held readings — what made `residual:rod_flow` trip
+    across processes (the can backend against the rig node) where an overrun skipped deadlines."""
+    from vdlm_hil.twin import FLOW_WINDOW_S, Twin
+
+    records = _rig_records(proto, how)
+    twin = Twin(proto, 1e-3)
+    batches = [twin.process(records[k:k + 50]) for k in range(0, len(records), 50)]
+    out = np.concatenate([b[0] for b in batches])
+    assert not [c for b in batches for c in b[1]]
+    t = out["t_s"]
+    end = 1.145  # the first fresh reading after the late ones
+    judged = (t >= end) & (t < 1.25) if how == "gap" else (t >= end + FLOW_WINDOW_S) & (t < 1.25)
+    for name in ("cap_flow_m3_s", "rod_flow_m3_s"):
+        ratio = np.abs(out[name]) / out[name.replace("_m3_s", "_limit_m3_s")]
+        assert np.all(np.isfinite(ratio[judged])), name
+        assert np.max(ratio[judged]) < 1.0, (name, np.max(ratio[judged]))
+        if how == "held":
+            assert not np.any(np.isfinite(ratio[(t >= 1.125) & (t < end + FLOW_WINDOW_S)])), name

@@ -18,7 +18,14 @@ Residuals (measured − predicted, SI units), each a mean over `WINDOW_S` to tak
   measured motion and the pressures' compression took (A·Δx + V/beta·Δp) − the volume the valve gave
   at the recorded commands and measured pressures (the valve's flow equation,
   `plant.servo_hydraulics._valve_flows`, the spool following the command with the lag 2ζ/ωn). A
-  leak across the pistons and a shifted valve null both break it; a healthy rig's is noise.
+  leak across the pistons and a shifted valve null both break it; a healthy rig's is noise. Time is
+  the DAQ's (`daq_t_s`): each command holds from its reading to the next, so the deadlines an overrun
+  skips count where the rig ran on through them (a rig node) and not where the loop steps the rig
+  (sim). Only windows whose ends both hold fresh readings of the balance's channels, 25–100 ms of the
+  DAQ's time apart, with no more than `FLOW_MAX_HOLE` records in a row without them, are judged: a held
+  reading is older than its record (compare leaves it out too), and a link that holds the readings back
+  holds the commands back as well. Nor where the Hall places the actuator within its accuracy of an end
+  stop (the stop takes the motion; the force residual leaves it out alike).
 
 - `force_n` (`ForceBalance`): the actuators' force from the measured cap and rod pressures
   (`plant.servo_hydraulics.actuator_force_n`, the loop's) − the force the linkage needs at the
@@ -58,6 +65,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from drivers.daq import CHANNELS
 from plant.cylinder_pressure import bulk_modulus, fluid_state, integrate_pressures
 from plant.dam_dynamics import DamLoadMaps, pistons_at
 from plant.kinematics import MotorKinematics
@@ -96,21 +104,30 @@ what the first-order lag misses of the spool in the fastest moves (the default c
 FORCE_WINDOW_S = 0.1
 """Mean of the force residual: half a lobe period at 40 rpm (the load's ripple), the DAM's stick–slip and the
 chambers' ringing (a few ms) averaged; a healthy default run's mean stays within 0.64 of its limit (measured)."""
+_BALANCE_BITS = sum(1 << CHANNELS.index(name) for name in (
+    "actuator1_cap_pa", "actuator1_rod_pa", "actuator2_cap_pa", "actuator2_rod_pa", "actuator_stroke_m"))
+"""The channels the oil balance reads: a window is judged only where all of them are fresh at both its ends."""
+FLOW_MAX_HOLE = 3
+"""The most records in a row without fresh readings of the balance's channels that a judged window may hold.
+Under the load generator the rig node's frames come every other period (a hole of 1); a link that holds them
+back for longer (10–40 ms, seen across processes under load) holds the valve commands back by as long, which
+the balance, timing the commands on the readings' clock, would read as tens of l/min."""
 L14_STEP_M = 2e-4
 """The one-sided difference of ∂s/∂l14 (the kinematics are smooth: compare's step)."""
 
 
 @njit(cache=True)
-def _valve_volumes(spool, cap, rod, u, dt, lag, ps, pt, gain, leak, transition, out_cap, out_rod):
-    """Volume into the cap and rod chambers per period [m³] at the recorded commands u, the spool
-    following them with a first-order lag (`spool` carried in and returned)."""
+def _valve_rates(spool, u_before, cap, rod, u, hold_before, lag, ps, pt, gain, leak, transition, out_cap, out_rod):
+    """Flow into the cap and rod chambers [m³/s] at each sample: the spool follows the commands with a
+    first-order lag, command k-1 held for `hold_before[k]` before sample k (`spool` and the last command carried
+    in; the spool at the last sample returned)."""
     scratch = np.zeros(4)
-    a = dt / (lag + dt)
     for k in range(u.size):
+        h = hold_before[k]
+        spool += h / (lag + h) * (u_before - spool)
         _valve_flows(spool, cap[k], rod[k], ps, pt, gain, leak, transition, scratch)
-        out_cap[k] = scratch[2] * dt
-        out_rod[k] = scratch[3] * dt
-        spool += a * (u[k] - spool)
+        out_cap[k], out_rod[k] = scratch[2], scratch[3]
+        u_before = u[k]
     return spool
 
 
@@ -320,12 +337,13 @@ class Twin:
         self.circuit = c = ServoCircuit.from_prototype(proto)
         self.period_s = period_s
         self.thresholds = thresholds(proto)
+        self._hall_m = Transducers.from_prototype(proto).hall_m
         self._limit = np.array([self.thresholds.values[n] for n in RESIDUALS])
         self._n_mean = max(1, int(round(WINDOW_S / period_s)))
         self._n_flow = max(2, int(round(FLOW_WINDOW_S / period_s)))
         self._needed = max(1, int(math.ceil(PERSISTENCE_S / period_s - 1e-9)))
         self._lag_s = 2 * proto.servo.spool_damping_ratio / proto.servo.spool_natural_frequency_rad_s
-        self._spool = 0.0
+        self._spool, self._u_last = 0.0, 0.0
         self._valve = (c.supply_pa, c.tank_pa, c.gain, c.leakage, c.transition_pa)
         self._tail: np.ndarray | None = None  # the last records of the previous batch, for the windows
         self._over = np.zeros(len(RESIDUALS), dtype=np.int64)  # samples in a row beyond (or, active, within) the limit
@@ -362,6 +380,24 @@ class Twin:
                 extra[k] = (th.lvdt_m + per_rad * th.encoder_rad) / abs(slope)
         return out, extra
 
+    def _judged(self, both: np.ndarray, t_daq: np.ndarray, w: int) -> np.ndarray:
+        """Which oil-balance windows (records k-w … k, for k ≥ w) are judged (module docstring): fresh ends,
+        no hole longer than `FLOW_MAX_HOLE`, no end stop, 0.5–2 windows of the DAQ's time."""
+        fresh = (both["fresh_mask"].astype(np.int64) & _BALANCE_BITS) == _BALANCE_BITS
+        stale = np.cumsum(np.concatenate([[0], ~fresh]))
+        h = FLOW_MAX_HOLE
+        ends = np.zeros(len(both), dtype=bool)  # the record ends more than h in a row without them
+        ends[h:] = stale[h + 1:] - stale[:-h - 1] == h + 1
+        stopped = stop_contact(self.proto, both["actuator_stroke_m"] + self.retracted_l14_m, self._hall_m) != 0
+
+        def none_within(flags):
+            count = np.concatenate([[0], np.cumsum(flags)])
+            return count[w + 1:] == count[:-w - 1]
+
+        span = t_daq[w:] - t_daq[:-w]
+        return fresh[w:] & fresh[:-w] & none_within(ends) & none_within(stopped) & (span >= 0.5 * FLOW_WINDOW_S) \
+            & (span <= 2 * FLOW_WINDOW_S)
+
     def residuals(self, records: np.ndarray) -> np.ndarray:
         """The residuals of these records (the next ones after the previous call's); their limits per
         sample in `limits` (records × RESIDUALS)."""
@@ -386,34 +422,43 @@ class Twin:
         for name in ("cap_pair_pa", "rod_pair_pa", "stroke_m"):
             out[name] = _trailing_mean(raw[name], self._n_mean)[m:]
         limits[:, 2] += _trailing_mean(extra, self._n_mean)[m:]
-        # The oil balance: the valve's volume per period at the recorded command (applied after the sample).
+        # The oil balance on the DAQ's clock (`daq_t_s`): the rig's time between readings, which an overrun's
+        # skipped deadlines stretch on a rig that runs on (can) and not on one the loop steps (sim).
         c = self.circuit
-        q_cap, q_rod = np.empty(n), np.empty(n)
-        self._spool = _valve_volumes(self._spool, cap[m:], rod[m:], np.nan_to_num(records["valve_command"]), self.period_s,
-                                     self._lag_s, *self._valve, q_cap, q_rod)
-        q_cap = np.concatenate([self._q_tail[0], q_cap]) if tail is not None else q_cap
-        q_rod = np.concatenate([self._q_tail[1], q_rod]) if tail is not None else q_rod
+        t_daq = both["daq_t_s"].astype(float)
+        hold = np.diff(t_daq, append=np.nan)  # command k held from reading k to reading k+1
+        hold = np.where(np.isfinite(hold) & (hold >= 0.0), hold, 0.0)
+        u = np.nan_to_num(records["valve_command"])
+        rate_cap, rate_rod = np.empty(n), np.empty(n)
+        self._spool = _valve_rates(self._spool, self._u_last, cap[m:], rod[m:], u,
+                                   hold[max(m - 1, 0):len(both) - 1] if m else np.concatenate([[0.0], hold[:n - 1]]),
+                                   self._lag_s, *self._valve, rate_cap, rate_rod)
+        self._u_last = float(u[-1])
+        rate_cap = np.concatenate([self._rate_tail[0], rate_cap]) if tail is not None else rate_cap
+        rate_rod = np.concatenate([self._rate_tail[1], rate_rod]) if tail is not None else rate_rod
         x = both["actuator_stroke_m"]
         w = self._n_flow
-        for name, p, q, area, sign in (("cap_flow_m3_s", cap, q_cap, c.cap_area_m2, 1.0),
-                                       ("rod_flow_m3_s", rod, q_rod, c.rod_area_m2, -1.0)):
+        judged = self._judged(both, t_daq, w) if len(both) > w else None
+        for name, p, q, area, sign in (("cap_flow_m3_s", cap, rate_cap * hold, c.cap_area_m2, 1.0),
+                                       ("rod_flow_m3_s", rod, rate_rod * hold, c.rod_area_m2, -1.0)):
             res = np.full(len(both), np.nan)
             if len(both) > w:
                 volume = c.volumes_m3(0.5 * (x[w:] + x[:-w]) + self.retracted_l14_m)[0 if sign > 0 else 1]
                 compliance = volume / bulk_modulus(np.maximum(p[w:], 1e4), self.proto.cylinder)
                 given = np.cumsum(np.concatenate([[0.0], q]))
-                valve = given[w:len(both)] - given[:len(both) - w]  # periods k-w … k-1 delivered into sample k
+                valve = given[w:len(both)] - given[:len(both) - w]  # commands k-w … k-1 delivered into reading k
                 taken = sign * area * (x[w:] - x[:-w]) + compliance * (p[w:] - p[:-w])
-                res[w:] = (taken - valve) / (w * self.period_s)
+                span = t_daq[w:] - t_daq[:-w]
+                res[w:] = np.where(judged, (taken - valve) / np.where(judged, span, 1.0), np.nan)
                 tolerance = np.zeros(len(both))
-                tolerance[w:] = VALVE_FLOW_TOLERANCE * np.abs(valve) / (w * self.period_s)
+                tolerance[w:] = VALVE_FLOW_TOLERANCE * np.abs(valve) / np.where(judged, span, w * self.period_s)
                 limits[:, RESIDUALS.index(name)] += tolerance[m:]
             out[name] = res[m:]
         keep = min(len(both), max(self._n_mean, self._n_flow) + 1)
         self._tail = both[-keep:].copy()
         self._stroke_tail = raw["stroke_m"][-keep:].copy()
         self._extra_tail = extra[-keep:].copy()
-        self._q_tail = (q_cap[-keep:].copy(), q_rod[-keep:].copy())
+        self._rate_tail = (rate_cap[-keep:].copy(), rate_rod[-keep:].copy())
         j = RESIDUALS.index("force_n")
         out["force_n"], limits[:, j] = self.force.residual(records)
         self.limits = limits
