@@ -60,6 +60,7 @@ class RigNode:
         self.max_lag_s = 0.0  # the longest a tick woke past its deadline in `run` while Running [s]: the node's own stalls
         self.schedule_resets = 0
         self.commands = 0  # good valve commands received
+        self.command_timeouts = 0  # times the valve went safe for want of a command after commands had come
         self.operating_point: tuple[float, float] | None = None
         self.hil_state: str | None = None
         self._last_command_s = -math.inf
@@ -100,6 +101,8 @@ class RigNode:
         if self._send_batch is not None:
             self._batch = []
         if now_s - self._last_command_s > self.settings.command_timeout_s:
+            if self.state == "Running":
+                self.command_timeouts += 1
             self.valve_command = self.settings.safe_valve_command
             self.state = "SafeValve"
         else:

@@ -30,7 +30,8 @@ def rig(proto):
 
 def test_valve_goes_to_its_safe_command_when_commands_stop(rig):
     """Commands hold the valve; after command_timeout_s without one it is at the safe command and
-    the heartbeat says SafeValve; the next command resumes."""
+    the heartbeat says SafeValve and the timeout is counted (not the start, before any command); the
+    next command resumes."""
     settings = NodeSettings(command_timeout_s=0.005, safe_valve_command=-0.05, heartbeat_period_s=1e-3)
     with can.Bus(interface="virtual", channel="test_rig_node_safe", preserve_timestamps=True) as bus, \
             CanDaq("virtual", "test_rig_node_safe") as daq:
@@ -47,8 +48,9 @@ def test_valve_goes_to_its_safe_command_when_commands_stop(rig):
         for k in range(4, 9):  # 5 ms without a command: still within the timeout
             node.tick(t + k * 1e-3)
         assert node.valve_command == pytest.approx(0.3, abs=1e-4)
+        assert node.command_timeouts == 0
         node.tick(t + 9.5e-3)
-        assert node.state == "SafeValve" and node.valve_command == -0.05
+        assert node.state == "SafeValve" and node.valve_command == -0.05 and node.command_timeouts == 1
         daq.read(0.0, 1e-3)
         assert daq.rig_state == "SafeValve"
         daq.write(0.0, 1e-3, 0.1)

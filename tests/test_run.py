@@ -164,8 +164,8 @@ def test_campaign_over_can_with_the_rig_node_in_another_process(tmp_path, beside
     timeout_us = 1e6 * load_rig_config().node.command_timeout_s
     for step in s["steps"]:
         stall_us = max(step["timing"]["lateness_us"]["max"], step["timing"]["work_us"]["max"])
-        if stall_us < timeout_us:
-            assert step["status"] == "pass", (step["name"], step["criteria"], step["alarms"][:3])
+        if stall_us < timeout_us:  # the node's own account (its stalls, its valve's timeouts) for a failure
+            assert step["status"] == "pass", (step["name"], step["criteria"], step["alarms"][:3], node.summary)
         else:
             assert all(c.startswith("stale:") for c in step["alarms"]), (step["name"], stall_us, step["alarms"])
     move = s["steps"][1]

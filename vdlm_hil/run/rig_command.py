@@ -133,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
     errors = ", ".join(f"{k} {v}" for k, v in emulator.codec.errors.items() if v) or "none"
     try:
         print(f"vdlm-hil rig: stopped after {emulator.ticks} periods ({emulator.late_periods} late, at most "
-              f"{emulator.max_lag_s * 1e3:.1f} ms behind while commanded, {emulator.schedule_resets} schedule resets), {emulator.commands} valve commands, bad frames: {errors}",
+              f"{emulator.max_lag_s * 1e3:.1f} ms behind while commanded, {emulator.schedule_resets} schedule resets), {emulator.commands} valve commands ({emulator.command_timeouts} timeouts), bad frames: {errors}",
               flush=True)
     except BrokenPipeError:  # whoever read the node's output has gone (a test harness, a closed pipe): not a crash
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
