@@ -224,17 +224,19 @@ class AffinitySink:
                     reason="needs two CPUs and Linux's /proc")
 def test_every_thread_of_the_logger_process_stays_off_the_loops_cpu(tmp_path):
     """Started from a thread pinned to one CPU (the loop's) with `cpus` another, every thread of the
-    logger process, rerun's and those its imports start, may run only on `cpus`."""
+    logger process, rerun's and those its imports start, may run only on `cpus`. At nice 0: at its
+    shipped nice 19 the load generator starved the child's close past the report's 120 s (no threads.txt)."""
     loop_cpu, logger_cpu = sorted(os.sched_getaffinity(0))[-1], sorted(os.sched_getaffinity(0))[0]
     own = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {loop_cpu})
     try:
         rec = Recorder(SampleRing(), EventLog(), [partial(RerunSink.from_parameters, tmp_path / "run.rrd"),
                                                   partial(AffinitySink, tmp_path / "threads.txt")],
-                       process=True, cpus=(logger_cpu,))
+                       process=True, cpus=(logger_cpu,), nice=0)
         rec.start({})
         assert os.sched_getaffinity(0) == {loop_cpu}  # the caller is back where it was
-        rec.stop("completed")
+        report = rec.stop("completed")
+        assert not report.errors, report.errors
     finally:
         os.sched_setaffinity(0, own)
     threads = (tmp_path / "threads.txt").read_text().splitlines()
