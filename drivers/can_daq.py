@@ -289,13 +289,13 @@ class CanDaq(DaqBackend):
         if self._taken < RESYNC_FRAMES:  # young: a late first read bounds the offset loosely, the next frames tighten it
             self._offset_s = min(offset, local - t)
         elif not (t - (local - offset) <= CLOCK_STEP_S and t >= last - CLOCK_STEP_S):
-            return self._hold(msg, local - t, offset)
+            return self._hold(msg, local - t)
         if self._held:  # the frames held back were outliers: this one is in step with the clock
             self.codec.errors["bad_timestamp"] += len(self._held)
             self._held.clear()
         return self._apply(msg)
 
-    def _hold(self, msg: can.Message, delay: float, offset: float) -> float:
+    def _hold(self, msg: can.Message, delay: float) -> float:
         """Hold back a frame out of step with the clock; follow the frames held once they make a step."""
         held = self._held
         held.append((msg, delay))
@@ -306,7 +306,7 @@ class CanDaq(DaqBackend):
             held.pop(0)
             self.codec.errors["bad_timestamp"] += 1
             return -math.inf
-        shift = offset - min(delays)  # the frames' clock moved by this: what was taken moves with it
+        shift = self._offset_s - min(delays)  # the frames' clock moved by this: what was taken moves with it
         self._offset_s -= shift
         self.decoder.shift_clock(shift)
         for k in self._last_stamp:

@@ -431,7 +431,7 @@ class Twin:
         u = np.nan_to_num(records["valve_command"])
         rate_cap, rate_rod = np.empty(n), np.empty(n)
         self._spool = _valve_rates(self._spool, self._u_last, cap[m:], rod[m:], u,
-                                   hold[max(m - 1, 0):len(both) - 1] if m else np.concatenate([[0.0], hold[:n - 1]]),
+                                   hold[m - 1:len(both) - 1] if m else np.concatenate([[0.0], hold[:n - 1]]),
                                    self._lag_s, *self._valve, rate_cap, rate_rod)
         self._u_last = float(u[-1])
         rate_cap = np.concatenate([self._rate_tail[0], rate_cap]) if tail is not None else rate_cap
