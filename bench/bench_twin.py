@@ -1,7 +1,12 @@
 """The twin's cost (vdlm_hil/twin.py): its own real-time factor on one core (the residuals and alarms
 of a default-campaign run's records in the recorder's 50-record batches, median of several passes),
 and the real-time loop's p99 lateness and work with the twin in the logger process and without it,
-side by side (alternating runs of the default campaign on the sim backend, medians).
+side by side: rounds of two real-time runs of the default campaign on the sim backend, one with and
+one without, in alternating order (so that a drift of the host's mood falls on both alike). Each
+round gives a ratio with / without and a difference; the figures are the rounds' medians with a
+90 % bootstrap interval of each, because single runs on this host spread by ×2 (a ratio whose
+interval straddles ×1.10 is not resolved, whatever its median). The difference says what a ratio of
+two small numbers hides: a quiet host's p99 lateness is tens of µs, and some runs' is 0.
 
 Run: python bench/bench_twin.py [--passes 5] [--rounds 3]
 """
@@ -33,6 +38,13 @@ def _pass(twin: Twin, records, batch: int = 50) -> float:
     return time.perf_counter() - start
 
 
+def _median_interval(values: np.ndarray, level: float = 0.9, draws: int = 4000) -> tuple[float, float]:
+    """A bootstrap interval of the median of `values` (the rounds resampled with replacement)."""
+    rng = np.random.default_rng(0)
+    medians = np.median(rng.choice(values, size=(draws, len(values))), axis=1)
+    return tuple(np.quantile(medians, [(1 - level) / 2, (1 + level) / 2]))
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--passes", type=int, default=5, help="passes of the twin over the records (default 5)")
@@ -53,8 +65,8 @@ def main() -> int:
               f"{loop_s / seconds:.1f} on one core")
         os.sched_setaffinity(0, set(range(os.cpu_count())))
         figures = {True: [], False: []}
-        for _ in range(args.rounds):
-            for twin in (False, True):
+        for k in range(args.rounds):
+            for twin in ((False, True) if k % 2 == 0 else (True, False)):
                 r = execute(campaign, out=tmp, pacing="realtime", twin=twin).records
                 figures[twin].append((np.percentile(r["lateness_s"], 99), np.percentile(r["work_s"], 99)))
         for twin in (False, True):
@@ -62,9 +74,14 @@ def main() -> int:
             work = statistics.median(f[1] for f in figures[twin]) * 1e6
             print(f"loop {'with' if twin else 'without'} the twin: p99 lateness {late:.0f} µs, p99 work {work:.0f} µs "
                   f"(median of {args.rounds} real-time runs)")
-        ratio = [statistics.median(f[k] for f in figures[True]) / statistics.median(f[k] for f in figures[False])
-                 for k in (0, 1)]
-        print(f"with / without: lateness p99 ×{ratio[0]:.2f}, work p99 ×{ratio[1]:.2f} (goal within ×1.10)")
+        for k, what in enumerate(("lateness", "work")):
+            with_, without = (np.array([f[k] for f in figures[t]]) for t in (True, False))
+            # a p99 under 1 µs is on time (a quiet host's lateness): counted as 1 µs, so on time both ways is ×1
+            ratios = np.maximum(with_, 1e-6) / np.maximum(without, 1e-6)
+            diffs = (with_ - without) * 1e6
+            (r_low, r_high), (d_low, d_high) = _median_interval(ratios), _median_interval(diffs)
+            print(f"with / without, {what} p99: ×{np.median(ratios):.2f} (90 % interval ×{r_low:.2f}–×{r_high:.2f}), "
+                  f"with − without {np.median(diffs):+.0f} µs ({d_low:+.0f} to {d_high:+.0f} µs); goal within ×1.10")
     return 0
 
 
