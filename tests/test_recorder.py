@@ -251,9 +251,10 @@ def test_a_killed_logger_process_stops_the_run_with_its_exit_code(tmp_path):
 
     ring, events = SampleRing(), EventLog()
     rec = Recorder(ring, events, [partial(McapSink, tmp_path / "run.mcap")], process=True)
+    earlier = set(multiprocessing.active_children())  # an earlier test's logger may still be exiting under load
     rec.start({})
     produce(ring, events, 200, 0.001, batch=20)
-    (child,) = [p for p in multiprocessing.active_children() if p.name == "vdlm-hil logger"]
+    (child,) = [p for p in set(multiprocessing.active_children()) - earlier if p.name == "vdlm-hil logger"]
     os.kill(child.pid, signal.SIGKILL)
     deadline = time.monotonic() + 10
     while not rec.failed.is_set() and time.monotonic() < deadline:

@@ -147,17 +147,21 @@ def test_campaign_over_can_with_the_rig_node_in_another_process(tmp_path, beside
     stalls (its hypervisor's: up to ~250 ms, bench/bench_loop.py): a step is held to its criteria only
     if none of its periods stalled for the rig node's command timeout (20 ms), which leaves the last
     valve command applied that long (0.39 % off seen here once); such a step must still complete
-    without alarms other than staleness. The must-show form under load, strict, is in
-    tests/test_realtime.py."""
+    without alarms other than staleness. A run whose data went stale past the campaign's limit skips
+    with the figure where the hypervisor's steal on the loop's CPU or the rig node's own stall
+    explains it (`Beside.judge_stalls`, as in the strict form; seen under load: 25.9 ms without a cap
+    reading). The must-show form under load, strict, is in tests/test_realtime.py."""
     from drivers.calibration import load_rig_config
     from vdlm_hil.run.rig_command import start_rig_process
 
     path = tmp_path / "can.toml"
     path.write_text(CAN_SHORT)
+    campaign = load_campaign(path)
     with start_rig_process() as node, beside:
-        result = execute(load_campaign(path), backend="can", out=tmp_path, bus_options=node.daq_options, logs=False)
+        result = execute(campaign, backend="can", out=tmp_path, bus_options=node.daq_options, logs=False)
     s = result.summary
     beside.judge_overruns(s)
+    beside.judge_stalls(result, campaign.safety.stale_periods * campaign.period_s, node)  # the hypervisor's or the node's
     assert s["backend"] == "can" and s["pacing"] == "realtime" and s["bus"]["interface"] == "socketcand"
     assert s["stop_reason"] == "completed" and [st["outcome"] for st in s["steps"]] == ["completed"] * 2
     assert s["realtime"]["scheduler"] == "SCHED_FIFO"
