@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy import stats
 
 from plant.parameters import load_prototype
 from vdlm_hil.run.campaign import DEFAULT_CAMPAIGN, load_campaign
@@ -38,11 +39,11 @@ def _pass(twin: Twin, records, batch: int = 50) -> float:
     return time.perf_counter() - start
 
 
-def _median_interval(values: np.ndarray, level: float = 0.9, draws: int = 4000) -> tuple[float, float]:
-    """A bootstrap interval of the median of `values` (the rounds resampled with replacement)."""
-    rng = np.random.default_rng(0)
-    medians = np.median(rng.choice(values, size=(draws, len(values))), axis=1)
-    return tuple(np.quantile(medians, [(1 - level) / 2, (1 + level) / 2]))
+def _median_interval(values: np.ndarray, level: float = 0.9) -> tuple[float, float]:
+    """A percentile bootstrap interval of the median of `values` (the rounds resampled, seeded)."""
+    ci = stats.bootstrap((values,), np.median, confidence_level=level, n_resamples=4000, method="percentile",
+                         random_state=0).confidence_interval
+    return ci.low, ci.high
 
 
 def main() -> int:
