@@ -3,14 +3,20 @@ DAQ would be.
 
 Every period it takes the frames that arrived (valve command, operating point, the application's
 heartbeat), steps the rig one period with the valve command, and publishes the four sensor frames
-(the sensors' raw counts, the DAQ's speed estimate) stamped with the tick's time (`run`: the wall
-clock; the `virtual` backend: its simulated clock); every `heartbeat_period_s` its RigHeartbeat.
+(the sensors' raw counts, the DAQ's speed estimate) stamped with the tick's time (`run`: its
+deadline on the wall clock, the time the rig's state is of; the `virtual` backend: its simulated
+clock); every `heartbeat_period_s` its RigHeartbeat.
 When no good valve command has arrived for
 `command_timeout_s` (or none yet) the valve is held at `safe_valve_command` and the heartbeat says
 SafeValve; the next good command resumes. `run` keeps absolute deadlines: a late period is caught
 up at once (counted in `late_periods`; the longest lag while an application commands the valve in
 `max_lag_s`); more than `MAX_LAG_PERIODS` behind, the schedule restarts from now (counted in
-`schedule_resets`), so rig time never runs ahead of the wall clock.
+`schedule_resets`), so rig time never runs ahead of the wall clock. A caught-up tick is stamped with
+its deadline, not the moment it ran: the periods a stall delays go out in a burst, each with the
+time its readings are of (stamped at the moment, a burst's frames shared one stamp across up to
+50 ms of rig motion, and what a DAQ placed by its stamps disagreed with itself; measured: piston
+travel 0.1 mm beyond compare's band). Over SocketCAN the kernel stamps receipt instead: the frames'
+own stamps do not travel there.
 """
 
 from __future__ import annotations
@@ -182,6 +188,7 @@ class RigNode:
         period = self.settings.period_s
         self.tick(time.time())  # the first step may load compiled code: the schedule starts after it
         start = next_t = time.perf_counter()
+        wall_s = time.time() - start  # the wall clock at perf_counter 0: each deadline's stamp
         while not stop.is_set() and (duration_s is None or next_t - start < duration_s):
             next_t += period
             delay = next_t - time.perf_counter()
@@ -195,5 +202,5 @@ class RigNode:
                 self.schedule_resets += 1
             elif now - next_t > period:
                 self.late_periods += 1
-            self.tick(time.time())
+            self.tick(wall_s + next_t)
         self.send_heartbeat(time.time(), "Stopping")

@@ -58,6 +58,39 @@ def test_valve_goes_to_its_safe_command_when_commands_stop(rig):
         assert node.state == "Running" and node.valve_command == pytest.approx(0.1, abs=1e-4)
 
 
+def test_a_stalled_node_stamps_the_ticks_it_catches_up_with_their_deadlines(proto):
+    """`run` stalled 20 ms inside one tick: the delayed ticks go out in a burst, and every RigShaft
+    frame is stamped with its tick's deadline, one period after the one before (within 1 µs, the
+    float sum of the periods against the wall clock's resolution); its angle moved one period's
+    worth of the rig's motion, not the stall's. Stamped at the moment they ran, the burst's frames
+    shared one stamp over 20 periods of rig motion."""
+    import threading
+
+    node_rig = Rig(proto, seed=4)
+    settings = NodeSettings()
+    with can.Bus(interface="virtual", channel="test_rig_node_burst", preserve_timestamps=True) as bus, \
+            can.Bus(interface="virtual", channel="test_rig_node_burst", preserve_timestamps=True) as listener:
+        node = RigNode(bus, node_rig, settings)
+        step, calls = node_rig.step, []
+
+        def stalling_step(command, period_s):
+            calls.append(None)
+            if len(calls) == 30:
+                time.sleep(0.02)
+            step(command, period_s)
+
+        node_rig.step = stalling_step
+        node.run(threading.Event(), duration_s=0.08)
+        shaft = node.codec.message("RigShaft").frame_id
+        stamps = []
+        while (msg := listener.recv(timeout=0.0)) is not None:
+            if msg.arbitration_id == shaft:
+                stamps.append(msg.timestamp)
+    gaps = np.diff(stamps[1:])  # the first tick runs before the schedule starts
+    assert node.late_periods >= 15 and node.schedule_resets == 0
+    assert len(gaps) >= 70 and np.allclose(gaps, settings.period_s, rtol=0, atol=1e-6), gaps
+
+
 def test_bad_command_frames_are_counted_by_the_node_and_reported(rig):
     codec = FrameCodec(receives=())
     with can.Bus(interface="virtual", channel="test_rig_node_bad") as bus, \
