@@ -183,24 +183,32 @@ def test_a_given_tolerance_replaces_the_default(model, nominal, capsys):
     assert err.count("\n") == 1 and "--tol 'force:abs=1'" in err
 
 
-def test_a_skipped_deadline_is_not_compared_and_a_late_sample_counts_at_its_read_time(model, nominal):
-    """Real time on a stalled machine: period k read 2.5 ms after its deadline (its values are the
-    rig's then), its work ending past the next two deadlines, which are skipped (no records). The
-    late sample is placed at its read time (deadline + lateness), so the record stays on the rig's
-    clock; the base times of the gap that no sample is within half a period of (k and k + 1) are not
-    compared, being interpolated rather than measured; the run still passes."""
+def test_a_skipped_deadline_is_not_compared_and_a_stalled_read_counts_at_its_frames_time(model, nominal):
+    """Real time on a stalled machine: period k began 0.2 ms late and its read stalled, taking the
+    frames the rig sent 3 ms after the deadline (its `daq_t_s`), at the piston's fastest stretch; its
+    work ended past the next two deadlines, which are skipped (no records). Placed at its frames'
+    time the record stays on the rig's clock and passes; the base times of the gap that no sample is
+    within half a period of are not compared, being interpolated rather than measured. The same
+    sample placed at its period's start (deadline + lateness) fails the piston travel's band."""
     samples, metadata = nominal
-    k, late_s = 2500, 2.5e-3
+    base = compare(record_from_samples(samples, metadata, "nominal"), model)
+    speed = np.where(base.compared, np.abs(np.gradient(base.model["piston_travel_m"])), -np.inf)
+    k = int(np.argmin(np.abs(samples["t_s"] - base.t_s[int(np.argmax(speed))])))
     stalled = np.delete(samples.copy(), np.s_[k + 1:k + 3])
-    stalled["lateness_s"][k] = late_s
-    read_at = samples["t_s"][k] + late_s
+    stalled["lateness_s"][k] = 0.2e-3
+    read_at = samples["t_s"][k] + 3e-3
+    stalled["daq_t_s"][k] = read_at
     for name in ("piston_travel_m", "cylinder_pa", "shaft_angle_rad", "actuator1_cap_pa", "actuator1_rod_pa",
                  "actuator2_cap_pa", "actuator2_rod_pa", "actuator_stroke_m", "force_n"):
         stalled[name][k] = np.interp(read_at, samples["t_s"], samples[name])
     result = compare(record_from_samples(stalled, metadata, "stalled"), model)
-    gap = np.isin(np.round(result.t_s, 9), np.round(samples["t_s"][k:k + 2], 9))
+    gap = np.isin(np.round(result.t_s, 9), np.round(samples["t_s"][k + 1:k + 3], 9))
     assert np.count_nonzero(gap) == 2 and not np.any(result.compared[gap])
     assert result.passed, result.failed_signals
+    at_start = stalled.copy()
+    at_start["daq_t_s"][k] = samples["t_s"][k] + 0.2e-3
+    assert not compare(record_from_samples(at_start, metadata, "at the period's start"), model).signals[
+        "piston_travel_m"].passed
 
 
 def test_periods_outside_a_step_take_the_operating_point_of_the_step_that_follows():

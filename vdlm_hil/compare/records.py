@@ -6,9 +6,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.ndimage import median_filter
 
 from plant.analysis import rpm_to_rad_s
 from plant.errors import UserError
+
+
+OFFSET_WINDOW = 201
+"""Fresh samples over which the offset between the DAQ's stamps and the loop's clock is a median:
+0.2 s at 1 kHz, long beside a stall's few late reads, short beside a run."""
 
 
 class CompareError(UserError, ValueError):
@@ -45,10 +51,9 @@ def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_
                         speed_rpm: float | None = None) -> Record:
     """A run's samples as a record; Δp and speed per sample from the campaign's steps in the metadata
     (`campaign_steps`: each with `delta_p_pa`, `speed_rpm`), or the given overrides. Each sample's time
-    is when the loop read it (its deadline + its lateness): in real time a stalled period reads the
-    rig milliseconds after its deadline, and that is when its values were measured. A sample in
-    whose period a channel got no new reading (its `fresh_mask` bit clear, of the channels the run
-    ever updated) holds an older measurement at this time: it is marked not fresh, and not compared."""
+    is when it was measured (`measured_at`). A sample in whose period a channel got no new reading
+    (its `fresh_mask` bit clear, of the channels the run ever updated) holds an older measurement: it
+    is marked not fresh, and not compared."""
     from drivers.daq import CHANNELS
 
     if samples.size < 2:
@@ -58,11 +63,39 @@ def record_from_samples(samples: np.ndarray, metadata: dict, source: str, delta_
     clockwise = bool(metadata.get("clockwise", True))
     dp = _per_step(metadata, step, "delta_p_pa", delta_p_pa)
     rpm = _per_step(metadata, step, "speed_rpm", speed_rpm)
-    t_s = samples["t_s"].astype(float) + np.nan_to_num(samples["lateness_s"].astype(float))
     mask = samples["fresh_mask"].astype(np.int64)
     updated = int(np.bitwise_or.reduce(mask)) if mask.size else 0
-    fresh = (mask & updated) == updated
+    t_s, fresh = measured_at(samples, (mask & updated) == updated)
     return Record(source, t_s, channels, dp, rpm_to_rad_s(rpm, clockwise), step, metadata, fresh)
+
+
+def measured_at(samples: np.ndarray, fresh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each sample's time on the loop's clock, and which samples are fresh (the given mask, less any
+    reading placed out of order).
+
+    A fresh sample was measured at its newest frame's stamp (`daq_t_s`), not at its period's start
+    (deadline + lateness): a read that stalls takes frames sent milliseconds after the period began
+    (measured across processes: up to 6 ms late, piston travel off its band by 0.4 mm when placed at
+    the period's start). The stamp moves onto the loop's clock by the median of its offset over
+    `OFFSET_WINDOW` fresh samples, so that a DAQ clock that steps is followed. A sample that holds an
+    older reading takes a time between its fresh neighbours (by period), so time still increases;
+    it is not compared. Without stamps (none, or NaN) the period's start stands."""
+    loop_s = samples["t_s"].astype(float) + np.nan_to_num(samples["lateness_s"].astype(float))
+    daq_s = samples["daq_t_s"].astype(float)
+    fresh = np.asarray(fresh, dtype=bool).copy()
+    if not np.all(np.isfinite(daq_s[fresh])) or np.count_nonzero(fresh) < 2:
+        return loop_s, fresh
+    k = np.flatnonzero(fresh)
+    offset_s = median_filter(daq_s[k] - loop_s[k], size=min(OFFSET_WINDOW, k.size), mode="nearest")
+    at = daq_s[k] - offset_s
+    in_order = at > np.concatenate([[-np.inf], np.maximum.accumulate(at)[:-1]])
+    k, at = k[in_order], at[in_order]
+    fresh[:] = False
+    fresh[k] = True
+    t_s = np.interp(np.arange(loop_s.size), k, at)
+    t_s[:k[0]] = at[0] + loop_s[:k[0]] - loop_s[k[0]]  # before the first fresh sample, and after the last:
+    t_s[k[-1] + 1:] = at[-1] + loop_s[k[-1] + 1:] - loop_s[k[-1]]  # the loop's own spacing
+    return t_s, fresh
 
 
 def campaign_steps(metadata: dict) -> list[dict]:
