@@ -79,7 +79,7 @@ def measured_at(samples: np.ndarray, fresh: np.ndarray) -> tuple[np.ndarray, np.
     the period's start). The stamp moves onto the loop's clock by the median of its offset over
     `OFFSET_WINDOW` fresh samples, so that a DAQ clock that steps is followed. A sample that holds an
     older reading takes a time between its fresh neighbours (by period), so time still increases;
-    it is not compared. Without stamps (none, or NaN) the period's start stands."""
+    it is not compared. Where a fresh sample has no stamp (NaN), the periods' starts stand."""
     loop_s = samples["t_s"].astype(float) + np.nan_to_num(samples["lateness_s"].astype(float))
     daq_s = samples["daq_t_s"].astype(float)
     fresh = np.asarray(fresh, dtype=bool).copy()
