@@ -31,30 +31,39 @@ def rig(proto):
 def test_valve_goes_to_its_safe_command_when_commands_stop(rig):
     """Commands hold the valve; after command_timeout_s without one it is at the safe command and
     the heartbeat says SafeValve and the timeout is counted (not the start, before any command); the
-    next command resumes."""
+    next command resumes. The application's clock is the ticks' own (`clock`), as the virtual
+    backend's: on the wall clock, ticks that run faster than the times they are given send frames
+    ahead of it, which the application holds back as out of step (seen under load: the SafeValve
+    heartbeat held back)."""
     settings = NodeSettings(command_timeout_s=0.005, safe_valve_command=-0.05, heartbeat_period_s=1e-3)
+    t = now_s = time.time()
     with can.Bus(interface="virtual", channel="test_rig_node_safe", preserve_timestamps=True) as bus, \
-            CanDaq("virtual", "test_rig_node_safe") as daq:
+            CanDaq("virtual", "test_rig_node_safe", clock=lambda: now_s) as daq:
         node = RigNode(bus, rig, settings)
-        t = time.time()
-        node.tick(t)
+
+        def tick(at_s):
+            nonlocal now_s
+            now_s = at_s
+            node.tick(at_s)
+
+        tick(t)
         assert node.state == "SafeValve" and node.valve_command == -0.05  # none yet
         for k in range(1, 4):
             daq.write(0.0, 1e-3, 0.3)
-            node.tick(t + k * 1e-3)
+            tick(t + k * 1e-3)
             assert node.state == "Running" and node.valve_command == pytest.approx(0.3, abs=1e-4)
         daq.read(0.0, 1e-3)
         assert daq.rig_state == "Running"
         for k in range(4, 9):  # 5 ms without a command: still within the timeout
-            node.tick(t + k * 1e-3)
+            tick(t + k * 1e-3)
         assert node.valve_command == pytest.approx(0.3, abs=1e-4)
         assert node.command_timeouts == 0
-        node.tick(t + 9.5e-3)
+        tick(t + 9.5e-3)
         assert node.state == "SafeValve" and node.valve_command == -0.05 and node.command_timeouts == 1
         daq.read(0.0, 1e-3)
         assert daq.rig_state == "SafeValve"
         daq.write(0.0, 1e-3, 0.1)
-        node.tick(t + 10e-3)
+        tick(t + 10e-3)
         assert node.state == "Running" and node.valve_command == pytest.approx(0.1, abs=1e-4)
 
 
