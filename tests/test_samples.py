@@ -6,9 +6,34 @@ import time
 
 import numpy as np
 
-from vdlm_hil.run.samples import SampleRing
+from vdlm_hil.run.samples import Cursor, SampleRing
 
 FIELDS = ("t_s", "daq_t_s", "lateness_s", "work_s", "displacement", "setpoint", "force_n", "valve_command")
+
+
+def test_a_producer_that_laps_past_the_drain_during_its_copy_is_counted_lost_once():
+    """The producer commits 27 records while a drain copies its 7 (count 20 as the drain starts, 47
+    after its copy): the 7 copied are lost, not the 27 the producer passed, and the next drain
+    counts the rest; every record is seen or lost once (the racing test below met this under the
+    load generator: 2199 seen + 811 lost of 3000)."""
+
+    class Lapping(SampleRing):
+        counts = iter([20, 47, 47, 47, 47])  # `count` as the drains read it
+
+        @property
+        def count(self):
+            return next(self.counts)
+
+        @count.setter
+        def count(self, value):
+            pass
+
+    ring = Lapping(capacity=8)
+    cursor = Cursor(13)
+    assert len(ring.drain(cursor)) == 0 and cursor.lost == 7 and cursor.position == 20
+    batch = ring.drain(cursor)
+    assert len(batch) == ring.held and cursor.lost == 7 + 47 - ring.held - 20
+    assert len(batch) + cursor.lost == 47 - 13
 
 
 def test_drain_racing_the_producer_hands_out_no_torn_record():

@@ -158,7 +158,9 @@ class SampleRing:
             return self.buffer[:0].copy()
         idx = np.arange(start, end) % self.capacity
         out = self.buffer[idx]  # fancy indexing copies
-        overwritten = self.count - self.held - start  # records whose slots the producer reached during the copy
+        # Records whose slots the producer reached during the copy, of those copied: a producer that laps
+        # past `end` meanwhile leaves the rest for the next drain to count, which starts there.
+        overwritten = min(self.count - self.held - start, end - start)
         if overwritten > 0:
             cursor.lost += overwritten
             out = out[overwritten:]
