@@ -128,6 +128,14 @@ class Machine:
         return self.measurements[-1] if self.measurements else self.measure()
 
     @staticmethod
+    def steal_tick_s() -> float:
+        """The resolution of `steal_s`: /proc/stat counts whole ticks, so the steal over a run lies
+        within one tick of the difference of two readings."""
+        import os
+
+        return 1.0 / os.sysconf("SC_CLK_TCK")
+
+    @staticmethod
     def steal_s() -> float:
         """The hypervisor's steal time so far on the loop's CPU [s] (/proc/stat, in 10 ms ticks)."""
         import os

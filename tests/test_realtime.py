@@ -296,7 +296,9 @@ def test_a_loop_that_cannot_keep_up_stops_safely_at_the_shipped_budget(proto, ki
     per overrun whatever the machine's speed, and the shipped budget (within its 1 s window) aborts
     the run at the first check past it, with the safe valve command in that same period and a cause
     naming the setting: 200 overruns after the slowdown (a few fewer where the machine overran by
-    itself before it), 3 ms each, plus what the hypervisor took of the loop's CPU meanwhile."""
+    itself before it), 3 ms each, plus what the hypervisor took of the loop's CPU meanwhile
+    (its steal, read in 10 ms ticks: up to one tick more than the reading; the loaded suite took 0.616 s
+    against 0.614 s with one tick of steal read)."""
     from drivers.daq import Status
     from drivers.sim import SimDaq
     from plant.rig import Rig
@@ -337,5 +339,7 @@ def test_a_loop_that_cannot_keep_up_stops_safely_at_the_shipped_budget(proto, ki
     assert rec["safe_state"][-1] and rec["valve_command"][-1] == -0.05
     assert loop.overruns == budget + 2  # within one window: the abort at the first check past the budget, whose
     # own write (the safe command) was slow too
-    took_s, bound_s = rec["t_s"][-1] - daq.slow_from_s, (budget + 1) * 3 * period + beside.steal_s + period
+    # The steal is read in whole ticks: what the hypervisor took lies within one tick above the reading.
+    steal_s = beside.steal_s + beside.machine.steal_tick_s()
+    took_s, bound_s = rec["t_s"][-1] - daq.slow_from_s, (budget + 1) * 3 * period + steal_s + period
     assert took_s <= bound_s, (took_s, bound_s, beside.steal_s)
