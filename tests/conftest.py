@@ -1,6 +1,8 @@
 """Shared fixtures: the prototype and its kinematic model, built once per test session; the
 machine's own timing for the real-time tests (`Machine`)."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -21,8 +23,6 @@ def kin(proto):
 @pytest.fixture(scope="session", autouse=True)
 def private_catalog(tmp_path_factory):
     """Every test's runs go to a catalog of runs in a temporary folder, never the user's own."""
-    import os
-
     path = tmp_path_factory.mktemp("catalog") / "runs.sqlite"
     old = os.environ.get("VDLM_HIL_CATALOG")
     os.environ["VDLM_HIL_CATALOG"] = str(path)
@@ -131,21 +131,17 @@ class Machine:
     def steal_tick_s() -> float:
         """The resolution of `steal_s`: /proc/stat counts whole ticks, so the steal over a run lies
         within one tick of the difference of two readings."""
-        import os
-
         return 1.0 / os.sysconf("SC_CLK_TCK")
 
     @staticmethod
     def steal_s() -> float:
-        """The hypervisor's steal time so far on the loop's CPU [s] (/proc/stat, in 10 ms ticks)."""
-        import os
-
+        """The hypervisor's steal time so far on the loop's CPU [s] (/proc/stat, in whole `steal_tick_s`)."""
         from vdlm_hil.run.realtime import cpu_plan
 
         cpu = f"cpu{cpu_plan().loop[0]} "
         with open("/proc/stat") as f:
             line = next(line for line in f if line.startswith(cpu))
-        return int(line.split()[8]) / os.sysconf("SC_CLK_TCK")
+        return int(line.split()[8]) * Machine.steal_tick_s()
 
     def cannot_keep_time(self, timing) -> str:
         """Why the machine itself cannot keep 1 kHz at the shipped budget ("" where it can)."""
@@ -257,8 +253,6 @@ class Started:
 
     def __init__(self, runtime):
         self.runtime = runtime
-        import os
-
         self.env = {**os.environ, "XDG_RUNTIME_DIR": str(runtime)}
 
     def wait(self, proc, out, timeout_s: float = 120.0):
